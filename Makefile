@@ -1,0 +1,59 @@
+# gaze-vla developer entry points. `make help` lists them.
+SHELL := /bin/bash
+.DEFAULT_GOAL := help
+
+VENV    ?= .venv
+BIN     := $(VENV)/bin
+# Python 3.12 is required by lerobot 0.6.x. Prefer one on PATH, else pyenv's, without activating pyenv.
+PYTHON312 ?= $(shell for p in python3.12 "$$(pyenv root 2>/dev/null)/versions/3.12.1/bin/python3.12" \
+	$$(ls -d "$$(pyenv root 2>/dev/null)"/versions/3.12*/bin/python3.12 2>/dev/null); do \
+	"$$p" -c 'import sys; assert sys.version_info[:2] == (3, 12)' 2>/dev/null && { command -v "$$p" || echo "$$p"; } && break; done)
+EXTRAS  ?= dev
+export UV_PYTHON_DOWNLOADS := never
+
+# make prep knobs
+DATASET ?= demo_data/lingzu
+SOURCE  ?= saliency
+GRID    ?= 16
+WINDOW  ?= 2
+WORKERS ?= 2
+PREP_ARGS ?=
+
+.PHONY: help install system-deps test lint bench prep demo-data
+
+help:  ## list targets
+	@grep -E '^[a-z-]+:.*##' $(MAKEFILE_LIST) | sed 's/:.*## /\t/' | column -t -s $$'\t'
+
+system-deps:  ## FFmpeg shared libraries for torchcodec (Debian, root only; skipped otherwise)
+	@if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+	  dpkg -s libavformat59 >/dev/null 2>&1 || { apt-get update -qq && apt-get install -y -qq --no-install-recommends \
+	    libavcodec59 libavformat59 libavutil57 libswscale6 libswresample4 libavdevice59 libavfilter8 \
+	    libegl1 libegl-mesa0 libgl1-mesa-dri >/dev/null; }; \
+	else echo "system-deps: not root on Debian; install FFmpeg shared libraries yourself for torchcodec"; fi
+
+install: system-deps  ## .venv with Python 3.12 and an editable install (EXTRAS=dev,libero for simulation)
+	@test -n "$(PYTHON312)" || { echo "error: no Python 3.12 found; set PYTHON312=/path/to/python3.12"; exit 1; }
+	@command -v uv >/dev/null || python3 -m pip install -q uv
+	@test -x $(BIN)/python || uv venv -q --python "$(PYTHON312)" $(VENV)
+	uv pip install -q --python $(BIN)/python -e ".[$(EXTRAS)]"
+
+test: install  ## run the test suite (about 5 minutes on 2 cores)
+	HF_HUB_OFFLINE=1 $(BIN)/python -m pytest -n 2 -q tests
+
+lint: install  ## ruff check + format check
+	$(BIN)/ruff check gaze_prep gaze_train tests bench
+	$(BIN)/ruff format --check gaze_prep gaze_train tests bench
+
+bench: install  ## benchmarks that print ratios measured in one run
+	HF_HUB_OFFLINE=1 $(BIN)/python bench/prep_throughput.py
+
+demo_data/lingzu:
+	@mkdir -p demo_data && cp -r ../shared/datasets/lingzu-teleop-5ep $@ 2>/dev/null || \
+	  { echo "error: no built-in dataset at ../shared/datasets/lingzu-teleop-5ep; pass DATASET=dir"; exit 1; }
+
+demo-data: demo_data/lingzu  ## copy the built-in demo dataset into demo_data/ (datasets are never written in place)
+
+prep: install $(if $(filter demo_data/lingzu,$(DATASET)),demo_data/lingzu)  ## annotate DATASET with gaze (SOURCE GRID WINDOW WORKERS PREP_ARGS)
+	HF_HUB_OFFLINE=1 $(BIN)/gaze-prep annotate $(DATASET) --source $(SOURCE) --patch-grid $(GRID) \
+	  --window $(WINDOW) --workers $(WORKERS) $(PREP_ARGS)
+	HF_HUB_OFFLINE=1 $(BIN)/gaze-prep inspect $(DATASET)/gaze/$(SOURCE)

@@ -1,0 +1,245 @@
+"""`gaze-prep`: annotate a LeRobot v3.0 dataset with gaze, then validate, inspect and render the sidecar.
+
+The CLI is a thin layer over runner.py / sidecar.py / render.py. Heavy modules (lerobot, torch, zarr) are
+imported inside the commands so that `--help` answers at once.
+"""
+
+from __future__ import annotations
+
+import functools
+import sys
+from enum import StrEnum
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from gaze_prep.errors import GazePrepError
+
+app = typer.Typer(
+    name="gaze-prep",
+    help="Precompute gaze for a LeRobot v3.0 dataset into an aligned sidecar (Zarr + Parquet + manifest). "
+    "The dataset itself is never modified.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+
+class Weights(StrEnum):
+    uniform = "uniform"
+    gaussian = "gaussian"
+    causal = "causal"
+
+
+class GeometryChoice(StrEnum):
+    stretch = "stretch"
+    pad_center = "pad-center"
+    pad_topleft = "pad-topleft"
+
+
+class CoverageChoice(StrEnum):
+    exact = "exact"
+    floor = "floor"
+
+
+class ExecutorChoice(StrEnum):
+    local = "local"
+    slurm = "slurm"
+    ray = "ray"
+
+
+def friendly(fn):
+    """User errors become one line on stderr and exit status 2; bugs keep their traceback."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except GazePrepError as exc:
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(2)
+        except KeyboardInterrupt:
+            typer.echo("interrupted; run the same command again to resume", err=True)
+            raise typer.Exit(130)
+
+    return wrapper
+
+
+def _key_values(items: list[str] | None, flag: str) -> dict[str, str]:
+    out = {}
+    for item in items or []:
+        if "=" not in item:
+            raise GazePrepError(f"{flag} {item!r}: expected KEY=VALUE")
+        key, value = item.split("=", 1)
+        out[key.strip()] = value.strip()
+    return out
+
+
+@app.command()
+@friendly
+def annotate(
+    dataset: Annotated[Path, typer.Argument(help="LeRobot v3.0 dataset directory (holds meta/info.json).")],
+    source: Annotated[
+        str, typer.Option(help="Gaze source: uniform, center, saliency, fixations.")
+    ] = "saliency",
+    output: Annotated[
+        Path | None, typer.Option(help="Sidecar directory [default: DATASET/gaze/NAME].")
+    ] = None,
+    name: Annotated[
+        str | None, typer.Option(help="Sidecar name under DATASET/gaze/ [default: the source].")
+    ] = None,
+    patch_grid: Annotated[int, typer.Option(help="P: the policy sees P x P tokens per camera.")] = 16,
+    window: Annotated[
+        int, typer.Option(help="T: aggregate heatmaps over T frames on each side (0 = off).")
+    ] = 2,
+    weights: Annotated[
+        Weights, typer.Option(help="Window weights (causal = past frames only).")
+    ] = Weights.gaussian,
+    sigma: Annotated[float, typer.Option(help="Sigma of the gaussian window, in frames.")] = 1.0,
+    geometry: Annotated[
+        GeometryChoice,
+        typer.Option(
+            help="How frames map onto the policy's square input: resized, letterboxed, or padded right/bottom."
+        ),
+    ] = GeometryChoice.stretch,
+    coverage: Annotated[
+        CoverageChoice,
+        typer.Option(help="exact: every pixel counts; floor: the paper's Algorithm 1 (drops edge pixels)."),
+    ] = CoverageChoice.exact,
+    cameras: Annotated[str | None, typer.Option(help="Comma-separated camera keys [default: all].")] = None,
+    episodes: Annotated[str | None, typer.Option(help="Episodes, e.g. 0:10 or 1,4,7 [default: all].")] = None,
+    fixations: Annotated[
+        Path | None, typer.Option(help="Fixation table for --source fixations (CSV/Parquet).")
+    ] = None,
+    option: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--option", "-o", help="Source option KEY=VALUE (repeatable), e.g. -o sigma=0.2 for center."
+        ),
+    ] = None,
+    heatmap_size: Annotated[int, typer.Option(help="Also store aggregated heatmaps at SxS (0 = no).")] = 0,
+    workers: Annotated[int, typer.Option(help="Parallel worker processes.")] = 1,
+    executor: Annotated[ExecutorChoice, typer.Option(help="datatrove executor.")] = ExecutorChoice.local,
+    executor_option: Annotated[
+        list[str] | None,
+        typer.Option(help="Executor setting KEY=VALUE (repeatable), e.g. partition=gpu for slurm."),
+    ] = None,
+    overwrite: Annotated[bool, typer.Option(help="Replace an existing sidecar or interrupted job.")] = False,
+    skip_errors: Annotated[bool, typer.Option(help="Record failing episodes and annotate the rest.")] = False,
+    dry_run: Annotated[bool, typer.Option(help="Check inputs and print the plan; write nothing.")] = False,
+    progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
+) -> None:
+    """Run a gaze source over every episode and write the sidecar. Rerun the same command to resume."""
+    from gaze_prep.aggregate import WindowWeights
+    from gaze_prep.patches import Coverage, Geometry
+    from gaze_prep.runner import AnnotateSettings, describe_plan, plan, run_job
+
+    options = _key_values(option, "--option")
+    if fixations is not None:
+        options["file"] = str(fixations)
+    settings = AnnotateSettings(
+        dataset=dataset,
+        source=source,
+        source_options=options,
+        output=output,
+        name=name,
+        grid=patch_grid,
+        window=window,
+        weights=WindowWeights(weights.value),
+        sigma=sigma,
+        geometry=Geometry(geometry.value),
+        coverage=Coverage(coverage.value),
+        cameras=cameras.split(",") if cameras else None,
+        episodes=episodes,
+        heatmap_size=heatmap_size,
+        skip_errors=skip_errors,
+    )
+    job = plan(settings)
+    typer.echo(describe_plan(job, workers, executor.value))
+    if dry_run:
+        typer.echo("dry run: nothing written")
+        return
+    summary = run_job(
+        job,
+        executor.value,
+        workers,
+        overwrite,
+        _key_values(executor_option, "--executor-option"),
+        progress=progress,
+    )
+    if summary.already_complete:
+        typer.echo(f"already complete: {summary.out} (same settings; --overwrite recomputes it)")
+    elif summary.submitted:
+        typer.echo(f"submitted to SLURM; the sidecar appears at {summary.out} when the consolidate job ends")
+    else:
+        rate = summary.frames / summary.seconds if summary.seconds else 0.0
+        typer.echo(
+            f"annotated {summary.episodes_done} episodes ({summary.frames} frames) in {summary.seconds:.1f} s, "
+            f"{rate:,.0f} frames/s; {summary.episodes_failed} failed"
+        )
+        for message in summary.errors:
+            typer.echo(f"  failed: {message}")
+        typer.echo(f"sidecar: {summary.out}")
+
+
+@app.command()
+@friendly
+def validate(
+    sidecar: Annotated[Path, typer.Argument(help="Sidecar directory (holds manifest.json).")],
+    dataset: Annotated[
+        Path | None, typer.Option(help="Also check that the sidecar matches this dataset.")
+    ] = None,
+) -> None:
+    """Check a sidecar against the spec (data_specs/gaze-sidecar.md) and optionally its dataset."""
+    from gaze_prep.sidecar import validate as validate_sidecar
+
+    fingerprint = None
+    if dataset is not None:
+        from gaze_prep.lerobot_io import LeRobotReader
+
+        fingerprint = LeRobotReader.open(dataset).fingerprint()
+    problems = validate_sidecar(sidecar, fingerprint)
+    for problem in problems:
+        typer.echo(f"invalid: {problem}", err=True)
+    if problems:
+        raise typer.Exit(1)
+    typer.echo(f"valid: {sidecar}")
+
+
+@app.command()
+@friendly
+def inspect(sidecar: Annotated[Path, typer.Argument(help="Sidecar directory.")]) -> None:
+    """Summary per camera: coverage, entropy, spread of the gaze peak, episode status."""
+    from rich.console import Console
+
+    from gaze_prep.summary import summary_table
+
+    Console().print(summary_table(sidecar))
+
+
+@app.command()
+@friendly
+def render(
+    sidecar: Annotated[Path, typer.Argument(help="Sidecar directory.")],
+    episode: Annotated[int, typer.Option(help="Episode index to render.")],
+    dataset: Annotated[
+        Path | None, typer.Option(help="Dataset directory [default: the sidecar's grandparent].")
+    ] = None,
+    out: Annotated[Path | None, typer.Option(help="Output folder [default: SIDECAR/render].")] = None,
+    frames: Annotated[int, typer.Option(help="Frames in the PNG grid (evenly spaced).")] = 8,
+    mp4: Annotated[bool, typer.Option(help="Also write an MP4 of every frame.")] = False,
+) -> None:
+    """Draw the aggregated gaze over the episode's frames (PNG grid, optional MP4)."""
+    from gaze_prep.render import render_episode
+
+    for path in render_episode(sidecar, episode, dataset, out, frames, mp4):
+        typer.echo(f"wrote {path}")
+
+
+def main() -> None:
+    app(prog_name="gaze-prep")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

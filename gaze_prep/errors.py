@@ -1,0 +1,33 @@
+"""One error hierarchy for everything a user can get wrong.
+
+The CLI catches `GazePrepError` and prints its message as one line; anything else is a bug and keeps
+its traceback. Messages say which file / episode / camera and what to do about it.
+"""
+
+
+class GazePrepError(Exception):
+    """Base class: a problem with the user's input or environment, explained in one line."""
+
+
+class DatasetError(GazePrepError):
+    """The LeRobot dataset cannot be read as asked (wrong version, missing files, bad metadata)."""
+
+
+class EpisodeError(DatasetError):
+    """One episode cannot be processed; the job may continue past it with --skip-errors."""
+
+    def __init__(self, episode_index: int, message: str):
+        self.episode_index = episode_index
+        super().__init__(f"episode {episode_index}: {message}")
+
+
+class GazeValueError(GazePrepError):
+    """A gaze source produced heatmaps that are not a distribution (negative, NaN, wrong shape)."""
+
+
+class SourceConfigError(GazePrepError):
+    """A gaze source was configured wrongly (unknown name, bad option, unreadable input file)."""
+
+
+class SidecarError(GazePrepError):
+    """A sidecar is missing, incomplete, invalid, or does not belong to the dataset it is used with."""

@@ -1,0 +1,105 @@
+"""`gaze-prep render`: the sidecar's gaze drawn over the episode's frames, for a person to look at.
+
+It draws what the policy will be pulled toward: the P x P patch distribution mapped back through the
+token geometry onto the frame (or the stored aggregated heatmap, when the sidecar has one).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from gaze_prep.errors import GazePrepError
+from gaze_prep.lerobot_io import LeRobotReader
+from gaze_prep.sidecar import GazeSidecar
+
+
+def patches_to_frame(dist: np.ndarray, grid: int, frame_hw: tuple[int, int], geometry: str) -> np.ndarray:
+    """A P*P distribution drawn as an image over the frame it came from (inverse of the geometry)."""
+    fh, fw = frame_hw
+    cells = dist.reshape(grid, grid)
+    if geometry == "stretch":
+        return cv2.resize(cells, (fw, fh), interpolation=cv2.INTER_NEAREST)
+    side = max(fh, fw)
+    canvas = cv2.resize(cells, (side, side), interpolation=cv2.INTER_NEAREST)
+    oy, ox = ((side - fh) // 2, (side - fw) // 2) if geometry == "pad-center" else (0, 0)
+    return canvas[oy : oy + fh, ox : ox + fw]
+
+
+def overlay(frame: np.ndarray, heat: np.ndarray, peak: tuple[float, float] | None) -> np.ndarray:
+    """Jet-coloured heat blended over an RGB frame, with the peak marked."""
+    h = heat / heat.max() if heat.max() > 0 else heat
+    colour = cv2.applyColorMap((h * 255).astype(np.uint8), cv2.COLORMAP_JET)[..., ::-1]
+    out = (0.55 * frame + 0.45 * colour).astype(np.uint8)
+    if peak is not None and np.isfinite(peak).all():
+        x, y = int(peak[0] * frame.shape[1]), int(peak[1] * frame.shape[0])
+        cv2.drawMarker(out, (x, y), (255, 255, 255), cv2.MARKER_CROSS, max(6, frame.shape[1] // 20), 2)
+    return out
+
+
+def render_episode(
+    sidecar_path: Path,
+    episode: int,
+    dataset: Path | None,
+    out: Path | None,
+    n_frames: int = 8,
+    mp4: bool = False,
+) -> list[Path]:
+    sidecar = GazeSidecar(sidecar_path)
+    dataset = dataset or sidecar.path.parent.parent
+    if not (Path(dataset) / "meta" / "info.json").is_file():
+        raise GazePrepError(f"{sidecar.path}: cannot find its dataset; pass --dataset DIR")
+    reader = LeRobotReader.open(dataset)
+    sidecar.check_dataset(reader.fingerprint())
+    ep = reader.episode(episode)
+    out = Path(out) if out else sidecar.path / "render"
+    out.mkdir(parents=True, exist_ok=True)
+    patches, valid = sidecar.rows(slice(ep.from_index, ep.to_index))
+    heatmaps = sidecar.heatmaps(slice(ep.from_index, ep.to_index))
+    table = sidecar.frames().slice(ep.from_index, ep.length)
+    picks = np.unique(np.linspace(0, ep.length - 1, n_frames).round().astype(int))
+    rows, videos = [], {}
+    for c, key in enumerate(sidecar.cameras):
+        cam = reader.camera(key)
+        peaks = np.stack([table[f"{key}.peak_x"].to_numpy(), table[f"{key}.peak_y"].to_numpy()], axis=1)
+        tiles, frames_all, t = [], [], 0
+        for batch in reader.iter_frames(ep, key):
+            for frame in batch:
+                if heatmaps is not None:
+                    heat = cv2.resize(heatmaps[t, c].astype(np.float32), (cam.width, cam.height))
+                else:
+                    heat = patches_to_frame(
+                        patches[t, c], sidecar.grid, (cam.height, cam.width), sidecar.geometry
+                    )
+                drawn = overlay(frame, heat, tuple(peaks[t]) if valid[t, c] else None)
+                if t in picks:
+                    tiles.append(cv2.resize(drawn, (256, round(256 * cam.height / cam.width))))
+                if mp4:
+                    frames_all.append(drawn)
+                t += 1
+        rows.append(np.concatenate(tiles, axis=1))
+        videos[key] = frames_all
+    width = max(r.shape[1] for r in rows)
+    grid = np.concatenate([np.pad(r, ((0, 0), (0, width - r.shape[1]), (0, 0))) for r in rows], axis=0)
+    png = out / f"episode-{episode:06d}.png"
+    cv2.imwrite(str(png), grid[..., ::-1])
+    written = [png]
+    if mp4:
+        import av
+
+        for key, frames in videos.items():
+            path = out / f"episode-{episode:06d}-{key.replace('/', '_')}.mp4"
+            with av.open(str(path), "w") as container:
+                stream = container.add_stream("mpeg4", rate=reader.fps)
+                stream.height, stream.width = frames[0].shape[0] // 2 * 2, frames[0].shape[1] // 2 * 2
+                stream.pix_fmt = "yuv420p"
+                for frame in frames:
+                    vf = av.VideoFrame.from_ndarray(frame[: stream.height, : stream.width], format="rgb24")
+                    for packet in stream.encode(vf):
+                        container.mux(packet)
+                for packet in stream.encode():
+                    container.mux(packet)
+            written.append(path)
+    return written

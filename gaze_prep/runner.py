@@ -1,0 +1,614 @@
+"""Plan, shard, run and consolidate an annotation job.
+
+    plan()          main process: read the dataset with lerobot, resolve cameras / episodes / output,
+                    check every input that can be checked before work starts, write `.work/job.json`
+    AnnotateShard   a datatrove pipeline step: one contiguous range of episodes per task; each finished
+                    episode is staged atomically (that file is the completion marker)
+    consolidate     one writer turns the staged episodes into the sidecar (see sidecar.py)
+
+The same shard step runs in-process (`--workers 1`), in datatrove's local pool, or as SLURM / Ray tasks.
+A relaunch with the same settings skips staged episodes, so a killed job (even `kill -9`) resumes and
+produces the same arrays as an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import threading
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from gaze_prep import __version__
+from gaze_prep.aggregate import WindowWeights, aggregate
+from gaze_prep.errors import DatasetError, EpisodeError, GazePrepError, SidecarError
+from gaze_prep.lerobot_io import EpisodeInfo, LeRobotReader
+from gaze_prep.patches import Coverage, Geometry, entropy, project, resample, uniform_patches
+from gaze_prep.sidecar import (
+    MANIFEST,
+    SPEC_VERSION,
+    WORK,
+    EpisodeResult,
+    consolidate,
+    error_path,
+    staged_path,
+    write_text_atomic,
+)
+from gaze_prep.sources import build_source
+from gaze_prep.sources.base import CameraGaze, EpisodeContext, GazeSource, check_gaze
+
+
+@dataclass
+class AnnotateSettings:
+    """Everything that decides what an annotation job computes.
+
+    Args:
+        dataset: the LeRobot v3.0 dataset directory.
+        source: gaze source name (uniform, center, saliency, fixations, ...).
+        source_options: the source's Config fields as strings (`--option key=value`).
+        output: sidecar directory; default `<dataset>/gaze/<name>`.
+        name: sidecar name under `<dataset>/gaze/`; default the source name.
+        grid: P, the policy's token grid is P x P per camera.
+        window: T, frames on each side of the temporal window (0 = no aggregation).
+        weights: window weights: uniform, gaussian or causal.
+        sigma: gaussian window sigma, in frames.
+        geometry: where the frame sits in the policy's square input: stretch, pad-center, pad-topleft.
+        coverage: exact (every pixel) or floor (the paper's Algorithm 1, edge pixels dropped).
+        cameras: camera keys to annotate, in sidecar order; default every camera of the dataset.
+        episodes: selection like "0:10", "3", "1,4,7" or "0:10,20:30"; default all.
+        heatmap_size: also store aggregated heatmaps at this size (0 = not stored).
+        skip_errors: record a failing episode and go on instead of stopping the job.
+    """
+
+    dataset: Path
+    source: str = "saliency"
+    source_options: dict[str, str] = field(default_factory=dict)
+    output: Path | None = None
+    name: str | None = None
+    grid: int = 16
+    window: int = 2
+    weights: WindowWeights = WindowWeights.gaussian
+    sigma: float = 1.0
+    geometry: Geometry = Geometry.stretch
+    coverage: Coverage = Coverage.exact
+    cameras: list[str] | None = None
+    episodes: str | None = None
+    heatmap_size: int = 0
+    skip_errors: bool = False
+
+
+@dataclass
+class Job:
+    """A planned job: resolved settings, the parsed dataset, and the manifest it will produce."""
+
+    settings: AnnotateSettings
+    reader: LeRobotReader
+    source: GazeSource
+    out: Path
+    cameras: list[str]
+    selected: list[int]
+    manifest: dict[str, Any]
+    preflight_errors: dict[int, str]
+
+    @property
+    def job_file(self) -> Path:
+        return self.out / WORK / "job.json"
+
+    def frames_selected(self) -> int:
+        return sum(self.reader.episode(i).length for i in self.selected)
+
+
+# ------------------------------------------------------------------------------------------------ plan
+def parse_episodes(spec: str | None, available: list[int]) -> list[int]:
+    """'0:10,15,20:' -> sorted episode indices, each checked against the dataset."""
+    if spec is None or spec.strip() in ("", ":"):
+        return list(available)
+    have = set(available)
+    chosen: set[int] = set()
+    for part in spec.split(","):
+        part = part.strip()
+        try:
+            if ":" in part:
+                lo, hi = part.split(":")
+                chosen.update(range(int(lo) if lo else 0, int(hi) if hi else max(available) + 1))
+            else:
+                chosen.add(int(part))
+        except ValueError:
+            raise DatasetError(f"--episodes {spec!r}: use indices and ranges like 0:10,15")
+    missing = sorted(chosen - have)
+    if missing and not (":" in spec and all(m > max(available) for m in missing)):
+        raise DatasetError(
+            f"--episodes {spec!r}: episode(s) {missing[:5]} not in the dataset (episodes 0..{max(available)})"
+        )
+    return sorted(chosen & have)
+
+
+def plan(settings: AnnotateSettings) -> Job:
+    """Resolve and check a job without writing anything."""
+    if settings.grid < 1:
+        raise GazePrepError("--patch-grid must be >= 1")
+    if settings.coverage is Coverage.floor and settings.geometry is not Geometry.stretch:
+        raise GazePrepError(
+            "--coverage floor reproduces the paper's Algorithm 1 and needs --geometry stretch"
+        )
+    reader = LeRobotReader.open(settings.dataset)
+    if not reader.cameras:
+        raise DatasetError(f"{reader.root}: the dataset has no video or image features to annotate")
+    cameras = settings.cameras or [c.key for c in reader.cameras]
+    for key in cameras:
+        reader.camera(key)  # raises with the list of cameras
+    selected = parse_episodes(settings.episodes, [e.index for e in reader.episodes])
+    if not selected:
+        raise DatasetError(f"{reader.root}: no episodes selected")
+    source = build_source(settings.source, settings.source_options)
+    source.prepare(reader, cameras)
+    preflight: dict[int, str] = {}
+    for index in selected:
+        try:
+            reader.check_episode(reader.episode(index), cameras)
+        except EpisodeError as exc:
+            preflight[index] = str(exc)
+    if preflight and not settings.skip_errors:
+        first = next(iter(preflight.values()))
+        more = f" (and {len(preflight) - 1} more episodes)" if len(preflight) > 1 else ""
+        raise DatasetError(
+            f"{reader.root}: {first}{more}; nothing was written; fix the dataset or pass "
+            "--skip-errors to annotate the other episodes"
+        )
+    name = settings.name or settings.source
+    out = Path(settings.output) if settings.output else reader.root / "gaze" / name
+    fingerprint = reader.fingerprint()
+    manifest = {
+        "spec_version": SPEC_VERSION,
+        "tool": {"name": "gaze-prep", "version": __version__},
+        "dataset": fingerprint,
+        "cameras": [
+            {"key": k, "height": reader.camera(k).height, "width": reader.camera(k).width} for k in cameras
+        ],
+        "source": source.describe(),
+        "window": {"size": settings.window, "weights": str(settings.weights), "sigma": settings.sigma},
+        "patches": {
+            "grid": settings.grid,
+            "geometry": str(settings.geometry),
+            "coverage": str(settings.coverage),
+            "order": "row-major",
+        },
+        "heatmaps": {"size": settings.heatmap_size} if settings.heatmap_size else None,
+        "episodes": {"selected": selected},
+    }
+    return Job(settings, reader, source, out, cameras, selected, manifest, preflight)
+
+
+# ------------------------------------------------------------------------------------- one episode
+def annotate_episode(
+    job_settings: dict[str, Any],
+    reader: LeRobotReader,
+    source: GazeSource,
+    ep: EpisodeInfo,
+    cameras: list[str],
+) -> EpisodeResult:
+    """Source -> temporal window -> patch grid for every camera of one episode."""
+    s = job_settings
+    ctx = EpisodeContext(reader, ep)
+    patches, valid, peaks, ents, heats = [], [], [], [], []
+    for key in cameras:
+        cam = reader.camera(key)
+        gaze: CameraGaze = source.predict(ctx, cam)
+        check_gaze(gaze, ep.length, f"source {source.name!r}, episode {ep.index}, camera {key!r}")
+        agg, ok = aggregate(gaze.heatmaps, gaze.valid, s["window"], WindowWeights(s["weights"]), s["sigma"])
+        dist = project(
+            agg, (cam.height, cam.width), s["grid"], Geometry(s["geometry"]), Coverage(s["coverage"])
+        )
+        n, h, w = agg.shape
+        flat = agg.reshape(n, -1).argmax(axis=1)
+        peak = np.stack([(flat % w + 0.5) / w, (flat // w + 0.5) / h], axis=1).astype(np.float32)
+        peak[~ok] = np.nan
+        patches.append(dist)
+        valid.append(ok)
+        peaks.append(peak)
+        ents.append(entropy(dist))
+        if s["heatmap_size"]:
+            heats.append(resample(agg, s["heatmap_size"]).astype(np.float16))
+    return EpisodeResult(
+        patches=np.stack(patches, axis=1),
+        valid=np.stack(valid, axis=1),
+        peaks=np.stack(peaks, axis=1),
+        entropy=np.stack(ents, axis=1),
+        heatmaps=np.stack(heats, axis=1) if heats else None,
+    )
+
+
+def shard_episodes(selected: list[int], rank: int, world_size: int) -> list[int]:
+    """Contiguous, balanced episode ranges: task `rank` of `world_size`."""
+    return [int(i) for i in np.array_split(np.asarray(selected, dtype=np.int64), world_size)[rank]]
+
+
+# -------------------------------------------------------------------------------- the datatrove step
+try:
+    from datatrove.pipeline.base import PipelineStep
+except ImportError:  # pragma: no cover - datatrove is a dependency; this keeps --help importable
+    PipelineStep = object  # type: ignore[misc,assignment]
+
+_WORKER_STATE: dict[str, tuple[LeRobotReader, GazeSource]] = {}
+
+
+class AnnotateShard(PipelineStep):
+    """Annotate one contiguous episode range per task. Picklable: it carries only the job file path."""
+
+    name = "gaze annotate"
+    type = "gaze-prep"
+
+    def __init__(self, job_file: str):
+        super().__init__()
+        self.job_file = job_file
+
+    def run(self, data=None, rank: int = 0, world_size: int = 1):
+        job = json.loads(Path(self.job_file).read_text())
+        out = Path(job["out"])
+        if self.job_file not in _WORKER_STATE:  # once per process: pool workers serve many tasks
+            reader = LeRobotReader.from_dict(job["reader"])
+            source = build_source(job["settings"]["source"], job["settings"]["source_options"])
+            source.prepare(reader, job["cameras"])
+            _WORKER_STATE[self.job_file] = (reader, source)
+        reader, source = _WORKER_STATE[self.job_file]
+        for index in shard_episodes(job["todo"], rank, world_size):
+            if staged_path(out, index).exists():
+                continue
+            if not job["settings"]["skip_errors"] and any(out.glob(f"{WORK}/episodes/*.error.txt")):
+                return  # another task failed and the user asked to stop: leave the rest for a relaunch
+            error_path(out, index).unlink(missing_ok=True)
+            ep = reader.episode(index)
+            with self.track_time():
+                try:
+                    result = annotate_episode(job["settings"], reader, source, ep, job["cameras"])
+                except GazePrepError as exc:
+                    # Recorded, not raised: the main process reports it as one line, and a relaunch
+                    # retries it. Bugs (other exceptions) propagate with their traceback.
+                    write_text_atomic(error_path(out, index), str(exc) + "\n")
+                    continue
+            result.save(staged_path(out, index))
+            self.stat_update("episodes")
+            self.stat_update("frames", value=ep.length)
+
+
+class ConsolidateStep(PipelineStep):
+    """The final single task: staged episodes -> sidecar (a dependent job on SLURM)."""
+
+    name = "gaze consolidate"
+    type = "gaze-prep"
+
+    def __init__(self, job_file: str):
+        super().__init__()
+        self.job_file = job_file
+
+    def run(self, data=None, rank: int = 0, world_size: int = 1):
+        job = json.loads(Path(self.job_file).read_text())
+        _consolidate_from_job(job)
+
+
+def _consolidate_from_job(job: dict[str, Any]) -> dict[str, Any]:
+    out = Path(job["out"])
+    reader = LeRobotReader.from_dict(job["reader"])
+    manifest = dict(job["manifest"])
+    s = job["settings"]
+    uniform = np.stack(
+        [
+            uniform_patches(
+                (reader.camera(k).height, reader.camera(k).width), s["grid"], Geometry(s["geometry"])
+            )
+            for k in job["cameras"]
+        ]
+    )
+    selected = set(job["manifest"]["episodes"]["selected"])
+    annotated = sum(staged_path(out, i).exists() for i in selected)
+    manifest["episodes"] = {
+        "selected": sorted(selected),
+        "annotated": annotated,
+        "failed": len(selected) - annotated,
+    }
+    episodes = [
+        {
+            "index": e.index,
+            "length": e.length,
+            "from_index": e.from_index,
+            "to_index": e.to_index,
+            "selected": e.index in selected,
+        }
+        for e in reader.episodes
+    ]
+    consolidate(out, manifest, uniform, episodes)
+    return manifest
+
+
+# -------------------------------------------------------------------------------------------- execute
+@dataclass
+class RunSummary:
+    out: Path
+    episodes_done: int
+    episodes_failed: int
+    frames: int
+    seconds: float
+    already_complete: bool = False
+    errors: list[str] = field(default_factory=list)
+    submitted: bool = False
+
+
+def _quiet_datatrove() -> None:
+    """datatrove logs every task at INFO on stderr; keep warnings and errors only (all of it stays in the
+    task logs under .work/datatrove while the job runs)."""
+    import sys
+
+    from loguru import logger
+
+    logger.remove()
+    logger.add(sys.stderr, level="WARNING")
+
+
+def _executor(
+    kind: str,
+    steps: list,
+    tasks: int,
+    workers: int,
+    logging_dir: Path,
+    depends=None,
+    options: dict[str, str] | None = None,
+):
+    options = options or {}
+    if kind == "local":
+        from datatrove.executor import LocalPipelineExecutor
+
+        class QuietLocalExecutor(LocalPipelineExecutor):
+            # local_rank only selects console logging in datatrove: > 0 keeps workers' INFO lines in
+            # their log files under .work/ instead of interleaving them with our progress bar.
+            def _run_for_rank(self, rank: int, local_rank: int = 0, node_rank: int = -1):
+                try:
+                    return super()._run_for_rank(rank, local_rank=1, node_rank=node_rank)
+                finally:
+                    _quiet_datatrove()  # datatrove restores a DEBUG console logger after each task
+
+        return QuietLocalExecutor(
+            pipeline=steps,
+            tasks=tasks,
+            workers=workers,
+            logging_dir=str(logging_dir),
+            skip_completed=False,
+            start_method="spawn",
+            depends=depends,
+        )
+    if kind == "slurm":
+        from datatrove.executor import SlurmPipelineExecutor
+
+        if "partition" not in options:
+            raise GazePrepError(
+                "--executor slurm needs --executor-option partition=NAME (and optionally "
+                "time=HH:MM:SS, cpus_per_task=N, mem_per_cpu_gb=N, qos=..., venv_path=...)"
+            )
+        kwargs: dict[str, Any] = {"time": "04:00:00", **options}
+        for key in ("cpus_per_task", "mem_per_cpu_gb", "max_array_launch_parallel"):
+            if key in kwargs:
+                kwargs[key] = int(kwargs[key])
+        return SlurmPipelineExecutor(
+            pipeline=steps,
+            tasks=tasks,
+            workers=workers,
+            logging_dir=str(logging_dir),
+            job_name="gaze-prep",
+            skip_completed=False,
+            depends=depends,
+            **kwargs,
+        )
+    if kind == "ray":
+        try:
+            from datatrove.executor.ray import RayPipelineExecutor
+        except ImportError as exc:
+            raise GazePrepError(f"--executor ray needs ray installed (pip install 'ray[default]'): {exc}")
+        return RayPipelineExecutor(
+            pipeline=steps,
+            tasks=tasks,
+            workers=workers,
+            logging_dir=str(logging_dir),
+            skip_completed=False,
+            depends=depends,
+        )
+    raise GazePrepError(f"--executor {kind!r}: use local, slurm or ray")
+
+
+def _identity(manifest: dict[str, Any]) -> str:
+    return json.dumps(manifest, sort_keys=True)
+
+
+def _clear(out: Path) -> None:
+    from gaze_prep.sidecar import EPISODES, FRAMES, ZARR
+
+    (out / MANIFEST).unlink(missing_ok=True)  # first: the directory stops being a sidecar at once
+    for name in (ZARR, WORK):
+        if (out / name).exists():
+            shutil.rmtree(out / name)
+    for name in (FRAMES, EPISODES):
+        (out / name).unlink(missing_ok=True)
+
+
+def prepare_output(job: Job, overwrite: bool) -> bool:
+    """Create `.work/job.json` or check it against a previous run. False when already complete."""
+    out = job.out
+    identity = _identity(job.manifest)
+    if overwrite:
+        _clear(out)
+    elif (out / MANIFEST).exists():
+        existing = json.loads((out / MANIFEST).read_text())
+        existing.pop("created", None)
+        existing["episodes"] = {"selected": existing["episodes"]["selected"]}
+        if _identity(existing) == identity:
+            return False
+        raise SidecarError(
+            f"{out}: a sidecar made with other settings is already there; pass --overwrite to "
+            "replace it or --name/--output to write another one"
+        )
+    elif job.job_file.exists():
+        previous = json.loads(job.job_file.read_text())
+        if _identity(previous["manifest"]) != identity:
+            raise SidecarError(
+                f"{out}: an interrupted job with other settings is there; rerun it with its own "
+                "settings to finish it, or pass --overwrite to start over"
+            )
+    (out / WORK / "episodes").mkdir(parents=True, exist_ok=True)
+    for index, message in job.preflight_errors.items():
+        write_text_atomic(error_path(out, index), message + "\n")
+    todo = [i for i in job.selected if i not in job.preflight_errors]
+    settings = {
+        k: (str(v) if isinstance(v, Path | WindowWeights | Geometry | Coverage) else v)
+        for k, v in asdict(job.settings).items()
+    }
+    payload = {
+        "out": str(out),
+        "settings": settings,
+        "reader": job.reader.to_dict(),
+        "cameras": job.cameras,
+        "todo": todo,
+        "manifest": job.manifest,
+    }
+    write_text_atomic(job.job_file, json.dumps(payload) + "\n")
+    return True
+
+
+def run_job(
+    job: Job,
+    executor: str = "local",
+    workers: int = 1,
+    overwrite: bool = False,
+    executor_options: dict[str, str] | None = None,
+    progress: bool = True,
+) -> RunSummary:
+    """Run a planned job to a complete sidecar (or submit it, for SLURM)."""
+    start = time.perf_counter()
+    out = job.out
+    if not prepare_output(job, overwrite):
+        return RunSummary(out, len(job.selected), 0, job.frames_selected(), 0.0, already_complete=True)
+    todo = [i for i in job.selected if i not in job.preflight_errors]
+    tasks = max(1, min(len(todo), max(workers, 1) * 4))  # several tasks per worker balance uneven episodes
+    logging_dir = out / WORK / "datatrove"
+    shard = AnnotateShard(str(job.job_file))
+    if executor == "slurm":
+        annotate = _executor(
+            "slurm", [shard], tasks, workers, logging_dir / "annotate", options=executor_options
+        )
+        final = _executor(
+            "slurm",
+            [ConsolidateStep(str(job.job_file))],
+            1,
+            1,
+            logging_dir / "consolidate",
+            depends=annotate,
+            options=executor_options,
+        )
+        _quiet_datatrove()
+        final.run()
+        return RunSummary(out, 0, 0, 0, time.perf_counter() - start, submitted=True)
+
+    runner = _executor(executor, [shard], tasks, workers, logging_dir, options=executor_options)
+    _quiet_datatrove()
+    failure: list[BaseException] = []
+
+    def target() -> None:
+        try:
+            runner.run()
+        except BaseException as exc:  # surfaced in the main thread below
+            failure.append(exc)
+
+    thread = threading.Thread(target=target, daemon=True)
+    thread.start()
+    _watch(job, thread, progress)
+    thread.join()
+    if failure:
+        raise failure[0]
+    errors = {i: error_path(out, i).read_text().strip() for i in job.selected if error_path(out, i).exists()}
+    missing = [i for i in todo if not staged_path(out, i).exists() and i not in errors]
+    if missing and not errors:
+        raise GazePrepError(
+            f"{out}: episodes {missing[:5]} were not annotated; see the logs in {logging_dir}"
+        )
+    if errors and not job.settings.skip_errors:
+        first = next(iter(errors.values()))
+        more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
+        raise EpisodeErrorSummary(
+            f"{first}{more}; no sidecar was written (finished episodes are kept in "
+            f"{out / WORK} for the next run); fix it or pass --skip-errors"
+        )
+    manifest = _consolidate_from_job(json.loads(job.job_file.read_text()))
+    done = manifest["episodes"]["annotated"]
+    frames = sum(job.reader.episode(i).length for i in job.selected if i not in errors)
+    return RunSummary(
+        out, done, len(errors), frames, time.perf_counter() - start, errors=list(errors.values())
+    )
+
+
+class EpisodeErrorSummary(GazePrepError):
+    """At least one episode failed and --skip-errors was not given."""
+
+
+def _watch(job: Job, thread: threading.Thread, progress: bool) -> None:
+    """Progress from the staged files: works the same for in-process and pool workers."""
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+
+    lengths = {i: job.reader.episode(i).length for i in job.selected}
+    total = sum(lengths.values())
+    columns = [
+        TextColumn("[bold]annotate[/] {task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("episodes {task.fields[episodes]}"),
+        TextColumn("{task.fields[rate]} frames/s"),
+        TimeElapsedColumn(),
+        TextColumn("ETA"),
+        TimeRemainingColumn(),
+    ]
+    start = time.perf_counter()
+    with Progress(*columns, disable=not progress, transient=False) as bar:
+        task = bar.add_task(job.settings.source, total=total, episodes=f"0/{len(lengths)}", rate="-")
+        while True:
+            alive = thread.is_alive()
+            staged = [i for i in lengths if staged_path(job.out, i).exists()]
+            frames = sum(lengths[i] for i in staged)
+            elapsed = time.perf_counter() - start
+            bar.update(
+                task,
+                completed=frames,
+                episodes=f"{len(staged)}/{len(lengths)}",
+                rate=f"{frames / elapsed:,.0f}" if elapsed > 0 and frames else "-",
+            )
+            if not alive:
+                break
+            thread.join(timeout=0.25)
+
+
+def describe_plan(job: Job, workers: int, executor: str) -> str:
+    cams = ", ".join(f"{k} ({job.reader.camera(k).width}x{job.reader.camera(k).height})" for k in job.cameras)
+    lines = [
+        f"dataset   {job.reader.root} (LeRobot {job.reader.codebase_version}, {job.reader.fps} fps, "
+        f"{len(job.reader.episodes)} episodes, {job.reader.total_frames} frames)",
+        f"cameras   {cams}",
+        f"episodes  {len(job.selected)} selected, {job.frames_selected()} frames"
+        + (f", {len(job.preflight_errors)} unreadable (skipped)" if job.preflight_errors else ""),
+        f"source    {job.settings.source} {json.dumps(job.manifest['source']['config'])}",
+        f"window    T={job.settings.window} {job.settings.weights} (sigma {job.settings.sigma})",
+        f"patches   {job.settings.grid}x{job.settings.grid}, {job.settings.geometry}, {job.settings.coverage}",
+        f"output    {job.out}",
+        f"executor  {executor}, {workers} worker(s)",
+    ]
+    return "\n".join(lines)
+
+
+def cpu_count() -> int:
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)

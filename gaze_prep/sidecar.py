@@ -1,0 +1,403 @@
+"""The gaze sidecar on disk: staging of finished episodes, consolidation, validation and the reader.
+
+`data_specs/gaze-sidecar.md` is the contract; this module implements it. While a job runs, every
+finished episode is staged as one file under `.work/episodes/` (written to a temporary name and renamed,
+so a killed process leaves whole episodes or nothing). Episodes of different lengths do not line up
+with Zarr chunks, so workers never write the Zarr arrays: a single consolidation step streams the staged
+episodes into `gaze.zarr` chunk by chunk, writes the Parquet tables and, last, `manifest.json`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from gaze_prep.errors import SidecarError
+from gaze_prep.lerobot_io import fingerprint_digest
+
+SPEC_VERSION = "1.0"
+MANIFEST = "manifest.json"
+ZARR = "gaze.zarr"
+FRAMES = "frames.parquet"
+EPISODES = "episodes.parquet"
+WORK = ".work"
+ROWS_PER_CHUNK = 4096
+
+
+# --------------------------------------------------------------------------------------------- staging
+@dataclass
+class EpisodeResult:
+    """Everything the sidecar stores for one episode, cameras on axis 1."""
+
+    patches: np.ndarray  # [n, C, P*P] float32
+    valid: np.ndarray  # [n, C] bool
+    peaks: np.ndarray  # [n, C, 2] float32 (x, y) in [0, 1], NaN where not valid
+    entropy: np.ndarray  # [n, C] float32, nats
+    heatmaps: np.ndarray | None = None  # [n, C, S, S] float16
+
+    def save(self, path: Path) -> None:
+        """Atomic: the file appears complete under its final name or not at all."""
+        arrays = {"patches": self.patches, "valid": self.valid, "peaks": self.peaks, "entropy": self.entropy}
+        if self.heatmaps is not None:
+            arrays["heatmaps"] = self.heatmaps
+        tmp = path.with_name(path.name + f".tmp-{os.getpid()}")
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+
+    @classmethod
+    def load(cls, path: Path) -> EpisodeResult:
+        with np.load(path, allow_pickle=False) as z:
+            return cls(
+                z["patches"],
+                z["valid"],
+                z["peaks"],
+                z["entropy"],
+                z["heatmaps"] if "heatmaps" in z.files else None,
+            )
+
+
+def staged_path(out: Path, episode_index: int) -> Path:
+    return out / WORK / "episodes" / f"episode-{episode_index:06d}.npz"
+
+
+def error_path(out: Path, episode_index: int) -> Path:
+    return out / WORK / "episodes" / f"episode-{episode_index:06d}.error.txt"
+
+
+def write_text_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + f".tmp-{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+# ----------------------------------------------------------------------------------------- consolidate
+def consolidate(
+    out: Path, manifest: dict[str, Any], uniform_rows: np.ndarray, episodes: list[dict[str, Any]]
+) -> None:
+    """Turn the staged episodes of `out/.work` into a complete sidecar in `out`.
+
+    Args:
+        manifest: the manifest without `created`; its `cameras`, `patches`, `heatmaps` and `dataset`
+            describe the arrays.
+        uniform_rows: `[C, P*P]` fallback rows for frames without gaze (per-camera uniform over the
+            tokens that see the frame).
+        episodes: every dataset episode as `{index, length, from_index, to_index, selected}`.
+    """
+    import zarr
+
+    cams = [c["key"] for c in manifest["cameras"]]
+    n_cams, n_tokens = uniform_rows.shape
+    total = manifest["dataset"]["total_frames"]
+    heat_size = (manifest["heatmaps"] or {}).get("size")
+    work = out / WORK
+    tmp_zarr = work / ZARR
+    if tmp_zarr.exists():
+        shutil.rmtree(tmp_zarr)
+    group = zarr.open_group(str(tmp_zarr), mode="w", zarr_format=3)
+    rows = min(ROWS_PER_CHUNK, max(total, 1))
+    patches = group.create_array(
+        "patches", shape=(total, n_cams, n_tokens), chunks=(rows, n_cams, n_tokens), dtype="float32"
+    )
+    valid = group.create_array("valid", shape=(total, n_cams), chunks=(rows, n_cams), dtype="bool")
+    heat = None
+    if heat_size:
+        heat = group.create_array(
+            "heatmaps",
+            shape=(total, n_cams, heat_size, heat_size),
+            chunks=(min(rows, 1024), n_cams, heat_size, heat_size),
+            dtype="float16",
+        )
+
+    frame_schema = _frames_schema(cams)
+    frames_tmp = work / FRAMES
+    writer = pq.ParquetWriter(frames_tmp, frame_schema)
+    episode_rows = []
+    buffer = _ChunkBuffer(patches, valid, heat, uniform_rows, heat_size)
+    for ep in sorted(episodes, key=lambda e: e["from_index"]):
+        n = ep["length"]
+        result, status, error = None, "not_selected", ""
+        if ep["selected"]:
+            if staged_path(out, ep["index"]).exists():
+                result, status = EpisodeResult.load(staged_path(out, ep["index"])), "ok"
+            elif error_path(out, ep["index"]).exists():
+                status, error = "failed", error_path(out, ep["index"]).read_text().strip()
+            else:
+                raise SidecarError(
+                    f"{out}: episode {ep['index']} was neither staged nor failed; rerun annotate"
+                )
+        if result is None:
+            result = EpisodeResult(
+                np.broadcast_to(uniform_rows, (n, n_cams, n_tokens)),
+                np.zeros((n, n_cams), bool),
+                np.full((n, n_cams, 2), np.nan, np.float32),
+                np.full((n, n_cams), math.log(n_tokens), np.float32),
+                None,
+            )
+        buffer.put(ep["from_index"], result)
+        columns: dict[str, Any] = {
+            "index": np.arange(ep["from_index"], ep["to_index"], dtype=np.int64),
+            "episode_index": np.full(n, ep["index"], np.int64),
+            "frame_index": np.arange(n, dtype=np.int64),
+        }
+        for c, key in enumerate(cams):
+            columns[f"{key}.peak_x"] = result.peaks[:, c, 0].astype(np.float32)
+            columns[f"{key}.peak_y"] = result.peaks[:, c, 1].astype(np.float32)
+            columns[f"{key}.entropy"] = result.entropy[:, c].astype(np.float32)
+        writer.write_table(pa.table(columns, schema=frame_schema))  # one row group per episode
+        episode_rows.append(
+            {
+                "episode_index": ep["index"],
+                "length": n,
+                "from_index": ep["from_index"],
+                "to_index": ep["to_index"],
+                "status": status,
+                "error": error,
+                **{
+                    f"{key}.valid_fraction": float(result.valid[:, c].mean()) if n else 0.0
+                    for c, key in enumerate(cams)
+                },
+            }
+        )
+    buffer.flush()
+    writer.close()
+    episode_table = pa.Table.from_pylist(sorted(episode_rows, key=lambda r: r["episode_index"]))
+    pq.write_table(episode_table, work / EPISODES)
+
+    from datetime import UTC, datetime
+
+    manifest = {**manifest, "created": datetime.now(UTC).isoformat(timespec="seconds")}
+    # Publish: the old manifest goes first, the new one last, so a reader never sees a mixed state.
+    (out / MANIFEST).unlink(missing_ok=True)
+    if (out / ZARR).exists():
+        shutil.rmtree(out / ZARR)
+    os.replace(tmp_zarr, out / ZARR)
+    os.replace(frames_tmp, out / FRAMES)
+    os.replace(work / EPISODES, out / EPISODES)
+    write_text_atomic(out / MANIFEST, json.dumps(manifest, indent=2) + "\n")
+    shutil.rmtree(work)
+
+
+class _ChunkBuffer:
+    """Collects episode rows and writes the Zarr arrays one whole chunk at a time (no read-modify-write)."""
+
+    def __init__(self, patches, valid, heat, uniform_rows: np.ndarray, heat_size: int | None):
+        self.patches, self.valid, self.heat = patches, valid, heat
+        self.uniform_rows, self.heat_size = uniform_rows, heat_size
+        self.rows = patches.chunks[0]
+        self.start = 0
+        self._reset()
+
+    def _reset(self) -> None:
+        n = min(self.rows, self.patches.shape[0] - self.start)
+        self.p = np.empty((n, *self.patches.shape[1:]), np.float32)
+        self.v = np.zeros((n, self.valid.shape[1]), bool)
+        if self.heat is not None:
+            self.h = np.full((n, *self.heat.shape[1:]), 1.0 / self.heat_size**2, np.float16)
+
+    def put(self, from_index: int, result: EpisodeResult) -> None:
+        offset = 0
+        n = len(result.patches)
+        while offset < n:
+            at = from_index + offset - self.start
+            take = min(n - offset, len(self.p) - at)
+            self.p[at : at + take] = result.patches[offset : offset + take]
+            self.v[at : at + take] = result.valid[offset : offset + take]
+            if self.heat is not None and result.heatmaps is not None:
+                self.h[at : at + take] = result.heatmaps[offset : offset + take]
+            offset += take
+            if at + take == len(self.p):
+                self.flush()
+
+    def flush(self) -> None:
+        if len(self.p) == 0:
+            return
+        end = self.start + len(self.p)
+        self.patches[self.start : end] = self.p
+        self.valid[self.start : end] = self.v
+        if self.heat is not None:
+            self.heat[self.start : end] = self.h
+        self.start = end
+        self._reset()
+
+
+def _frames_schema(cams: list[str]) -> pa.Schema:
+    fields = [
+        pa.field("index", pa.int64()),
+        pa.field("episode_index", pa.int64()),
+        pa.field("frame_index", pa.int64()),
+    ]
+    for key in cams:
+        fields += [
+            pa.field(f"{key}.peak_x", pa.float32()),
+            pa.field(f"{key}.peak_y", pa.float32()),
+            pa.field(f"{key}.entropy", pa.float32()),
+        ]
+    return pa.schema(fields)
+
+
+# ---------------------------------------------------------------------------------------------- reader
+def manifest_schema() -> dict[str, Any]:
+    return json.loads(resources.files("gaze_prep").joinpath("schema/manifest.schema.json").read_text())
+
+
+class GazeSidecar:
+    """A complete sidecar opened for reading.
+
+    Rows are fetched by global dataset `index`. Small sidecars (under `cache_bytes`) are read into memory
+    once; larger ones are read chunk-wise through zarr.
+    """
+
+    def __init__(self, path: str | Path, cache_bytes: int = 1 << 30):
+        self.path = Path(path)
+        manifest_path = self.path / MANIFEST
+        if not manifest_path.is_file():
+            if (self.path / WORK).exists():
+                raise SidecarError(
+                    f"{self.path}: incomplete sidecar (a job is running or was interrupted); "
+                    "rerun the same annotate command to finish it"
+                )
+            raise SidecarError(f"{self.path}: not a gaze sidecar (no {MANIFEST})")
+        try:
+            self.manifest: dict[str, Any] = json.loads(manifest_path.read_text())
+        except json.JSONDecodeError as exc:
+            raise SidecarError(f"{manifest_path}: invalid JSON ({exc})")
+        version = str(self.manifest.get("spec_version", "?"))
+        if version.split(".")[0] != SPEC_VERSION.split(".")[0]:
+            raise SidecarError(
+                f"{manifest_path}: spec version {version}, this reader supports {SPEC_VERSION}"
+            )
+        import zarr
+
+        try:
+            self._group = zarr.open_group(str(self.path / ZARR), mode="r")
+            self._patches = self._group["patches"]
+            self._valid = self._group["valid"]
+        except Exception as exc:  # zarr raises several types for a missing or broken store
+            raise SidecarError(f"{self.path / ZARR}: cannot open the gaze arrays ({exc})")
+        self.cameras: list[str] = [c["key"] for c in self.manifest["cameras"]]
+        self.grid: int = self.manifest["patches"]["grid"]
+        self.geometry: str = self.manifest["patches"]["geometry"]
+        self._cache: tuple[np.ndarray, np.ndarray] | None = None
+        if self._patches.nbytes <= cache_bytes:
+            self._cache = (self._patches[:], self._valid[:])
+
+    def __len__(self) -> int:
+        return self._patches.shape[0]
+
+    def check_dataset(self, fingerprint: dict[str, Any]) -> None:
+        """Refuse a dataset this sidecar was not computed for, naming what differs."""
+        mine = self.manifest["dataset"]
+        for field, what in [
+            ("codebase_version", "LeRobot format version"),
+            ("fps", "fps"),
+            ("total_frames", "number of frames"),
+            ("total_episodes", "number of episodes"),
+            ("episode_lengths", "episode lengths"),
+            ("cameras", "cameras or frame sizes"),
+        ]:
+            if mine.get(field) != fingerprint.get(field):
+                detail = _first_difference(mine.get(field), fingerprint.get(field))
+                raise SidecarError(
+                    f"{self.path}: sidecar does not match the dataset: {what} differ ({detail}); "
+                    "the dataset changed since annotation, re-run gaze-prep annotate --overwrite"
+                )
+        if mine.get("digest") != fingerprint_digest(fingerprint):
+            raise SidecarError(
+                f"{self.path}: sidecar does not match the dataset (fingerprint digest differs)"
+            )
+
+    def rows(self, indices: np.ndarray | list[int] | slice) -> tuple[np.ndarray, np.ndarray]:
+        """(patches `[k, C, P*P]`, valid `[k, C]`) for global dataset indices."""
+        if self._cache is not None:
+            return self._cache[0][indices], self._cache[1][indices]
+        if isinstance(indices, slice):
+            return self._patches[indices], self._valid[indices]
+        idx = np.asarray(indices, dtype=np.int64)
+        return self._patches.oindex[idx], self._valid.oindex[idx]
+
+    def heatmaps(self, indices: slice) -> np.ndarray | None:
+        return self._group["heatmaps"][indices] if "heatmaps" in self._group else None
+
+    def frames(self) -> pa.Table:
+        return pq.read_table(self.path / FRAMES)
+
+    def episodes(self) -> pa.Table:
+        return pq.read_table(self.path / EPISODES)
+
+
+def _first_difference(a: Any, b: Any) -> str:
+    if isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            if x != y:
+                return f"episode {i}: sidecar {x}, dataset {y}"
+    return f"sidecar {a}, dataset {b}"
+
+
+def validate(path: str | Path, fingerprint: dict[str, Any] | None = None) -> list[str]:
+    """Every way the sidecar breaks the spec, as messages; empty when it is valid."""
+    import jsonschema
+
+    try:
+        sidecar = GazeSidecar(path, cache_bytes=0)
+    except SidecarError as exc:
+        return [str(exc)]
+    problems = []
+    manifest = sidecar.manifest
+    try:
+        jsonschema.validate(manifest, manifest_schema())
+    except jsonschema.ValidationError as exc:
+        where = "/".join(map(str, exc.absolute_path)) or "(top level)"
+        return [f"manifest.json: {where}: {exc.message}"]
+    total = manifest["dataset"]["total_frames"]
+    n_cams, tokens = len(manifest["cameras"]), manifest["patches"]["grid"] ** 2
+    if sidecar._patches.shape != (total, n_cams, tokens) or sidecar._patches.dtype != np.float32:
+        problems.append(
+            f"patches: shape {sidecar._patches.shape} {sidecar._patches.dtype}, expected "
+            f"{(total, n_cams, tokens)} float32"
+        )
+    if sidecar._valid.shape != (total, n_cams) or sidecar._valid.dtype != np.bool_:
+        problems.append(
+            f"valid: shape {sidecar._valid.shape} {sidecar._valid.dtype}, expected {(total, n_cams)} bool"
+        )
+    if problems:
+        return problems
+    for start in range(0, total, ROWS_PER_CHUNK):
+        block = sidecar._patches[start : start + ROWS_PER_CHUNK]
+        sums = block.sum(axis=-1, dtype=np.float64)
+        bad = np.argwhere((np.abs(sums - 1) > 1e-4) | (block.min(axis=-1) < 0) | ~np.isfinite(sums))
+        if len(bad):
+            row, cam = bad[0]
+            problems.append(
+                f"patches: row {start + row} camera {manifest['cameras'][cam]['key']} is not a "
+                f"distribution (sum {sums[row, cam]:.6f}); {len(bad)} such rows"
+            )
+            break
+    frames = pq.read_table(sidecar.path / FRAMES, columns=["index", "episode_index", "frame_index"])
+    if frames.num_rows != total or not np.array_equal(frames["index"].to_numpy(), np.arange(total)):
+        problems.append(f"frames.parquet: index column is not 0..{total - 1} in order")
+    episodes = sidecar.episodes()
+    lengths = manifest["dataset"]["episode_lengths"]
+    if episodes.num_rows != len(lengths) or episodes["length"].to_pylist() != lengths:
+        problems.append("episodes.parquet: episodes or lengths disagree with the manifest")
+    statuses = set(episodes["status"].to_pylist()) - {"ok", "failed", "not_selected"}
+    if statuses:
+        problems.append(f"episodes.parquet: unknown status {sorted(statuses)}")
+    if fingerprint is not None:
+        try:
+            sidecar.check_dataset(fingerprint)
+        except SidecarError as exc:
+            problems.append(str(exc))
+    return problems

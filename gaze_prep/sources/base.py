@@ -1,0 +1,155 @@
+"""The one protocol every gaze source implements.
+
+A source turns one episode of one camera into per-frame heatmaps `H[t, h, w] >= 0` that span the whole
+frame (any resolution; the aspect ratio should follow the frame's so that pad geometries land right),
+plus a per-frame `valid` flag (False where the source has no opinion, e.g. no fixation recorded).
+Sources declare what they need: decoded frames (saliency, GLC), the episode's table of state/actions
+(kinematic), or an external file (fixations). Sources that need no frames never pay for decoding.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import types
+import typing
+from abc import ABC, abstractmethod
+from collections.abc import Iterator
+from dataclasses import dataclass
+from functools import cached_property
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+import pyarrow as pa
+
+from gaze_prep.errors import GazeValueError, SourceConfigError
+from gaze_prep.lerobot_io import CameraInfo, EpisodeInfo, LeRobotReader
+
+
+@dataclass
+class EpisodeContext:
+    """What a source may look at for one episode. Frames are decoded lazily, once per camera."""
+
+    reader: LeRobotReader
+    episode: EpisodeInfo
+    batch_size: int = 64
+
+    def frames(self, camera: str, size: tuple[int, int] | None = None) -> Iterator[np.ndarray]:
+        """The camera's frames in order, uint8 `[b, H, W, 3]` batches; `size=(h, w)` resizes them."""
+        return self.reader.iter_frames(self.episode, camera, self.batch_size, size)
+
+    @cached_property
+    def table(self) -> pa.Table:
+        """The episode's rows of the data parquet (state, actions, timestamps...), by frame_index."""
+        return self.reader.episode_table(self.episode)
+
+
+@dataclass
+class CameraGaze:
+    """A source's answer for one camera of one episode."""
+
+    heatmaps: np.ndarray  # [n_frames, h, w] float32, >= 0, covering the full frame
+    valid: np.ndarray  # [n_frames] bool
+
+
+class GazeSource(ABC):
+    """Base class of gaze sources. Subclasses set `name`, `Config` and implement `predict`.
+
+    The source is built from its `Config` dataclass (every field documented there); the config is
+    recorded verbatim in the sidecar manifest, so a sidecar says exactly how it was made.
+    """
+
+    name: ClassVar[str]
+    needs_frames: ClassVar[bool] = False
+
+    @dataclass
+    class Config:
+        pass
+
+    def __init__(self, config: Config):
+        self.config = config
+
+    @classmethod
+    def from_options(cls, options: dict[str, str]) -> GazeSource:
+        """Build from `--option key=value` strings, coerced to the Config field types."""
+        fields = {f.name: f for f in dataclasses.fields(cls.Config)}
+        hints = typing.get_type_hints(cls.Config)
+        values: dict[str, Any] = {}
+        for key, raw in options.items():
+            if key not in fields:
+                known = ", ".join(fields) or "none"
+                raise SourceConfigError(f"source {cls.name!r} has no option {key!r} (options: {known})")
+            values[key] = _coerce(raw, hints[key], f"--option {key}")
+        try:
+            return cls(cls.Config(**values))
+        except TypeError as exc:
+            raise SourceConfigError(f"source {cls.name!r}: {exc}")
+
+    def prepare(self, reader: LeRobotReader, cameras: list[str]) -> None:
+        """Called once per process before the first episode: load files or models, check inputs."""
+        return None  # most sources need nothing
+
+    def describe(self) -> dict[str, Any]:
+        """The manifest's `source` entry: name, config, and sha256 of any input files."""
+        config = {
+            k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(self.config).items()
+        }
+        return {"name": self.name, "config": config, "inputs": self.input_digests()}
+
+    def input_digests(self) -> dict[str, str]:
+        """sha256 of the files this source reads (checkpoints, fixation tables), keyed by option."""
+        return {}
+
+    @abstractmethod
+    def predict(self, ctx: EpisodeContext, camera: CameraInfo) -> CameraGaze:
+        """Heatmaps for every frame of `ctx.episode` seen by `camera`."""
+
+
+def check_gaze(gaze: CameraGaze, n_frames: int, where: str) -> None:
+    """The source contract, enforced: right length, finite, non-negative. Never a silent distribution."""
+    h = gaze.heatmaps
+    if h.ndim != 3 or h.shape[0] != n_frames or gaze.valid.shape != (n_frames,):
+        raise GazeValueError(
+            f"{where}: expected heatmaps [{n_frames}, h, w] and valid [{n_frames}], got "
+            f"{list(h.shape)} and {list(gaze.valid.shape)}"
+        )
+    bad = ~np.isfinite(h)
+    if bad.any():
+        frame = int(np.argwhere(bad.any(axis=(1, 2)))[0, 0])
+        raise GazeValueError(f"{where}: heatmap of frame {frame} contains NaN or infinite values")
+    if (h < 0).any():
+        frame = int(np.argwhere((h < 0).any(axis=(1, 2)))[0, 0])
+        raise GazeValueError(f"{where}: heatmap of frame {frame} has negative values (min {h.min():.3g})")
+
+
+def sha256_file(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return "sha256:" + digest.hexdigest()
+
+
+def _coerce(raw: str, hint: Any, what: str) -> Any:
+    if isinstance(hint, types.UnionType) or typing.get_origin(hint) is typing.Union:
+        options = [a for a in typing.get_args(hint) if a is not type(None)]
+        if raw.lower() in ("none", "null", ""):
+            return None
+        hint = options[0]
+    try:
+        if hint is bool:
+            if raw.lower() not in ("true", "false", "1", "0", "yes", "no"):
+                raise ValueError(raw)
+            return raw.lower() in ("true", "1", "yes")
+        if hint in (int, float, str, Path):
+            return hint(raw)
+    except ValueError:
+        raise SourceConfigError(f"{what}: {raw!r} is not a valid {getattr(hint, '__name__', hint)}")
+    return raw
+
+
+def aspect_shape(camera: CameraInfo, long_side: int) -> tuple[int, int]:
+    """A heatmap shape with the camera's aspect ratio and `long_side` pixels on its longer side."""
+    scale = long_side / max(camera.height, camera.width)
+    return max(1, round(camera.height * scale)), max(1, round(camera.width * scale))
