@@ -57,7 +57,7 @@ def aggregate(
     frames = normalise_frames(heatmaps)
     usable = valid & (frames.reshape(n, -1).sum(axis=1) > 0)
     offsets, w = window_kernel(window, weights, sigma)
-    acc = np.zeros(frames.shape, np.float64)
+    acc = np.zeros(frames.shape, np.float32)
     weight_sum = np.zeros(n, np.float64)
     for d, wd in zip(offsets, w, strict=True):
         # target frames t with t+d inside the episode: t in [max(0,-d), min(n, n-d))
@@ -65,9 +65,9 @@ def aggregate(
         if lo >= hi:
             continue
         src = slice(lo + d, hi + d)
-        contrib = wd * usable[src]
+        contrib = (wd * usable[src]).astype(np.float32)
         acc[lo:hi] += contrib[:, None, None] * frames[src]
         weight_sum[lo:hi] += contrib
     defined = weight_sum > 0
-    acc[defined] /= weight_sum[defined, None, None]
-    return acc.astype(np.float32), defined
+    acc[defined] /= weight_sum[defined, None, None].astype(np.float32)
+    return acc, defined

@@ -215,7 +215,10 @@ def inspect(sidecar: Annotated[Path, typer.Argument(help="Sidecar directory.")])
 
     from gaze_prep.summary import summary_table
 
-    Console().print(summary_table(sidecar))
+    console = Console()
+    if not console.is_terminal:
+        console = Console(width=200)  # piped output: never truncate camera keys to 80 columns
+    console.print(summary_table(sidecar))
 
 
 @app.command()

@@ -13,6 +13,11 @@ app = typer.Typer(
 )
 
 
+@app.callback()
+def _root() -> None:
+    """Keeps `gaze-train` a command group while it has a single command."""
+
+
 @app.command()
 def version() -> None:
     """Print the gaze-train version."""

@@ -121,12 +121,14 @@ class FixationsSource(GazeSource):
         return CameraGaze(heatmaps, valid)
 
     def _gaussian(self, shape: tuple[int, int], cx: float, cy: float) -> np.ndarray:
+        """A k-tap Gaussian centred on the pixel that holds (cx, cy), as GLC draws its labels."""
         k = self.config.kernel
         sigma = self.config.sigma or 0.3 * ((k - 1) * 0.5 - 1) + 0.8  # OpenCV's default for a k-tap kernel
-        ys = np.arange(shape[0]) + 0.5 - cy
-        xs = np.arange(shape[1]) + 0.5 - cx
-        gy = np.where(np.abs(ys) <= k / 2, np.exp(-(ys**2) / (2 * sigma**2)), 0.0)
-        gx = np.where(np.abs(xs) <= k / 2, np.exp(-(xs**2) / (2 * sigma**2)), 0.0)
+        cy_px, cx_px = min(int(cy), shape[0] - 1), min(int(cx), shape[1] - 1)
+        dy = np.arange(shape[0]) - cy_px
+        dx = np.arange(shape[1]) - cx_px
+        gy = np.where(np.abs(dy) <= k // 2, np.exp(-(dy**2) / (2 * sigma**2)), 0.0)
+        gx = np.where(np.abs(dx) <= k // 2, np.exp(-(dx**2) / (2 * sigma**2)), 0.0)
         return np.outer(gy, gx).astype(np.float32)
 
 

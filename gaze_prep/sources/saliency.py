@@ -48,13 +48,15 @@ class SaliencySource(GazeSource):
             frames = np.stack([cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA) for f in frames])
         # ITU-R 601 luma, as cv2.COLOR_RGB2GRAY, for the whole batch at once.
         grey = frames.astype(np.float32) @ np.array([0.299, 0.587, 0.114], np.float32) / 255.0
-        spectrum = np.fft.fft2(grey, axes=(1, 2))
-        log_amplitude = np.log(np.abs(spectrum) + 1e-8).astype(np.float32)
+        spectrum = np.fft.fft2(grey, axes=(1, 2))  # numpy 2 keeps float32 input in complex64
+        amplitude = np.abs(spectrum) + 1e-8
+        log_amplitude = np.log(amplitude)
         # 3x3 mean of the log amplitude, wrapping around: the spectrum is periodic.
         local_mean = (
             sum(np.roll(log_amplitude, (dy, dx), axis=(1, 2)) for dy in (-1, 0, 1) for dx in (-1, 0, 1)) / 9
         )
-        residual = np.exp((log_amplitude - local_mean) + 1j * np.angle(spectrum))
-        maps = (np.abs(np.fft.ifft2(residual, axes=(1, 2))) ** 2).astype(np.float32)
+        # exp(residual + i*phase) written as spectrum * exp(residual) / |spectrum|: no angle, no complex exp.
+        recombined = spectrum * (np.exp(log_amplitude - local_mean) / amplitude)
+        maps = (np.abs(np.fft.ifft2(recombined, axes=(1, 2))) ** 2).astype(np.float32)
         maps = np.stack([cv2.GaussianBlur(m, (0, 0), self.config.blur) for m in maps])
         return np.maximum(maps, 0.0)

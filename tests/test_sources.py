@@ -1,0 +1,146 @@
+"""Gaze sources: baselines, spectral-residual saliency, imported fixations, the source contract."""
+
+from __future__ import annotations
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+from conftest import TINY_CAMERAS, square_center
+
+from gaze_prep.errors import GazeValueError, SourceConfigError
+from gaze_prep.lerobot_io import LeRobotReader
+from gaze_prep.sources import SOURCES, build_source
+from gaze_prep.sources.base import CameraGaze, EpisodeContext, check_gaze
+
+FRONT = "observation.images.front"
+
+
+def predict(reader, source, episode: int, camera: str) -> CameraGaze:
+    source.prepare(reader, [camera])
+    gaze = source.predict(EpisodeContext(reader, reader.episode(episode)), reader.camera(camera))
+    check_gaze(gaze, reader.episode(episode).length, "test")
+    return gaze
+
+
+def peak_xy(heatmap: np.ndarray, frame_hw: tuple[int, int]) -> tuple[float, float]:
+    """Peak of a heatmap in frame pixels."""
+    r, c = np.unravel_index(np.argmax(heatmap), heatmap.shape)
+    return (c + 0.5) * frame_hw[1] / heatmap.shape[1], (r + 0.5) * frame_hw[0] / heatmap.shape[0]
+
+
+def test_registry_lists_issue_2_sources():
+    assert {"uniform", "center", "saliency", "fixations"} <= set(SOURCES)
+    with pytest.raises(SourceConfigError, match="unknown gaze source 'deepgaze'"):
+        build_source("deepgaze")
+
+
+def test_uniform_and_center(tiny_dataset):
+    reader = LeRobotReader.open(tiny_dataset)
+    u = predict(reader, build_source("uniform"), 1, FRONT)
+    assert u.heatmaps.shape[0] == 7 and u.valid.all() and np.ptp(u.heatmaps) == 0
+    c = predict(reader, build_source("center", {"sigma": "0.1"}), 1, FRONT)
+    assert c.heatmaps.shape == (7, 48, 64)  # aspect of the 48x64 frame, 64 on the long side
+    x, y = peak_xy(c.heatmaps[0], (48, 64))
+    assert abs(x - 32) <= 1 and abs(y - 24) <= 1
+    wide = predict(reader, build_source("center", {"sigma": "0.5"}), 1, FRONT)
+    norm = [g.heatmaps[0] / g.heatmaps[0].sum() for g in (wide, c)]
+    assert norm[0].max() < norm[1].max()  # a wider sigma spreads the mass
+
+
+def test_saliency_finds_the_odd_square(tiny_dataset):
+    reader = LeRobotReader.open(tiny_dataset)
+    ep = reader.episode(2)
+    gaze = predict(reader, build_source("saliency", {"resolution": "64"}), 2, FRONT)
+    assert gaze.heatmaps.shape == (ep.length, 48, 64) and gaze.valid.all()
+    hits = 0
+    for t in range(ep.length):
+        x, y = peak_xy(gaze.heatmaps[t], TINY_CAMERAS[FRONT])
+        sx, sy = square_center(ep.from_index + t, TINY_CAMERAS[FRONT])
+        hits += np.hypot(x - sx, y - sy) <= 8
+    assert hits >= 0.8 * ep.length, f"saliency peak near the square in only {hits}/{ep.length} frames"
+
+
+def write_fixations(path, rows: list[dict]):
+    table = pa.Table.from_pylist(rows)
+    if path.suffix == ".parquet":
+        pq.write_table(table, path)
+    else:
+        import pyarrow.csv as pacsv
+
+        pacsv.write_csv(table, path)
+    return path
+
+
+def test_fixations_in_pixels_and_normalised_units(tiny_dataset, tmp_path):
+    reader = LeRobotReader.open(tiny_dataset)
+    csv = write_fixations(
+        tmp_path / "fix.csv",
+        [
+            {"episode_index": 0, "frame_index": 3, "camera": FRONT, "x": 50.0, "y": 10.0},
+            {"episode_index": 0, "frame_index": 5, "camera": FRONT, "x": 8.0, "y": 40.0},
+        ],
+    )
+    gaze = predict(reader, build_source("fixations", {"file": str(csv)}), 0, FRONT)
+    assert gaze.valid.tolist() == [t in (3, 5) for t in range(12)]
+    x, y = peak_xy(gaze.heatmaps[3], (48, 64))
+    assert abs(x - 50) <= 1 and abs(y - 10) <= 1
+    assert np.ptp(gaze.heatmaps[0]) == 0  # no fixation -> uniform map
+    # Normalised coordinates and timestamps instead of frame indices, from Parquet.
+    pq_file = write_fixations(
+        tmp_path / "fix.parquet",
+        [
+            {"episode_index": 1, "timestamp": 0.4, "camera": FRONT, "x": 0.25, "y": 0.75},
+        ],
+    )
+    src = build_source("fixations", {"file": str(pq_file)})
+    gaze = predict(reader, src, 1, FRONT)
+    assert src.normalized_input and gaze.valid.tolist() == [t == 4 for t in range(7)]
+    x, y = peak_xy(gaze.heatmaps[4], (48, 64))
+    assert abs(x - 16) <= 1 and abs(y - 36) <= 1
+
+
+def test_fixations_follow_glc_label_shape(tiny_dataset, tmp_path):
+    reader = LeRobotReader.open(tiny_dataset)
+    csv = write_fixations(
+        tmp_path / "fix.csv", [{"episode_index": 0, "frame_index": 0, "camera": FRONT, "x": 0.5, "y": 0.5}]
+    )
+    heat = predict(reader, build_source("fixations", {"file": str(csv)}), 0, FRONT).heatmaps[0]
+    row = heat[24] / heat[24].max()
+    # kernel 19 -> cut off beyond 9.5 px; sigma 3.2 -> exp(-1/(2*3.2^2)) one pixel from the centre
+    assert np.count_nonzero(row) == 19
+    assert row[33] == pytest.approx(np.exp(-1 / (2 * 3.2**2)), rel=1e-3)
+
+
+def test_fixation_table_errors(tiny_dataset, tmp_path):
+    reader = LeRobotReader.open(tiny_dataset)
+    bad = write_fixations(tmp_path / "bad.csv", [{"episode_index": 0, "camera": FRONT, "x": 1.0, "y": 2.0}])
+    with pytest.raises(SourceConfigError, match="missing column.*frame_index"):
+        build_source("fixations", {"file": str(bad)}).prepare(reader, [FRONT])
+    other = write_fixations(
+        tmp_path / "cam.csv", [{"episode_index": 0, "frame_index": 0, "camera": "top", "x": 1.0, "y": 2.0}]
+    )
+    with pytest.raises(SourceConfigError, match="camera.*top.*not in the dataset"):
+        build_source("fixations", {"file": str(other)}).prepare(reader, [FRONT])
+    with pytest.raises(SourceConfigError, match="needs the fixation table"):
+        build_source("fixations")
+    with pytest.raises(SourceConfigError, match="not found"):
+        build_source("fixations", {"file": str(tmp_path / "none.csv")}).prepare(reader, [FRONT])
+
+
+def test_options_are_typed_and_checked():
+    assert build_source("center", {"sigma": "0.3"}).config.sigma == 0.3
+    with pytest.raises(SourceConfigError, match="no option 'radius'.*sigma, resolution"):
+        build_source("center", {"radius": "2"})
+    with pytest.raises(SourceConfigError, match="'wide' is not a valid float"):
+        build_source("center", {"sigma": "wide"})
+
+
+@pytest.mark.parametrize(("bad", "message"), [(np.nan, "NaN"), (-1.0, "negative")])
+def test_contract_refuses_non_distributions(bad, message):
+    heat = np.ones((3, 4, 4), np.float32)
+    heat[1, 2, 2] = bad
+    with pytest.raises(GazeValueError, match=f"frame 1 .*{message}"):
+        check_gaze(CameraGaze(heat, np.ones(3, bool)), 3, "episode 0")
+    with pytest.raises(GazeValueError, match="expected heatmaps"):
+        check_gaze(CameraGaze(heat, np.ones(3, bool)), 4, "episode 0")
