@@ -14,7 +14,9 @@ from typing import Annotated
 
 import typer
 
+from gaze_prep.aggregate import WindowWeights
 from gaze_prep.errors import GazePrepError
+from gaze_prep.patches import Coverage, Geometry
 
 app = typer.Typer(
     name="gaze-prep",
@@ -24,23 +26,6 @@ app = typer.Typer(
     add_completion=False,
     pretty_exceptions_enable=False,
 )
-
-
-class Weights(StrEnum):
-    uniform = "uniform"
-    gaussian = "gaussian"
-    causal = "causal"
-
-
-class GeometryChoice(StrEnum):
-    stretch = "stretch"
-    pad_center = "pad-center"
-    pad_topleft = "pad-topleft"
-
-
-class CoverageChoice(StrEnum):
-    exact = "exact"
-    floor = "floor"
 
 
 class ExecutorChoice(StrEnum):
@@ -94,19 +79,19 @@ def annotate(
         int, typer.Option(help="T: aggregate heatmaps over T frames on each side (0 = off).")
     ] = 2,
     weights: Annotated[
-        Weights, typer.Option(help="Window weights (causal = past frames only).")
-    ] = Weights.gaussian,
+        WindowWeights, typer.Option(help="Window weights (causal = past frames only).")
+    ] = WindowWeights.gaussian,
     sigma: Annotated[float, typer.Option(help="Sigma of the gaussian window, in frames.")] = 1.0,
     geometry: Annotated[
-        GeometryChoice,
+        Geometry,
         typer.Option(
             help="How frames map onto the policy's square input: resized, letterboxed, or padded right/bottom."
         ),
-    ] = GeometryChoice.stretch,
+    ] = Geometry.stretch,
     coverage: Annotated[
-        CoverageChoice,
+        Coverage,
         typer.Option(help="exact: every pixel counts; floor: the paper's Algorithm 1 (drops edge pixels)."),
-    ] = CoverageChoice.exact,
+    ] = Coverage.exact,
     cameras: Annotated[str | None, typer.Option(help="Comma-separated camera keys [default: all].")] = None,
     episodes: Annotated[str | None, typer.Option(help="Episodes, e.g. 0:10 or 1,4,7 [default: all].")] = None,
     fixations: Annotated[
@@ -131,8 +116,6 @@ def annotate(
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
 ) -> None:
     """Run a gaze source over every episode and write the sidecar. Rerun the same command to resume."""
-    from gaze_prep.aggregate import WindowWeights
-    from gaze_prep.patches import Coverage, Geometry
     from gaze_prep.runner import AnnotateSettings, describe_plan, plan, run_job
 
     options = _key_values(option, "--option")
@@ -146,10 +129,10 @@ def annotate(
         name=name,
         grid=patch_grid,
         window=window,
-        weights=WindowWeights(weights.value),
+        weights=weights,
         sigma=sigma,
-        geometry=Geometry(geometry.value),
-        coverage=Coverage(coverage.value),
+        geometry=geometry,
+        coverage=coverage,
         cameras=cameras.split(",") if cameras else None,
         episodes=episodes,
         heatmap_size=heatmap_size,

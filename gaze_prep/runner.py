@@ -237,18 +237,26 @@ except ImportError:  # pragma: no cover - datatrove is a dependency; this keeps 
 _WORKER_STATE: dict[str, tuple[LeRobotReader, GazeSource]] = {}
 
 
-class AnnotateShard(PipelineStep):
-    """Annotate one contiguous episode range per task. Picklable: it carries only the job file path."""
+class _JobStep(PipelineStep):
+    """A datatrove step that carries only the job file's path, so it pickles to any executor."""
 
-    name = "gaze annotate"
     type = "gaze-prep"
 
     def __init__(self, job_file: str):
         super().__init__()
         self.job_file = job_file
 
+    def load_job(self) -> dict[str, Any]:
+        return json.loads(Path(self.job_file).read_text())
+
+
+class AnnotateShard(_JobStep):
+    """Annotate one contiguous episode range per task."""
+
+    name = "gaze annotate"
+
     def run(self, data=None, rank: int = 0, world_size: int = 1):
-        job = json.loads(Path(self.job_file).read_text())
+        job = self.load_job()
         out = Path(job["out"])
         if self.job_file not in _WORKER_STATE:  # once per process: pool workers serve many tasks
             reader = LeRobotReader.from_dict(job["reader"])
@@ -276,19 +284,13 @@ class AnnotateShard(PipelineStep):
             self.stat_update("frames", value=ep.length)
 
 
-class ConsolidateStep(PipelineStep):
+class ConsolidateStep(_JobStep):
     """The final single task: staged episodes -> sidecar (a dependent job on SLURM)."""
 
     name = "gaze consolidate"
-    type = "gaze-prep"
-
-    def __init__(self, job_file: str):
-        super().__init__()
-        self.job_file = job_file
 
     def run(self, data=None, rank: int = 0, world_size: int = 1):
-        job = json.loads(Path(self.job_file).read_text())
-        _consolidate_from_job(job)
+        _consolidate_from_job(self.load_job())
 
 
 def _consolidate_from_job(job: dict[str, Any]) -> dict[str, Any]:
