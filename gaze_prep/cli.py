@@ -66,7 +66,7 @@ def _key_values(items: list[str] | None, flag: str) -> dict[str, str]:
 def annotate(
     dataset: Annotated[Path, typer.Argument(help="LeRobot v3.0 dataset directory (holds meta/info.json).")],
     source: Annotated[
-        str, typer.Option(help="Gaze source: uniform, center, saliency, fixations.")
+        str, typer.Option(help="Gaze source: uniform, center, saliency, fixations, glc.")
     ] = "saliency",
     output: Annotated[
         Path | None, typer.Option(help="Sidecar directory [default: DATASET/gaze/NAME].")
@@ -97,6 +97,10 @@ def annotate(
     fixations: Annotated[
         Path | None, typer.Option(help="Fixation table for --source fixations (CSV/Parquet).")
     ] = None,
+    checkpoint: Annotated[
+        Path | None, typer.Option(help="GLC weights for --source glc (.pyth / .pt / .safetensors).")
+    ] = None,
+    device: Annotated[str | None, typer.Option(help="Device for --source glc: cpu, cuda, cuda:1 ...")] = None,
     option: Annotated[
         list[str] | None,
         typer.Option(
@@ -121,6 +125,10 @@ def annotate(
     options = _key_values(option, "--option")
     if fixations is not None:
         options["file"] = str(fixations)
+    if checkpoint is not None:
+        options["checkpoint"] = str(checkpoint)
+    if device is not None:
+        options["device"] = device
     settings = AnnotateSettings(
         dataset=dataset,
         source=source,
@@ -221,6 +229,53 @@ def render(
 
     for path in render_episode(sidecar, episode, dataset, out, frames, mp4):
         typer.echo(f"wrote {path}")
+
+
+@app.command("finetune-glc")
+@friendly
+def finetune_glc(
+    dataset: Annotated[Path, typer.Argument(help="LeRobot v3.0 dataset whose video GLC learns from.")],
+    labels: Annotated[Path, typer.Option(help="Sidecar with stored heatmaps (annotate --heatmap-size 64).")],
+    out: Annotated[
+        Path, typer.Option(help="Fine-tuned weights (.safetensors); STATE beside it for --resume.")
+    ],
+    checkpoint: Annotated[Path | None, typer.Option(help="Initial GLC weights (official .pyth).")] = None,
+    config: Annotated[str, typer.Option(help="Architecture without --checkpoint: full or small.")] = "full",
+    steps: Annotated[int, typer.Option(help="Optimiser steps.")] = 100,
+    batch_size: Annotated[int, typer.Option(help="Clips per step.")] = 2,
+    lr: Annotated[float, typer.Option(help="AdamW learning rate (cosine decay).")] = 1e-4,
+    seed: Annotated[int, typer.Option(help="Seed for sampling and initialisation.")] = 0,
+    save_every: Annotated[int, typer.Option(help="Checkpoint every N steps.")] = 50,
+    device: Annotated[str, typer.Option(help="cpu, cuda, ...")] = "cpu",
+    stop_after: Annotated[
+        int | None, typer.Option(help="Stop at this step (resume later); schedule unchanged.")
+    ] = None,
+    resume: Annotated[bool, typer.Option(help="Continue from --out and its state file.")] = False,
+    progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
+) -> None:
+    """Fine-tune GLC on a dataset with gaze labels from a fixations or kinematic sidecar (GLC's KL loss)."""
+    from gaze_prep.sources.glc.finetune import FinetuneSettings, finetune
+
+    settings = FinetuneSettings(
+        dataset=dataset,
+        labels=labels,
+        out=out,
+        checkpoint=checkpoint,
+        config=config,
+        steps=steps,
+        batch_size=batch_size,
+        lr=lr,
+        seed=seed,
+        save_every=save_every,
+        device=device,
+        stop_after=stop_after,
+        resume=resume,
+    )
+    losses = finetune(settings, progress=progress)
+    if losses:
+        typer.echo(f"trained {len(losses)} steps; loss {losses[0]:.4f} -> {losses[-1]:.4f}; weights: {out}")
+    else:
+        typer.echo(f"nothing to do: {out} has already run {steps} steps")
 
 
 def main() -> None:

@@ -30,7 +30,7 @@ class Coverage(StrEnum):
     floor = "floor"  # the paper's floor(H/P) patches; edge pixels dropped (stretch geometry only)
 
 
-def _axis_weights(n_pixels: int, frame_len: int, canvas_len: int, offset: float, grid: int) -> np.ndarray:
+def axis_overlap(n_pixels: int, frame_len: int, canvas_len: int, offset: float, grid: int) -> np.ndarray:
     """A[i, r]: fraction of heatmap pixel r that lies in patch i, along one axis.
 
     Pixel r spans [r, r+1) * frame_len / n_pixels + offset in canvas coordinates; patch i spans
@@ -68,10 +68,10 @@ def projection_matrices(
             raise ValueError("coverage 'floor' reproduces Algorithm 1, which is defined for 'stretch' only")
         return _floor_weights(h, grid), _floor_weights(w, grid)
     if geometry is Geometry.stretch:
-        return _axis_weights(h, fh, fh, 0.0, grid), _axis_weights(w, fw, fw, 0.0, grid)
+        return axis_overlap(h, fh, fh, 0.0, grid), axis_overlap(w, fw, fw, 0.0, grid)
     side = max(fh, fw)
     oy, ox = ((side - fh) / 2, (side - fw) / 2) if geometry is Geometry.pad_center else (0.0, 0.0)
-    return _axis_weights(h, fh, side, oy, grid), _axis_weights(w, fw, side, ox, grid)
+    return axis_overlap(h, fh, side, oy, grid), axis_overlap(w, fw, side, ox, grid)
 
 
 def uniform_patches(

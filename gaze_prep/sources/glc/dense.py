@@ -1,0 +1,157 @@
+"""Dense GLC inference over an episode: every frame gets a gaze map with the fewest forward passes.
+
+A clip is `F` frames (8) sampled every `r` frames, so it spans `F * r` frames; `r` comes from a span in
+seconds (official: 64 frames at 30 fps = 2.13 s, r = 8) so that 10, 20 and 30 fps data see the same
+amount of time. Clips are tiled in blocks of `F * r` frames: within a block, the clips starting at
+offsets 0 .. r-1 together cover each frame exactly once. One pass therefore costs ceil(n / (F*r)) * r
+clips, i.e. n / F forward passes, the minimum when each pass yields F maps. `passes > 1` repeats the
+tiling shifted by a fraction of a block and averages, for smoother maps. Frames past the episode's
+ends are padded by repeating the edge frame; their outputs are dropped.
+"""
+
+from __future__ import annotations
+
+import math
+import queue
+import threading
+from collections.abc import Iterator
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from gaze_prep.patches import axis_overlap
+from gaze_prep.sources.glc.model import GLC, heatmaps_from_logits
+
+MEAN, STD = 0.45, 0.225  # GLC's input normalisation, the same for the three channels
+
+
+def sample_step(fps: float, span_s: float, clip_frames: int) -> int:
+    """r: frames between the sampled frames of one clip."""
+    return max(1, round(span_s * fps / clip_frames))
+
+
+def clip_plan(n: int, step: int, clip_frames: int = 8, passes: int = 1) -> np.ndarray:
+    """Frame indices `[n_clips, clip_frames]` (may fall outside [0, n): padding) covering every frame of
+    `range(n)` exactly once per pass."""
+    block = clip_frames * step
+    clips = []
+    for p in range(passes):
+        start = -(p * block // passes)
+        while start < n:
+            for phase in range(step):
+                first = start + phase
+                idx = first + step * np.arange(clip_frames)
+                if (idx >= 0).any() and (idx < n).any():
+                    clips.append(idx)
+            start += block
+    return np.array(clips, dtype=np.int64).reshape(-1, clip_frames)
+
+
+def crop_geometry(frame_hw: tuple[int, int], size: int) -> tuple[tuple[int, int], tuple[int, int]]:
+    """PySlowFast's test transform: short side -> `size` (floor of the long side), centre crop `size`.
+    Returns the resized (h, w) and the crop's top-left (y0, x0) in resized pixels."""
+    h, w = frame_hw
+    if h <= w:
+        new = (size, int(math.floor(w / h * size)))
+    else:
+        new = (int(math.floor(h / w * size)), size)
+    return new, (int(math.ceil((new[0] - size) / 2)), int(math.ceil((new[1] - size) / 2)))
+
+
+def preprocess(frames: np.ndarray, size: int) -> torch.Tensor:
+    """uint8 `[b, H, W, 3]` -> resized, centre-cropped `[b, 3, size, size]` in pixel units (float16).
+
+    Bilinear resizing commutes with the per-channel normalisation, so it is applied later, per batch."""
+    (nh, nw), (y0, x0) = crop_geometry(frames.shape[1:3], size)
+    t = torch.from_numpy(frames).permute(0, 3, 1, 2).float()
+    t = F.interpolate(t, size=(nh, nw), mode="bilinear", align_corners=False)
+    return t[:, :, y0 : y0 + size, x0 : x0 + size].to(torch.float16)
+
+
+def crop_to_frame(maps: np.ndarray, frame_hw: tuple[int, int], size: int) -> np.ndarray:
+    """Maps `[n, m, m]` over the centre crop -> maps over the whole frame (zero where GLC did not look),
+    mass preserved, at the crop maps' pixel size. The crop's edges need not fall on the canvas grid, so
+    up to one map pixel of mass straddles them."""
+    h, w = frame_hw
+    (nh, nw), (y0, x0) = crop_geometry(frame_hw, size)
+    m = maps.shape[1]
+    sy, sx = h / nh, w / nw  # frame pixels per resized pixel
+    rows = max(1, round(h / (sy * size / m)))
+    cols = max(1, round(w / (sx * size / m)))
+    ay = axis_overlap(m, size * sy, h, y0 * sy, rows)
+    ax = axis_overlap(m, size * sx, w, x0 * sx, cols)
+    return np.einsum("rh,nhw,cw->nrc", ay, maps, ax, optimize=True).astype(np.float32)
+
+
+def prefetch(items: Iterator, depth: int = 2) -> Iterator:
+    """Run an iterator in a background thread (decoding overlaps the model; both release the GIL)."""
+    q: queue.Queue = queue.Queue(maxsize=depth)
+    done = object()
+
+    def worker() -> None:
+        try:
+            for item in items:
+                q.put(item)
+        except BaseException as exc:  # re-raised in the consumer
+            q.put(exc)
+        q.put(done)
+
+    threading.Thread(target=worker, daemon=True).start()
+    while (item := q.get()) is not done:
+        if isinstance(item, BaseException):
+            raise item
+        yield item
+
+
+@torch.inference_mode()
+def dense_gaze(
+    model: GLC,
+    batches: Iterator[np.ndarray],
+    n_frames: int,
+    step: int,
+    passes: int = 1,
+    batch_size: int = 4,
+    temperature: float = 2.0,
+    autocast_bf16: bool = False,
+) -> np.ndarray:
+    """Per-frame GLC heatmaps `[n, m, m]` over the centre crop, from frame batches in episode order.
+
+    Frames are kept only while a pending clip still needs them, so memory is bounded by a block of
+    clips, not by the episode length.
+    """
+    cfg = model.config
+    device = next(model.parameters()).device
+    plan = clip_plan(n_frames, step, cfg.frames, passes)
+    plan = plan[np.argsort(plan.clip(0, n_frames - 1).max(axis=1), kind="stable")]  # ready order
+    out_size = cfg.size // cfg.patch_stride[1]
+    acc = np.zeros((n_frames, out_size, out_size), np.float64)
+    counts = np.zeros(n_frames, np.int64)
+    frames: dict[int, torch.Tensor] = {}
+    source = prefetch(batches)
+    have = 0
+    mean = torch.tensor(MEAN * 255, device=device)
+    std = torch.tensor(STD * 255, device=device)
+    for b0 in range(0, len(plan), batch_size):
+        chunk = plan[b0 : b0 + batch_size]
+        clamped = chunk.clip(0, n_frames - 1)
+        while have <= clamped.max():
+            batch = preprocess(next(source), cfg.size)
+            for i, f in enumerate(batch):
+                frames[have + i] = f
+            have += len(batch)
+        clip = torch.stack([torch.stack([frames[int(i)] for i in row], dim=1) for row in clamped])
+        x = (clip.to(device).float() - mean) / std
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=autocast_bf16):
+            logits = model(x)
+        maps = heatmaps_from_logits(logits, temperature).cpu().numpy()
+        inside = (chunk >= 0) & (chunk < n_frames)
+        np.add.at(acc, chunk[inside], maps[inside])
+        np.add.at(counts, chunk[inside], 1)
+        if b0 + batch_size < len(plan):
+            keep_from = int(plan[b0 + batch_size :].clip(0, n_frames - 1).min())
+            for i in [i for i in frames if i < keep_from]:
+                del frames[i]
+    for _ in source:  # drain the decoder so its thread ends
+        pass
+    return (acc / np.maximum(counts, 1)[:, None, None]).astype(np.float32)

@@ -1,0 +1,92 @@
+"""`--source glc`: dense GLC gaze over every frame of every camera."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import ClassVar
+
+import numpy as np
+
+from gaze_prep.errors import SourceConfigError
+from gaze_prep.lerobot_io import CameraInfo, LeRobotReader
+from gaze_prep.sources.base import CameraGaze, EpisodeContext, GazeSource, sha256_file
+
+
+class GLCSource(GazeSource):
+    """GLC predictions on the centre crop GLC sees, placed on the full frame (zero mass outside it)."""
+
+    name = "glc"
+    needs_frames = True
+    # Settings that change speed, not results: left out of the manifest, so a job may resume elsewhere.
+    runtime_options: ClassVar[tuple[str, ...]] = ("device", "batch_size", "compile")
+
+    @dataclass
+    class Config:
+        """Args:
+        checkpoint: GLC weights (official .pyth / .pt, or safetensors from finetune-glc).
+        span: seconds one 8-frame clip covers (official: 64 frames at 30 fps).
+        passes: tilings averaged per frame (1 = each frame predicted once, the fewest passes).
+        temperature: of the per-frame spatial softmax over the logits (GLC: 2).
+        bf16: autocast to bfloat16 on CUDA (ignored on CPU).
+        device: cpu, cuda, cuda:1, ...
+        batch_size: clips per forward pass.
+        compile: torch.compile the network (CUDA; compiles once per process).
+        """
+
+        checkpoint: Path | None = None
+        span: float = 64 / 30
+        passes: int = 1
+        temperature: float = 2.0
+        bf16: bool = True
+        device: str = "cpu"
+        batch_size: int = 4
+        compile: bool = False
+
+    def __init__(self, config: Config):
+        super().__init__(config)
+        if config.checkpoint is None:
+            raise SourceConfigError("source 'glc' needs weights: --checkpoint PATH (an official GLC .pyth)")
+        if config.passes < 1 or config.batch_size < 1 or config.span <= 0:
+            raise SourceConfigError("glc: passes and batch_size must be >= 1 and span > 0")
+        self.model = None
+
+    def input_digests(self) -> dict[str, str]:
+        return {"checkpoint": sha256_file(Path(self.config.checkpoint))}
+
+    def describe(self) -> dict:
+        d = super().describe()
+        d["config"] = {k: v for k, v in d["config"].items() if k not in self.runtime_options}
+        return d
+
+    def prepare(self, reader: LeRobotReader, cameras: list[str]) -> None:
+        import torch
+
+        from gaze_prep.sources.glc.checkpoint import load_glc
+
+        if self.config.device.startswith("cuda") and not torch.cuda.is_available():
+            raise SourceConfigError(
+                f"glc: device {self.config.device!r} asked for, but torch sees no CUDA GPU"
+            )
+        self.model = load_glc(self.config.checkpoint, self.config.device)
+        if self.config.compile:
+            self.model = torch.compile(self.model)
+
+    def predict(self, ctx: EpisodeContext, camera: CameraInfo) -> CameraGaze:
+        from gaze_prep.sources.glc.dense import crop_to_frame, dense_gaze, sample_step
+
+        model = self.model
+        cfg = getattr(model, "_orig_mod", model).config
+        step = sample_step(ctx.reader.fps, self.config.span, cfg.frames)
+        maps = dense_gaze(
+            model,
+            ctx.frames(camera.key),
+            ctx.episode.length,
+            step,
+            self.config.passes,
+            self.config.batch_size,
+            self.config.temperature,
+            autocast_bf16=self.config.bf16 and self.config.device.startswith("cuda"),
+        )
+        heat = crop_to_frame(maps, (camera.height, camera.width), cfg.size)
+        return CameraGaze(heat, np.ones(len(heat), bool))

@@ -1,0 +1,241 @@
+"""GLC: the full architecture's keys, strict checkpoint loading, attention equivalences, dense inference,
+the source end to end and fine-tuning on CPU (small config)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+from conftest import TINY_LENGTHS
+from helpers import arrays, cli
+
+from gaze_prep.errors import SourceConfigError
+from gaze_prep.lerobot_io import LeRobotReader
+from gaze_prep.sidecar import validate
+from gaze_prep.sources.glc import GLC, GLCConfig, load_glc, save_glc
+from gaze_prep.sources.glc.checkpoint import config_from_state_dict, save_official_format
+from gaze_prep.sources.glc.dense import clip_plan, crop_geometry, crop_to_frame, dense_gaze, sample_step
+from gaze_prep.sources.glc.finetune import glc_kl_loss, labels_to_crop
+from gaze_prep.sources.glc.model import glc_attention
+
+
+@pytest.fixture(scope="module")
+def full_state():
+    return GLC().state_dict()
+
+
+@pytest.fixture
+def small_model():
+    torch.manual_seed(0)
+    return GLC(GLCConfig.small()).eval()
+
+
+def test_full_model_has_the_released_keys_and_size(full_state):
+    assert len(full_state) == 447
+    params = sum(
+        v.numel()
+        for k, v in full_state.items()
+        if not k.endswith(("running_mean", "running_var", "num_batches_tracked"))
+    )
+    assert params == 70_181_857
+    shapes = {k: tuple(v.shape) for k, v in full_state.items()}
+    # Attention runs at the block's input width (GLC's MultiScaleAttention): block 0 is 96 -> 192 with
+    # qkv at 96. (Issue 3 quotes (576, 96) here; only (288, 96) adds up to 70,181,857 parameters.)
+    assert shapes["blocks.0.attn.qkv.weight"] == (288, 96)
+    assert shapes["blocks.0.mlp.fc2.weight"] == (192, 384) and shapes["blocks.0.proj.weight"] == (192, 96)
+    assert shapes["global_embed.linear.weight"] == (96, 24576)
+    assert shapes["decode_block1.attn.qkv.weight"] == (4608, 1536)
+    assert shapes["blocks.5.attn.pool_k.weight"] == (96, 1, 3, 3, 3)  # head_dim 96 in the encoder
+    assert shapes["pos_embed_spatial"] == (1, 4096, 96) and shapes["pos_embed_temporal"] == (1, 4, 96)
+    assert shapes["decode_block4.attn.upsample_q.weight"] == (96, 1, 3, 3, 3)
+    assert shapes["classifier.weight"] == (1, 96, 1, 1, 1)
+    assert [i for i in range(16) if f"blocks.{i}.attn.pool_q.weight" in shapes] == [1, 3, 14]
+    assert "global_fuse.attn.pool_q.weight" in shapes and "global_fuse.proj.weight" not in shapes
+    assert config_from_state_dict(full_state) == GLCConfig()
+
+
+def test_official_checkpoint_round_trips(tmp_path, small_model):
+    path = tmp_path / "checkpoint_epoch_00005.pyth"
+    save_official_format(small_model, path, epoch=5)
+    blob = torch.load(path, weights_only=True)
+    blob["model_state"] = {f"module.{k}": v for k, v in blob["model_state"].items()}  # DDP-saved file
+    torch.save(blob, path)
+    loaded = load_glc(path)  # architecture read back from the shapes
+    assert loaded.config == small_model.config and not loaded.training
+    x = torch.randn(1, 3, 8, 64, 64)
+    with torch.inference_mode():
+        assert torch.equal(loaded(x), small_model(x))
+    st = tmp_path / "w.safetensors"
+    save_glc(small_model, st)
+    with torch.inference_mode():
+        assert torch.equal(load_glc(st)(x), small_model(x))
+
+
+def test_mismatched_checkpoint_is_refused_with_the_keys(tmp_path, small_model):
+    state = small_model.state_dict()
+    del state["blocks.2.mlp.fc1.bias"]
+    state["classifier.weight"] = torch.zeros(2, 16, 1, 1, 1)
+    torch.save({"model_state": state}, tmp_path / "bad.pyth")
+    with pytest.raises(SourceConfigError) as err:
+        load_glc(tmp_path / "bad.pyth", config=GLCConfig.small())
+    message = str(err.value)
+    assert "1 missing: blocks.2.mlp.fc1.bias" in message
+    assert "classifier.weight (2, 16, 1, 1, 1) != (1, 16, 1, 1, 1)" in message
+
+
+def test_pickled_code_is_not_loaded(tmp_path):
+    torch.save({"model_state": {"x": torch.zeros(1)}, "hook": GLCConfig}, tmp_path / "evil.pyth")
+    with pytest.raises(SourceConfigError, match="weights_only"):
+        load_glc(tmp_path / "evil.pyth")
+
+
+def test_glc_attention_equals_the_masked_softmax():
+    torch.manual_seed(1)
+    q, k, v = (torch.randn(2, 3, 9, 8) for _ in range(3))
+    logits = q @ k.transpose(-2, -1) * 8**-0.5
+    allowed = torch.eye(9, dtype=torch.bool)
+    allowed[1:, 0] = True  # local tokens also see the global token; the global token only itself
+    explicit = torch.softmax(logits - (~allowed) * 1e8, dim=-1) @ v  # GLC's own masking by offsets
+    assert torch.allclose(glc_attention(q, k, v), explicit, atol=1e-6)
+
+
+def test_fused_attention_equals_the_explicit_form():
+    torch.manual_seed(2)
+    q, k, v = torch.randn(2, 4, 17, 96), torch.randn(2, 4, 5, 96), torch.randn(2, 4, 5, 96)
+    explicit = torch.softmax(q @ k.transpose(-2, -1) / 96**0.5, dim=-1) @ v
+    assert torch.allclose(F.scaled_dot_product_attention(q, k, v), explicit, atol=1e-5)
+
+
+@pytest.mark.parametrize(("n", "step", "passes"), [(23, 3, 1), (64, 8, 1), (5, 8, 1), (100, 3, 2), (1, 1, 1)])
+def test_dense_tiling_covers_every_frame_once_per_pass(n, step, passes):
+    plan = clip_plan(n, step, 8, passes)
+    inside = plan[(plan >= 0) & (plan < n)]
+    assert np.array_equal(np.bincount(inside, minlength=n), np.full(n, passes))
+    if passes == 1:  # about n / 8 clips: each forward pass yields 8 maps
+        assert -(-n // 8) <= len(plan) <= -(-n // (8 * step)) * step
+    assert ((plan >= 0) & (plan < n)).any(axis=1).all()  # no clip of padding only
+    assert (np.diff(plan, axis=1) == step).all()
+
+
+def test_clip_span_is_a_duration():
+    assert sample_step(30, 64 / 30, 8) == 8  # the official 64 frames at 30 fps
+    assert sample_step(10, 64 / 30, 8) == 3 and sample_step(20, 64 / 30, 8) == 5
+
+
+def test_crop_geometry_and_its_inverse():
+    assert crop_geometry((480, 640), 256) == ((256, 341), (0, 43))
+    maps = np.full((1, 64, 64), 1 / 4096, np.float32)
+    full = crop_to_frame(maps, (480, 640), 256)
+    assert full.shape == (1, 64, 85) and full.sum() == pytest.approx(1.0, rel=1e-5)
+    assert full[0, :, :10].sum() == 0 and full[0, :, -10:].sum() == 0  # GLC never saw the sides
+    labels, ok = labels_to_crop(np.full((1, 32, 32), 1 / 1024, np.float32), (480, 640), 256, 64)
+    assert ok.all() and np.allclose(labels, 1 / 4096, rtol=1e-4)  # uniform stays uniform inside the crop
+
+
+def test_dense_inference_matches_single_clips(small_model):
+    rng = np.random.default_rng(0)
+    n, step = 21, 2
+    video = rng.integers(0, 255, (n, 48, 64, 3), dtype=np.uint8)
+    batches = (video[i : i + 5] for i in range(0, n, 5))
+    maps = dense_gaze(small_model, batches, n, step, batch_size=3)
+    assert maps.shape == (n, 16, 16) and np.allclose(maps.sum(axis=(1, 2)), 1, atol=1e-5)
+    # frame 13 sits in the clip starting at 16*0 + phase 1 (frames 1, 3, ..., 15), position 6
+    from gaze_prep.sources.glc.dense import MEAN, STD, preprocess
+    from gaze_prep.sources.glc.model import heatmaps_from_logits
+
+    clip = preprocess(video[1:16:2], 64).float().permute(1, 0, 2, 3)[None]
+    with torch.inference_mode():
+        direct = heatmaps_from_logits(small_model((clip - MEAN * 255) / (STD * 255)))[0, 6].numpy()
+    assert np.allclose(maps[13], direct, atol=1e-5)
+
+
+def test_glc_source_end_to_end(tiny_dataset, tmp_path, small_model):
+    weights = tmp_path / "glc-small.safetensors"
+    save_glc(small_model, weights)
+    cli(
+        "annotate",
+        tiny_dataset,
+        "--source",
+        "glc",
+        "--checkpoint",
+        weights,
+        "--patch-grid",
+        "8",
+        "--no-progress",
+    )
+    out = tiny_dataset / "gaze" / "glc"
+    assert validate(out, LeRobotReader.open(tiny_dataset).fingerprint()) == []
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["source"]["inputs"]["checkpoint"].startswith("sha256:")
+    assert "device" not in manifest["source"]["config"]  # runtime settings do not change results
+    patches = arrays(out)["patches"]
+    assert patches.shape == (sum(TINY_LENGTHS), 2, 64)
+    # GLC sees the 64x48 front camera's middle 48x48 (frame x 8.3 .. 55.7): the outer token columns
+    # (x 0..8, 56..64) get almost nothing; what they get is the map's 3-pixel cells straddling the edge.
+    front = patches[:, 0].reshape(-1, 8, 8).sum(axis=1)
+    assert (front[:, 0] < 0.1 * front[:, 3]).all() and (front[:, -1] < 0.2 * front[:, 3]).all()
+    line = cli("annotate", tiny_dataset, "--source", "glc", "--name", "x", expect=2).stderr
+    assert "needs weights: --checkpoint" in line
+
+
+def test_glc_loss_is_the_normalised_kl():
+    logits = torch.zeros(1, 1, 2, 4, 4)  # uniform prediction
+    target = torch.zeros(1, 2, 4, 4)
+    target[..., 0, 0] = 1.0
+    valid = torch.tensor([[1.0, 0.0]])
+    # KL(uniform || one-hot) = sum p log p - sum p log q = -log 16 - (15/16 log 1e-10 + 1/16 log 1)
+    expected = (-np.log(16) - 15 / 16 * np.log(1e-10)) / (2 * np.log(16))
+    assert float(glc_kl_loss(logits, target, valid)) == pytest.approx(expected, rel=1e-5)
+    assert float(glc_kl_loss(logits, torch.full_like(target, 1 / 16), valid)) == pytest.approx(0, abs=1e-6)
+
+
+def test_finetune_learns_and_resumes_exactly(tiny_dataset, tmp_path):
+    from test_annotate import fixation_table
+
+    fix = fixation_table(tmp_path / "fix.parquet")
+    cli(
+        "annotate",
+        tiny_dataset,
+        "--source",
+        "fixations",
+        "--fixations",
+        fix,
+        "--window",
+        "0",
+        "--heatmap-size",
+        "32",
+        "--no-progress",
+    )
+    labels = tiny_dataset / "gaze" / "fixations"
+    common = [
+        "finetune-glc",
+        tiny_dataset,
+        "--labels",
+        labels,
+        "--config",
+        "small",
+        "--steps",
+        "12",
+        "--batch-size",
+        "4",
+        "--lr",
+        "2e-3",
+        "--save-every",
+        "6",
+        "--no-progress",
+    ]
+    full = cli(*common, "--out", tmp_path / "full.safetensors").stdout
+    first, last = (float(v) for v in full.split("loss ")[1].split(";")[0].split(" -> "))
+    assert last < 0.7 * first, full
+    # stopped after 6 of 12 steps (what a killed run leaves at its last checkpoint), then resumed
+    cli(*common, "--stop-after", "6", "--out", tmp_path / "half.safetensors")
+    state = torch.load(tmp_path / "half.safetensors.state.pt", weights_only=True)
+    assert state["step"] == 6
+    resumed = cli(*common, "--out", tmp_path / "half.safetensors", "--resume").stdout
+    assert "trained 6 steps" in resumed
+    a = load_glc(tmp_path / "full.safetensors").state_dict()
+    b = load_glc(tmp_path / "half.safetensors").state_dict()
+    assert all(torch.allclose(a[k].float(), b[k].float(), atol=1e-6) for k in a)
