@@ -46,6 +46,7 @@ lint: install  ## ruff check + format check
 
 bench: install  ## benchmarks that print ratios measured in one run
 	HF_HUB_OFFLINE=1 $(BIN)/python bench/prep_throughput.py
+	$(BIN)/python bench/glc_throughput.py
 
 demo_data/lingzu:
 	@mkdir -p demo_data && cp -r ../shared/datasets/lingzu-teleop-5ep $@ 2>/dev/null || \
