@@ -37,6 +37,7 @@ from gaze_prep.sidecar import (
     consolidate,
     error_path,
     staged_path,
+    validate,
     write_text_atomic,
 )
 from gaze_prep.sources import build_source
@@ -542,6 +543,9 @@ def run_job(
             f"{out / WORK} for the next run); fix it or pass --skip-errors"
         )
     manifest = _consolidate_from_job(json.loads(job.job_file.read_text()))
+    problems = validate(out, job.manifest["dataset"])
+    if problems:  # a bug, not a user error: say so loudly rather than hand over a broken sidecar
+        raise SidecarError(f"{out}: consolidated sidecar failed validation: {problems[0]}")
     done = manifest["episodes"]["annotated"]
     frames = sum(job.reader.episode(i).length for i in job.selected if i not in errors)
     return RunSummary(

@@ -157,3 +157,37 @@ def test_unknown_camera_lists_the_cameras(tiny_dataset):
         DatasetError, match="no camera 'top'.*observation.images.front, observation.images.wrist"
     ):
         reader.camera("top")
+
+
+def test_image_features_are_cameras_too(tmp_path):
+    """Datasets stored with use_videos=False keep frames as images in the data parquet."""
+    from conftest import square_frame
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    root = tmp_path / "images"
+    features = {
+        "cam": {"dtype": "image", "shape": (24, 40, 3), "names": ["height", "width", "channels"]},
+        "action": {"dtype": "float32", "shape": (1,), "names": ["a"]},
+    }
+    ds = LeRobotDataset.create("local/images", fps=5, features=features, root=root, use_videos=False)
+    for ep in range(2):
+        for t in range(4 + ep):
+            ds.add_frame(
+                {
+                    "cam": square_frame(10 * ep + t, (24, 40)),
+                    "action": np.zeros(1, np.float32),
+                    "task": "look",
+                }
+            )
+        ds.save_episode()
+    ds.finalize()
+    reader = LeRobotReader.open(root)
+    assert [(c.key, c.kind, c.height, c.width) for c in reader.cameras] == [("cam", "image", 24, 40)]
+    again = LeRobotDataset("local/images", root=root)
+    for ep in reader.episodes:
+        frames = np.concatenate(list(reader.iter_frames(ep, "cam", batch_size=3)))
+        assert len(frames) == ep.length
+        for t in range(ep.length):
+            assert np.array_equal(frames[t], lerobot_frame(again, ep.from_index + t, "cam"))
+    small = np.concatenate(list(reader.iter_frames(reader.episodes[0], "cam", size=(12, 20))))
+    assert small.shape == (4, 12, 20, 3)
