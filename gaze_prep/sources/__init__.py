@@ -7,13 +7,14 @@ import importlib
 from gaze_prep.errors import SourceConfigError
 from gaze_prep.sources.base import GazeSource
 
-# name -> "module:Class"; the kinematic source registers here when it lands.
+# name -> "module:Class"
 SOURCES: dict[str, str] = {
     "uniform": "gaze_prep.sources.baselines:UniformSource",
     "center": "gaze_prep.sources.baselines:CenterSource",
     "saliency": "gaze_prep.sources.saliency:SaliencySource",
     "fixations": "gaze_prep.sources.fixations:FixationsSource",
     "glc": "gaze_prep.sources.glc.source:GLCSource",
+    "kinematic": "gaze_prep.sources.kinematic:KinematicSource",
 }
 
 

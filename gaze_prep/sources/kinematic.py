@@ -1,0 +1,158 @@
+"""Kinematic gaze: where a person would look, from the robot's own motion. No network, no weights.
+
+Eye-hand coordination studies of manipulation find that people fixate the grasp site before the hand
+arrives, then the place site before release. So the gaze target at time t is the end-effector position
+at the *next* grasp or release event (or at t + lookahead when no event follows); with object positions
+recorded, a grasp target snaps to the object nearest the hand at the grasp. The 3-D target is projected
+into each camera with its calibration (see data_specs/calibration.md) and drawn as a Gaussian; a target
+behind the camera or outside the frame gives a uniform map with `valid = false`.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+
+import numpy as np
+
+from gaze_prep.errors import EpisodeError, SourceConfigError
+from gaze_prep.lerobot_io import CameraInfo, LeRobotReader
+from gaze_prep.sources.base import CameraGaze, EpisodeContext, GazeSource, aspect_shape
+
+
+def column(table, key: str, width: int | None = None) -> np.ndarray:
+    """A fixed-size list column as `[n, width]` float64."""
+    values = np.asarray(table[key].to_pylist(), dtype=np.float64)
+    values = values.reshape(len(values), -1)
+    if width is not None and values.shape[1] != width:
+        raise SourceConfigError(f"column {key!r} has {values.shape[1]} values per frame, expected {width}")
+    return values
+
+
+def gripper_events(gripper: np.ndarray) -> np.ndarray:
+    """Frames where the gripper changes state (closes or opens), from a signal thresholded at the
+    midpoint of its range in the episode. Empty when it never changes."""
+    lo, hi = float(gripper.min()), float(gripper.max())
+    if hi - lo < 1e-6:
+        return np.zeros(0, np.int64)
+    closed = gripper > (lo + hi) / 2
+    return np.flatnonzero(closed[1:] != closed[:-1]) + 1
+
+
+def gaze_targets(
+    eef: np.ndarray, events: np.ndarray, lookahead_frames: int, objects: np.ndarray | None = None
+) -> np.ndarray:
+    """`[n, 3]` world targets: the hand's position at the next event after t, else at t + lookahead."""
+    n = len(eef)
+    targets = eef[np.minimum(np.arange(n) + lookahead_frames, n - 1)].copy()
+    previous = 0
+    for e in events:
+        site = eef[e]
+        if objects is not None:  # snap to the object nearest the hand at the event
+            points = objects[e].reshape(-1, 3)
+            site = points[np.argmin(np.linalg.norm(points - eef[e], axis=1))]
+        targets[previous:e] = site
+        previous = e
+    return targets
+
+
+def project(
+    points: np.ndarray, intrinsics: np.ndarray, extrinsics: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """World points `[n, 3]` -> pixels `[n, 2]` (x right, y down, origin top-left) and in-front flags.
+
+    `extrinsics` `[n, 4, 4]` map world to camera coordinates (OpenCV: x right, y down, z forward);
+    `intrinsics` `[n, 3, 3]` are in pixels of the stored frames.
+    """
+    homogeneous = np.concatenate([points, np.ones((len(points), 1))], axis=1)
+    cam = np.einsum("nij,nj->ni", extrinsics, homogeneous)[:, :3]
+    in_front = cam[:, 2] > 1e-6
+    pix = np.einsum("nij,nj->ni", intrinsics, cam)
+    uv = pix[:, :2] / np.where(in_front, pix[:, 2], 1.0)[:, None]
+    return uv, in_front
+
+
+class KinematicSource(GazeSource):
+    """Gaussian heatmaps at the projected upcoming grasp / release site."""
+
+    name = "kinematic"
+
+    @dataclass
+    class Config:
+        """Args:
+        eef: feature with the end-effector position (3 values, world frame, metres).
+        gripper: feature with the gripper signal (its first value; any monotonic open/close signal).
+        objects: optional feature with task-relevant object positions (3 * K values, world frame).
+        lookahead: seconds ahead of the hand when no grasp or release follows.
+        sigma_deg: Gaussian sigma in degrees of visual angle (through the camera's focal length).
+        sigma_px: Gaussian sigma in pixels of the frame; overrides sigma_deg when > 0.
+        resolution: heatmap size on the frame's longer side.
+        """
+
+        eef: str = "observation.eef_pos"
+        gripper: str = "observation.gripper"
+        objects: str = ""
+        lookahead: float = 0.5
+        sigma_deg: float = 3.0
+        sigma_px: float = 0.0
+        resolution: int = 64
+
+    def prepare(self, reader: LeRobotReader, cameras: list[str]) -> None:
+        self.static: dict[str, dict] = {}
+        path = reader.root / "meta" / "cameras.json"
+        if path.is_file():
+            self.static = json.loads(path.read_text())
+
+    def _calibration(self, ctx: EpisodeContext, camera: CameraInfo) -> tuple[np.ndarray, np.ndarray]:
+        n = ctx.episode.length
+        names = ctx.table.column_names
+        k_key, e_key = (
+            f"observation.cameras.{camera.key}.intrinsics",
+            f"observation.cameras.{camera.key}.extrinsics",
+        )
+        if k_key in names and e_key in names:
+            return column(ctx.table, k_key, 9).reshape(n, 3, 3), column(ctx.table, e_key, 16).reshape(n, 4, 4)
+        if camera.key in self.static:
+            cal = self.static[camera.key]
+            k = np.asarray(cal["intrinsics"], np.float64).reshape(3, 3)
+            e = np.asarray(cal["extrinsics"], np.float64).reshape(4, 4)
+            return np.broadcast_to(k, (n, 3, 3)), np.broadcast_to(e, (n, 4, 4))
+        raise EpisodeError(
+            ctx.episode.index,
+            f"camera {camera.key!r} has no calibration (features {k_key} / "
+            f"{e_key}, or meta/cameras.json); see data_specs/calibration.md",
+        )
+
+    def predict(self, ctx: EpisodeContext, camera: CameraInfo) -> CameraGaze:
+        table, cfg = ctx.table, self.config
+        for key in (cfg.eef, cfg.gripper, *([cfg.objects] if cfg.objects else [])):
+            if key not in table.column_names:
+                raise EpisodeError(
+                    ctx.episode.index,
+                    f"no feature {key!r} for kinematic gaze (set it with -o eef=... / -o gripper=...)",
+                )
+        eef = column(table, cfg.eef, 3)
+        gripper = column(table, cfg.gripper)[:, 0]
+        objects = column(table, cfg.objects) if cfg.objects else None
+        lookahead = max(0, round(cfg.lookahead * ctx.reader.fps))
+        targets = gaze_targets(eef, gripper_events(gripper), lookahead, objects)
+        intrinsics, extrinsics = self._calibration(ctx, camera)
+        uv, in_front = project(targets, intrinsics, extrinsics)
+        h, w = aspect_shape(camera, cfg.resolution)
+        scale = w / camera.width  # heatmap pixels per frame pixel
+        inside = (
+            in_front
+            & (uv[:, 0] >= 0)
+            & (uv[:, 0] < camera.width)
+            & (uv[:, 1] >= 0)
+            & (uv[:, 1] < camera.height)
+        )
+        sigma = cfg.sigma_px if cfg.sigma_px > 0 else intrinsics[:, 0, 0] * np.tan(np.radians(cfg.sigma_deg))
+        sigma = np.broadcast_to(np.asarray(sigma, np.float64) * scale, (len(uv),))
+        ys, xs = np.arange(h) + 0.5, np.arange(w) + 0.5
+        cx, cy = uv[:, 0] * scale, uv[:, 1] * scale
+        gy = np.exp(-((ys[None] - cy[:, None]) ** 2) / (2 * sigma[:, None] ** 2))
+        gx = np.exp(-((xs[None] - cx[:, None]) ** 2) / (2 * sigma[:, None] ** 2))
+        heat = (gy[:, :, None] * gx[:, None, :]).astype(np.float32)
+        heat[~inside] = 1.0
+        return CameraGaze(heat, inside)
