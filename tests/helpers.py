@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
 import zarr
+from conftest import TINY_CAMERAS, TINY_LENGTHS, square_center
 from typer.testing import CliRunner
 
 from gaze_prep.cli import app
@@ -23,3 +27,41 @@ def cli(*args: str | Path, expect: int | None = 0):
 def arrays(sidecar: Path) -> dict[str, np.ndarray]:
     group = zarr.open_group(str(sidecar / "gaze.zarr"), mode="r")
     return {name: group[name][:] for name in group.array_keys()}
+
+
+def edit_info(dataset: Path, **changes) -> None:
+    """Rewrite fields of a dataset's meta/info.json (to make it wrong on purpose)."""
+    path = dataset / "meta" / "info.json"
+    path.write_text(json.dumps({**json.loads(path.read_text()), **changes}))
+
+
+def fixation_table(path: Path) -> Path:
+    """One fixation per frame and camera on the tiny dataset's moving square."""
+    rows = []
+    index = 0
+    for ep, length in enumerate(TINY_LENGTHS):
+        for t in range(length):
+            for c, (key, size) in enumerate(TINY_CAMERAS.items()):
+                x, y = square_center(index, size, shift=7 * c)
+                rows.append({"episode_index": ep, "frame_index": t, "camera": key, "x": x, "y": y})
+            index += 1
+    pq.write_table(pa.Table.from_pylist(rows), path)
+    return path
+
+
+def annotate_fixations(dataset: Path, tmp_path: Path, *extra: str | Path) -> Path:
+    """`annotate --source fixations` of the tiny dataset with `fixation_table`, no temporal window."""
+    fix = fixation_table(tmp_path / "fix.parquet")
+    cli(
+        "annotate",
+        dataset,
+        "--source",
+        "fixations",
+        "--fixations",
+        fix,
+        "--window",
+        "0",
+        "--no-progress",
+        *extra,
+    )
+    return dataset / "gaze" / "fixations"

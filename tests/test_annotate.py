@@ -10,11 +10,10 @@ import sys
 import time
 
 import numpy as np
-import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 from conftest import TINY_CAMERAS, TINY_LENGTHS, square_center
-from helpers import arrays, cli
+from helpers import annotate_fixations, arrays, cli, edit_info
 
 from gaze_prep.errors import SidecarError
 from gaze_prep.lerobot_io import LeRobotReader
@@ -24,38 +23,8 @@ FRONT, WRIST = list(TINY_CAMERAS)
 N_TINY = sum(TINY_LENGTHS)
 
 
-def fixation_table(path, shift_wrist: int = 7):
-    """One fixation per frame on the moving square: the sidecar's peaks must follow the global index."""
-    rows = []
-    index = 0
-    for ep, length in enumerate(TINY_LENGTHS):
-        for t in range(length):
-            for c, (key, size) in enumerate(TINY_CAMERAS.items()):
-                x, y = square_center(index, size, shift=shift_wrist * c)
-                rows.append({"episode_index": ep, "frame_index": t, "camera": key, "x": x, "y": y})
-            index += 1
-    pq.write_table(pa.Table.from_pylist(rows), path)
-    return path
-
-
 def test_sidecar_rows_follow_the_global_index(tiny_dataset, tmp_path):
-    fix = fixation_table(tmp_path / "fix.parquet")
-    cli(
-        "annotate",
-        tiny_dataset,
-        "--source",
-        "fixations",
-        "--fixations",
-        fix,
-        "--window",
-        "0",
-        "--patch-grid",
-        "8",
-        "--heatmap-size",
-        "16",
-        "--no-progress",
-    )
-    out = tiny_dataset / "gaze" / "fixations"
+    out = annotate_fixations(tiny_dataset, tmp_path, "--patch-grid", "8", "--heatmap-size", "16")
     assert validate(out, LeRobotReader.open(tiny_dataset).fingerprint()) == []
     a = arrays(out)
     assert a["patches"].shape == (N_TINY, 2, 64) and a["valid"].all()
@@ -192,11 +161,9 @@ def test_bad_inputs_are_one_line(tiny_dataset, tmp_path):
     assert "no camera 'top'" in line
     line = one_line_error(cli("annotate", tmp_path / "missing", expect=2))
     assert "no such dataset directory" in line
-    info_path = tiny_dataset / "meta" / "info.json"
-    info = json.loads(info_path.read_text())
-    info_path.write_text(json.dumps({**info, "codebase_version": "v2.1"}))
+    edit_info(tiny_dataset, codebase_version="v2.1")
     assert "convert_dataset_v21_to_v30" in one_line_error(cli("annotate", tiny_dataset, expect=2))
-    info_path.write_text(json.dumps(info))
+    edit_info(tiny_dataset, codebase_version="v3.0")
     line = one_line_error(cli("annotate", tiny_dataset, "--episodes", "7", expect=2))
     assert "episode(s) [7] not in the dataset" in line
     line = one_line_error(

@@ -10,7 +10,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 from conftest import TINY_LENGTHS
-from helpers import arrays, cli
+from helpers import annotate_fixations, arrays, cli
 
 from gaze_prep.errors import SourceConfigError
 from gaze_prep.lerobot_io import LeRobotReader
@@ -193,23 +193,7 @@ def test_glc_loss_is_the_normalised_kl():
 
 
 def test_finetune_learns_and_resumes_exactly(tiny_dataset, tmp_path):
-    from test_annotate import fixation_table
-
-    fix = fixation_table(tmp_path / "fix.parquet")
-    cli(
-        "annotate",
-        tiny_dataset,
-        "--source",
-        "fixations",
-        "--fixations",
-        fix,
-        "--window",
-        "0",
-        "--heatmap-size",
-        "32",
-        "--no-progress",
-    )
-    labels = tiny_dataset / "gaze" / "fixations"
+    labels = annotate_fixations(tiny_dataset, tmp_path, "--heatmap-size", "32")
     common = [
         "finetune-glc",
         tiny_dataset,

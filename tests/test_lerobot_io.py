@@ -8,6 +8,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 from conftest import TINY_CAMERAS, TINY_LENGTHS, square_center
+from helpers import edit_info
 
 from gaze_prep.errors import DatasetError, EpisodeError
 from gaze_prep.lerobot_io import LeRobotReader
@@ -101,10 +102,7 @@ def test_reader_round_trips_through_plain_data(tiny_dataset):
 
 
 def test_v2_dataset_names_the_converter(tiny_dataset):
-    info_path = tiny_dataset / "meta" / "info.json"
-    info = json.loads(info_path.read_text())
-    info["codebase_version"] = "v2.1"
-    info_path.write_text(json.dumps(info))
+    edit_info(tiny_dataset, codebase_version="v2.1")
     with pytest.raises(DatasetError, match="v2.1.*convert_dataset_v21_to_v30"):
         LeRobotReader.open(tiny_dataset)
 
@@ -117,10 +115,7 @@ def test_not_a_dataset(tmp_path):
 
 
 def test_metadata_paths_may_not_escape_the_dataset(tiny_dataset):
-    info_path = tiny_dataset / "meta" / "info.json"
-    info = json.loads(info_path.read_text())
-    info["video_path"] = "../../{video_key}/file-{chunk_index:03d}-{file_index:03d}.mp4"
-    info_path.write_text(json.dumps(info))
+    edit_info(tiny_dataset, video_path="../../{video_key}/file-{chunk_index:03d}-{file_index:03d}.mp4")
     with pytest.raises(DatasetError, match="points outside the dataset"):
         LeRobotReader.open(tiny_dataset)
 
