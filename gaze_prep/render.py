@@ -73,7 +73,8 @@ def render_episode(
                     heat = patches_to_frame(
                         patches[t, c], sidecar.grid, (cam.height, cam.width), sidecar.geometry
                     )
-                drawn = overlay(frame, heat, tuple(peaks[t]) if valid[t, c] else None)
+                # frames without gaze (valid = false) are shown as they are, not under a flat overlay
+                drawn = overlay(frame, heat, tuple(peaks[t])) if valid[t, c] else frame.copy()
                 if t in picks:
                     tiles.append(cv2.resize(drawn, (256, round(256 * cam.height / cam.width))))
                 if mp4:

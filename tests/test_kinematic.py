@@ -47,7 +47,7 @@ def pick_place(tmp_path_factory):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     root = tmp_path_factory.mktemp("kin") / "pick"
-    wrist_k, wrist_e = f"observation.cameras.{WRIST}.intrinsics", f"observation.cameras.{WRIST}.extrinsics"
+    wrist_k, wrist_e = "observation.cam1.intrinsics", "observation.cam1.extrinsics"
     features = {
         FRONT: {"dtype": "video", "shape": (48, 64, 3), "names": ["height", "width", "channels"]},
         WRIST: {"dtype": "video", "shape": (32, 32, 3), "names": ["height", "width", "channels"]},
@@ -82,9 +82,11 @@ def pick_place(tmp_path_factory):
         )
     ds.save_episode()
     ds.finalize()
-    (root / "meta" / "cameras.json").write_text(
-        json.dumps({FRONT: {"intrinsics": K_FRONT.tolist(), "extrinsics": np.eye(4).tolist()}})
-    )
+    calibration = {
+        FRONT: {"intrinsics": K_FRONT.tolist(), "extrinsics": np.eye(4).tolist()},  # static, inline
+        WRIST: {"intrinsics": wrist_k, "extrinsics": wrist_e},  # moving: per-frame features
+    }
+    (root / "meta" / "cameras.json").write_text(json.dumps(calibration))
     return root
 
 
@@ -158,7 +160,7 @@ def test_missing_calibration_is_named(pick_place, tmp_path):
     reader = LeRobotReader.open(pick_place)
     source = build_source("kinematic")
     source.static = {}
-    with pytest.raises(EpisodeError, match="no calibration.*calibration.md"):
+    with pytest.raises(EpisodeError, match="no calibration in meta/cameras.json.*calibration.md"):
         source.predict(EpisodeContext(reader, reader.episode(0)), reader.camera(FRONT))
     source = build_source("kinematic", {"eef": "observation.hand"})
     source.prepare(reader, [FRONT])

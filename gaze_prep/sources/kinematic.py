@@ -104,24 +104,30 @@ class KinematicSource(GazeSource):
             self.static = json.loads(path.read_text())
 
     def _calibration(self, ctx: EpisodeContext, camera: CameraInfo) -> tuple[np.ndarray, np.ndarray]:
+        """Per camera, `meta/cameras.json` gives each matrix inline (static camera) or names the per-frame
+        feature that holds it (moving camera)."""
         n = ctx.episode.length
-        names = ctx.table.column_names
-        k_key, e_key = (
-            f"observation.cameras.{camera.key}.intrinsics",
-            f"observation.cameras.{camera.key}.extrinsics",
-        )
-        if k_key in names and e_key in names:
-            return column(ctx.table, k_key, 9).reshape(n, 3, 3), column(ctx.table, e_key, 16).reshape(n, 4, 4)
-        if camera.key in self.static:
-            cal = self.static[camera.key]
-            k = np.asarray(cal["intrinsics"], np.float64).reshape(3, 3)
-            e = np.asarray(cal["extrinsics"], np.float64).reshape(4, 4)
-            return np.broadcast_to(k, (n, 3, 3)), np.broadcast_to(e, (n, 4, 4))
-        raise EpisodeError(
-            ctx.episode.index,
-            f"camera {camera.key!r} has no calibration (features {k_key} / "
-            f"{e_key}, or meta/cameras.json); see data_specs/calibration.md",
-        )
+        entry = self.static.get(camera.key)
+        if entry is None:
+            raise EpisodeError(
+                ctx.episode.index,
+                f"camera {camera.key!r} has no calibration in meta/cameras.json; "
+                "see data_specs/calibration.md",
+            )
+        matrices = []
+        for name, shape in (("intrinsics", (3, 3)), ("extrinsics", (4, 4))):
+            value = entry[name]
+            if isinstance(value, str):
+                if value not in ctx.table.column_names:
+                    raise EpisodeError(
+                        ctx.episode.index,
+                        f"meta/cameras.json names feature {value!r} for the "
+                        f"{name} of {camera.key!r}, but the data has no such column",
+                    )
+                matrices.append(column(ctx.table, value, shape[0] * shape[1]).reshape(n, *shape))
+            else:
+                matrices.append(np.broadcast_to(np.asarray(value, np.float64).reshape(shape), (n, *shape)))
+        return matrices[0], matrices[1]
 
     def predict(self, ctx: EpisodeContext, camera: CameraInfo) -> CameraGaze:
         table, cfg = ctx.table, self.config

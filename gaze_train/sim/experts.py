@@ -1,0 +1,116 @@
+"""Scripted experts: waypoint controllers over the simulator's object poses, OSC_POSE delta actions.
+
+Each expert is a list of phases (target position, gripper command, how close is close enough); a
+proportional controller moves the hand toward the phase's target, with the orientation held. They are
+the demonstrators of the recorder and the harness checks of evaluation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from gaze_train.sim.env import SimEnv
+
+OPEN, CLOSE = -1.0, 1.0
+MAX_DELTA = 0.05  # metres per step at action 1.0 (robosuite's OSC_POSE default output range)
+
+
+@dataclass
+class Phase:
+    target: np.ndarray
+    gripper: float
+    tolerance: float = 0.01
+    hold: int = 0  # extra steps after reaching the target (gripper closing / opening)
+    timeout: int = 60  # give up on precision after this many steps (the hand may be blocked by contact)
+
+
+class ScriptedExpert:
+    """Re-plans from the live object poses every step, so it adapts to where objects actually are."""
+
+    def __init__(self, env: SimEnv):
+        self.env = env
+        self.phase = 0
+        self.held = 0
+        self.in_phase = 0
+        self.plan: list[Phase] | None = None
+
+    def phases(self, obs: dict) -> list[Phase]:
+        o, eef = obs["objects"], obs["eef_pos"]
+        name = self.env.spec.env_name
+        above = np.array([0, 0, 0.10])
+        if name == "Lift":
+            cube = o[0]
+            return [
+                Phase(cube + above, OPEN, 0.02),
+                Phase(cube + [0, 0, -0.005], OPEN, 0.008),
+                Phase(cube + [0, 0, -0.005], CLOSE, 1.0, hold=8),
+                Phase(cube + [0, 0, 0.25], CLOSE, 0.02),
+            ]
+        if name == "Stack":
+            a, b = o
+            carry = b + [0, 0, 0.12]
+            return [
+                Phase(a + above, OPEN, 0.02),
+                Phase(a + [0, 0, -0.005], OPEN, 0.008),
+                Phase(a + [0, 0, -0.005], CLOSE, 1.0, hold=8),
+                Phase(np.r_[a[:2], 1.0], CLOSE, 0.03),
+                Phase(carry, CLOSE, 0.01),
+                Phase(b + [0, 0, 0.055], CLOSE, 0.008),
+                Phase(b + [0, 0, 0.055], OPEN, 1.0, hold=6),
+                Phase(b + [0, 0, 0.15], OPEN, 0.02),
+            ]
+        obj, bin_pos = o
+        drop = np.r_[bin_pos[:2], bin_pos[2] + 0.15]
+        return [
+            Phase(obj + [0, 0, 0.08], OPEN, 0.02),
+            Phase(obj + [0, 0, -0.01], OPEN, 0.015, timeout=30),
+            Phase(obj + [0, 0, -0.01], CLOSE, 1.0, hold=10),
+            Phase(np.r_[obj[:2], 1.05], CLOSE, 0.03),
+            Phase(np.r_[drop[:2], 1.05], CLOSE, 0.03),
+            Phase(drop, CLOSE, 0.02),
+            Phase(drop, OPEN, 1.0, hold=8),
+            Phase(np.r_[drop[:2], 1.1], OPEN, 0.03),
+        ]
+
+    def act(self, obs: dict) -> np.ndarray:
+        # Planned once from the first observation: objects stay put until grasped, and a grasped
+        # object moves with the hand, so later poses would drag the targets along.
+        if self.plan is None:
+            self.plan = self.phases(obs)
+        phases = self.plan
+        phase = phases[min(self.phase, len(phases) - 1)]
+        error = phase.target - obs["eef_pos"]
+        self.in_phase += 1
+        reached = (
+            np.linalg.norm(error) < phase.tolerance or phase.tolerance >= 1.0 or self.in_phase > phase.timeout
+        )
+        if reached:
+            if self.held >= phase.hold:
+                self.phase = min(self.phase + 1, len(phases) - 1)
+                self.held = self.in_phase = 0
+            else:
+                self.held += 1
+        move = np.clip(error / MAX_DELTA * 1.5, -1.0, 1.0)
+        if phase.tolerance >= 1.0:
+            move = np.zeros(3)
+        return np.concatenate([move, np.zeros(3), [phase.gripper]]).astype(np.float32)
+
+
+def run_expert(env: SimEnv, seed: int, extra_steps: int = 5, on_step=None) -> tuple[bool, int]:
+    """One episode with the scripted expert; `on_step(obs, action)` sees every (observation, action)
+    pair as recorded. Stops `extra_steps` after success. Returns (success, steps)."""
+    obs = env.reset(seed)
+    expert = ScriptedExpert(env)
+    after = None
+    while env.steps < env.max_steps:
+        action = expert.act(obs)
+        if on_step is not None:
+            on_step(obs, action)
+        obs = env.step(action)
+        if after is None and env.success():
+            after = env.steps
+        if after is not None and env.steps - after >= extra_steps:
+            return True, env.steps
+    return env.success(), env.steps
