@@ -8,7 +8,7 @@ BIN     := $(VENV)/bin
 PYTHON312 ?= $(shell for p in python3.12 "$$(pyenv root 2>/dev/null)/versions/3.12.1/bin/python3.12" \
 	$$(ls -d "$$(pyenv root 2>/dev/null)"/versions/3.12*/bin/python3.12 2>/dev/null); do \
 	"$$p" -c 'import sys; assert sys.version_info[:2] == (3, 12)' 2>/dev/null && { command -v "$$p" || echo "$$p"; } && break; done)
-EXTRAS  ?= dev
+EXTRAS  ?= dev,libero
 export UV_PYTHON_DOWNLOADS := never
 
 # make prep knobs
@@ -19,7 +19,7 @@ WINDOW  ?= 2
 WORKERS ?= 2
 PREP_ARGS ?=
 
-.PHONY: help install system-deps test lint bench prep demo-data
+.PHONY: help install system-deps test lint bench prep demo-data demo
 
 help:  ## list targets
 	@grep -E '^[a-z-]+:.*##' $(MAKEFILE_LIST) | sed 's/:.*## /\t/' | column -t -s $$'\t'
@@ -31,7 +31,7 @@ system-deps:  ## FFmpeg shared libraries for torchcodec (Debian, root only; skip
 	    libegl1 libegl-mesa0 libgl1-mesa-dri >/dev/null; }; \
 	else echo "system-deps: not root on Debian; install FFmpeg shared libraries yourself for torchcodec"; fi
 
-install: system-deps  ## .venv with Python 3.12 and an editable install (EXTRAS=dev,libero for simulation)
+install: system-deps  ## .venv with Python 3.12 and an editable install (EXTRAS=dev for no simulation)
 	@test -n "$(PYTHON312)" || { echo "error: no Python 3.12 found; set PYTHON312=/path/to/python3.12"; exit 1; }
 	@command -v uv >/dev/null || python3 -m pip install -q uv
 	@test -x $(BIN)/python || uv venv -q --python "$(PYTHON312)" $(VENV)
@@ -47,6 +47,8 @@ lint: install  ## ruff check + format check
 bench: install  ## benchmarks that print ratios measured in one run
 	HF_HUB_OFFLINE=1 $(BIN)/python bench/prep_throughput.py
 	$(BIN)/python bench/glc_throughput.py
+	$(BIN)/python bench/sim_throughput.py
+	$(BIN)/python bench/expert_success.py
 
 demo_data/lingzu:
 	@mkdir -p demo_data && cp -r ../shared/datasets/lingzu-teleop-5ep $@ 2>/dev/null || \
@@ -58,3 +60,13 @@ prep: install $(if $(filter demo_data/lingzu,$(DATASET)),demo_data/lingzu)  ## a
 	HF_HUB_OFFLINE=1 $(BIN)/gaze-prep annotate $(DATASET) --source $(SOURCE) --patch-grid $(GRID) \
 	  --window $(WINDOW) --workers $(WORKERS) $(PREP_ARGS)
 	HF_HUB_OFFLINE=1 $(BIN)/gaze-prep inspect $(DATASET)/gaze/$(SOURCE)
+
+DEMO_TASK     ?= lift
+DEMO_EPISODES ?= 10
+demo_data/sim-$(DEMO_TASK):
+	HF_HUB_OFFLINE=1 $(BIN)/gaze-train sim record --task $(DEMO_TASK) --episodes $(DEMO_EPISODES) --out $@
+
+demo: install demo_data/sim-$(DEMO_TASK)  ## record the built-in sim dataset once (cached), annotate it with kinematic gaze
+	HF_HUB_OFFLINE=1 $(BIN)/gaze-prep annotate demo_data/sim-$(DEMO_TASK) --source kinematic \
+	  -o objects=observation.object_pos --workers $(WORKERS)
+	HF_HUB_OFFLINE=1 $(BIN)/gaze-prep inspect demo_data/sim-$(DEMO_TASK)/gaze/kinematic

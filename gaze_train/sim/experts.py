@@ -37,7 +37,7 @@ class ScriptedExpert:
         self.plan: list[Phase] | None = None
 
     def phases(self, obs: dict) -> list[Phase]:
-        o, eef = obs["objects"], obs["eef_pos"]
+        o = obs["objects"]
         name = self.env.spec.env_name
         above = np.array([0, 0, 0.10])
         if name == "Lift":

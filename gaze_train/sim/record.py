@@ -59,8 +59,10 @@ def _features(env, n_objects: int) -> dict:
 
 def _calibration_index(env) -> dict:
     """meta/cameras.json: every camera's calibration lives in per-frame features (the wrist camera moves)."""
-    return {key: {"intrinsics": f"observation.cam{i}.intrinsics", "extrinsics": f"observation.cam{i}.extrinsics"}
-            for i, key in enumerate(env.cameras)}
+    return {
+        key: {"intrinsics": f"observation.cam{i}.intrinsics", "extrinsics": f"observation.cam{i}.extrinsics"}
+        for i, key in enumerate(env.cameras)
+    }
 
 
 def record(
@@ -115,7 +117,7 @@ def record(
             attempts += 1
             frames: list[dict] = []
 
-            def keep(obs: dict, action: np.ndarray) -> None:
+            def keep(obs: dict, action: np.ndarray, frames: list[dict] = frames) -> None:
                 frame = {key: obs[key] for key in env.cameras}
                 frame.update(
                     {

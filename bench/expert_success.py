@@ -1,0 +1,43 @@
+"""Scripted-expert success rate per task (physics only, no rendering: images do not change the physics).
+
+    python bench/expert_success.py [--episodes 20] [--tasks lift,stack,pickplace]
+
+Seeds 0 .. episodes-1, the same seeds `gaze-train sim record --seed 0` tries first. For pickplace the
+seed also picks the object (milk, bread, cereal, can in turn).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def main() -> None:
+    from gaze_train.sim.env import SimEnv
+    from gaze_train.sim.experts import run_expert
+
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--episodes", type=int, default=20)
+    parser.add_argument("--tasks", default="lift,stack,pickplace")
+    args = parser.parse_args()
+    print(f"{'task':10s} {'success':>9s} {'mean steps (successes)':>24s} {'seconds':>8s}")
+    for task in args.tasks.split(","):
+        env = SimEnv(task, render=False)
+        start = time.perf_counter()
+        results = [run_expert(env, seed) for seed in range(args.episodes)]
+        wins = [steps for ok, steps in results if ok]
+        mean = sum(wins) / len(wins) if wins else float("nan")
+        print(
+            f"{task:10s} {len(wins):4d}/{args.episodes:<4d} {mean:24.1f} {time.perf_counter() - start:8.1f}"
+        )
+        env.close()
+
+
+if __name__ == "__main__":
+    main()

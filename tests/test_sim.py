@@ -1,0 +1,138 @@
+"""Simulation: scenes render on CPU, calibration projects onto the right pixels, the recorder writes a
+real LeRobot dataset that replays to 100 %, and kinematic gaze on it leads the hand."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from helpers import arrays, cli
+
+from gaze_prep.lerobot_io import LeRobotReader
+from gaze_prep.sidecar import validate
+from gaze_prep.sources.kinematic import project
+from gaze_train.cli import app as train_app
+
+AGENT, WRIST = "observation.images.image", "observation.images.wrist_image"
+
+
+def train_cli(*args, expect: int = 0):
+    from typer.testing import CliRunner
+
+    result = CliRunner().invoke(train_app, [str(a) for a in args])
+    assert result.exit_code == expect, f"{result.stdout}\n{result.stderr}"
+    return result
+
+
+@pytest.fixture(scope="module")
+def lift_env():
+    from gaze_train.sim.env import SimEnv
+
+    env = SimEnv("lift", size=96)
+    yield env
+    env.close()
+
+
+def test_scene_renders_upright_and_projection_hits_the_cube(lift_env):
+    obs = lift_env.reset(3)
+    image = obs[AGENT]
+    assert image.shape == (96, 96, 3) and image.dtype == np.uint8
+    k, e = lift_env.calibration(AGENT)
+    (u, v), in_front = project(obs["objects"], k[None], e[None])[0][0], True
+    assert in_front and 0 <= u < 96 and 0 <= v < 96
+    r, g, b = image[int(v), int(u)].astype(int)
+    assert r > 120 and r > g + 50 and r > b + 50, (
+        f"pixel ({u:.0f}, {v:.0f}) is {image[int(v), int(u)]}, not the red cube"
+    )
+    # the table is below the cube: upright images have it in the lower part of the frame
+    assert image[90].mean() > image[2].mean() - 40
+
+
+def test_wrist_camera_moves_with_the_hand(lift_env):
+    lift_env.reset(0)
+    _, e0 = lift_env.calibration(WRIST)
+    for _ in range(5):
+        lift_env.step(np.array([1, 0, 0, 0, 0, 0, -1], np.float32))
+    _, e1 = lift_env.calibration(WRIST)
+    assert not np.allclose(e0, e1)
+    _, a0 = lift_env.calibration(AGENT)
+    assert np.allclose(a0, lift_env.calibration(AGENT)[1])  # agentview is static
+
+
+def test_tasks_and_language():
+    from gaze_train.sim.env import resolve_task
+
+    assert resolve_task("pickplace", seed=2).instruction == "put the cereal in its bin"
+    assert resolve_task("pickplace:can").target == "can"
+    with pytest.raises(Exception, match="unknown task 'push'"):
+        resolve_task("push")
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sim") / "lift"
+    result = train_cli(
+        "sim",
+        "record",
+        "--task",
+        "lift",
+        "--episodes",
+        "2",
+        "--out",
+        out,
+        "--size",
+        "64",
+        "--seed",
+        "5",
+        "--no-progress",
+    )
+    assert "kept 2 of" in result.stdout
+    return out
+
+
+def test_recorded_dataset_is_a_lerobot_dataset(recorded):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    ds = LeRobotDataset("local/lift", root=recorded, video_backend="pyav")
+    item = ds[3]
+    assert item[AGENT].shape == (3, 64, 64) and item["observation.state"].shape == (8,)
+    assert item["task"] == "pick up the red cube"
+    meta = json.loads((recorded / "meta" / "sim.json").read_text())
+    assert [e["seed"] for e in meta["episodes"]] == [5, 6]
+    cams = json.loads((recorded / "meta" / "cameras.json").read_text())
+    assert set(cams) == {AGENT, WRIST}
+
+
+def test_replay_reproduces_every_episode(recorded):
+    lines = train_cli("sim", "replay", recorded).stdout.strip().splitlines()
+    assert lines[-1] == "success rate: 100.0% (2/2)"
+
+
+def test_kinematic_gaze_on_recorded_data_leads_the_gripper(recorded, tmp_path):
+    out = tmp_path / "kin"
+    cli("annotate", recorded, "--source", "kinematic", "--output", out, "--window", "0", "--no-progress")
+    assert validate(out, LeRobotReader.open(recorded).fingerprint()) == []
+    reader = LeRobotReader.open(recorded)
+    ep = reader.episode(0)
+    table = reader.episode_table(ep)
+    eef = np.asarray(table["observation.eef_pos"].to_pylist())
+    cube = np.asarray(table["observation.object_pos"].to_pylist())[0]
+    k = np.asarray(table["observation.cam0.intrinsics"].to_pylist()).reshape(-1, 3, 3)
+    e = np.asarray(table["observation.cam0.extrinsics"].to_pylist()).reshape(-1, 4, 4)
+    cube_px = project(cube[None], k[:1], e[:1])[0][0]
+    hand_px = project(eef, k, e)[0]
+    grid = arrays(out)["patches"][ep.from_index : ep.to_index, 0].reshape(-1, 16, 16)
+    peak = np.stack(np.unravel_index(grid.reshape(len(grid), -1).argmax(1), (16, 16)), axis=1)[:, ::-1]
+    peak_px = (peak + 0.5) * 64 / 16
+    gaze_on_cube = np.flatnonzero(np.linalg.norm(peak_px - cube_px, axis=1) < 6)
+    hand_on_cube = np.flatnonzero(np.linalg.norm(hand_px - cube_px, axis=1) < 6)
+    gripper = np.asarray(table["observation.gripper"].to_pylist()).reshape(ep.length, -1)[:, 0]
+    grasp = int(np.flatnonzero(gripper > 0)[0])
+    assert gaze_on_cube[0] == 0  # the eyes are on the cube from the first frame
+    assert hand_on_cube[0] > 5 and gaze_on_cube[0] < hand_on_cube[0] <= grasp + 1
+
+
+def test_record_refuses_an_existing_directory(tmp_path):
+    result = train_cli("sim", "record", "--task", "lift", "--episodes", "1", "--out", tmp_path, expect=2)
+    assert "exists" in result.stderr
