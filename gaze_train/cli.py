@@ -97,5 +97,28 @@ def sim_replay(
     typer.echo(f"success rate: {wins / max(len(results), 1):.1%} ({wins}/{len(results)})")
 
 
+@sim.command("calibrate")
+@friendly
+def sim_calibrate(
+    suite: Annotated[str, typer.Option(help="libero_spatial, libero_object, libero_goal or libero_10.")],
+    out: Annotated[Path, typer.Option(help="Calibration file to write (JSON, data_specs/calibration.md).")],
+    size: Annotated[int, typer.Option(help="Image size of the dataset (public LeRobot LIBERO: 256).")] = 256,
+    task: Annotated[
+        int, typer.Option(help="Task whose scene is measured (the suite shares the cameras).")
+    ] = 0,
+) -> None:
+    """Write a LIBERO suite's camera calibration for kinematic gaze on public LeRobot LIBERO datasets."""
+    import json
+
+    from gaze_train.sim.calibrate import calibrate
+
+    result = calibrate(suite, size, task_index=task)
+    out.write_text(json.dumps(result, indent=2) + "\n")
+    typer.echo(
+        f"wrote {out}: {', '.join(result)}; use it with gaze-prep annotate --source kinematic "
+        f"-o calibration={out} -o eef='observation.state[0:3]' -o gripper='observation.state[6]'"
+    )
+
+
 def main() -> None:
     app(prog_name="gaze-train")

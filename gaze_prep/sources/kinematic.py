@@ -12,21 +12,45 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 from gaze_prep.errors import EpisodeError, SourceConfigError
 from gaze_prep.lerobot_io import CameraInfo, LeRobotReader
-from gaze_prep.sources.base import CameraGaze, EpisodeContext, GazeSource, aspect_shape
+from gaze_prep.sources.base import CameraGaze, EpisodeContext, GazeSource, aspect_shape, sha256_file
 
 
 def column(table, key: str, width: int | None = None) -> np.ndarray:
-    """A fixed-size list column as `[n, width]` float64."""
-    values = np.asarray(table[key].to_pylist(), dtype=np.float64)
+    """A feature as `[n, width]` float64. `key` may slice a vector feature: `observation.state[0:3]`,
+    `observation.state[6]` (public LIBERO datasets keep eef pose and gripper inside the state)."""
+    name, _, index = key.partition("[")
+    if name not in table.column_names:
+        raise SourceConfigError(f"no feature {name!r} in the data")
+    values = np.asarray(table[name].to_pylist(), dtype=np.float64)
     values = values.reshape(len(values), -1)
+    if index:
+        lo, _, hi = index.rstrip("]").partition(":")
+        values = values[:, int(lo) : int(hi)] if hi else values[:, int(lo) : int(lo) + 1]
     if width is not None and values.shape[1] != width:
-        raise SourceConfigError(f"column {key!r} has {values.shape[1]} values per frame, expected {width}")
+        raise SourceConfigError(f"feature {key!r} has {values.shape[1]} values per frame, expected {width}")
     return values
+
+
+def pose_matrix(position: np.ndarray, axis_angle: np.ndarray) -> np.ndarray:
+    """`[n, 4, 4]` poses from positions and axis-angle rotations (Rodrigues)."""
+    n = len(position)
+    angle = np.linalg.norm(axis_angle, axis=1)
+    axis = np.divide(axis_angle, angle[:, None], out=np.zeros_like(axis_angle), where=angle[:, None] > 1e-12)
+    x, y, z = axis.T
+    skew = np.zeros((n, 3, 3))
+    skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -z, y, -x
+    skew[:, 1, 0], skew[:, 2, 0], skew[:, 2, 1] = z, -y, x
+    s, c = np.sin(angle)[:, None, None], np.cos(angle)[:, None, None]
+    pose = np.tile(np.eye(4), (n, 1, 1))
+    pose[:, :3, :3] = np.eye(3) + s * skew + (1 - c) * skew @ skew
+    pose[:, :3, 3] = position
+    return pose
 
 
 def gripper_events(gripper: np.ndarray) -> np.ndarray:
@@ -87,6 +111,8 @@ class KinematicSource(GazeSource):
         sigma_deg: Gaussian sigma in degrees of visual angle (through the camera's focal length).
         sigma_px: Gaussian sigma in pixels of the frame; overrides sigma_deg when > 0.
         resolution: heatmap size on the frame's longer side.
+        calibration: camera file to use instead of the dataset's meta/cameras.json (e.g. from
+            `gaze-train sim calibrate` for a public LIBERO dataset).
         """
 
         eef: str = "observation.eef_pos"
@@ -96,10 +122,20 @@ class KinematicSource(GazeSource):
         sigma_deg: float = 3.0
         sigma_px: float = 0.0
         resolution: int = 64
+        calibration: Path | None = None
+
+    def input_digests(self) -> dict[str, str]:
+        return {"calibration": sha256_file(Path(self.config.calibration))} if self.config.calibration else {}
 
     def prepare(self, reader: LeRobotReader, cameras: list[str]) -> None:
         self.static: dict[str, dict] = {}
-        path = reader.root / "meta" / "cameras.json"
+        path = (
+            Path(self.config.calibration)
+            if self.config.calibration
+            else reader.root / "meta" / "cameras.json"
+        )
+        if self.config.calibration and not path.is_file():
+            raise SourceConfigError(f"{path}: calibration file not found")
         if path.is_file():
             self.static = json.loads(path.read_text())
 
@@ -117,7 +153,12 @@ class KinematicSource(GazeSource):
         matrices = []
         for name, shape in (("intrinsics", (3, 3)), ("extrinsics", (4, 4))):
             value = entry[name]
-            if isinstance(value, str):
+            if isinstance(value, dict):  # a camera fixed to the hand: pose in the eef frame + the eef pose
+                eef_pose = column(ctx.table, value["eef_pose"], 6)
+                cam_in_eef = np.asarray(value["camera_in_eef"], np.float64).reshape(4, 4)
+                world_cam = pose_matrix(eef_pose[:, :3], eef_pose[:, 3:]) @ cam_in_eef
+                matrices.append(np.linalg.inv(world_cam))
+            elif isinstance(value, str):
                 if value not in ctx.table.column_names:
                     raise EpisodeError(
                         ctx.episode.index,

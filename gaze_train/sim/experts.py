@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from gaze_prep.errors import GazePrepError
 from gaze_train.sim.env import SimEnv
 
 OPEN, CLOSE = -1.0, 1.0
@@ -30,6 +31,10 @@ class ScriptedExpert:
     """Re-plans from the live object poses every step, so it adapts to where objects actually are."""
 
     def __init__(self, env: SimEnv):
+        if env.spec.env_name not in ("Lift", "Stack", "PickPlace"):
+            raise GazePrepError(
+                f"no scripted expert for {env.task!r} yet (robosuite tasks: lift, stack, pickplace)"
+            )
         self.env = env
         self.phase = 0
         self.held = 0

@@ -79,15 +79,16 @@ def record(
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-    from gaze_train.sim.env import SimEnv
-    from gaze_train.sim.experts import run_expert
+    from gaze_train.sim.env import make_env
+    from gaze_train.sim.experts import ScriptedExpert, run_expert
 
     out = Path(out)
     if out.exists():
         raise GazePrepError(
             f"{out} exists; LeRobotDataset.create needs a new directory (remove it or pick another)"
         )
-    env = SimEnv(task, cameras, size=size, max_steps=max_steps, seed=seed)
+    env = make_env(task, cameras, size=size, max_steps=max_steps, seed=seed)
+    ScriptedExpert(env)  # refuses tasks without an expert before anything is written
     n_objects = len(env.reset(seed)["objects"])
     tmp = out.with_name(out.name + ".partial")
     if tmp.exists():
@@ -173,7 +174,7 @@ def record(
 def replay(dataset: Path, episodes: list[int] | None = None) -> list[tuple[int, bool]]:
     """Re-run each episode's recorded actions from its seed; success per episode."""
     from gaze_prep.lerobot_io import LeRobotReader
-    from gaze_train.sim.env import SimEnv
+    from gaze_train.sim.env import make_env
 
     meta_path = Path(dataset) / "meta" / SIM_META
     if not meta_path.is_file():
@@ -182,7 +183,7 @@ def replay(dataset: Path, episodes: list[int] | None = None) -> list[tuple[int, 
         )
     meta = json.loads(meta_path.read_text())
     reader = LeRobotReader.open(dataset)
-    env = SimEnv(
+    env = make_env(
         meta["task"],
         meta["cameras"],
         size=meta["size"],
