@@ -37,7 +37,7 @@ install: system-deps  ## .venv with Python 3.12 and an editable install (EXTRAS=
 	@test -x $(BIN)/python || uv venv -q --python "$(PYTHON312)" $(VENV)
 	uv pip install -q --python $(BIN)/python -e ".[$(EXTRAS)]"
 
-test: install  ## run the test suite (about 1 minute on 2 cores)
+test: install  ## run the test suite (about 3 minutes on 2 cores)
 	HF_HUB_OFFLINE=1 $(BIN)/python -m pytest -n 2 -q tests
 
 lint: install  ## ruff check + format check

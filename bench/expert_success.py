@@ -3,7 +3,7 @@
     python bench/expert_success.py [--episodes 20] [--tasks lift,stack,pickplace]
 
 Seeds 0 .. episodes-1, the same seeds `gaze-train sim record --seed 0` tries first. For pickplace the
-seed also picks the object (milk, bread, cereal, can in turn).
+seed also picks the object (milk, bread, cereal, can in turn); for LIBERO it is the init state index.
 """
 
 from __future__ import annotations
@@ -17,18 +17,24 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def main() -> None:
-    from gaze_train.sim.env import SimEnv
+    from gaze_train.sim.env import make_env
     from gaze_train.sim.experts import run_expert
 
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--episodes", type=int, default=20)
-    parser.add_argument("--tasks", default="lift,stack,pickplace")
+    parser.add_argument("--tasks", default="lift,stack,pickplace,libero_spatial")
     args = parser.parse_args()
-    print(f"{'task':10s} {'success':>9s} {'mean steps (successes)':>24s} {'seconds':>8s}")
-    for task in args.tasks.split(","):
-        env = SimEnv(task, render=False)
+    # `libero_spatial` alone means all ten LIBERO-Spatial tasks (seeds index the benchmark's init states)
+    tasks = [
+        t
+        for name in args.tasks.split(",")
+        for t in ([f"libero_spatial:{i}" for i in range(10)] if name == "libero_spatial" else [name])
+    ]
+    print(f"{'task':18s} {'success':>9s} {'mean steps (successes)':>24s} {'seconds':>8s}")
+    for task in tasks:
+        env = make_env(task, render=False)
         start = time.perf_counter()
         results = [run_expert(env, seed) for seed in range(args.episodes)]
         wins = [steps for ok, steps in results if ok]

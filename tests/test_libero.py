@@ -76,3 +76,36 @@ def test_calibration_file_is_json(libero_env, tmp_path):
     )
     assert result.exit_code == 0, result.stdout
     assert json.loads(out.read_text())[WRIST]["extrinsics"]["eef_pose"] == "observation.state[0:6]"
+
+
+def test_libero_spatial_demonstration_records_and_replays(libero_env, tmp_path):
+    from typer.testing import CliRunner
+
+    from gaze_train.cli import app
+
+    out = tmp_path / "spatial1"
+    runner = CliRunner()
+    result = runner.invoke(
+        app,
+        [
+            "sim",
+            "record",
+            "--task",
+            "libero_spatial:1",
+            "--episodes",
+            "1",
+            "--out",
+            str(out),
+            "--size",
+            "64",
+            "--no-progress",
+        ],
+    )
+    assert result.exit_code == 0, result.stdout + result.stderr
+    meta = json.loads((out / "meta" / "sim.json").read_text())
+    assert (
+        meta["episodes"][0]["instruction"]
+        == "pick up the black bowl next to the ramekin and place it on the plate"
+    )
+    replay = runner.invoke(app, ["sim", "replay", str(out)])
+    assert replay.stdout.strip().splitlines()[-1] == "success rate: 100.0% (1/1)"

@@ -287,13 +287,24 @@ class LiberoEnv(SimEnv):
         bddl = os.path.join(
             get_libero_path("bddl_files"), self.lib_task.problem_folder, self.lib_task.bddl_file
         )
-        self.env = OffScreenRenderEnv(
-            bddl_file_name=bddl,
-            camera_heights=size,
-            camera_widths=size,
-            camera_names=list(self.cameras.values()),
-            control_freq=control_freq,
-        )
+        if render:
+            self.env = OffScreenRenderEnv(
+                bddl_file_name=bddl,
+                camera_heights=size,
+                camera_widths=size,
+                camera_names=list(self.cameras.values()),
+                control_freq=control_freq,
+            )
+        else:  # physics only (replay, experts' success rates): about 10x faster than rendering two cameras
+            from libero.libero.envs.env_wrapper import ControlEnv
+
+            self.env = ControlEnv(
+                bddl_file_name=bddl,
+                use_camera_obs=False,
+                has_offscreen_renderer=False,
+                camera_names=list(self.cameras.values()),
+                control_freq=control_freq,
+            )
         self.steps = 0
         self.obs = {}
 
@@ -304,7 +315,11 @@ class LiberoEnv(SimEnv):
     def reset(self, seed: int) -> dict:
         self.env.seed(seed)
         self.env.reset()
-        self.obs = self.env.set_init_state(self.init_states[seed % len(self.init_states)])
+        self.env.set_init_state(self.init_states[seed % len(self.init_states)])
+        # Objects are placed slightly above their supports; let them settle, as LIBERO's own evaluation
+        # does, before the episode's first observation (these steps are not part of the episode).
+        for _ in range(10):
+            self.obs, _, _, _ = self.env.step(np.array([0, 0, 0, 0, 0, 0, -1.0]))
         self.steps = 0
         return self.observation()
 

@@ -28,18 +28,23 @@ class Phase:
 
 
 class ScriptedExpert:
-    """Re-plans from the live object poses every step, so it adapts to where objects actually are."""
+    """Plans its waypoints from the scene's object poses at the first step of an episode."""
 
     def __init__(self, env: SimEnv):
-        if env.spec.env_name not in ("Lift", "Stack", "PickPlace"):
+        if env.spec.env_name not in ("Lift", "Stack", "PickPlace") and not env.task.startswith(
+            "libero_spatial:"
+        ):
             raise GazePrepError(
-                f"no scripted expert for {env.task!r} yet (robosuite tasks: lift, stack, pickplace)"
+                f"no scripted expert for {env.task!r} yet (lift, stack, pickplace, libero_spatial:<id>)"
             )
         self.env = env
         self.phase = 0
         self.held = 0
         self.in_phase = 0
         self.plan: list[Phase] | None = None
+        # LIBERO's bowl: the place targets are planned again once the bowl is in the air (phase 4)
+        self.replan_at = 4 if env.spec.env_name == "LIBERO" else -1
+        self.replanned = False
 
     def phases(self, obs: dict) -> list[Phase]:
         o = obs["objects"]
@@ -66,6 +71,24 @@ class ScriptedExpert:
                 Phase(b + [0, 0, 0.055], OPEN, 1.0, hold=6),
                 Phase(b + [0, 0, 0.15], OPEN, 0.02),
             ]
+        if name == "LIBERO":  # LIBERO-Spatial: the black bowl (grasped by its rim) onto the plate
+            bowl, plate = o[0], o[1]
+            rim = np.array([0, -0.045, 0.02])  # the fingers close across the rim: one inside, one outside
+            # Where the bowl hangs under the hand: re-measured once it is lifted (REPLAN_AT), since the
+            # bowl shifts in the fingers while they close.
+            carry = (obs["eef_pos"] - bowl)[:2] if self.phase >= self.replan_at else rim[:2]
+            grasp, over = bowl + rim, np.r_[plate[:2] + carry, bowl[2] + 0.2]
+            down = np.r_[plate[:2] + carry, plate[2] + 0.07]
+            return [
+                Phase(grasp + [0, 0, 0.10], OPEN, 0.02),
+                Phase(grasp, OPEN, 0.01, timeout=40),
+                Phase(grasp, CLOSE, 1.0, hold=12),
+                Phase(np.r_[grasp[:2], bowl[2] + 0.2], CLOSE, 0.03),
+                Phase(over, CLOSE, 0.02),
+                Phase(down, CLOSE, 0.015, timeout=40),
+                Phase(down, OPEN, 1.0, hold=10),
+                Phase(down + [0, 0, 0.1], OPEN, 0.03),
+            ]
         obj, bin_pos = o
         drop = np.r_[bin_pos[:2], bin_pos[2] + 0.15]
         return [
@@ -80,10 +103,13 @@ class ScriptedExpert:
         ]
 
     def act(self, obs: dict) -> np.ndarray:
-        # Planned once from the first observation: objects stay put until grasped, and a grasped
-        # object moves with the hand, so later poses would drag the targets along.
+        # Planned from the first observation: objects stay put until grasped, and a grasped object
+        # moves with the hand, so later poses would drag the targets along.
         if self.plan is None:
             self.plan = self.phases(obs)
+        elif self.phase == self.replan_at and not self.replanned:
+            self.plan = self.plan[: self.phase] + self.phases(obs)[self.phase :]
+            self.replanned = True
         phases = self.plan
         phase = phases[min(self.phase, len(phases) - 1)]
         error = phase.target - obs["eef_pos"]
