@@ -62,6 +62,7 @@ def sim_record(
     size: Annotated[int, typer.Option(help="Square image size.")] = 128,
     seed: Annotated[int, typer.Option(help="First seed; attempt k uses seed + k.")] = 0,
     max_steps: Annotated[int, typer.Option(help="Step limit per attempt.")] = 300,
+    control_freq: Annotated[int, typer.Option(help="Policy steps per second (the dataset's fps).")] = 20,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
 ) -> None:
     """Record scripted-expert demonstrations (successful ones only) as a LeRobot v3.0 dataset."""
@@ -70,7 +71,9 @@ def sim_record(
     cams = None
     if cameras:
         cams = dict(item.split("=", 1) for item in cameras.split(","))
-    summary = record(task, episodes, out, cams, size, seed, max_steps, progress=progress)
+    summary = record(
+        task, episodes, out, cams, size, seed, max_steps, control_freq=control_freq, progress=progress
+    )
     rate = summary.kept / summary.attempts
     typer.echo(
         f"kept {summary.kept} of {summary.attempts} attempts ({rate:.0%} expert success), "

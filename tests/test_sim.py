@@ -136,3 +136,47 @@ def test_kinematic_gaze_on_recorded_data_leads_the_gripper(recorded, tmp_path):
 def test_record_refuses_an_existing_directory(tmp_path):
     result = train_cli("sim", "record", "--task", "lift", "--episodes", "1", "--out", tmp_path, expect=2)
     assert "exists" in result.stderr
+
+
+def test_recording_is_repeatable_for_a_seed(recorded, tmp_path):
+    """Same seeds, same scenes, same episodes kept. Trajectories agree to about a millimetre, not to the
+    bit: robosuite 1.4 + MuJoCo differ at the 1e-3 level between processes (seen with one BLAS thread
+    and without rendering too), which contact dynamics then amplify. Within one process, resets are
+    exact (the gripper's accumulated command is cleared at reset)."""
+    again = tmp_path / "again"
+    train_cli(
+        "sim",
+        "record",
+        "--task",
+        "lift",
+        "--episodes",
+        "2",
+        "--out",
+        again,
+        "--size",
+        "64",
+        "--seed",
+        "5",
+        "--no-progress",
+    )
+    first, second = (json.loads((d / "meta" / "sim.json").read_text())["episodes"] for d in (recorded, again))
+    assert [e["seed"] for e in first] == [e["seed"] for e in second]
+    a, b = LeRobotReader.open(recorded), LeRobotReader.open(again)
+    for ep in range(2):
+        sa = np.asarray(a.episode_table(a.episode(ep))["observation.state"].to_pylist())
+        sb = np.asarray(b.episode_table(b.episode(ep))["observation.state"].to_pylist())
+        n = min(len(sa), len(sb))
+        assert abs(len(sa) - len(sb)) <= 2 and np.abs(sa[:n, :3] - sb[:n, :3]).max() < 0.01
+
+
+def test_resets_are_exact_within_a_process():
+    from gaze_train.sim.env import SimEnv
+    from gaze_train.sim.experts import run_expert
+
+    env = SimEnv("lift", render=False)
+    runs = []
+    for _ in range(2):
+        states: list[np.ndarray] = []
+        run_expert(env, 7, on_step=lambda obs, action, states=states: states.append(obs["state"].copy()))
+        runs.append(np.array(states))
+    assert np.array_equal(runs[0], runs[1])

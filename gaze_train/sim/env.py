@@ -10,7 +10,15 @@ from __future__ import annotations
 
 import os
 
-os.environ.setdefault("MUJOCO_GL", "egl")  # before MuJoCo is imported; osmesa also works (libosmesa6)
+
+def _choose_gl() -> str:
+    """EGL (Mesa llvmpipe on CPU, the GPU driver elsewhere); OSMesa when no EGL library is installed."""
+    import ctypes.util
+
+    return "egl" if ctypes.util.find_library("EGL") or not ctypes.util.find_library("OSMesa") else "osmesa"
+
+
+os.environ.setdefault("MUJOCO_GL", _choose_gl())  # must happen before MuJoCo is first imported
 
 from dataclasses import dataclass, field  # noqa: E402
 
@@ -126,6 +134,10 @@ class SimEnv:
         self.spec = resolve_task(self.task, seed)  # pickplace: the seed picks the object to move
         np.random.seed(seed)
         self.obs = self.env.reset()
+        # A soft reset keeps the Panda gripper's accumulated command from the previous episode; clear it
+        # so an episode depends on its seed alone (record and replay rely on it).
+        for robot in self.env.robots:
+            robot.gripper.current_action = np.zeros(robot.gripper.dof)
         self.steps = 0
         return self.observation()
 

@@ -5,7 +5,8 @@ end-effector position, the gripper command, task-relevant object positions and e
 calibration (features named in `meta/cameras.json`). `meta/sim.json` records the task, the scene settings and each episode's seed, so
 `sim replay` can rebuild the scene and step the recorded actions. Only successful episodes are kept.
 Actions are rounded to float32 *before* they are applied, so the stored actions are exactly the ones
-the simulator saw and replay reproduces the episode.
+the simulator saw. Replay in a new process follows the recorded trajectory to about a millimetre (not
+bit for bit: robosuite/MuJoCo differ at the 1e-3 level between processes) and reaches the same outcome.
 """
 
 from __future__ import annotations
@@ -74,6 +75,7 @@ def record(
     seed: int = 0,
     max_steps: int = 300,
     max_attempts: int | None = None,
+    control_freq: int = 20,
     progress: bool = True,
 ) -> RecordSummary:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -87,7 +89,7 @@ def record(
         raise GazePrepError(
             f"{out} exists; LeRobotDataset.create needs a new directory (remove it or pick another)"
         )
-    env = make_env(task, cameras, size=size, max_steps=max_steps, seed=seed)
+    env = make_env(task, cameras, size=size, control_freq=control_freq, max_steps=max_steps, seed=seed)
     ScriptedExpert(env)  # refuses tasks without an expert before anything is written
     n_objects = len(env.reset(seed)["objects"])
     tmp = out.with_name(out.name + ".partial")
