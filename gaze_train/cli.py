@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-import functools
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
-from gaze_prep.errors import GazePrepError
+from gaze_prep.cli import friendly  # one-line errors, the same in both command lines
 
 app = typer.Typer(
     name="gaze-train",
@@ -22,20 +21,6 @@ sim = typer.Typer(
     no_args_is_help=True,
 )
 app.add_typer(sim, name="sim")
-
-
-def friendly(fn):
-    """User errors become one line on stderr and exit status 2."""
-
-    @functools.wraps(fn)
-    def wrapper(*args, **kwargs):
-        try:
-            return fn(*args, **kwargs)
-        except GazePrepError as exc:
-            typer.echo(f"error: {exc}", err=True)
-            raise typer.Exit(2)
-
-    return wrapper
 
 
 @app.command()

@@ -69,10 +69,9 @@ def test_tasks_and_language():
         resolve_task("push")
 
 
-@pytest.fixture(scope="module")
-def recorded(tmp_path_factory):
-    out = tmp_path_factory.mktemp("sim") / "lift"
-    result = train_cli(
+def record_lift(out):
+    """Two scripted lift episodes at 64 px from seed 5."""
+    return train_cli(
         "sim",
         "record",
         "--task",
@@ -87,6 +86,12 @@ def recorded(tmp_path_factory):
         "5",
         "--no-progress",
     )
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sim") / "lift"
+    result = record_lift(out)
     assert "kept 2 of" in result.stdout
     return out
 
@@ -144,21 +149,7 @@ def test_recording_is_repeatable_for_a_seed(recorded, tmp_path):
     and without rendering too), which contact dynamics then amplify. Within one process, resets are
     exact (the gripper's accumulated command is cleared at reset)."""
     again = tmp_path / "again"
-    train_cli(
-        "sim",
-        "record",
-        "--task",
-        "lift",
-        "--episodes",
-        "2",
-        "--out",
-        again,
-        "--size",
-        "64",
-        "--seed",
-        "5",
-        "--no-progress",
-    )
+    record_lift(again)
     first, second = (json.loads((d / "meta" / "sim.json").read_text())["episodes"] for d in (recorded, again))
     assert [e["seed"] for e in first] == [e["seed"] for e in second]
     a, b = LeRobotReader.open(recorded), LeRobotReader.open(again)

@@ -335,11 +335,6 @@ class LiberoEnv(SimEnv):
         self.steps = 0
         return self.observation()
 
-    def step(self, action: np.ndarray) -> dict:
-        self.obs, _, _, _ = self.env.step(np.asarray(action, np.float64))
-        self.steps += 1
-        return self.observation()
-
     def success(self) -> bool:
         return bool(self.env.check_success())
 
