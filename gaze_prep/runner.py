@@ -538,9 +538,16 @@ def run_job(
     if errors and not job.settings.skip_errors:
         first = next(iter(errors.values()))
         more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
+        staged = [i for i in job.selected if staged_path(out, i).exists()]
+        if staged:
+            kept = f"the {len(staged)} finished episodes are kept in {out / WORK} for the next run"
+        else:  # nothing worth keeping: leave no trace of the attempt
+            shutil.rmtree(out / WORK)
+            if out.is_dir() and not any(out.iterdir()):
+                out.rmdir()
+            kept = "nothing was kept"
         raise EpisodeErrorSummary(
-            f"{first}{more}; no sidecar was written (finished episodes are kept in "
-            f"{out / WORK} for the next run); fix it or pass --skip-errors"
+            f"{first}{more}; no sidecar was written ({kept}); fix it or pass --skip-errors"
         )
     manifest = _consolidate_from_job(json.loads(job.job_file.read_text()))
     problems = validate(out, job.manifest["dataset"])

@@ -219,3 +219,9 @@ def test_killed_job_resumes_to_identical_arrays(lingzu, tmp_path):
     for name in ("patches", "valid"):
         assert np.array_equal(resumed[name], reference[name])
     assert not (out / ".work").exists()
+
+
+def test_a_job_that_finished_nothing_leaves_no_trace(lingzu):
+    line = one_line_error(cli("annotate", lingzu, "--source", "kinematic", expect=2))
+    assert "episode 0: no feature 'observation.eef_pos'" in line and "nothing was kept" in line
+    assert not (lingzu / "gaze" / "kinematic").exists()

@@ -58,7 +58,9 @@ def resolve_task(name: str, seed: int = 0) -> TaskSpec:
         if target not in PICKPLACE_OBJECTS:
             raise GazePrepError(f"pickplace:{target}: objects are {', '.join(PICKPLACE_OBJECTS)}")
         return TaskSpec(name, "PickPlace", f"put the {target} in its bin", {"single_object_mode": 0}, target)
-    raise GazePrepError(f"unknown task {name!r}: use lift, stack, pickplace or pickplace:<object>")
+    raise GazePrepError(
+        f"unknown task {name!r}: use lift, stack, pickplace, pickplace:<object> or <libero suite>:<id>"
+    )
 
 
 def axis_angle(quat_xyzw: np.ndarray) -> np.ndarray:
