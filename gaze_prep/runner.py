@@ -186,42 +186,50 @@ def plan(settings: AnnotateSettings) -> Job:
 
 
 # ------------------------------------------------------------------------------------- one episode
-def annotate_episode(
+def annotate_episodes(
     job_settings: dict[str, Any],
     reader: LeRobotReader,
     source: GazeSource,
-    ep: EpisodeInfo,
+    eps: list[EpisodeInfo],
     cameras: list[str],
-) -> EpisodeResult:
-    """Source -> temporal window -> patch grid for every camera of one episode."""
+) -> list[EpisodeResult]:
+    """Source -> temporal window -> patch grid for every camera of some episodes (the source sees them
+    all at once, so it may batch across them)."""
     s = job_settings
-    ctx = EpisodeContext(reader, ep)
-    patches, valid, peaks, ents, heats = [], [], [], [], []
-    for key in cameras:
-        cam = reader.camera(key)
-        gaze: CameraGaze = source.predict(ctx, cam)
-        check_gaze(gaze, ep.length, f"source {source.name!r}, episode {ep.index}, camera {key!r}")
-        agg, ok = aggregate(gaze.heatmaps, gaze.valid, s["window"], WindowWeights(s["weights"]), s["sigma"])
-        dist = project(
-            agg, (cam.height, cam.width), s["grid"], Geometry(s["geometry"]), Coverage(s["coverage"])
+    items = [(EpisodeContext(reader, ep), reader.camera(key)) for ep in eps for key in cameras]
+    gazes: list[CameraGaze] = source.predict_many(items)
+    results = []
+    for e, ep in enumerate(eps):
+        patches, valid, peaks, ents, heats = [], [], [], [], []
+        for c, key in enumerate(cameras):
+            cam, gaze = reader.camera(key), gazes[e * len(cameras) + c]
+            check_gaze(gaze, ep.length, f"source {source.name!r}, episode {ep.index}, camera {key!r}")
+            agg, ok = aggregate(
+                gaze.heatmaps, gaze.valid, s["window"], WindowWeights(s["weights"]), s["sigma"]
+            )
+            dist = project(
+                agg, (cam.height, cam.width), s["grid"], Geometry(s["geometry"]), Coverage(s["coverage"])
+            )
+            n, h, w = agg.shape
+            flat = agg.reshape(n, -1).argmax(axis=1)
+            peak = np.stack([(flat % w + 0.5) / w, (flat // w + 0.5) / h], axis=1).astype(np.float32)
+            peak[~ok] = np.nan
+            patches.append(dist)
+            valid.append(ok)
+            peaks.append(peak)
+            ents.append(entropy(dist))
+            if s["heatmap_size"]:
+                heats.append(resample(agg, s["heatmap_size"]).astype(np.float16))
+        results.append(
+            EpisodeResult(
+                patches=np.stack(patches, axis=1),
+                valid=np.stack(valid, axis=1),
+                peaks=np.stack(peaks, axis=1),
+                entropy=np.stack(ents, axis=1),
+                heatmaps=np.stack(heats, axis=1) if heats else None,
+            )
         )
-        n, h, w = agg.shape
-        flat = agg.reshape(n, -1).argmax(axis=1)
-        peak = np.stack([(flat % w + 0.5) / w, (flat // w + 0.5) / h], axis=1).astype(np.float32)
-        peak[~ok] = np.nan
-        patches.append(dist)
-        valid.append(ok)
-        peaks.append(peak)
-        ents.append(entropy(dist))
-        if s["heatmap_size"]:
-            heats.append(resample(agg, s["heatmap_size"]).astype(np.float16))
-    return EpisodeResult(
-        patches=np.stack(patches, axis=1),
-        valid=np.stack(valid, axis=1),
-        peaks=np.stack(peaks, axis=1),
-        entropy=np.stack(ents, axis=1),
-        heatmaps=np.stack(heats, axis=1) if heats else None,
-    )
+    return results
 
 
 def shard_episodes(selected: list[int], rank: int, world_size: int) -> list[int]:
@@ -265,22 +273,33 @@ class AnnotateShard(_JobStep):
             source.prepare(reader, job["cameras"])
             _WORKER_STATE[self.job_file] = (reader, source)
         reader, source = _WORKER_STATE[self.job_file]
-        for index in shard_episodes(job["todo"], rank, world_size):
-            if staged_path(out, index).exists():
-                continue
+        todo = [i for i in shard_episodes(job["todo"], rank, world_size) if not staged_path(out, i).exists()]
+        group = max(1, source.episodes_per_call)
+        for g in range(0, len(todo), group):
             if not job["settings"]["skip_errors"] and any(out.glob(f"{WORK}/episodes/*.error.txt")):
                 return  # another task failed and the user asked to stop: leave the rest for a relaunch
+            self._annotate_group(job, reader, source, todo[g : g + group], out)
+
+    def _annotate_group(
+        self, job: dict, reader: LeRobotReader, source: GazeSource, indices: list[int], out: Path
+    ):
+        eps = [reader.episode(i) for i in indices]
+        for index in indices:
             error_path(out, index).unlink(missing_ok=True)
-            ep = reader.episode(index)
-            with self.track_time():
-                try:
-                    result = annotate_episode(job["settings"], reader, source, ep, job["cameras"])
-                except GazePrepError as exc:
-                    # Recorded, not raised: the main process reports it as one line, and a relaunch
-                    # retries it. Bugs (other exceptions) propagate with their traceback.
-                    write_text_atomic(error_path(out, index), str(exc) + "\n")
-                    continue
-            result.save(staged_path(out, index))
+        with self.track_time():
+            try:
+                results = annotate_episodes(job["settings"], reader, source, eps, job["cameras"])
+            except GazePrepError as exc:
+                if len(indices) > 1:  # find the episode at fault; the others still get annotated
+                    for index in indices:
+                        self._annotate_group(job, reader, source, [index], out)
+                    return
+                # Recorded, not raised: the main process reports it as one line, and a relaunch
+                # retries it. Bugs (other exceptions) propagate with their traceback.
+                write_text_atomic(error_path(out, indices[0]), str(exc) + "\n")
+                return
+        for ep, result in zip(eps, results, strict=True):
+            result.save(staged_path(out, ep.index))
             self.stat_update("episodes")
             self.stat_update("frames", value=ep.length)
 

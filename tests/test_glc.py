@@ -223,3 +223,52 @@ def test_finetune_learns_and_resumes_exactly(tiny_dataset, tmp_path):
     a = load_glc(tmp_path / "full.safetensors").state_dict()
     b = load_glc(tmp_path / "half.safetensors").state_dict()
     assert all(torch.allclose(a[k].float(), b[k].float(), atol=1e-6) for k in a)
+
+
+def test_batching_across_episodes_and_cameras_changes_nothing(tiny_dataset, tmp_path, small_model):
+    weights = tmp_path / "glc-small.safetensors"
+    save_glc(small_model, weights)
+    common = [
+        "annotate",
+        tiny_dataset,
+        "--source",
+        "glc",
+        "--checkpoint",
+        weights,
+        "--no-progress",
+        "-o",
+        "batch_size=5",
+    ]
+    cli(*common, "--name", "one", "-o", "episode_batch=1")
+    cli(*common, "--name", "all", "-o", "episode_batch=4")
+    one, together = arrays(tiny_dataset / "gaze" / "one"), arrays(tiny_dataset / "gaze" / "all")
+    assert np.allclose(one["patches"], together["patches"], atol=1e-6)
+    manifests = [
+        json.loads((tiny_dataset / "gaze" / n / "manifest.json").read_text())["source"]
+        for n in ("one", "all")
+    ]
+    assert manifests[0] == manifests[1]  # a speed setting, not part of what the sidecar is
+
+
+def test_a_bad_episode_in_a_batch_fails_alone(lingzu, tmp_path, small_model):
+    from gaze_prep.sidecar import GazeSidecar
+
+    weights = tmp_path / "glc-small.safetensors"
+    save_glc(small_model, weights)
+    (lingzu / "videos/image/chunk-000/file-004.mp4").write_bytes(b"\x00garbage" * 1000)  # episode 2
+    cli(
+        "annotate",
+        lingzu,
+        "--source",
+        "glc",
+        "--checkpoint",
+        weights,
+        "-o",
+        "episode_batch=5",
+        "-o",
+        "batch_size=16",
+        "--skip-errors",
+        "--no-progress",
+    )
+    statuses = [e["status"] for e in GazeSidecar(lingzu / "gaze" / "glc").episodes().to_pylist()]
+    assert statuses == ["ok", "ok", "failed", "ok", "ok"]

@@ -101,9 +101,17 @@ class GazeSource(ABC):
         """sha256 of the files this source reads (checkpoints, fixation tables), keyed by option."""
         return {}
 
+    # How many episodes the runner hands to `predict_many` at once (a source that batches across
+    # episodes raises it; results do not depend on it).
+    episodes_per_call: int = 1
+
     @abstractmethod
     def predict(self, ctx: EpisodeContext, camera: CameraInfo) -> CameraGaze:
         """Heatmaps for every frame of `ctx.episode` seen by `camera`."""
+
+    def predict_many(self, items: list[tuple[EpisodeContext, CameraInfo]]) -> list[CameraGaze]:
+        """Several (episode, camera) pairs at once; sources that batch work across them override this."""
+        return [self.predict(ctx, camera) for ctx, camera in items]
 
 
 def check_gaze(gaze: CameraGaze, n_frames: int, where: str) -> None:

@@ -115,43 +115,70 @@ def dense_gaze(
     temperature: float = 2.0,
     autocast_bf16: bool = False,
 ) -> np.ndarray:
-    """Per-frame GLC heatmaps `[n, m, m]` over the centre crop, from frame batches in episode order.
+    """Per-frame GLC heatmaps `[n, m, m]` over the centre crop of one stream of frame batches."""
+    return dense_gaze_streams(
+        model, [(batches, n_frames)], step, passes, batch_size, temperature, autocast_bf16
+    )[0]
 
-    Frames are kept only while a pending clip still needs them, so memory is bounded by a block of
-    clips, not by the episode length.
+
+@torch.inference_mode()
+def dense_gaze_streams(
+    model: GLC,
+    streams: list[tuple[Iterator[np.ndarray], int]],
+    step: int,
+    passes: int = 1,
+    batch_size: int = 4,
+    temperature: float = 2.0,
+    autocast_bf16: bool = False,
+) -> list[np.ndarray]:
+    """Dense heatmaps for several streams (episodes x cameras) at once: their clips share forward batches,
+    so short episodes and several cameras still fill a GPU batch.
+
+    Each stream is `(frame batches in order, frame count)`. Clips run in order of the last frame they
+    need, so all streams advance together and each keeps only the frames a pending clip still needs.
     """
     cfg = model.config
     device = next(model.parameters()).device
-    plan = clip_plan(n_frames, step, cfg.frames, passes)
-    plan = plan[np.argsort(plan.clip(0, n_frames - 1).max(axis=1), kind="stable")]  # ready order
     out_size = cfg.size // cfg.patch_stride[1]
-    acc = np.zeros((n_frames, out_size, out_size), np.float64)
-    counts = np.zeros(n_frames, np.int64)
-    frames: dict[int, torch.Tensor] = {}
-    source = prefetch(batches)
-    have = 0
+    # every clip as (stream, frame indices), in the order its frames become available
+    clips = [(s, row) for s, (_, n) in enumerate(streams) for row in clip_plan(n, step, cfg.frames, passes)]
+    clips.sort(key=lambda c: int(c[1].clip(0, streams[c[0]][1] - 1).max()))
+    acc = [np.zeros((n, out_size, out_size), np.float64) for _, n in streams]
+    counts = [np.zeros(n, np.int64) for _, n in streams]
+    frames: list[dict[int, torch.Tensor]] = [{} for _ in streams]
+    sources = [prefetch(batches) for batches, _ in streams]
+    have = [0] * len(streams)
+    # the first frame each stream still needs, given the clips not yet run
+    last_use = [{} for _ in streams]
+    for k, (s, row) in enumerate(clips):
+        for i in np.unique(row.clip(0, streams[s][1] - 1)):
+            last_use[s][int(i)] = k
     mean = torch.tensor(MEAN * 255, device=device)
     std = torch.tensor(STD * 255, device=device)
-    for b0 in range(0, len(plan), batch_size):
-        chunk = plan[b0 : b0 + batch_size]
-        clamped = chunk.clip(0, n_frames - 1)
-        while have <= clamped.max():
-            batch = preprocess(next(source), cfg.size)
-            for i, f in enumerate(batch):
-                frames[have + i] = f
-            have += len(batch)
-        clip = torch.stack([torch.stack([frames[int(i)] for i in row], dim=1) for row in clamped])
-        x = (clip.to(device).float() - mean) / std
+    for b0 in range(0, len(clips), batch_size):
+        chunk = clips[b0 : b0 + batch_size]
+        rows = []
+        for s, row in chunk:
+            clamped = row.clip(0, streams[s][1] - 1)
+            while have[s] <= clamped.max():
+                for f in preprocess(next(sources[s]), cfg.size):
+                    frames[s][have[s]] = f
+                    have[s] += 1
+            rows.append(torch.stack([frames[s][int(i)] for i in clamped], dim=1))
+        x = (torch.stack(rows).to(device).float() - mean) / std
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=autocast_bf16):
-            logits = model(x)
-        maps = heatmaps_from_logits(logits, temperature).cpu().numpy()
-        inside = (chunk >= 0) & (chunk < n_frames)
-        np.add.at(acc, chunk[inside], maps[inside])
-        np.add.at(counts, chunk[inside], 1)
-        if b0 + batch_size < len(plan):
-            keep_from = int(plan[b0 + batch_size :].clip(0, n_frames - 1).min())
-            for i in [i for i in frames if i < keep_from]:
-                del frames[i]
-    for _ in source:  # drain the decoder so its thread ends
-        pass
-    return (acc / np.maximum(counts, 1)[:, None, None]).astype(np.float32)
+            maps = heatmaps_from_logits(model(x), temperature).cpu().numpy()
+        for (s, row), m in zip(chunk, maps, strict=True):
+            inside = (row >= 0) & (row < streams[s][1])
+            np.add.at(acc[s], row[inside], m[inside])
+            np.add.at(counts[s], row[inside], 1)
+        done = b0 + len(chunk) - 1
+        for s in {s for s, _ in chunk}:
+            for i in [i for i in frames[s] if last_use[s].get(i, -1) <= done]:
+                del frames[s][i]
+    for source in sources:  # drain the decoders so their threads end
+        for _ in source:
+            pass
+    return [
+        (a / np.maximum(c, 1)[:, None, None]).astype(np.float32) for a, c in zip(acc, counts, strict=True)
+    ]

@@ -19,7 +19,7 @@ class GLCSource(GazeSource):
     name = "glc"
     needs_frames = True
     # Settings that change speed, not results: left out of the manifest, so a job may resume elsewhere.
-    runtime_options: ClassVar[tuple[str, ...]] = ("device", "batch_size", "compile")
+    runtime_options: ClassVar[tuple[str, ...]] = ("device", "batch_size", "compile", "episode_batch")
 
     @dataclass
     class Config:
@@ -32,6 +32,7 @@ class GLCSource(GazeSource):
         device: cpu, cuda, cuda:1, ...
         batch_size: clips per forward pass.
         compile: torch.compile the network (CUDA; compiles once per process).
+        episode_batch: episodes whose clips (all cameras) share forward batches.
         """
 
         checkpoint: Path | None = None
@@ -42,6 +43,7 @@ class GLCSource(GazeSource):
         device: str = "cpu"
         batch_size: int = 4
         compile: bool = False
+        episode_batch: int = 4
 
     def __init__(self, config: Config):
         super().__init__(config)
@@ -50,6 +52,7 @@ class GLCSource(GazeSource):
         if config.passes < 1 or config.batch_size < 1 or config.span <= 0:
             raise SourceConfigError("glc: passes and batch_size must be >= 1 and span > 0")
         self.model = None
+        self.episodes_per_call = max(1, config.episode_batch)
 
     def input_digests(self) -> dict[str, str]:
         return {"checkpoint": sha256_file(Path(self.config.checkpoint))}
@@ -73,20 +76,27 @@ class GLCSource(GazeSource):
             self.model = torch.compile(self.model)
 
     def predict(self, ctx: EpisodeContext, camera: CameraInfo) -> CameraGaze:
-        from gaze_prep.sources.glc.dense import crop_to_frame, dense_gaze, sample_step
+        return self.predict_many([(ctx, camera)])[0]
+
+    def predict_many(self, items: list[tuple[EpisodeContext, CameraInfo]]) -> list[CameraGaze]:
+        """All cameras of several episodes through one stream of forward batches."""
+        from gaze_prep.sources.glc.dense import crop_to_frame, dense_gaze_streams, sample_step
 
         model = self.model
         cfg = getattr(model, "_orig_mod", model).config
-        step = sample_step(ctx.reader.fps, self.config.span, cfg.frames)
-        maps = dense_gaze(
+        step = sample_step(items[0][0].reader.fps, self.config.span, cfg.frames)
+        streams = [(ctx.frames(camera.key), ctx.episode.length) for ctx, camera in items]
+        maps = dense_gaze_streams(
             model,
-            ctx.frames(camera.key),
-            ctx.episode.length,
+            streams,
             step,
             self.config.passes,
             self.config.batch_size,
             self.config.temperature,
             autocast_bf16=self.config.bf16 and self.config.device.startswith("cuda"),
         )
-        heat = crop_to_frame(maps, (camera.height, camera.width), cfg.size)
-        return CameraGaze(heat, np.ones(len(heat), bool))
+        out = []
+        for (_, camera), m in zip(items, maps, strict=True):
+            heat = crop_to_frame(m, (camera.height, camera.width), cfg.size)
+            out.append(CameraGaze(heat, np.ones(len(heat), bool)))
+        return out
