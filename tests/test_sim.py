@@ -42,7 +42,8 @@ def test_scene_renders_upright_and_projection_hits_the_cube(lift_env):
     (u, v), in_front = project(obs["objects"], k[None], e[None])[0][0], True
     assert in_front and 0 <= u < 96 and 0 <= v < 96
     r, g, b = image[int(v), int(u)].astype(int)
-    assert r > 120 and r > g + 50 and r > b + 50, (
+    # red dominates on the cube's lit and shaded faces alike; the table and the robot are grey
+    assert r > 60 and r > 1.8 * g and r > 1.8 * b, (
         f"pixel ({u:.0f}, {v:.0f}) is {image[int(v), int(u)]}, not the red cube"
     )
     # the table is below the cube: upright images have it in the lower part of the frame
