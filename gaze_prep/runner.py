@@ -14,7 +14,6 @@ produces the same arrays as an uninterrupted one.
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import threading
 import time
@@ -640,7 +639,3 @@ def describe_plan(job: Job, workers: int, executor: str) -> str:
         f"executor  {executor}, {workers} worker(s)",
     ]
     return "\n".join(lines)
-
-
-def cpu_count() -> int:
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)

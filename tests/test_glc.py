@@ -33,6 +33,14 @@ def small_model():
     return GLC(GLCConfig.small()).eval()
 
 
+@pytest.fixture
+def small_weights(tmp_path, small_model):
+    """The small model saved as a checkpoint file, as a user would pass it to --checkpoint."""
+    weights = tmp_path / "glc-small.safetensors"
+    save_glc(small_model, weights)
+    return weights
+
+
 def test_full_model_has_the_released_keys_and_size(full_state):
     assert len(full_state) == 447
     params = sum(
@@ -152,9 +160,8 @@ def test_dense_inference_matches_single_clips(small_model):
     assert np.allclose(maps[13], direct, atol=1e-5)
 
 
-def test_glc_source_end_to_end(tiny_dataset, tmp_path, small_model):
-    weights = tmp_path / "glc-small.safetensors"
-    save_glc(small_model, weights)
+def test_glc_source_end_to_end(tiny_dataset, small_weights):
+    weights = small_weights
     cli(
         "annotate",
         tiny_dataset,
@@ -225,9 +232,8 @@ def test_finetune_learns_and_resumes_exactly(tiny_dataset, tmp_path):
     assert all(torch.allclose(a[k].float(), b[k].float(), atol=1e-6) for k in a)
 
 
-def test_batching_across_episodes_and_cameras_changes_nothing(tiny_dataset, tmp_path, small_model):
-    weights = tmp_path / "glc-small.safetensors"
-    save_glc(small_model, weights)
+def test_batching_across_episodes_and_cameras_changes_nothing(tiny_dataset, small_weights):
+    weights = small_weights
     common = [
         "annotate",
         tiny_dataset,
@@ -250,11 +256,10 @@ def test_batching_across_episodes_and_cameras_changes_nothing(tiny_dataset, tmp_
     assert manifests[0] == manifests[1]  # a speed setting, not part of what the sidecar is
 
 
-def test_a_bad_episode_in_a_batch_fails_alone(lingzu, tmp_path, small_model):
+def test_a_bad_episode_in_a_batch_fails_alone(lingzu, small_weights):
     from gaze_prep.sidecar import GazeSidecar
 
-    weights = tmp_path / "glc-small.safetensors"
-    save_glc(small_model, weights)
+    weights = small_weights
     (lingzu / "videos/image/chunk-000/file-004.mp4").write_bytes(b"\x00garbage" * 1000)  # episode 2
     cli(
         "annotate",

@@ -3,8 +3,9 @@
 A source turns one episode of one camera into per-frame heatmaps `H[t, h, w] >= 0` that span the whole
 frame (any resolution; the aspect ratio should follow the frame's so that pad geometries land right),
 plus a per-frame `valid` flag (False where the source has no opinion, e.g. no fixation recorded).
-Sources declare what they need: decoded frames (saliency, GLC), the episode's table of state/actions
-(kinematic), or an external file (fixations). Sources that need no frames never pay for decoding.
+Sources take what they need from the `EpisodeContext`: decoded frames (saliency, GLC), the episode's
+table of state/actions (kinematic), or their own input file (fixations). Frames are decoded only when a
+source asks for them, so sources that need none never pay for decoding.
 """
 
 from __future__ import annotations
@@ -61,7 +62,6 @@ class GazeSource(ABC):
     """
 
     name: ClassVar[str]
-    needs_frames: ClassVar[bool] = False
 
     @dataclass
     class Config:

@@ -21,7 +21,6 @@ class SaliencySource(GazeSource):
     """Spectral-residual saliency of every frame."""
 
     name = "saliency"
-    needs_frames = True
 
     @dataclass
     class Config:

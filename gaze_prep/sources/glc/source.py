@@ -17,7 +17,6 @@ class GLCSource(GazeSource):
     """GLC predictions on the centre crop GLC sees, placed on the full frame (zero mass outside it)."""
 
     name = "glc"
-    needs_frames = True
     # Settings that change speed, not results: left out of the manifest, so a job may resume elsewhere.
     runtime_options: ClassVar[tuple[str, ...]] = ("device", "batch_size", "compile", "episode_batch")
 
