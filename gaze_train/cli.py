@@ -1,4 +1,4 @@
-"""`gaze-train`: simulation (record, replay) now; `fit` and `eval` arrive with issues 5 and 6."""
+"""`gaze-train`: fit a policy with a gaze prior, measure its attention-gaze overlap, simulate scenes."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from gaze_prep.cli import friendly  # one-line errors, the same in both command 
 
 app = typer.Typer(
     name="gaze-train",
-    help="Train and evaluate VLA policies with a gaze prior. So far: scripted demonstrations in simulation.",
+    help="Train and evaluate VLA policies with a gaze prior (KL(gaze || attention) while training, nothing at inference).",
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
@@ -29,6 +29,114 @@ def version() -> None:
     from gaze_train import __version__
 
     typer.echo(__version__)
+
+
+@app.command()
+@friendly
+def fit(
+    dataset: Annotated[Path, typer.Argument(help="LeRobot v3.0 dataset directory.")],
+    gaze: Annotated[
+        str,
+        typer.Option(help="none (baseline, lambda 0), uniform, or a gaze-prep sidecar directory."),
+    ] = "none",
+    config: Annotated[
+        Path | None,
+        typer.Option(help="JSON file with any FitConfig fields (policy nested); flags override it."),
+    ] = None,
+    output: Annotated[Path | None, typer.Option(help="Run directory [default: runs/DATASET-GAZE].")] = None,
+    steps: Annotated[int | None, typer.Option(help="Total optimiser steps [2000].")] = None,
+    batch_size: Annotated[int | None, typer.Option(help="Batch size per process [32].")] = None,
+    lambda_: Annotated[
+        float | None, typer.Option("--lambda", help="Weight of mean_views KL(G || S) [0.1].")
+    ] = None,
+    lambda_warmup: Annotated[int | None, typer.Option(help="Steps of linear lambda warm-up [0].")] = None,
+    foveate: Annotated[
+        bool, typer.Option(help="Blur the periphery around the gaze peak instead of the KL (lambda 0).")
+    ] = False,
+    lr: Annotated[float | None, typer.Option(help="Peak AdamW learning rate [3e-4].")] = None,
+    seed: Annotated[
+        int | None, typer.Option(help="Seed of weights, batches and the episode split [0].")
+    ] = None,
+    workers: Annotated[int | None, typer.Option(help="DataLoader worker processes, spawned [0].")] = None,
+    language: Annotated[str | None, typer.Option(help="learned | minilm (frozen all-MiniLM-L6-v2).")] = None,
+    action_head: Annotated[str | None, typer.Option(help="l1 | flow (flow matching).")] = None,
+    attention_layers: Annotated[
+        str | None, typer.Option(help="last | mean: S from the final layer's keys or averaged over layers.")
+    ] = None,
+    grid: Annotated[
+        int | None, typer.Option(help="Tokens per side of each view; must equal the sidecar's.")
+    ] = None,
+    geometry: Annotated[
+        str | None, typer.Option(help="stretch | pad-center | pad-topleft; must equal the sidecar's.")
+    ] = None,
+    cache_frames: Annotated[
+        bool, typer.Option(help="Decode every frame once into RAM (small datasets, CPU).")
+    ] = False,
+    resume: Annotated[
+        bool, typer.Option(help="Continue the run in --output from its last checkpoint.")
+    ] = False,
+    overwrite: Annotated[bool, typer.Option(help="Replace an existing run in --output.")] = False,
+    wandb: Annotated[bool, typer.Option(help="Also log to Weights & Biases.")] = False,
+    progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
+    stop_after: Annotated[int | None, typer.Option(hidden=True)] = None,
+) -> None:
+    """Train a policy with action loss + lambda * KL(gaze || attention). Multi-GPU: `accelerate launch -m gaze_train.cli fit ...`."""
+    from gaze_train.config import FitConfig
+    from gaze_train.trainer import fit as run_fit
+
+    cfg = FitConfig.load(config) if config else FitConfig()
+    cfg.dataset, cfg.gaze = str(dataset), gaze
+    overrides = {
+        "output": None if output is None else str(output),
+        "steps": steps,
+        "batch_size": batch_size,
+        "lambda_": lambda_,
+        "lambda_warmup": lambda_warmup,
+        "lr": lr,
+        "seed": seed,
+        "num_workers": workers,
+    }
+    for name, value in overrides.items():
+        if value is not None:
+            setattr(cfg, name, value)
+    policy_overrides = {
+        "language": language,
+        "action_head": action_head,
+        "attention_layers": attention_layers,
+        "grid": grid,
+        "geometry": geometry,
+    }
+    for name, value in policy_overrides.items():
+        if value is not None:
+            setattr(cfg.policy, name, value)
+    cfg.foveate = cfg.foveate or foveate
+    cfg.cache_frames = cfg.cache_frames or cache_frames
+    cfg.wandb = cfg.wandb or wandb
+    run = run_fit(cfg, resume=resume, overwrite=overwrite, progress=progress, stop_after=stop_after)
+    typer.echo(f"run: {run}")
+
+
+@app.command()
+@friendly
+def overlap(
+    run: Annotated[
+        Path, typer.Argument(help="Run directory (its last checkpoint) or a checkpoint directory.")
+    ],
+    dataset: Annotated[Path, typer.Option(help="The dataset to measure on.")],
+    gaze: Annotated[Path, typer.Option(help="Gaze sidecar of that dataset.")],
+    k: Annotated[int, typer.Option(help="Most attended patches per view.")] = 10,
+    episodes: Annotated[
+        str, typer.Option(help="val (the run's held-out episodes), train, all, or indices 0,3,7.")
+    ] = "val",
+    batch_size: Annotated[int, typer.Option(help="Frames per forward pass.")] = 32,
+) -> None:
+    """Gaze mass inside the policy's k most attended patches, per camera; the last line is the mean."""
+    from gaze_train.overlap import measure_overlap
+
+    result = measure_overlap(run, dataset, gaze, k, episodes, batch_size)
+    for cam, (mean, std) in result.per_camera().items():
+        typer.echo(f"{cam}: {mean:.4f} +- {std:.4f} over {len(result.indices)} frames")
+    typer.echo(f"{result.mean:.6f}")
 
 
 @sim.command("record")

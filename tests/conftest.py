@@ -2,7 +2,7 @@
 
 - `tiny_dataset`: built with `LeRobotDataset.create`: two cameras of different sizes, four episodes
   that share one mp4 per camera (so per-episode time offsets matter), frames whose content encodes the
-  global index (a bright square that moves with it).
+  global index (a bright square that moves with it), actions = the square's next position.
 - `lingzu`: a copy of ../shared/datasets/lingzu-teleop-5ep, a dataset from the wild (one 640x480
   camera called `image`, one episode per file, MPEG-4 video).
 """
@@ -62,7 +62,10 @@ def build_tiny_dataset(root: Path) -> Path:
                 for c, (key, size) in enumerate(TINY_CAMERAS.items())
             }
             frame["observation.state"] = np.array([index, ep], np.float32)
-            frame["action"] = np.array([1.0, -1.0], np.float32)
+            # Where the square goes next in the front view: actions that the images determine.
+            frame["action"] = (
+                np.array(square_center(index + 1, TINY_CAMERAS["observation.images.front"]), np.float32) / 64
+            )
             frame["task"] = f"move the square ({ep % 2})"
             ds.add_frame(frame)
             index += 1

@@ -1,0 +1,99 @@
+"""Run directories and checkpoints.
+
+    RUN_DIR/config.json                     the resolved FitConfig (what `--resume` and `eval` read)
+    RUN_DIR/metrics.jsonl                   one JSON line per logged step and split (for `report`)
+    RUN_DIR/logs/                           TensorBoard event files
+    RUN_DIR/checkpoints/step-000500/        model.safetensors, policy.json, training_state.pt
+    RUN_DIR/checkpoints/last                the name of the newest complete checkpoint
+
+Weights are safetensors; the optimizer/scheduler/RNG state is a torch file of tensors and numbers only,
+loaded with `weights_only=True`. A checkpoint is written to a temporary folder and renamed, so `last`
+never names a half-written one.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import torch
+from safetensors.torch import load_file, save_file
+
+from gaze_train.config import FitConfig, PolicyConfig
+from gaze_train.errors import RunError
+from gaze_train.model import GazePolicy
+
+CONFIG = "config.json"
+CHECKPOINTS = "checkpoints"
+LAST = "last"
+WEIGHTS = "model.safetensors"
+POLICY = "policy.json"
+STATE = "training_state.pt"
+
+
+def checkpoint_name(step: int) -> str:
+    return f"step-{step:06d}"
+
+
+def save_checkpoint(run: Path, step: int, policy: GazePolicy, state: dict, keep: int) -> Path:
+    root = run / CHECKPOINTS
+    final = root / checkpoint_name(step)
+    tmp = root / f".{final.name}.tmp"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    save_file({k: v.detach().cpu().contiguous() for k, v in policy.state_dict().items()}, tmp / WEIGHTS)
+    (tmp / POLICY).write_text(json.dumps(vars(policy.cfg), indent=2) + "\n")
+    torch.save(state, tmp / STATE)
+    shutil.rmtree(final, ignore_errors=True)
+    tmp.replace(final)
+    pointer = root / f".{LAST}.tmp"
+    pointer.write_text(final.name + "\n")
+    pointer.replace(root / LAST)
+    for old in sorted(root.glob("step-*"))[:-keep] if keep > 0 else []:
+        shutil.rmtree(old, ignore_errors=True)
+    return final
+
+
+def last_checkpoint(run: Path) -> Path | None:
+    pointer = run / CHECKPOINTS / LAST
+    if not pointer.is_file():
+        return None
+    path = run / CHECKPOINTS / pointer.read_text().strip()
+    if not path.resolve().is_relative_to((run / CHECKPOINTS).resolve()) or not (path / WEIGHTS).is_file():
+        raise RunError(f"{pointer}: names {path.name}, which is not a complete checkpoint of this run")
+    return path
+
+
+def resolve_checkpoint(path: str | Path) -> Path:
+    """A run directory (its last checkpoint) or a checkpoint directory -> the checkpoint directory."""
+    path = Path(path)
+    if (path / WEIGHTS).is_file():
+        return path
+    if (path / CONFIG).is_file():
+        last = last_checkpoint(path)
+        if last is None:
+            raise RunError(f"{path}: this run has no checkpoint yet")
+        return last
+    raise RunError(f"{path}: neither a run directory (no {CONFIG}) nor a checkpoint (no {WEIGHTS})")
+
+
+def load_policy(path: str | Path, device: str | torch.device = "cpu") -> GazePolicy:
+    ckpt = resolve_checkpoint(path)
+    try:
+        cfg = PolicyConfig(**json.loads((ckpt / POLICY).read_text()))
+    except (FileNotFoundError, TypeError, json.JSONDecodeError) as exc:
+        raise RunError(f"{ckpt / POLICY}: cannot read the policy config ({exc})")
+    policy = GazePolicy(cfg)
+    policy.load_state_dict(load_file(ckpt / WEIGHTS), strict=True)
+    return policy.to(device).eval()
+
+
+def load_training_state(ckpt: Path) -> dict:
+    return torch.load(ckpt / STATE, map_location="cpu", weights_only=True)
+
+
+def load_run_config(run: Path) -> FitConfig:
+    if not (run / CONFIG).is_file():
+        raise RunError(f"{run}: not a gaze-train run directory (no {CONFIG})")
+    return FitConfig.load(run / CONFIG)

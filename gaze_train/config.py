@@ -1,0 +1,182 @@
+"""Configs of a policy and of a training run: documented dataclasses, saved as JSON in the run directory.
+
+`FitConfig` is what `gaze-train fit` resolves from its defaults, an optional `--config FILE` (JSON, any
+subset of the fields, `policy` nested) and the command-line flags, in that order. The resolved config is
+written to `RUN_DIR/config.json`; `--resume` and `gaze-train eval` read it back, so a run is described by
+that one file plus its checkpoints.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from gaze_train.errors import ConfigError
+
+
+@dataclass
+class PolicyConfig:
+    """The lean VLA. Sizes default to a CPU-trainable policy; scale `dim`/`depth` up on GPUs."""
+
+    # Filled from the dataset (and checked against the sidecar) when a run starts.
+    cameras: list[str] = field(default_factory=list)  # dataset keys, in the sidecar's order
+    state_dim: int = 0
+    action_dim: int = 0
+    # Token geometry: each view becomes `grid x grid` tokens of a square `grid * patch_px` image. It must
+    # equal the sidecar's grid and geometry, which say where gaze mass lands on those tokens.
+    grid: int = 16
+    patch_px: int = 8
+    geometry: str = "stretch"  # stretch | pad-center | pad-topleft (gaze_prep.patches.Geometry)
+    # Vision trunk: "patch" (a learned patch embedding) or "resnet18" (torchvision, weights from a local file).
+    vision: str = "patch"
+    vision_weights: str | None = None
+    # Language: "learned" (word vocabulary of the dataset's tasks) or "minilm" (frozen all-MiniLM-L6-v2).
+    language: str = "learned"
+    vocab: list[str] = field(default_factory=list)
+    max_words: int = 24
+    # Fusion transformer over [language tokens; state token; visual tokens of all views].
+    dim: int = 128
+    depth: int = 4
+    heads: int = 4
+    mlp_ratio: float = 4.0
+    dropout: float = 0.0
+    # Spatial attention S_i used by the action pathway and regularised toward gaze: from the final
+    # layer's keys ("last") or averaged over every layer's keys ("mean", the paper's all-layer variant).
+    attention_layers: str = "last"
+    # Action chunk of `chunk` steps; `n_action_steps` of them are executed before the next inference.
+    chunk: int = 8
+    n_action_steps: int = 4
+    action_head: str = "l1"  # l1 | flow (flow matching, Pi-0 style)
+    flow_steps: int = 10  # Euler steps at inference for the flow head
+
+    @property
+    def image_size(self) -> int:
+        return self.grid * self.patch_px
+
+    @property
+    def tokens_per_view(self) -> int:
+        return self.grid * self.grid
+
+    def check(self) -> None:
+        choices = {
+            "geometry": ("stretch", "pad-center", "pad-topleft"),
+            "vision": ("patch", "resnet18"),
+            "language": ("learned", "minilm"),
+            "attention_layers": ("last", "mean"),
+            "action_head": ("l1", "flow"),
+        }
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise ConfigError(
+                    f"policy.{name}={getattr(self, name)!r}: expected one of {', '.join(allowed)}"
+                )
+        if self.dim % self.heads:
+            raise ConfigError(f"policy.dim={self.dim} must be divisible by policy.heads={self.heads}")
+        if not 1 <= self.n_action_steps <= self.chunk:
+            raise ConfigError(f"policy.n_action_steps must be in 1..chunk ({self.chunk})")
+
+
+@dataclass
+class FitConfig:
+    """One training run of `gaze-train fit`."""
+
+    dataset: str = ""
+    # "none" (no gaze, lambda forced to 0), "uniform" (G = uniform over the tokens that see the frame),
+    # or the path of a gaze-prep sidecar. With a sidecar and lambda 0 the KL and overlap are still logged.
+    gaze: str = "none"
+    lambda_: float = 0.1  # weight of mean_views KL(G || S); JSON key "lambda"
+    lambda_warmup: int = 0  # steps over which lambda ramps linearly from 0
+    foveate: bool = False  # blur the periphery around the gaze peak instead of the KL (lambda forced to 0)
+    foveate_sigma: float = 0.25  # radius of the sharp region, as a fraction of the image side
+    steps: int = 2000
+    batch_size: int = 32
+    lr: float = 3e-4
+    weight_decay: float = 1e-4
+    warmup_steps: int = 100
+    grad_clip: float = 1.0
+    seed: int = 0
+    num_workers: int = 0  # DataLoader workers (spawned); 0 reads in the training process
+    val_episodes: int = -1  # held-out episodes; -1 = about 10 % (at least 1 when there are 2+)
+    train_episodes_list: list[int] = field(default_factory=list)  # resolved at start
+    val_episodes_list: list[int] = field(default_factory=list)
+    overlap_k: int = 10
+    log_every: int = 10
+    eval_every: int = 200
+    eval_batches: int = 4
+    save_every: int = 500
+    keep_checkpoints: int = 2
+    video_backend: str = "pyav"
+    cache_frames: bool = False  # decode every frame once into RAM (small datasets on CPU)
+    mixed_precision: str = "auto"  # auto (bf16 on CUDA, fp32 on CPU) | no | bf16 | fp16
+    wandb: bool = False
+    output: str = ""
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+
+    @property
+    def uses_sidecar(self) -> bool:
+        return self.gaze not in ("none", "uniform")
+
+    @property
+    def kl_weight_active(self) -> bool:
+        return self.gaze != "none" and not self.foveate and self.lambda_ > 0
+
+    def lambda_at(self, step: int) -> float:
+        if not self.kl_weight_active:
+            return 0.0
+        if self.lambda_warmup <= 0:
+            return self.lambda_
+        return self.lambda_ * min(1.0, (step + 1) / self.lambda_warmup)
+
+    def check(self) -> None:
+        if self.steps < 1 or self.batch_size < 1:
+            raise ConfigError("steps and batch-size must be at least 1")
+        if self.lambda_ < 0:
+            raise ConfigError(f"lambda={self.lambda_} must be >= 0")
+        if self.foveate and self.gaze == "none":
+            raise ConfigError("--foveate needs gaze to foveate around: pass --gaze SIDECAR")
+        if self.mixed_precision not in ("auto", "no", "bf16", "fp16"):
+            raise ConfigError(f"mixed_precision={self.mixed_precision!r}: expected auto, no, bf16 or fp16")
+        self.policy.check()
+
+    # --- JSON -----------------------------------------------------------------------------------------
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["lambda"] = d.pop("lambda_")
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any], where: str = "config") -> FitConfig:
+        d = dict(d)
+        if "lambda" in d:
+            d["lambda_"] = d.pop("lambda")
+        policy = _build(PolicyConfig, d.pop("policy", {}), f"{where}: policy")
+        cfg = _build(cls, d, where)
+        cfg.policy = policy
+        return cfg
+
+    def save(self, path: Path) -> None:
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(self.to_dict(), indent=2) + "\n")
+        tmp.replace(path)
+
+    @classmethod
+    def load(cls, path: Path) -> FitConfig:
+        try:
+            data = json.loads(Path(path).read_text())
+        except FileNotFoundError:
+            raise ConfigError(f"{path}: no such config file")
+        except json.JSONDecodeError as exc:
+            raise ConfigError(f"{path}: invalid JSON ({exc})")
+        return cls.from_dict(data, str(path))
+
+
+def _build(kind: type, values: dict[str, Any], where: str):
+    names = {f.name for f in dataclasses.fields(kind)}
+    unknown = sorted(set(values) - names)
+    if unknown:
+        raise ConfigError(f"{where}: unknown field(s) {', '.join(unknown)}")
+    return kind(**values)

@@ -1,0 +1,310 @@
+"""Training items: a LeRobot dataset joined with its gaze sidecar on the global frame `index`.
+
+Each item is
+    images        [V, 3, S, S] float in [0, 1]   cameras in the sidecar's order, placed by the token geometry
+    state         [D]                            raw (the policy normalises with the dataset's stats)
+    action        [H, A], action_is_pad [H]      lerobot's `delta_timestamps` chunk and its padding mask
+    task          str
+    gaze          [V, P*P], gaze_valid [V]       sidecar rows (or uniform), present unless gaze is "none"
+    index         int                            the global frame index
+
+Two ways to get the same items:
+- streaming (default): `LeRobotDataset.__getitem__`, which decodes the frames it needs; scales to any
+  dataset size and to many DataLoader workers;
+- `cache_frames=True`: every frame decoded once, sequentially, into RAM at the policy's resolution (uint8).
+  For small datasets on CPU, where random-access decoding would dominate the step time. The test suite
+  checks that both give the same items.
+
+DataLoader workers are spawned, never forked: zarr's event loop and the video decoders do not survive a
+fork. `TrainSet` therefore pickles as plain data and opens the dataset and sidecar lazily in each process.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset, Sampler
+
+from gaze_prep.lerobot_io import LeRobotReader
+from gaze_prep.patches import uniform_patches
+from gaze_prep.sidecar import GazeSidecar
+from gaze_train.config import PolicyConfig
+from gaze_train.errors import ConfigError, GazeMismatchError
+from gaze_train.model.vision import to_canvas
+
+
+@dataclass(frozen=True)
+class DatasetInfo:
+    """What the trainer needs to know about a dataset before building a policy for it."""
+
+    reader: LeRobotReader
+    tasks: list[str]  # task_index -> instruction
+    stats: dict[str, dict[str, np.ndarray]]
+    state_dim: int
+    action_dim: int
+
+    @property
+    def episodes(self) -> list[int]:
+        return [ep.index for ep in self.reader.episodes]
+
+
+def read_dataset(root: str | Path) -> DatasetInfo:
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    reader = LeRobotReader.open(root)
+    from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
+
+    meta = LeRobotDatasetMetadata(f"local/{Path(root).name}", root=root)
+    for key in ("observation.state", "action"):
+        if key not in meta.features:
+            raise ConfigError(
+                f"{root}: the dataset has no {key!r} feature; gaze-train needs state and action"
+            )
+    tasks = sorted(meta.tasks.index, key=lambda t: int(meta.tasks.loc[t, "task_index"]))
+    return DatasetInfo(
+        reader=reader,
+        tasks=[str(t) for t in tasks],
+        stats={k: {s: np.asarray(v) for s, v in d.items()} for k, d in (meta.stats or {}).items()},
+        state_dim=int(np.prod(meta.features["observation.state"]["shape"])),
+        action_dim=int(np.prod(meta.features["action"]["shape"])),
+    )
+
+
+def open_sidecar(path: str | Path, info: DatasetInfo, policy: PolicyConfig) -> GazeSidecar:
+    """Open a sidecar and refuse it unless it fits the dataset and the policy's tokens."""
+    sidecar = GazeSidecar(path)
+    sidecar.check_dataset(info.reader.fingerprint())
+    missing = [c for c in policy.cameras if c not in sidecar.cameras]
+    if missing:
+        raise GazeMismatchError(
+            f"{path}: the sidecar has no gaze for camera(s) {', '.join(missing)} (it has {', '.join(sidecar.cameras)})"
+        )
+    if sidecar.grid != policy.grid or sidecar.geometry != policy.geometry:
+        raise GazeMismatchError(
+            f"{path}: sidecar patches are a {sidecar.grid}x{sidecar.grid} grid with geometry "
+            f"{sidecar.geometry!r}, the policy tokenises a {policy.grid}x{policy.grid} grid with "
+            f"{policy.geometry!r}; re-annotate with --patch-grid {policy.grid} --geometry {policy.geometry} "
+            f"or train with --grid {sidecar.grid} --geometry {sidecar.geometry}"
+        )
+    return sidecar
+
+
+def split_episodes(episodes: list[int], n_val: int, seed: int) -> tuple[list[int], list[int]]:
+    """(train, held-out) episodes; n_val < 0 holds out about 10 % (at least 1 of 2+ episodes)."""
+    if n_val < 0:
+        n_val = max(1, round(0.1 * len(episodes))) if len(episodes) >= 2 else 0
+    if n_val >= len(episodes):
+        raise ConfigError(f"cannot hold out {n_val} of {len(episodes)} episodes and still train")
+    order = np.random.default_rng(seed).permutation(len(episodes))
+    val = sorted(episodes[i] for i in order[:n_val])
+    return [e for e in episodes if e not in val], val
+
+
+@dataclass(frozen=True)
+class ItemSpec:
+    """Plain data that fully describes a `TrainSet` (what spawned workers receive)."""
+
+    root: str
+    episodes: tuple[int, ...]
+    cameras: tuple[str, ...]
+    chunk: int
+    image_size: int
+    grid: int
+    geometry: str
+    gaze: str = "none"  # none | uniform | sidecar path
+    video_backend: str = "pyav"
+
+
+class TrainSet(Dataset):
+    def __init__(self, spec: ItemSpec, reader: LeRobotReader, cache_frames: bool = False):
+        self.spec = spec
+        self.reader_dict = reader.to_dict()
+        self.fps = reader.fps
+        eps = [reader.episode(e) for e in sorted(spec.episodes)]
+        self.indices = np.concatenate([np.arange(ep.from_index, ep.to_index) for ep in eps])
+        self._uniform = None
+        if spec.gaze == "uniform":
+            self._uniform = np.stack(
+                [
+                    uniform_patches((c.height, c.width), spec.grid, spec.geometry)
+                    for c in map(reader.camera, spec.cameras)
+                ]
+            )
+        self._lerobot = None
+        self._sidecar = None
+        self._cache = self._decode_all(reader, eps) if cache_frames else None
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = dict(self.__dict__)
+        state["_lerobot"] = state["_sidecar"] = None  # reopened lazily in the worker
+        return state
+
+    # --- items ------------------------------------------------------------------------------------------
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        item = self._cached_item(i) if self._cache is not None else self._streamed_item(i)
+        if self.spec.gaze == "uniform":
+            item["gaze"] = torch.from_numpy(self._uniform)
+            item["gaze_valid"] = torch.ones(len(self.spec.cameras), dtype=torch.bool)
+        elif self.spec.gaze != "none":
+            patches, valid = self.sidecar.rows([int(item["index"])])
+            order = [self.sidecar.cameras.index(c) for c in self.spec.cameras]
+            item["gaze"] = torch.from_numpy(np.ascontiguousarray(patches[0, order]))
+            item["gaze_valid"] = torch.from_numpy(np.ascontiguousarray(valid[0, order]))
+        return item
+
+    def _streamed_item(self, i: int) -> dict[str, Any]:
+        raw = self.lerobot[i]
+        size, geometry = self.spec.image_size, self.spec.geometry
+        return {
+            "images": torch.stack([to_canvas(raw[c], size, geometry) for c in self.spec.cameras]),
+            "state": raw["observation.state"].float(),
+            "action": raw["action"].float(),
+            "action_is_pad": raw["action_is_pad"],
+            "task": raw["task"],
+            "index": int(raw["index"]),
+        }
+
+    def _cached_item(self, i: int) -> dict[str, Any]:
+        c = self._cache
+        # lerobot's rule for a chunk past the episode's end: repeat the last frame, mark it padded.
+        steps = i + np.arange(self.spec.chunk)
+        last = c["episode_end"][i] - 1
+        return {
+            "images": torch.from_numpy(c["images"][i]).float() / 255.0,
+            "state": torch.from_numpy(c["state"][i]),
+            "action": torch.from_numpy(c["action"][np.minimum(steps, last)]),
+            "action_is_pad": torch.from_numpy(steps > last),
+            "task": c["tasks"][c["task_index"][i]],
+            "index": int(self.indices[i]),
+        }
+
+    # --- lazily opened resources ------------------------------------------------------------------------
+
+    @property
+    def lerobot(self):
+        if self._lerobot is None:
+            os.environ.setdefault("HF_HUB_OFFLINE", "1")
+            from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+            root = Path(self.spec.root)
+            self._lerobot = LeRobotDataset(
+                f"local/{root.name}",
+                root=root,
+                episodes=sorted(self.spec.episodes),
+                delta_timestamps={"action": [k / self.fps for k in range(self.spec.chunk)]},
+                video_backend=self.spec.video_backend,
+            )
+        return self._lerobot
+
+    @property
+    def sidecar(self) -> GazeSidecar:
+        if self._sidecar is None:
+            self._sidecar = GazeSidecar(self.spec.gaze)
+        return self._sidecar
+
+    def _decode_all(self, reader: LeRobotReader, eps) -> dict[str, Any]:
+        from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
+
+        meta = LeRobotDatasetMetadata(f"local/{Path(self.spec.root).name}", root=self.spec.root)
+        tasks = {int(meta.tasks.loc[t, "task_index"]): str(t) for t in meta.tasks.index}
+        images, state, action, task_index, episode_end = [], [], [], [], []
+        offset = 0
+        for ep in eps:
+            table = reader.episode_table(ep)
+            state.append(
+                np.stack(table["observation.state"].to_numpy(zero_copy_only=False)).astype(np.float32)
+            )
+            action.append(np.stack(table["action"].to_numpy(zero_copy_only=False)).astype(np.float32))
+            task_index.append(table["task_index"].to_numpy())
+            views = []
+            for cam in self.spec.cameras:
+                frames = np.concatenate(list(reader.iter_frames(ep, cam)))
+                x = torch.from_numpy(frames).permute(0, 3, 1, 2).float() / 255.0
+                canvas = to_canvas(x, self.spec.image_size, self.spec.geometry)
+                views.append((canvas * 255.0).round().clamp(0, 255).to(torch.uint8).numpy())
+            images.append(np.stack(views, axis=1))
+            offset += ep.length
+            episode_end.append(np.full(ep.length, offset))
+        return {
+            "images": np.concatenate(images),
+            "state": np.concatenate(state),
+            "action": np.concatenate(action),
+            "task_index": np.concatenate(task_index),
+            "episode_end": np.concatenate(episode_end),
+            "tasks": tasks,
+        }
+
+
+class StreamBatches(Sampler[list[int]]):
+    """An endless, seeded stream of batches: epoch permutations laid end to end, cut every `batch_size`.
+
+    Global batch k depends only on (seed, k). A process yields global batches start, start + stride,
+    ...; with `start = step * world + rank` and `stride = world`, the processes of a DDP run split the
+    stream and a resumed run sees exactly the batches the uninterrupted run would have seen.
+    """
+
+    def __init__(self, n: int, batch_size: int, seed: int, start: int = 0, stride: int = 1):
+        if n == 0:
+            raise ConfigError("no training frames (empty episode selection)")
+        self.n, self.batch_size, self.seed, self.start, self.stride = n, batch_size, seed, start, stride
+        self._epoch: tuple[int, np.ndarray] | None = None
+
+    def _perm(self, epoch: int) -> np.ndarray:
+        if self._epoch is None or self._epoch[0] != epoch:
+            self._epoch = (epoch, np.random.default_rng([self.seed, epoch]).permutation(self.n))
+        return self._epoch[1]
+
+    def batch(self, k: int) -> list[int]:
+        """Global batch k."""
+        out: list[int] = []
+        pos = k * self.batch_size
+        while len(out) < self.batch_size:
+            epoch, offset = divmod(pos, self.n)
+            take = self._perm(epoch)[offset : offset + self.batch_size - len(out)]
+            out.extend(int(i) for i in take)
+            pos += len(take)
+        return out
+
+    def __iter__(self):
+        k = self.start
+        while True:
+            yield self.batch(k)
+            k += self.stride
+
+    def __len__(self) -> int:  # endless; DataLoader only needs a number for its bookkeeping
+        return 1 << 62
+
+
+def make_loader(dataset: TrainSet, sampler: Sampler, num_workers: int) -> DataLoader:
+    return DataLoader(
+        dataset,
+        batch_sampler=sampler,
+        num_workers=num_workers,
+        multiprocessing_context="spawn" if num_workers > 0 else None,
+        persistent_workers=num_workers > 0,
+        pin_memory=torch.cuda.is_available(),
+        prefetch_factor=4 if num_workers > 0 else None,
+        # Its own generator: iterating the loader must not draw from the global RNG a resume restores.
+        generator=torch.Generator(),
+    )
+
+
+def fixed_batches(n: int, batch_size: int, count: int, seed: int) -> list[list[int]]:
+    """The same `count` batches every time (held-out metrics comparable across steps and runs)."""
+    order = np.random.default_rng([seed, 7919]).permutation(n)
+    return [order[i : i + batch_size].tolist() for i in range(0, min(n, count * batch_size), batch_size)]
+
+
+def check_gaze_option(gaze: str) -> None:
+    if gaze in ("none", "uniform"):
+        return
+    if not Path(gaze).exists():
+        raise ConfigError(f"--gaze {gaze}: expected none, uniform or a sidecar directory (no such path)")

@@ -1,0 +1,105 @@
+"""Top-k attention-gaze overlap of a trained policy on a dataset's episodes (paper, Appendix C.1)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from gaze_train.attention import topk_overlap
+from gaze_train.checkpoint import CONFIG, load_policy, load_run_config, resolve_checkpoint
+from gaze_train.config import FitConfig
+from gaze_train.data import ItemSpec, TrainSet, open_sidecar, read_dataset
+from gaze_train.errors import ConfigError
+
+
+@dataclass
+class OverlapResult:
+    cameras: list[str]
+    k: int
+    indices: np.ndarray  # [n] global frame indices
+    overlap: np.ndarray  # [n, V], NaN where the gaze is not valid
+    attention: np.ndarray  # [n, V, P*P]
+    gaze: np.ndarray  # [n, V, P*P]
+
+    @property
+    def mean(self) -> float:
+        return float(np.nanmean(self.overlap)) if np.isfinite(self.overlap).any() else float("nan")
+
+    def per_camera(self) -> dict[str, tuple[float, float]]:
+        """camera -> (mean, standard deviation) over frames with valid gaze."""
+        return {
+            c: (float(np.nanmean(o)), float(np.nanstd(o)))
+            for c, o in zip(self.cameras, self.overlap.T, strict=True)
+        }
+
+
+def run_of(path: Path) -> FitConfig | None:
+    """The run config of a run directory or of a checkpoint inside one."""
+    for candidate in (path, path.parent.parent):
+        if (candidate / CONFIG).is_file():
+            return load_run_config(candidate)
+    return None
+
+
+def select_episodes(which: str, all_episodes: list[int], cfg: FitConfig | None) -> list[int]:
+    if which == "all":
+        return all_episodes
+    if which in ("train", "val"):
+        if cfg is None:
+            raise ConfigError(f"--episodes {which} needs a run directory (a bare checkpoint has no split)")
+        chosen = cfg.val_episodes_list if which == "val" else cfg.train_episodes_list
+        if not chosen:
+            raise ConfigError("the run holds out no episodes; use --episodes train or all")
+        return chosen
+    try:
+        return [int(e) for e in which.split(",")]
+    except ValueError:
+        raise ConfigError(f"--episodes {which!r}: expected val, train, all or comma-separated indices")
+
+
+@torch.no_grad()
+def measure_overlap(
+    run: Path,
+    dataset: Path,
+    gaze: Path,
+    k: int = 10,
+    episodes: str = "val",
+    batch_size: int = 32,
+    device: str = "cpu",
+) -> OverlapResult:
+    policy = load_policy(resolve_checkpoint(run), device)
+    info = read_dataset(dataset)
+    sidecar = open_sidecar(gaze, info, policy.cfg)
+    cfg = policy.cfg
+    chosen = select_episodes(episodes, info.episodes, run_of(Path(run)))
+    spec = ItemSpec(
+        str(dataset),
+        tuple(chosen),
+        tuple(cfg.cameras),
+        cfg.chunk,
+        cfg.image_size,
+        cfg.grid,
+        cfg.geometry,
+        str(gaze),
+    )
+    items = TrainSet(spec, info.reader)
+    del sidecar
+    out = {"index": [], "overlap": [], "attention": [], "gaze": []}
+    for start in range(0, len(items), batch_size):
+        batch = torch.utils.data.default_collate(
+            [items[i] for i in range(start, min(start + batch_size, len(items)))]
+        )
+        _, attn = policy.encode(batch["images"].to(device), batch["state"].to(device), batch["task"])
+        attn = attn.float().cpu()
+        o = topk_overlap(attn, batch["gaze"], k).numpy()
+        o[~batch["gaze_valid"].numpy()] = np.nan
+        out["index"].append(batch["index"].numpy())
+        out["overlap"].append(o)
+        out["attention"].append(attn.numpy())
+        out["gaze"].append(batch["gaze"].numpy())
+    return OverlapResult(
+        list(cfg.cameras), k, *(np.concatenate(out[key]) for key in ("index", "overlap", "attention", "gaze"))
+    )

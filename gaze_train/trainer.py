@@ -1,0 +1,330 @@
+"""`gaze-train fit`: L = L_action + lambda * KL(G || S), one loop that reads top to bottom.
+
+accelerate owns the devices: one CPU process by default, every GPU under `accelerate launch` or
+`torchrun` (DDP), bf16 autocast on CUDA. Each process draws its own share of one seeded batch stream
+(`StreamBatches`), so runs are reproducible and `--resume` continues exactly where a run stopped.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from gaze_train.attention import topk_overlap
+from gaze_train.checkpoint import (
+    CONFIG,
+    last_checkpoint,
+    load_run_config,
+    load_training_state,
+    save_checkpoint,
+)
+from gaze_train.config import FitConfig
+from gaze_train.data import (
+    DatasetInfo,
+    ItemSpec,
+    StreamBatches,
+    TrainSet,
+    check_gaze_option,
+    fixed_batches,
+    make_loader,
+    open_sidecar,
+    read_dataset,
+    split_episodes,
+)
+from gaze_train.errors import ConfigError, RunError
+from gaze_train.foveate import foveate
+from gaze_train.losses import gaze_kl
+from gaze_train.model import GazePolicy
+from gaze_train.model.language import build_vocab
+
+
+@dataclass
+class Run:
+    cfg: FitConfig
+    dir: Path
+    info: DatasetInfo
+
+
+def resolve(cfg: FitConfig) -> Run:
+    """Fill in what depends on the dataset (cameras, sizes, vocabulary, split) and check everything."""
+    if not cfg.dataset:
+        raise ConfigError("no dataset given")
+    check_gaze_option(cfg.gaze)
+    info = read_dataset(cfg.dataset)
+    p = cfg.policy
+    known = [c.key for c in info.reader.cameras]
+    if not p.cameras:
+        if cfg.uses_sidecar:
+            from gaze_prep.sidecar import GazeSidecar
+
+            p.cameras = [c for c in GazeSidecar(cfg.gaze).cameras if c in known]
+        else:
+            p.cameras = known
+    unknown = [c for c in p.cameras if c not in known]
+    if unknown or not p.cameras:
+        raise ConfigError(f"{cfg.dataset}: no camera(s) {unknown or p.cameras} (cameras: {', '.join(known)})")
+    p.state_dim, p.action_dim = info.state_dim, info.action_dim
+    if p.language == "learned" and not p.vocab:
+        p.vocab = build_vocab(info.tasks)
+    cfg.check()
+    if cfg.uses_sidecar:
+        open_sidecar(cfg.gaze, info, p)
+    if not cfg.train_episodes_list:
+        cfg.train_episodes_list, cfg.val_episodes_list = split_episodes(
+            info.episodes, cfg.val_episodes, cfg.seed
+        )
+    out = Path(cfg.output or Path("runs") / f"{Path(cfg.dataset).name}-{Path(cfg.gaze).name}")
+    cfg.output = str(out)
+    return Run(cfg, out, info)
+
+
+def start_run(cfg: FitConfig, resume: bool, overwrite: bool = False) -> Run:
+    """A new run directory with its config, or (resume) the existing run's config with a new step count."""
+    out = Path(cfg.output) if cfg.output else None
+    if resume:
+        if out is None or not (out / CONFIG).is_file():
+            raise RunError(f"--resume: no run at {out} (no {CONFIG}); start it without --resume")
+        saved = load_run_config(out)
+        saved.steps = cfg.steps  # the only thing a resumed run may change: train longer
+        run = resolve(saved)
+        run.cfg.save(out / CONFIG)
+        return run
+    run = resolve(cfg)
+    if (run.dir / CONFIG).exists() and not overwrite:
+        raise RunError(
+            f"{run.dir}: a run exists here; pass --resume to continue it or --overwrite to replace it"
+        )
+    if overwrite and run.dir.exists():
+        import shutil
+
+        shutil.rmtree(run.dir)
+    run.dir.mkdir(parents=True, exist_ok=True)
+    run.cfg.save(run.dir / CONFIG)
+    return run
+
+
+def item_spec(cfg: FitConfig, episodes: list[int], gaze: str | None = None) -> ItemSpec:
+    p = cfg.policy
+    return ItemSpec(
+        root=cfg.dataset,
+        episodes=tuple(episodes),
+        cameras=tuple(p.cameras),
+        chunk=p.chunk,
+        image_size=p.image_size,
+        grid=p.grid,
+        geometry=p.geometry,
+        gaze=cfg.gaze if gaze is None else gaze,
+        video_backend=cfg.video_backend,
+    )
+
+
+def lr_factor(step: int, warmup: int, total: int) -> float:
+    """Linear warm-up, then cosine decay to 10 % of the peak."""
+    if step < warmup:
+        return (step + 1) / warmup
+    progress = min(1.0, (step - warmup) / max(1, total - warmup))
+    return 0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * progress))
+
+
+def build_optimizer(policy: GazePolicy, cfg: FitConfig) -> torch.optim.Optimizer:
+    # No weight decay on norms, biases, embeddings of positions/types/views (all tensors below 2-D).
+    params = [p for p in policy.parameters() if p.requires_grad]
+    decay = [p for p in params if p.dim() >= 2]
+    rest = [p for p in params if p.dim() < 2]
+    groups = [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": rest, "weight_decay": 0.0}]
+    return torch.optim.AdamW(groups, lr=cfg.lr, betas=(0.9, 0.95))
+
+
+def to_device(batch: dict, device: torch.device) -> dict:
+    return {
+        k: v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v for k, v in batch.items()
+    }
+
+
+def step_losses(policy, batch: dict, cfg: FitConfig, lam: float, autocast) -> dict[str, torch.Tensor]:
+    """Forward one batch: action loss, KL and top-k overlap (the last two when the batch has gaze)."""
+    images = batch["images"]
+    if cfg.foveate:
+        images = foveate(images, batch["gaze"], batch["gaze_valid"], cfg.policy.grid, cfg.foveate_sigma)
+    with autocast():
+        action_loss, attn = policy(
+            images, batch["state"], batch["task"], batch["action"], batch["action_is_pad"]
+        )
+    out = {"action_loss": action_loss, "loss": action_loss}
+    if "gaze" in batch:
+        valid = batch["gaze_valid"]
+        kl = gaze_kl(batch["gaze"], attn if lam > 0 else attn.detach(), valid)
+        overlap = topk_overlap(attn.detach().float(), batch["gaze"], cfg.overlap_k)
+        out["kl"] = kl
+        out["overlap"] = (overlap * valid).sum() / valid.sum().clamp_min(1)
+        if lam > 0:
+            out["loss"] = action_loss + lam * kl
+    return out
+
+
+@torch.no_grad()
+def held_out_metrics(policy, dataset: TrainSet, cfg: FitConfig, device, autocast) -> dict[str, float]:
+    policy.eval()
+    totals: dict[str, list[float]] = {}
+    # The flow head draws noise: keep that out of the training RNG stream, which --resume restores.
+    cuda = [torch.cuda.current_device()] if torch.cuda.is_available() else []
+    with torch.random.fork_rng(devices=cuda):
+        for idx in fixed_batches(len(dataset), cfg.batch_size, cfg.eval_batches, cfg.seed):
+            batch = to_device(torch.utils.data.default_collate([dataset[i] for i in idx]), device)
+            for k, v in step_losses(policy, batch, cfg, 0.0, autocast).items():
+                totals.setdefault(k, []).append(float(v))
+    policy.train()
+    return {k: float(np.mean(v)) for k, v in totals.items()}
+
+
+def fit(
+    cfg: FitConfig,
+    resume: bool = False,
+    overwrite: bool = False,
+    progress: bool = True,
+    stop_after: int | None = None,
+) -> Path:
+    """Train (or continue) a run; returns the run directory."""
+    from accelerate import Accelerator
+    from accelerate.utils import set_seed
+
+    run = start_run(cfg, resume, overwrite)
+    cfg = run.cfg
+    precision = cfg.mixed_precision
+    if precision == "auto":
+        precision = "bf16" if torch.cuda.is_available() else "no"
+    trackers = ["tensorboard"] + (["wandb"] if cfg.wandb else [])
+    accelerator = Accelerator(mixed_precision=precision, log_with=trackers, project_dir=str(run.dir))
+    accelerator.init_trackers("logs", config=_flat(cfg.to_dict()))
+    set_seed(cfg.seed)
+
+    policy = GazePolicy(cfg.policy, run.info.stats).to(accelerator.device)
+    optimizer = build_optimizer(policy, cfg)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(
+        optimizer, lambda s: lr_factor(s, cfg.warmup_steps, cfg.steps)
+    )
+    start = 0
+    ckpt = last_checkpoint(run.dir) if resume else None
+    state = None
+    if ckpt is not None:
+        from safetensors.torch import load_file
+
+        policy.load_state_dict(load_file(ckpt / "model.safetensors"))
+        state = load_training_state(ckpt)
+        optimizer.load_state_dict(state["optimizer"])
+        scheduler.load_state_dict(state["scheduler"])
+        start = int(state["step"])
+    policy, optimizer = accelerator.prepare(policy, optimizer)
+    model = accelerator.unwrap_model(policy)
+
+    train_set = TrainSet(item_spec(cfg, cfg.train_episodes_list), run.info.reader, cfg.cache_frames)
+    val_set = None
+    if cfg.val_episodes_list:
+        val_set = TrainSet(item_spec(cfg, cfg.val_episodes_list), run.info.reader, cfg.cache_frames)
+    world, rank = accelerator.num_processes, accelerator.process_index
+    sampler = StreamBatches(len(train_set), cfg.batch_size, cfg.seed, start * world + rank, stride=world)
+    batches = iter(make_loader(train_set, sampler, cfg.num_workers))
+    if state is not None:  # restored last, so that nothing above draws from the restored streams
+        torch.set_rng_state(state["torch_rng"])
+        if torch.cuda.is_available() and "cuda_rng" in state:
+            torch.cuda.set_rng_state(state["cuda_rng"])
+
+    end = cfg.steps if stop_after is None else min(cfg.steps, stop_after)
+    metrics_file = (run.dir / "metrics.jsonl").open("a") if accelerator.is_main_process else None
+    bar = _progress(progress and accelerator.is_main_process)
+    task = bar.add_task("fit", total=cfg.steps, completed=start, loss="-", rate="-")
+    tick, tick_step = time.perf_counter(), start
+    policy.train()
+    with bar:
+        for step in range(start, end):
+            batch = to_device(next(batches), accelerator.device)
+            lam = cfg.lambda_at(step)
+            losses = step_losses(policy, batch, cfg, lam, accelerator.autocast)
+            optimizer.zero_grad(set_to_none=True)
+            accelerator.backward(losses["loss"])
+            if cfg.grad_clip > 0:
+                accelerator.clip_grad_norm_(policy.parameters(), cfg.grad_clip)
+            optimizer.step()
+            scheduler.step()
+
+            done = step + 1
+            if done % cfg.log_every == 0 or done == end:
+                now = time.perf_counter()
+                rate = (done - tick_step) / max(now - tick, 1e-9)
+                tick, tick_step = now, done
+                values = {k: float(v.detach()) for k, v in losses.items()}
+                values |= {"lambda": lam, "lr": scheduler.get_last_lr()[0], "steps_per_s": rate}
+                _log(accelerator, metrics_file, done, "train", values)
+                bar.update(task, completed=done, loss=f"{values['loss']:.4f}", rate=f"{rate:.2f}")
+            else:
+                bar.update(task, completed=done)
+            if (
+                val_set is not None
+                and (done % cfg.eval_every == 0 or done == end)
+                and accelerator.is_main_process
+            ):
+                _log(
+                    accelerator,
+                    metrics_file,
+                    done,
+                    "val",
+                    held_out_metrics(model, val_set, cfg, accelerator.device, accelerator.autocast),
+                )
+            if done % cfg.save_every == 0 or done == end:
+                accelerator.wait_for_everyone()
+                if accelerator.is_main_process:
+                    training_state = {
+                        "step": done,
+                        "optimizer": optimizer.state_dict(),
+                        "scheduler": scheduler.state_dict(),
+                        "torch_rng": torch.get_rng_state(),
+                    }
+                    if torch.cuda.is_available():
+                        training_state["cuda_rng"] = torch.cuda.get_rng_state()
+                    save_checkpoint(run.dir, done, model, training_state, cfg.keep_checkpoints)
+    if metrics_file is not None:
+        metrics_file.close()
+    accelerator.end_training()
+    return run.dir
+
+
+def _log(accelerator, metrics_file, step: int, split: str, values: dict[str, float]) -> None:
+    accelerator.log({f"{split}/{k}": v for k, v in values.items()}, step=step)
+    if metrics_file is not None:
+        metrics_file.write(json.dumps({"step": step, "split": split, **values}) + "\n")
+        metrics_file.flush()
+
+
+def _flat(d: dict, prefix: str = "") -> dict[str, float | int | str | bool]:
+    """TensorBoard's hparams take scalars only: nest with dots, lists as strings."""
+    out: dict = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out |= _flat(v, f"{prefix}{k}.")
+        elif isinstance(v, list):
+            out[f"{prefix}{k}"] = str(v)[:200]
+        elif v is None:
+            out[f"{prefix}{k}"] = "none"
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def _progress(enabled: bool):
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    return Progress(
+        TextColumn("[bold]fit[/]"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("loss {task.fields[loss]}"),
+        TextColumn("{task.fields[rate]} steps/s"),
+        TimeRemainingColumn(),
+        disable=not enabled,
+    )

@@ -1,0 +1,298 @@
+"""gaze-train fit: data join, policy attention, KL objective, checkpoints, resume, overlap, CLI."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+from helpers import annotate_fixations, edit_info
+from safetensors.torch import load_file
+from train_helpers import TINY_GRID, tiny_fit, tiny_policy
+from typer.testing import CliRunner
+
+from gaze_train.attention import topk_overlap
+from gaze_train.checkpoint import load_policy, resolve_checkpoint
+from gaze_train.cli import app
+from gaze_train.data import ItemSpec, StreamBatches, TrainSet, read_dataset
+from gaze_train.errors import ConfigError, GazeMismatchError
+from gaze_train.foveate import foveate
+from gaze_train.losses import gaze_kl
+from gaze_train.model import GazePolicy
+from gaze_train.overlap import measure_overlap
+from gaze_train.trainer import fit
+
+
+def train_cli(*args, expect: int = 0):
+    result = CliRunner().invoke(app, [str(a) for a in args])
+    assert result.exit_code == expect, f"exit {result.exit_code}\n{result.stdout}\n{result.stderr}"
+    return result
+
+
+@pytest.fixture
+def sidecar(tiny_dataset, tmp_path):
+    return annotate_fixations(tiny_dataset, tmp_path, "--patch-grid", str(TINY_GRID))
+
+
+def metrics(run, split="train"):
+    return [
+        r for r in map(json.loads, (run / "metrics.jsonl").read_text().splitlines()) if r["split"] == split
+    ]
+
+
+# --- data ---------------------------------------------------------------------------------------------
+
+
+def test_cached_items_equal_lerobot_items(tiny_dataset, sidecar):
+    info = read_dataset(tiny_dataset)
+    spec = ItemSpec(
+        str(tiny_dataset),
+        (1, 2),
+        tuple(c.key for c in info.reader.cameras),
+        chunk=6,
+        image_size=16,
+        grid=TINY_GRID,
+        geometry="pad-center",
+        gaze=str(sidecar),
+    )
+    streamed, cached = TrainSet(spec, info.reader), TrainSet(spec, info.reader, cache_frames=True)
+    assert len(streamed) == len(cached) == 7 + 15
+    for i in [0, 3, 6, 7, 20, 21]:  # episode starts and ends, where the action chunk is padded
+        a, b = streamed[i], cached[i]
+        assert a["index"] == b["index"] == 12 + i
+        assert a["task"] == b["task"]
+        assert torch.equal(a["action_is_pad"], b["action_is_pad"])
+        assert torch.allclose(a["action"], b["action"])
+        assert torch.equal(a["gaze"], b["gaze"]) and torch.equal(a["gaze_valid"], b["gaze_valid"])
+        assert (a["images"] - b["images"]).abs().max() <= 0.5 / 255 + 1e-6  # uint8 cache of the canvas
+    assert cached[6]["action_is_pad"].tolist() == [False, True, True, True, True, True]
+    # gaze rows are the sidecar's rows for the item's global index
+    assert torch.allclose(cached[0]["gaze"].sum(-1), torch.ones(2))
+
+
+def test_stream_batches_resume_and_shards():
+    full = StreamBatches(10, 4, seed=3)
+    stream = iter(full)
+    first = [next(stream) for _ in range(8)]
+    flat = [i for b in first for i in b]
+    assert sorted(flat[:10]) == sorted(flat[10:20]) == list(range(10))  # whole epochs, no repeats
+    resumed = iter(StreamBatches(10, 4, seed=3, start=5))
+    assert [next(resumed) for _ in range(3)] == first[5:]
+    rank0, rank1 = iter(StreamBatches(10, 4, 3, 0, stride=2)), iter(StreamBatches(10, 4, 3, 1, stride=2))
+    assert [
+        b
+        for pair in zip(*(([next(rank0) for _ in range(4)]), [next(rank1) for _ in range(4)]), strict=True)
+        for b in pair
+    ] == first
+
+
+# --- model and objective --------------------------------------------------------------------------------
+
+
+def tiny_model(**changes) -> GazePolicy:
+    torch.manual_seed(0)
+    cfg = tiny_policy(cameras=["a", "b"], state_dim=3, action_dim=2, vocab=["pick", "cube"], **changes)
+    return GazePolicy(cfg)
+
+
+@pytest.mark.parametrize("layers", ["last", "mean"])
+def test_kl_gradient_reaches_language_query_and_keys(layers):
+    model = tiny_model(attention_layers=layers)
+    images, state = torch.rand(3, 2, 3, 16, 16), torch.randn(3, 3)
+    _, attn = model.encode(images, state, ["pick cube", "pick", "cube cube"])
+    assert attn.shape == (3, 2, TINY_GRID * TINY_GRID)
+    assert torch.allclose(attn.sum(-1), torch.ones(3, 2), atol=1e-5)
+    gaze = torch.softmax(torch.randn(3, 2, TINY_GRID * TINY_GRID), -1)
+    gaze_kl(gaze, attn, torch.ones(3, 2, dtype=torch.bool)).backward()
+    d = model.cfg.dim
+    for q in model.q_lang:
+        assert q.weight.grad is not None and q.weight.grad.abs().sum() > 0
+    for block in model.blocks if layers == "mean" else model.blocks[-1:]:
+        assert block.qkv.weight.grad[d : 2 * d].abs().sum() > 0  # the key rows of the fused qkv
+    # S does not depend on the action head or the readout values: the KL leaves them untouched
+    assert all(p.grad is None for p in model.head.parameters())
+    assert model.value.weight.grad is None
+
+
+def test_attention_drives_the_action_pathway():
+    """Changing S alone (through Q_lang) changes the actions: S is not a side branch."""
+    model = tiny_model().eval()
+    images, state = torch.rand(2, 2, 3, 16, 16), torch.randn(2, 3)
+    before, attn_before = model.predict_chunk(images, state, ["pick cube"] * 2)
+    with torch.no_grad():
+        model.q_lang[0].weight.mul_(-5.0)
+    after, attn_after = model.predict_chunk(images, state, ["pick cube"] * 2)
+    assert not torch.allclose(attn_before, attn_after)
+    assert not torch.allclose(before, after)
+
+
+def test_kl_masks_invalid_views_and_is_zero_at_the_target():
+    g = torch.softmax(torch.randn(2, 2, 9), -1)
+    valid = torch.tensor([[True, False], [True, True]])
+    assert gaze_kl(g, g, valid).item() == pytest.approx(0.0, abs=1e-6)
+    other = torch.softmax(torch.randn(2, 2, 9), -1)
+    mixed = other.clone()
+    mixed[0, 1] = torch.softmax(torch.randn(9) * 10, -1)  # a wild attention on the invalid view
+    assert gaze_kl(g, other, valid).item() > 0
+    assert gaze_kl(g, mixed, valid).item() == pytest.approx(gaze_kl(g, other, valid).item(), rel=1e-6)
+    assert gaze_kl(g, other, torch.zeros(2, 2, dtype=torch.bool)).item() == 0.0
+
+
+def test_topk_overlap_hand_computed():
+    attn = torch.tensor([0.5, 0.3, 0.1, 0.1])
+    gaze = torch.tensor([0.0, 0.6, 0.4, 0.0])
+    assert topk_overlap(attn, gaze, k=1).item() == pytest.approx(0.0)
+    assert topk_overlap(attn, gaze, k=2).item() == pytest.approx(0.6)
+    assert topk_overlap(attn, torch.full((4,), 0.25), k=2).item() == pytest.approx(0.5)
+
+
+def test_foveate_keeps_the_gaze_peak_sharp():
+    images = torch.zeros(1, 2, 3, 32, 32)
+    images[..., ::2, :] = 1.0  # stripes: blurring moves every pixel toward 0.5
+    gaze = torch.zeros(1, 2, 16)
+    gaze[0, :, 0] = 1.0  # peak in the top-left patch
+    out = foveate(images, gaze, torch.tensor([[True, False]]), grid=4, sigma=0.1)
+    assert torch.allclose(out[0, 0, :, 2:4, 2:4], images[0, 0, :, 2:4, 2:4], atol=0.1)
+    assert (out[0, 0, :, 24:28, 24:28] - 0.5).abs().max() < 0.2
+    assert torch.equal(out[0, 1], images[0, 1])  # no valid gaze: left as it is
+
+
+@pytest.mark.parametrize("head", ["l1", "flow"])
+def test_select_action_needs_no_gaze(tiny_dataset, sidecar, tmp_path, head):
+    run = fit(
+        tiny_fit(tiny_dataset, tmp_path / "run", str(sidecar), steps=4, policy={"action_head": head}),
+        progress=False,
+    )
+    shutil.rmtree(sidecar)
+    policy = load_policy(run)
+    obs = {
+        "observation.images.front": np.random.randint(0, 255, (48, 64, 3), np.uint8),
+        "observation.images.wrist": np.random.randint(0, 255, (32, 32, 3), np.uint8),
+        "observation.state": np.zeros(2, np.float32),
+        "task": "a paraphrase with unknown words",
+    }
+    policy.reset()
+    first = policy.select_action(obs)
+    assert first.shape == (2,) and np.isfinite(first).all()
+    assert len(policy._queue) == policy.cfg.n_action_steps - 1
+    assert policy.last_attention.shape == (2, TINY_GRID * TINY_GRID)
+
+
+# --- training ---------------------------------------------------------------------------------------------
+
+
+def test_tiny_policy_overfits_tiny_dataset(tiny_dataset, tmp_path):
+    run = fit(
+        tiny_fit(tiny_dataset, tmp_path / "run", steps=150, val_episodes=0, warmup_steps=10), progress=False
+    )
+    losses = [m["action_loss"] for m in metrics(run)]
+    assert losses[-1] < 0.25 * losses[0], losses
+    assert (run / "checkpoints" / "last").read_text().strip() == "step-000150"
+    assert list((run / "logs").rglob("events.out.tfevents.*"))  # TensorBoard
+
+
+def test_gaze_kl_raises_topk_overlap(tiny_dataset, sidecar, tmp_path):
+    overlaps = {}
+    for lam in (0.0, 1.0):
+        run = fit(
+            tiny_fit(tiny_dataset, tmp_path / f"run-{lam}", str(sidecar), lambda_=lam, steps=60),
+            progress=False,
+        )
+        overlaps[lam] = measure_overlap(run, tiny_dataset, sidecar, k=2, episodes="train").mean
+        logged = metrics(run)
+        assert {"kl", "overlap", "action_loss"} <= set(logged[-1])
+        assert metrics(run, "val")  # held-out episode metrics
+    # chance level for k=2 of 16 tokens is 0.125; the KL pulls the top-2 attention onto the square
+    assert overlaps[1.0] > 0.6 and overlaps[1.0] > overlaps[0.0] + 0.4, overlaps
+
+
+def test_resume_continues_exactly(tiny_dataset, sidecar, tmp_path):
+    common = dict(steps=12, save_every=6, policy={"action_head": "flow"}, lambda_=0.5)
+    whole = fit(tiny_fit(tiny_dataset, tmp_path / "whole", str(sidecar), **common), progress=False)
+    parted = tmp_path / "parted"
+    fit(tiny_fit(tiny_dataset, parted, str(sidecar), **common), progress=False, stop_after=6)
+    assert resolve_checkpoint(parted).name == "step-000006"
+    fit(tiny_fit(tiny_dataset, parted, str(sidecar), **common), resume=True, progress=False)
+    a = load_file(resolve_checkpoint(whole) / "model.safetensors")
+    b = load_file(resolve_checkpoint(parted) / "model.safetensors")
+    assert a.keys() == b.keys()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_mismatched_sidecar_is_refused(tiny_dataset, sidecar, tmp_path):
+    with pytest.raises(GazeMismatchError, match="--patch-grid 8"):
+        fit(
+            tiny_fit(tiny_dataset, tmp_path / "r1", str(sidecar), policy={"grid": 8, "patch_px": 2}),
+            progress=False,
+        )
+    with pytest.raises(GazeMismatchError, match="geometry"):
+        fit(
+            tiny_fit(tiny_dataset, tmp_path / "r2", str(sidecar), policy={"geometry": "pad-center"}),
+            progress=False,
+        )
+    edit_info(tiny_dataset, fps=20)
+    result = train_cli(
+        "fit", tiny_dataset, "--gaze", sidecar, "--grid", TINY_GRID, "--output", tmp_path / "r3", expect=2
+    )
+    assert "does not match the dataset: fps differ" in result.stderr
+    assert not (tmp_path / "r3").exists()
+
+
+def test_fit_cli_config_file_resume_and_overlap(tiny_dataset, sidecar, tmp_path):
+    config = tmp_path / "fit.json"
+    config.write_text(
+        json.dumps(
+            {
+                "batch_size": 8,
+                "lr": 3e-3,
+                "cache_frames": True,
+                "log_every": 2,
+                "policy": {"grid": TINY_GRID, "patch_px": 4, "dim": 32, "depth": 1, "heads": 2},
+            }
+        )
+    )
+    out = tmp_path / "run"
+    args = ["fit", tiny_dataset, "--gaze", sidecar, "--config", config, "--output", out, "--no-progress"]
+    train_cli(*args, "--steps", 4)
+    saved = json.loads((out / "config.json").read_text())
+    assert saved["batch_size"] == 8 and saved["policy"]["depth"] == 1 and saved["lambda"] == 0.1
+    assert saved["val_episodes_list"] and set(saved["train_episodes_list"]).isdisjoint(
+        saved["val_episodes_list"]
+    )
+    assert "a run exists here" in train_cli(*args, "--steps", 4, expect=2).stderr
+    train_cli(*args, "--steps", 6, "--resume")
+    assert resolve_checkpoint(out).name == "step-000006"
+    last = (
+        train_cli("overlap", out, "--dataset", tiny_dataset, "--gaze", sidecar, "--k", 3)
+        .stdout.strip()
+        .splitlines()[-1]
+    )
+    assert 0.0 <= float(last) <= 1.0
+    config.write_text(json.dumps({"batch_sise": 8}))
+    assert "unknown field(s) batch_sise" in train_cli(*args, expect=2).stderr
+
+
+def test_uniform_gaze_and_foveate_variants_train(tiny_dataset, sidecar, tmp_path):
+    run = fit(tiny_fit(tiny_dataset, tmp_path / "u", "uniform", steps=5, log_every=1), progress=False)
+    logged = metrics(run)
+    assert logged[-1]["kl"] > 0 and logged[-1]["lambda"] == pytest.approx(0.1)
+    run = fit(
+        tiny_fit(tiny_dataset, tmp_path / "f", str(sidecar), steps=5, foveate=True, log_every=1),
+        progress=False,
+    )
+    assert metrics(run)[-1]["lambda"] == 0.0
+    with pytest.raises(ConfigError, match="--foveate needs gaze"):
+        fit(tiny_fit(tiny_dataset, tmp_path / "n", "none", foveate=True), progress=False)
+
+
+def test_minilm_language_is_frozen_and_not_saved():
+    model = tiny_model(language="minilm")
+    _, attn = model.encode(torch.rand(2, 2, 3, 16, 16), torch.randn(2, 3), ["pick up the cube", "grab it"])
+    assert attn.shape == (2, 2, TINY_GRID * TINY_GRID)
+    assert not any(k.startswith("language._encoder") for k in model.state_dict())
+    assert {k for k in model.state_dict() if k.startswith("language.")} == {
+        "language.proj.weight",
+        "language.proj.bias",
+    }
