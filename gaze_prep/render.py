@@ -88,19 +88,26 @@ def render_episode(
     cv2.imwrite(str(png), grid[..., ::-1])
     written = [png]
     if mp4:
-        import av
-
         for key, frames in videos.items():
             path = out / f"episode-{episode:06d}-{key.replace('/', '_')}.mp4"
-            with av.open(str(path), "w") as container:
-                stream = container.add_stream("mpeg4", rate=reader.fps)
-                stream.height, stream.width = frames[0].shape[0] // 2 * 2, frames[0].shape[1] // 2 * 2
-                stream.pix_fmt = "yuv420p"
-                for frame in frames:
-                    vf = av.VideoFrame.from_ndarray(frame[: stream.height, : stream.width], format="rgb24")
-                    for packet in stream.encode(vf):
-                        container.mux(packet)
-                for packet in stream.encode():
-                    container.mux(packet)
+            write_mp4(path, frames, reader.fps)
             written.append(path)
     return written
+
+
+def write_mp4(path: Path, frames: list[np.ndarray], fps: int) -> None:
+    """RGB uint8 frames -> an MPEG-4 file (even sizes, as yuv420p needs)."""
+    import av
+
+    with av.open(str(path), "w") as container:
+        stream = container.add_stream("mpeg4", rate=fps)
+        stream.height, stream.width = frames[0].shape[0] // 2 * 2, frames[0].shape[1] // 2 * 2
+        stream.pix_fmt = "yuv420p"
+        for frame in frames:
+            vf = av.VideoFrame.from_ndarray(
+                np.ascontiguousarray(frame[: stream.height, : stream.width]), format="rgb24"
+            )
+            for packet in stream.encode(vf):
+                container.mux(packet)
+        for packet in stream.encode():
+            container.mux(packet)

@@ -139,10 +139,90 @@ def overlap(
     typer.echo(f"{result.mean:.6f}")
 
 
+@app.command("eval")
+@friendly
+def eval_(
+    target: Annotated[
+        str | None, typer.Argument(help="Run directory or checkpoint (omit with --policy scripted/replay).")
+    ] = None,
+    suite: Annotated[
+        str | None,
+        typer.Option(
+            help="libero_spatial|libero_object|libero_goal|libero_10, robosuite:lift,stack,pickplace:milk ..."
+        ),
+    ] = None,
+    policy: Annotated[
+        str, typer.Option(help="checkpoint (TARGET), scripted (the experts) or replay (--dataset's actions).")
+    ] = "checkpoint",
+    dataset: Annotated[
+        Path | None, typer.Option(help="replay: a dataset from `gaze-train sim record`.")
+    ] = None,
+    episodes_per_task: Annotated[int, typer.Option(help="Episodes (seeds / init states) per task.")] = 5,
+    workers: Annotated[int, typer.Option(help="Processes, each with its own renderer.")] = 1,
+    seed: Annotated[
+        int | None, typer.Option(help="First seed [LIBERO: 0 = init state 0; robosuite: 100000].")
+    ] = None,
+    max_steps: Annotated[int | None, typer.Option(help="Step limit [scene default].")] = None,
+    size: Annotated[int | None, typer.Option(help="Image size [the training dataset's].")] = None,
+    missing_view: Annotated[
+        str | None,
+        typer.Option(help="Blank this camera (scene name, e.g. robot0_eye_in_hand, or dataset key)."),
+    ] = None,
+    paraphrase: Annotated[bool, typer.Option(help="Rewrite instructions with verb substitutions.")] = False,
+    perturb: Annotated[str | None, typer.Option(help="lighting | noise.")] = None,
+    output: Annotated[Path | None, typer.Option(help="Result folder [RUN_DIR/eval, else eval/].")] = None,
+    video_dir: Annotated[Path | None, typer.Option(help="Write videos (attention overlaid) here.")] = None,
+    videos_per_task: Annotated[int, typer.Option(help="Episodes per task with a video.")] = 1,
+    progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
+) -> None:
+    """Closed-loop success per task with 95 % intervals; writes eval-PROTOCOL.json and .md."""
+    from gaze_train.errors import ConfigError
+    from gaze_train.evaluate import EvalSettings, evaluate, parse_suite, write_result
+
+    if policy == "checkpoint" and target is None:
+        raise ConfigError("give a run directory or checkpoint, or --policy scripted / replay")
+    if policy == "replay" and dataset is None:
+        raise ConfigError("--policy replay needs --dataset DIR")
+    if policy != "replay" and not suite:
+        raise ConfigError("--suite is required (e.g. libero_spatial or robosuite:lift)")
+    settings = EvalSettings(
+        policy=policy,
+        checkpoint=target,
+        dataset=None if dataset is None else str(dataset),
+        tasks=parse_suite(suite) if suite else [],
+        episodes_per_task=episodes_per_task,
+        workers=workers,
+        seed=seed,
+        size=size,
+        max_steps=max_steps,
+        missing_view=missing_view,
+        paraphrase=paraphrase,
+        perturb=perturb,
+        video_dir=None if video_dir is None else str(video_dir),
+        videos_per_task=videos_per_task,
+    )
+    result = evaluate(settings, progress=progress)
+    if output is None:
+        output = (
+            Path(target) / "eval" if target and (Path(target) / "config.json").is_file() else Path("eval")
+        )
+    name = Path(target).name if target else policy
+    json_path, md_path = write_result(result, output, name)
+    typer.echo(md_path.read_text())
+    typer.echo(f"wrote {json_path} and {md_path}")
+    overall = result["overall"]
+    typer.echo(f"success rate: {overall['rate']:.1%} ({overall['successes']}/{overall['episodes']})")
+
+
 @sim.command("record")
 @friendly
 def sim_record(
-    task: Annotated[str, typer.Option(help="lift, stack, pickplace or pickplace:<milk|bread|cereal|can>.")],
+    task: Annotated[
+        str,
+        typer.Option(
+            help="lift, stack, pick, pick:<red|green>, pickplace, pickplace:<milk|bread|cereal|can> or <libero suite>:<id>."
+        ),
+    ],
     episodes: Annotated[int, typer.Option(help="Successful episodes to keep.")],
     out: Annotated[Path, typer.Option(help="New dataset directory.")],
     cameras: Annotated[

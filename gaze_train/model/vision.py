@@ -57,13 +57,15 @@ def sincos_2d(grid: int, dim: int) -> torch.Tensor:
 
 
 class PatchTrunk(nn.Module):
-    """A small conv stem, then one token per `patch_px` square: cheap enough to train on CPU."""
+    """One token per `patch_px` square: a stride-2 conv stem, then a patchifying conv. Cheap enough to
+    train on CPU: a full-resolution stem made a demo-sized training step about 7x slower."""
 
     def __init__(self, dim: int, patch_px: int):
         super().__init__()
-        width = min(64, dim)
-        self.stem = nn.Sequential(nn.Conv2d(3, width, 3, padding=1), nn.GELU())
-        self.patchify = nn.Conv2d(width, dim, patch_px, stride=patch_px)
+        width = min(32, dim)
+        stride = 2 if patch_px % 2 == 0 else 1
+        self.stem = nn.Sequential(nn.Conv2d(3, width, 3, stride=stride, padding=1), nn.GELU())
+        self.patchify = nn.Conv2d(width, dim, patch_px // stride, stride=patch_px // stride)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.patchify(self.stem(x))

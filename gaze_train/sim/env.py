@@ -32,6 +32,7 @@ DEFAULT_CAMERAS = {
     "observation.images.wrist_image": "robot0_eye_in_hand",
 }
 PICKPLACE_OBJECTS = ("milk", "bread", "cereal", "can")
+PICK_COLOURS = ("red", "green")  # robosuite Stack: cubeA is red, cubeB green
 
 
 @dataclass(frozen=True)
@@ -46,20 +47,26 @@ class TaskSpec:
 
 
 def resolve_task(name: str, seed: int = 0) -> TaskSpec:
-    """`lift`, `stack`, `pickplace` (the object follows from the seed: language decides the target)
-    or `pickplace:<object>`."""
+    """`lift`, `stack`, `pick` (lift the red or green cube of the Stack scene), `pickplace` (the object
+    follows from the seed: language decides the target), `pick:<colour>` or `pickplace:<object>`."""
     base, _, arg = name.partition(":")
     if base == "lift":
         return TaskSpec(name, "Lift", "pick up the red cube")
     if base == "stack":
         return TaskSpec(name, "Stack", "stack the red cube on the green cube")
+    if base == "pick":  # the Stack scene's two cubes; only the instruction says which one to lift
+        target = arg or PICK_COLOURS[seed % len(PICK_COLOURS)]
+        if target not in PICK_COLOURS:
+            raise GazePrepError(f"pick:{target}: cubes are {', '.join(PICK_COLOURS)}")
+        return TaskSpec(name, "Stack", f"pick up the {target} cube", target=target)
     if base == "pickplace":
         target = arg or PICKPLACE_OBJECTS[seed % len(PICKPLACE_OBJECTS)]
         if target not in PICKPLACE_OBJECTS:
             raise GazePrepError(f"pickplace:{target}: objects are {', '.join(PICKPLACE_OBJECTS)}")
         return TaskSpec(name, "PickPlace", f"put the {target} in its bin", {"single_object_mode": 0}, target)
     raise GazePrepError(
-        f"unknown task {name!r}: use lift, stack, pickplace, pickplace:<object> or <libero suite>:<id>"
+        f"unknown task {name!r}: use lift, stack, pick, pick:<colour>, pickplace, pickplace:<object> "
+        "or <libero suite>:<id>"
     )
 
 
@@ -149,6 +156,9 @@ class SimEnv:
         return self.observation()
 
     def success(self) -> bool:
+        if self.spec.env_name == "Stack" and self.spec.target:  # pick: the named cube 4 cm above the table
+            table = self.env.model.mujoco_arena.table_offset[2]
+            return bool(self.object_positions()[0][2] > table + 0.04)
         ok = bool(self.env._check_success())
         if self.spec.env_name == "PickPlace":  # only the object the instruction names has to be in its bin
             return bool(self.env.objects_in_bins[self.object_id(self.spec.target)])
@@ -170,12 +180,16 @@ class SimEnv:
         return [o.name.lower() for o in self.env.objects].index(name)
 
     def object_positions(self) -> np.ndarray:
-        """Task-relevant 3-D points: lift [cube]; stack [cubeA, cubeB]; pickplace [object, its bin]."""
+        """Task-relevant 3-D points: lift [cube]; stack [cubeA, cubeB]; pick [named cube, other cube];
+        pickplace [object, its bin]."""
         o = self.obs
         if self.spec.env_name == "Lift":
             return np.asarray(o["cube_pos"], np.float64)[None]
         if self.spec.env_name == "Stack":
-            return np.stack([o["cubeA_pos"], o["cubeB_pos"]]).astype(np.float64)
+            cubes = [o["cubeA_pos"], o["cubeB_pos"]]
+            if self.spec.target == "green":  # pick: the named cube first
+                cubes.reverse()
+            return np.stack(cubes).astype(np.float64)
         i = self.object_id(self.spec.target)
         name = self.env.objects[i].name
         return np.stack([o[f"{name}_pos"], self.env.target_bin_placements[i]]).astype(np.float64)

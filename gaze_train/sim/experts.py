@@ -35,7 +35,7 @@ class ScriptedExpert:
             "libero_spatial:"
         ):
             raise GazePrepError(
-                f"no scripted expert for {env.task!r} yet (lift, stack, pickplace, libero_spatial:<id>)"
+                f"no scripted expert for {env.task!r} yet (lift, stack, pick, pickplace, libero_spatial:<id>)"
             )
         self.env = env
         self.phase = 0
@@ -50,7 +50,7 @@ class ScriptedExpert:
         o = obs["objects"]
         name = self.env.spec.env_name
         above = np.array([0, 0, 0.10])
-        if name == "Lift":
+        if name == "Lift" or (name == "Stack" and self.env.spec.target):  # lift / pick the named cube
             cube = o[0]
             return [
                 Phase(cube + above, OPEN, 0.02),

@@ -1,0 +1,427 @@
+"""`gaze-train eval`: closed-loop rollouts in robosuite and LIBERO scenes, success per task.
+
+Episodes are (task, seed) jobs. `--workers K` runs them in K spawned processes, each with its own
+renderer, policy copy and one scene per task. LIBERO seeds are the benchmark's init states (seed k ->
+init state k % 50, so seeds 0..49 are LIBERO's own evaluation episodes); robosuite seeds start at 100000
+unless given, so they never coincide with recorded demonstrations (whose seeds start at 0).
+
+Policies: a trained checkpoint; `scripted` (the experts of `gaze_train.sim.experts`) and `replay` (a
+recorded dataset's actions from its seeds) check the harness itself: they must reach their known success.
+
+Robustness protocols (the paper's appendix D), applied at inference only:
+- `missing_view`: one camera's frames replaced by a black image;
+- `paraphrase`: instructions rewritten by verb substitution (table in `paraphrases.json`);
+- `perturb="lighting"`: the scene's lights dimmed and tinted; `perturb="noise"`: Gaussian sensor noise.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from gaze_train.errors import ConfigError
+
+PARAPHRASES = Path(__file__).with_name("paraphrases.json")
+ROBOSUITE_SEED = 100_000
+LIBERO_TASKS_PER_SUITE = 10
+NOISE_STD = 0.05  # sensor noise, in units of the full intensity range
+LIGHT_SCALE = (0.45, 0.4, 0.3)  # diffuse light multipliers per channel: dimmer and warmer
+
+
+@dataclass
+class EvalSettings:
+    policy: str = "checkpoint"  # checkpoint | scripted | replay
+    checkpoint: str | None = None  # run directory or checkpoint directory
+    dataset: str | None = None  # replay: the recorded dataset
+    tasks: list[str] = field(default_factory=list)
+    episodes_per_task: int = 5
+    workers: int = 1
+    seed: int | None = None
+    size: int | None = None  # image size [default: the training dataset's, else 128]
+    cameras: dict[str, str] | None = None  # dataset key -> scene camera
+    control_freq: int = 20
+    max_steps: int | None = None
+    missing_view: str | None = None
+    paraphrase: bool = False
+    perturb: str | None = None  # lighting | noise
+    video_dir: str | None = None
+    videos_per_task: int = 1
+    device: str = "cpu"
+
+    @property
+    def protocol(self) -> str:
+        parts = []
+        if self.missing_view:
+            parts.append(f"missing-{self.missing_view.split('.')[-1]}")
+        if self.paraphrase:
+            parts.append("paraphrase")
+        if self.perturb:
+            parts.append(self.perturb)
+        return "+".join(parts) or "standard"
+
+
+# --- what to run -----------------------------------------------------------------------------------------
+
+
+def parse_suite(suite: str) -> list[str]:
+    """`libero_spatial` -> its 10 tasks; `robosuite:lift,stack` -> [lift, stack]; a task name -> itself."""
+    from gaze_train.sim.env import LIBERO_SUITES
+
+    if suite in LIBERO_SUITES:
+        return [f"{suite}:{i}" for i in range(LIBERO_TASKS_PER_SUITE)]
+    if suite.startswith("robosuite:"):
+        tasks = [t.strip() for t in suite.removeprefix("robosuite:").split(",") if t.strip()]
+        if not tasks:
+            raise ConfigError("--suite robosuite: name the tasks, e.g. robosuite:lift,stack")
+        return tasks
+    return [t.strip() for t in suite.split(",") if t.strip()]
+
+
+def first_seed(task: str, seed: int | None) -> int:
+    if seed is not None:
+        return seed
+    return 0 if task.startswith("libero") else ROBOSUITE_SEED
+
+
+def episode_jobs(s: EvalSettings) -> list[dict[str, Any]]:
+    if s.policy == "replay":
+        meta = _sim_meta(Path(s.dataset))
+        episodes = meta["episodes"][: s.episodes_per_task] if s.episodes_per_task > 0 else meta["episodes"]
+        return [
+            {
+                "task": meta["task"],
+                "seed": e["seed"],
+                "episode_index": e["episode_index"],
+                "video": i < s.videos_per_task,
+            }
+            for i, e in enumerate(episodes)
+        ]
+    return [
+        {"task": task, "seed": first_seed(task, s.seed) + k, "video": k < s.videos_per_task}
+        for task in s.tasks
+        for k in range(s.episodes_per_task)
+    ]
+
+
+def _sim_meta(dataset: Path) -> dict:
+    path = dataset / "meta" / "sim.json"
+    if not path.is_file():
+        raise ConfigError(f"{dataset}: no meta/sim.json; only datasets from `gaze-train sim record` replay")
+    return json.loads(path.read_text())
+
+
+def scene_defaults(s: EvalSettings) -> EvalSettings:
+    """Image size, cameras and control rate of the dataset the policy learned from (when it was recorded here)."""
+    dataset = s.dataset
+    if s.policy == "checkpoint" and dataset is None:
+        from gaze_train.overlap import run_of
+
+        cfg = run_of(Path(s.checkpoint))
+        dataset = cfg.dataset if cfg else None
+    meta = _sim_meta(Path(dataset)) if dataset and (Path(dataset) / "meta" / "sim.json").is_file() else {}
+    if s.size is None:
+        s.size = int(meta.get("size", 128))
+    if s.cameras is None and meta.get("cameras"):
+        s.cameras = dict(meta["cameras"])
+    if "control_freq" in meta:
+        s.control_freq = int(meta["control_freq"])
+    return s
+
+
+# --- protocols -------------------------------------------------------------------------------------------
+
+
+def paraphrase(instruction: str, seed: int, table: dict[str, list[str]] | None = None) -> str:
+    """Replace each verb phrase of the table by one of its substitutes (the choice follows the seed).
+
+    One regex pass over all phrases, longest first ("pick up" before "pick"), so substituted words are
+    never substituted again.
+    """
+    table = table if table is not None else json.loads(PARAPHRASES.read_text())["verbs"]
+    rng = np.random.default_rng(seed)
+    phrases = sorted(table, key=len, reverse=True)
+    pattern = re.compile(r"\b(" + "|".join(re.escape(p) for p in phrases) + r")\b")
+    return pattern.sub(lambda m: table[m.group(1)][int(rng.integers(len(table[m.group(1)])))], instruction)
+
+
+def resolve_view(view: str, cameras: dict[str, str]) -> str:
+    """A dataset key or a scene camera name -> the dataset key."""
+    if view in cameras:
+        return view
+    for key, scene in cameras.items():
+        if scene == view:
+            return key
+    raise ConfigError(
+        f"--missing-view {view}: cameras are {', '.join(f'{k} ({v})' for k, v in cameras.items())}"
+    )
+
+
+def apply_lighting(env) -> None:
+    model = env.sim.model
+    if not hasattr(env, "_light_original"):
+        env._light_original = model.light_diffuse.copy()
+    model.light_diffuse[:] = env._light_original * np.asarray(LIGHT_SCALE)
+
+
+def perturb_observation(obs: dict, s: EvalSettings, cameras: list[str], rng: np.random.Generator) -> dict:
+    out = dict(obs)
+    for key in cameras:
+        if key not in out:
+            continue
+        if s.perturb == "noise":
+            noisy = out[key].astype(np.float32) + rng.normal(0, NOISE_STD * 255, out[key].shape)
+            out[key] = noisy.clip(0, 255).astype(np.uint8)
+        if s.missing_view and key == s.missing_view:
+            out[key] = np.zeros_like(out[key])
+    return out
+
+
+# --- one episode -----------------------------------------------------------------------------------------
+
+
+class Worker:
+    """Everything one process needs: the policy (loaded once) and a scene per task (built on first use)."""
+
+    def __init__(self, s: EvalSettings):
+        self.s = s
+        self.envs: dict[str, Any] = {}
+        self.policy = None
+        if s.policy == "checkpoint":
+            import torch
+
+            from gaze_train.checkpoint import load_policy
+
+            torch.set_num_threads(max(1, (os.cpu_count() or 1) // max(1, s.workers)))
+            self.policy = load_policy(s.checkpoint, s.device)
+        self.replay_actions: dict[int, np.ndarray] = {}
+
+    def env(self, task: str):
+        if task not in self.envs:
+            from gaze_train.sim.env import make_env
+
+            render = self.s.policy == "checkpoint" or bool(self.s.video_dir)
+            self.envs[task] = make_env(
+                task, self.s.cameras, self.s.size, self.s.control_freq, self.s.max_steps, render
+            )
+        return self.envs[task]
+
+    def actions_of(self, episode_index: int) -> np.ndarray:
+        if episode_index not in self.replay_actions:
+            from gaze_prep.lerobot_io import LeRobotReader
+
+            reader = LeRobotReader.open(self.s.dataset)
+            table = reader.episode_table(reader.episode(episode_index))
+            self.replay_actions[episode_index] = np.asarray(table["action"].to_pylist(), np.float32)
+        return self.replay_actions[episode_index]
+
+    def run(self, job: dict[str, Any]) -> dict[str, Any]:
+        s, env = self.s, self.env(job["task"])
+        rng = np.random.default_rng(job["seed"])
+        obs = env.reset(job["seed"])
+        if s.perturb == "lighting":
+            apply_lighting(env)
+            obs = env.observation() if not env.render else _rerender(env)
+        instruction = paraphrase(env.instruction, job["seed"]) if s.paraphrase else env.instruction
+        act = self._actor(env, job, instruction)
+        frames: list[np.ndarray] = []
+        success = False
+        while env.steps < env.max_steps:
+            seen = perturb_observation(obs, s, list(env.cameras), rng)
+            action = act(seen)
+            if job["video"] and s.video_dir and env.render:
+                frames.append(self._video_frame(seen, list(env.cameras)))
+            obs = env.step(action)
+            if env.success():
+                success = True
+                break
+        result = {**job, "instruction": instruction, "success": success, "steps": env.steps}
+        if frames:
+            result["video_path"] = str(self._write_video(job, frames, env.control_freq))
+        return result
+
+    def _actor(self, env, job: dict[str, Any], instruction: str):
+        if self.s.policy == "scripted":
+            from gaze_train.sim.experts import ScriptedExpert
+
+            expert = ScriptedExpert(env)
+            return expert.act
+        if self.s.policy == "replay":
+            actions = self.actions_of(job["episode_index"])
+            zero = np.zeros(actions.shape[1], np.float32)
+            return lambda obs: actions[env.steps] if env.steps < len(actions) else zero
+        policy = self.policy
+        policy.reset()
+
+        def act(obs: dict) -> np.ndarray:
+            observation = {k: obs[k] for k in policy.cfg.cameras}
+            observation |= {"observation.state": obs["state"], "task": instruction}
+            return np.clip(policy.select_action(observation), -1.0, 1.0)
+
+        return act
+
+    def _video_frame(self, obs: dict, cameras: list[str]) -> np.ndarray:
+        from gaze_prep.render import overlay, patches_to_frame
+
+        tiles = []
+        for key in cameras:
+            frame = obs[key]
+            attn = self.policy.last_attention if self.policy is not None else None
+            if attn is not None and key in self.policy.cfg.cameras:
+                i = self.policy.cfg.cameras.index(key)
+                heat = patches_to_frame(
+                    attn[i].numpy(), self.policy.cfg.grid, frame.shape[:2], self.policy.cfg.geometry
+                )
+                frame = overlay(frame, heat.astype(np.float32), None)
+            tiles.append(frame)
+        return np.concatenate(tiles, axis=1)
+
+    def _write_video(self, job: dict[str, Any], frames: list[np.ndarray], fps: int) -> Path:
+        from gaze_prep.render import write_mp4
+
+        out = Path(self.s.video_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        path = out / f"{job['task'].replace(':', '-')}-seed{job['seed']}.mp4"
+        write_mp4(path, frames, fps)
+        return path
+
+
+def _rerender(env) -> dict:
+    # Changed lights show only in a new render: ask robosuite for fresh observations of the same state.
+    robosuite_env = getattr(env.env, "env", env.env)  # LIBERO wraps the robosuite environment once more
+    env.obs = robosuite_env._get_observations(force_update=True)
+    return env.observation()
+
+
+_WORKER: Worker | None = None
+
+
+def _init_worker(settings: dict[str, Any]) -> None:
+    global _WORKER
+    _WORKER = Worker(EvalSettings(**settings))
+
+
+def _run_job(job: dict[str, Any]) -> dict[str, Any]:
+    return _WORKER.run(job)
+
+
+# --- the whole evaluation --------------------------------------------------------------------------------
+
+
+def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95 % Wilson score interval of a success rate (sensible at 0/n and n/n, unlike the normal one)."""
+    if n == 0:
+        return (0.0, 1.0)
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def summarise(results: list[dict[str, Any]]) -> dict[str, Any]:
+    tasks: dict[str, dict[str, Any]] = {}
+    for r in results:
+        t = tasks.setdefault(
+            r["task"], {"instruction": r["instruction"], "episodes": 0, "successes": 0, "steps": []}
+        )
+        t["episodes"] += 1
+        t["successes"] += int(r["success"])
+        t["steps"].append(r["steps"])
+    for t in tasks.values():
+        t["rate"] = t["successes"] / t["episodes"]
+        t["ci95"] = list(wilson(t["successes"], t["episodes"]))
+        t["mean_steps"] = float(np.mean(t.pop("steps")))
+    n, k = len(results), sum(int(r["success"]) for r in results)
+    overall = {"episodes": n, "successes": k, "rate": k / max(n, 1), "ci95": list(wilson(k, n))}
+    return {"tasks": tasks, "overall": overall}
+
+
+def evaluate(s: EvalSettings, progress: bool = True) -> dict[str, Any]:
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    if s.policy not in ("checkpoint", "scripted", "replay"):
+        raise ConfigError(f"--policy {s.policy}: expected a checkpoint, scripted or replay")
+    if s.perturb not in (None, "lighting", "noise"):
+        raise ConfigError(f"--perturb {s.perturb}: expected lighting or noise")
+    s = scene_defaults(s)
+    if s.policy == "checkpoint":
+        from gaze_train.checkpoint import resolve_checkpoint
+
+        resolve_checkpoint(s.checkpoint)  # fail before starting workers
+    jobs = episode_jobs(s)
+    if not jobs:
+        raise ConfigError("nothing to evaluate: no tasks (--suite) or no episodes")
+    if s.missing_view:
+        from gaze_train.sim.env import DEFAULT_CAMERAS
+
+        s.missing_view = resolve_view(s.missing_view, s.cameras or DEFAULT_CAMERAS)
+    results: list[dict[str, Any]] = []
+    columns = [
+        TextColumn("[bold]eval[/]"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[wins]} successes"),
+        TimeRemainingColumn(),
+    ]
+    with Progress(*columns, disable=not progress) as bar:
+        task = bar.add_task("", total=len(jobs), wins=0)
+
+        def done(result: dict[str, Any]) -> None:
+            results.append(result)
+            bar.update(task, advance=1, wins=sum(r["success"] for r in results))
+
+        if s.workers <= 1:
+            worker = Worker(s)
+            for job in jobs:
+                done(worker.run(job))
+        else:
+            import multiprocessing as mp
+
+            with ProcessPoolExecutor(s.workers, mp.get_context("spawn"), _init_worker, (asdict(s),)) as pool:
+                for result in pool.map(_run_job, jobs):
+                    done(result)
+    summary = summarise(results)
+    return {
+        "policy": s.policy,
+        "checkpoint": s.checkpoint,
+        "protocol": s.protocol,
+        "settings": asdict(s),
+        **summary,
+        "episodes": results,
+    }
+
+
+def markdown_table(columns: dict[str, dict[str, Any]]) -> str:
+    """Rows = tasks, columns = runs (the paper's layout): `rate % (k/n)` per cell, plus a mean row."""
+    names = list(columns)
+    tasks = sorted({t for c in columns.values() for t in c["tasks"]})
+    lines = ["| task | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+    for t in tasks:
+        cells = []
+        for n in names:
+            r = columns[n]["tasks"].get(t)
+            cells.append(f"{100 * r['rate']:.0f} % ({r['successes']}/{r['episodes']})" if r else "-")
+        instruction = next(c["tasks"][t]["instruction"] for c in columns.values() if t in c["tasks"])
+        lines.append(f"| {t} ({instruction}) | " + " | ".join(cells) + " |")
+    means = [
+        f"**{100 * columns[n]['overall']['rate']:.0f} %** ({columns[n]['overall']['successes']}/{columns[n]['overall']['episodes']})"
+        for n in names
+    ]
+    lines.append("| **all** | " + " | ".join(means) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def write_result(result: dict[str, Any], out: Path, name: str) -> tuple[Path, Path]:
+    out.mkdir(parents=True, exist_ok=True)
+    stem = out / f"eval-{result['protocol']}"
+    json_path, md_path = stem.with_suffix(".json"), stem.with_suffix(".md")
+    json_path.write_text(json.dumps(result, indent=2) + "\n")
+    md_path.write_text(f"# {name}: {result['protocol']}\n\n" + markdown_table({name: result}))
+    return json_path, md_path
