@@ -85,7 +85,11 @@ def load_policy(path: str | Path, device: str | torch.device = "cpu") -> GazePol
     except (FileNotFoundError, TypeError, json.JSONDecodeError) as exc:
         raise RunError(f"{ckpt / POLICY}: cannot read the policy config ({exc})")
     policy = GazePolicy(cfg)
-    policy.load_state_dict(load_file(ckpt / WEIGHTS), strict=True)
+    try:
+        policy.load_state_dict(load_file(ckpt / WEIGHTS), strict=True)
+    except RuntimeError as exc:  # keys or shapes of another architecture (or another gaze-vla version)
+        first = str(exc).strip().splitlines()[1:2] or [str(exc)]
+        raise RunError(f"{ckpt / WEIGHTS}: weights do not fit the policy in {POLICY} ({first[0].strip()})")
     return policy.to(device).eval()
 
 

@@ -129,13 +129,36 @@ def overlap(
         str, typer.Option(help="val (the run's held-out episodes), train, all, or indices 0,3,7.")
     ] = "val",
     batch_size: Annotated[int, typer.Option(help="Frames per forward pass.")] = 32,
+    figures: Annotated[
+        Path | None, typer.Option(help="Write a per-camera box plot and per-frame figure grids here.")
+    ] = None,
+    baseline: Annotated[
+        Path | None, typer.Option(help="A baseline run (e.g. lambda 0) shown next to this one in --figures.")
+    ] = None,
+    frames: Annotated[int, typer.Option(help="Frames drawn in --figures.")] = 4,
 ) -> None:
-    """Gaze mass inside the policy's k most attended patches, per camera; the last line is the mean."""
+    """Gaze mass inside the policy's k most attended patches, per camera; the last line is the mean.
+
+    Run directories also get RUN_DIR/overlap-kK.json, which `gaze-train report` reads."""
+    import json
+
     from gaze_train.overlap import measure_overlap
+    from gaze_train.report import overlap_figures, overlap_summary
 
     result = measure_overlap(run, dataset, gaze, k, episodes, batch_size)
+    summary = overlap_summary(result, run, episodes)
+    if (run / "config.json").is_file():
+        (run / f"overlap-k{k}.json").write_text(json.dumps(summary, indent=2) + "\n")
+    if figures is not None:
+        base = None
+        if baseline is not None:
+            same = ",".join(str(e) for e in result.episodes)
+            base = measure_overlap(baseline, dataset, gaze, k, same, batch_size)
+        written = overlap_figures(result, figures, result.items.spec.grid, base, frames)
+        typer.echo(f"wrote {len(written)} figures to {figures}")
     for cam, (mean, std) in result.per_camera().items():
         typer.echo(f"{cam}: {mean:.4f} +- {std:.4f} over {len(result.indices)} frames")
+    typer.echo(f"chance level (uniform attention): {summary['chance']:.4f}")
     typer.echo(f"{result.mean:.6f}")
 
 
@@ -212,6 +235,20 @@ def eval_(
     typer.echo(f"wrote {json_path} and {md_path}")
     overall = result["overall"]
     typer.echo(f"success rate: {overall['rate']:.1%} ({overall['successes']}/{overall['episodes']})")
+
+
+@app.command()
+@friendly
+def report(
+    runs: Annotated[list[Path], typer.Argument(help="Run directories to compare.")],
+    out: Annotated[Path, typer.Option(help="Folder for report.md and its PNG plots.")] = Path("report"),
+) -> None:
+    """Markdown + PNG comparison of runs: learning curves, success per task, attention-gaze overlap."""
+    from gaze_train.report import write_report
+
+    path = write_report(runs, out)
+    typer.echo(path.read_text())
+    typer.echo(f"wrote {path}")
 
 
 @sim.command("record")

@@ -19,6 +19,8 @@ from gaze_train.errors import ConfigError
 class OverlapResult:
     cameras: list[str]
     k: int
+    episodes: list[int]
+    items: TrainSet  # the measured frames, for figures
     indices: np.ndarray  # [n] global frame indices
     overlap: np.ndarray  # [n, V], NaN where the gaze is not valid
     attention: np.ndarray  # [n, V, P*P]
@@ -72,7 +74,7 @@ def measure_overlap(
 ) -> OverlapResult:
     policy = load_policy(resolve_checkpoint(run), device)
     info = read_dataset(dataset)
-    sidecar = open_sidecar(gaze, info, policy.cfg)
+    open_sidecar(gaze, info, policy.cfg)  # refuses a sidecar of another dataset or token grid
     cfg = policy.cfg
     chosen = select_episodes(episodes, info.episodes, run_of(Path(run)))
     spec = ItemSpec(
@@ -86,7 +88,6 @@ def measure_overlap(
         str(gaze),
     )
     items = TrainSet(spec, info.reader)
-    del sidecar
     out = {"index": [], "overlap": [], "attention": [], "gaze": []}
     for start in range(0, len(items), batch_size):
         batch = torch.utils.data.default_collate(
@@ -101,5 +102,9 @@ def measure_overlap(
         out["attention"].append(attn.numpy())
         out["gaze"].append(batch["gaze"].numpy())
     return OverlapResult(
-        list(cfg.cameras), k, *(np.concatenate(out[key]) for key in ("index", "overlap", "attention", "gaze"))
+        list(cfg.cameras),
+        k,
+        chosen,
+        items,
+        *(np.concatenate(out[key]) for key in ("index", "overlap", "attention", "gaze")),
     )

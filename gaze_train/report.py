@@ -1,0 +1,234 @@
+"""Figures and the Markdown report that compare runs.
+
+- `overlap_figures`: per-camera spread of the top-k overlap (box plot), and per chosen frame a grid of
+  input | baseline attention | gaze-trained attention | gaze, one row per camera.
+- `write_report`: learning curves, success per task (from each run's `eval/eval-*.json`), overlap (from
+  each run's `overlap-k*.json`), as PNG plots and one `report.md` with the tables in the paper's layout
+  (rows = tasks, columns = runs).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from gaze_train.errors import RunError
+from gaze_train.evaluate import markdown_table
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")  # files only, no display
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def heat_on_canvas(dist: np.ndarray, grid: int, size: int) -> np.ndarray:
+    """A P*P distribution as a `size x size` image over the policy's canvas (nearest upsampling)."""
+    cells = dist.reshape(grid, grid)
+    return np.kron(cells, np.ones((size // grid, size // grid)))
+
+
+# --- overlap -----------------------------------------------------------------------------------------------
+
+
+def overlap_summary(result, run: Path | None = None, episodes: str = "") -> dict[str, Any]:
+    n_tokens = result.attention.shape[-1]
+    return {
+        "run": str(run) if run else None,
+        "k": result.k,
+        "episodes": episodes,
+        "frames": int(len(result.indices)),
+        "mean": result.mean,
+        "chance": result.k / n_tokens,  # what a uniform (or gaze-blind random) attention scores
+        "cameras": {c: {"mean": m, "std": s} for c, (m, s) in result.per_camera().items()},
+    }
+
+
+def overlap_figures(result, out: Path, grid: int, baseline=None, n_frames: int = 4) -> list[Path]:
+    """Figures of an `OverlapResult` (and of a baseline measured on the same frames)."""
+    plt = _pyplot()
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    fig, ax = plt.subplots(figsize=(2.2 + 1.6 * len(result.cameras), 3.2))
+    data, labels = [], []
+    for c, cam in enumerate(result.cameras):
+        for name, r in (("baseline", baseline), ("gaze", result)):
+            if r is None:
+                continue
+            o = r.overlap[:, c]
+            data.append(o[np.isfinite(o)])
+            labels.append(f"{cam.split('.')[-1]}\n{name}")
+    ax.boxplot(data, tick_labels=labels)
+    ax.axhline(result.k / result.attention.shape[-1], color="grey", ls="--", lw=1, label="chance (k/N)")
+    ax.set_ylabel(f"top-{result.k} overlap")
+    ax.set_ylim(0, 1)
+    ax.legend(loc="lower right", fontsize=7)
+    fig.tight_layout()
+    path = out / "overlap-per-camera.png"
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    written.append(path)
+
+    picks = np.unique(np.linspace(0, len(result.indices) - 1, n_frames).round().astype(int))
+    columns = (
+        ["input"]
+        + (["baseline attention"] if baseline is not None else [])
+        + ["gaze-trained attention", "gaze"]
+    )
+    for i in picks:
+        v = len(result.cameras)
+        fig, axes = plt.subplots(v, len(columns), figsize=(2.2 * len(columns), 2.2 * v), squeeze=False)
+        for c, cam in enumerate(result.cameras):
+            frame = result.items[int(i)]["images"][c].numpy().transpose(1, 2, 0)
+            size = frame.shape[0]
+            maps = ([baseline.attention[i, c]] if baseline is not None else []) + [
+                result.attention[i, c],
+                result.gaze[i, c],
+            ]
+            axes[c, 0].imshow(frame)
+            axes[c, 0].set_ylabel(cam.split(".")[-1], fontsize=8)
+            for j, m in enumerate(maps, start=1):
+                axes[c, j].imshow(frame)
+                axes[c, j].imshow(heat_on_canvas(m, grid, size), cmap="jet", alpha=0.5)
+            for j, title in enumerate(columns):
+                axes[c, j].set_xticks([])
+                axes[c, j].set_yticks([])
+                if c == 0:
+                    axes[c, j].set_title(title, fontsize=8)
+        fig.suptitle(f"frame index {int(result.indices[i])}", fontsize=9)
+        fig.tight_layout()
+        path = out / f"frame-{int(result.indices[i]):06d}.png"
+        fig.savefig(path, dpi=100)
+        plt.close(fig)
+        written.append(path)
+    return written
+
+
+# --- report ------------------------------------------------------------------------------------------------
+
+
+def _read_jsonl(path: Path) -> list[dict]:
+    return (
+        [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.is_file() else []
+    )
+
+
+def load_run(run: Path) -> dict[str, Any]:
+    if not (run / "config.json").is_file():
+        raise RunError(f"{run}: not a gaze-train run directory (no config.json)")
+    cfg = json.loads((run / "config.json").read_text())
+    return {
+        "name": run.name,
+        "config": cfg,
+        "metrics": _read_jsonl(run / "metrics.jsonl"),
+        "evals": {
+            json.loads(p.read_text())["protocol"]: json.loads(p.read_text())
+            for p in sorted((run / "eval").glob("eval-*.json"))
+        },
+        "overlap": [json.loads(p.read_text()) for p in sorted(run.glob("overlap-k*.json"))],
+    }
+
+
+def _variant(cfg: dict) -> str:
+    if cfg["foveate"]:
+        return "foveated"
+    if cfg["gaze"] == "none":
+        return "no gaze"
+    if cfg["gaze"] == "uniform":
+        return f"uniform, lambda {cfg['lambda']}"
+    return f"{Path(cfg['gaze']).name}, lambda {cfg['lambda']}"
+
+
+def write_report(runs: list[Path], out: Path) -> Path:
+    plt = _pyplot()
+    out.mkdir(parents=True, exist_ok=True)
+    loaded = [load_run(Path(r)) for r in runs]
+    names = [r["name"] for r in loaded]
+    if len(set(names)) != len(names):
+        raise RunError(f"runs need distinct directory names to be told apart: {', '.join(names)}")
+
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.4))
+    for i, r in enumerate(loaded):
+        colour = f"C{i}"  # one colour per run; train as a line, held-out as dashed with markers
+        for split, style in (("train", "-"), ("val", "--o")):
+            rows = [m for m in r["metrics"] if m["split"] == split]
+            if not rows:
+                continue
+            steps = [m["step"] for m in rows]
+            kw = {"color": colour, "label": f"{r['name']} {split}", "markersize": 3}
+            axes[0].plot(steps, [m["action_loss"] for m in rows], style, **kw)
+            if "overlap" in rows[0]:
+                axes[1].plot(steps, [m["overlap"] for m in rows], style, **kw)
+                axes[2].plot(steps, [m["kl"] for m in rows], style, **kw)
+    for ax, title in zip(axes, ["action loss", "top-k overlap", "KL(G || S)"], strict=True):
+        ax.set_title(title)
+        ax.set_xlabel("step")
+        ax.legend(fontsize=7)
+    axes[0].set_yscale("log")
+    fig.tight_layout()
+    fig.savefig(out / "curves.png", dpi=110)
+    plt.close(fig)
+
+    lines = [
+        "# gaze-train report",
+        "",
+        "## Runs",
+        "",
+        "| run | variant | steps | final train action loss | final val action loss | overlap (held out) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in loaded:
+        train = [m for m in r["metrics"] if m["split"] == "train"]
+        val = [m for m in r["metrics"] if m["split"] == "val"]
+        ov = r["overlap"][0] if r["overlap"] else None
+        ov_text = f"{ov['mean']:.3f} (k={ov['k']}, chance {ov['chance']:.3f})" if ov else "-"
+        lines.append(
+            f"| {r['name']} | {_variant(r['config'])} | {train[-1]['step'] if train else 0} | "
+            f"{train[-1]['action_loss']:.4f} | {val[-1]['action_loss']:.4f} | {ov_text} |"
+            if train and val
+            else f"| {r['name']} | {_variant(r['config'])} | - | - | - | {ov_text} |"
+        )
+    lines += ["", "![learning curves](curves.png)", ""]
+
+    with_overlap = [r for r in loaded if r["overlap"]]
+    if with_overlap:
+        fig, ax = plt.subplots(figsize=(2 + 1.3 * len(with_overlap), 3))
+        means = [r["overlap"][0]["mean"] for r in with_overlap]
+        ax.bar([r["name"] for r in with_overlap], means, color="tab:blue")
+        ax.axhline(with_overlap[0]["overlap"][0]["chance"], color="grey", ls="--", lw=1, label="chance (k/N)")
+        ax.set_ylim(0, 1)
+        ax.set_ylabel(f"top-{with_overlap[0]['overlap'][0]['k']} overlap")
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(out / "overlap.png", dpi=110)
+        plt.close(fig)
+        lines += ["## Attention-gaze overlap (held-out episodes)", "", "![overlap](overlap.png)", ""]
+
+    protocols = sorted({p for r in loaded for p in r["evals"]}, key=lambda p: (p != "standard", p))
+    for protocol in protocols:
+        columns = {r["name"]: r["evals"][protocol] for r in loaded if protocol in r["evals"]}
+        lines += [f"## Success per task: {protocol}", "", markdown_table(columns)]
+        tasks = sorted({t for c in columns.values() for t in c["tasks"]})
+        fig, ax = plt.subplots(figsize=(2 + 1.2 * len(tasks) * len(columns) / 2, 3))
+        width = 0.8 / len(columns)
+        for j, (name, res) in enumerate(columns.items()):
+            rates = [res["tasks"].get(t, {}).get("rate", 0.0) for t in tasks]
+            ax.bar(np.arange(len(tasks)) + j * width, rates, width, label=name)
+        ax.set_xticks(np.arange(len(tasks)) + 0.4 - width / 2, tasks, fontsize=7)
+        ax.set_ylim(0, 1)
+        ax.set_ylabel("success")
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        png = f"success-{protocol}.png"
+        fig.savefig(out / png, dpi=110)
+        plt.close(fig)
+        lines += [f"![success {protocol}]({png})", ""]
+    path = out / "report.md"
+    path.write_text("\n".join(lines) + "\n")
+    return path

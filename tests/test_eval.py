@@ -1,0 +1,235 @@
+"""gaze-train eval / overlap --figures / report: the harness reaches known success with scripted and
+replayed policies, protocols change exactly what they should, and a trained run goes through the loop."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from helpers import cli
+from train_helpers import tiny_fit
+from typer.testing import CliRunner
+
+from gaze_train.cli import app as train_app
+from gaze_train.evaluate import (
+    EvalSettings,
+    _rerender,
+    apply_lighting,
+    markdown_table,
+    paraphrase,
+    perturb_observation,
+    resolve_view,
+    wilson,
+)
+from gaze_train.sim.env import DEFAULT_CAMERAS
+from gaze_train.trainer import fit
+
+AGENT, WRIST = "observation.images.image", "observation.images.wrist_image"
+
+
+def train_cli(*args, expect: int = 0):
+    result = CliRunner().invoke(train_app, [str(a) for a in args])
+    assert result.exit_code == expect, f"{result.stdout}\n{result.stderr}"
+    return result
+
+
+def last_rate(result) -> str:
+    return result.stdout.strip().splitlines()[-1]
+
+
+@pytest.fixture(scope="module")
+def picked(tmp_path_factory):
+    """Two scripted `pick` episodes at 64 px (seed 0: red cube, seed 1: green cube), kinematic gaze."""
+    out = tmp_path_factory.mktemp("sim") / "pick"
+    train_cli(
+        "sim", "record", "--task", "pick", "--episodes", "2", "--out", out, "--size", "64", "--no-progress"
+    )
+    cli(
+        "annotate",
+        out,
+        "--source",
+        "kinematic",
+        "-o",
+        "objects=observation.object_pos",
+        "--patch-grid",
+        "4",
+        "--no-progress",
+    )
+    return out
+
+
+def test_pick_language_decides_the_cube(picked):
+    meta = json.loads((picked / "meta" / "sim.json").read_text())
+    assert [e["instruction"] for e in meta["episodes"]] == ["pick up the red cube", "pick up the green cube"]
+
+
+def test_scripted_and_replay_policies_reach_their_known_success(picked, tmp_path):
+    result = train_cli(
+        "eval",
+        "--policy",
+        "scripted",
+        "--suite",
+        "robosuite:lift,pick:red,pick:green",
+        "--episodes-per-task",
+        2,
+        "--output",
+        tmp_path / "scripted",
+        "--no-progress",
+    )
+    assert last_rate(result) == "success rate: 100.0% (6/6)"
+    saved = json.loads((tmp_path / "scripted" / "eval-standard.json").read_text())
+    assert saved["tasks"]["pick:green"]["instruction"] == "pick up the green cube"
+    assert saved["tasks"]["lift"]["ci95"][0] > 0.3  # 2/2 successes: Wilson interval [0.34, 1]
+    result = train_cli(
+        "eval", "--policy", "replay", "--dataset", picked, "--output", tmp_path / "replay", "--no-progress"
+    )
+    assert last_rate(result) == "success rate: 100.0% (2/2)"
+
+
+def test_scripted_libero_spatial_init_state(tmp_path):
+    """LIBERO-Spatial task 0 from the benchmark's init state 0, a state the expert is known to solve."""
+    result = train_cli(
+        "eval",
+        "--policy",
+        "scripted",
+        "--suite",
+        "libero_spatial:0",
+        "--episodes-per-task",
+        1,
+        "--output",
+        tmp_path,
+        "--no-progress",
+    )
+    assert last_rate(result) == "success rate: 100.0% (1/1)"
+
+
+def test_paraphrase_table_applies():
+    table = {"pick up": ["grab", "retrieve"], "pick": ["take"], "put": ["place"], "place": ["set"]}
+    outs = {paraphrase("pick up the red cube", seed, table) for seed in range(20)}
+    assert outs == {"grab the red cube", "retrieve the red cube"}  # "pick up" wins over "pick"
+    # substitutes are never substituted again ("put" -> "place" stays "place")
+    assert paraphrase("put the milk in its bin", 0, table) == "place the milk in its bin"
+    # the shipped table covers the instructions of the built-in scenes, and keeps their length similar
+    for text in [
+        "pick up the red cube",
+        "put the can in its bin",
+        "stack the red cube on the green cube",
+        "pick up the black bowl between the plate and the ramekin and place it on the plate",
+    ]:
+        new = paraphrase(text, 3)
+        assert new != text and abs(len(new.split()) - len(text.split())) <= 2, new
+
+
+def test_missing_view_blanks_exactly_one_camera_and_perturbations():
+    from gaze_train.sim.env import SimEnv
+
+    assert resolve_view("robot0_eye_in_hand", DEFAULT_CAMERAS) == WRIST
+    assert resolve_view(AGENT, DEFAULT_CAMERAS) == AGENT
+    with pytest.raises(Exception, match="cameras are"):
+        resolve_view("frontview", DEFAULT_CAMERAS)
+    env = SimEnv("lift", size=64)
+    obs = env.reset(0)
+    before = {k: obs[k].copy() for k in (AGENT, WRIST)}
+    cams = [AGENT, WRIST]
+    rng = np.random.default_rng(0)
+    seen = perturb_observation(obs, EvalSettings(missing_view=WRIST), cams, rng)
+    assert not seen[WRIST].any() and np.array_equal(seen[AGENT], obs[AGENT])
+    assert all(np.array_equal(obs[k], before[k]) for k in cams)  # the scene's own observation is untouched
+    noisy = perturb_observation(obs, EvalSettings(perturb="noise"), cams, rng)
+    diff = noisy[AGENT].astype(float) - obs[AGENT]
+    assert 8 < diff.std() < 16  # 5 % of 255, a little less where clipping at 0 / 255 bites
+    apply_lighting(env)
+    dim = _rerender(env)
+    assert dim[AGENT].mean() < 0.8 * obs[AGENT].mean()
+    env.close()
+
+
+def test_wilson_interval_and_markdown_table():
+    lo, hi = wilson(0, 5)
+    assert lo == 0.0 and 0.4 < hi < 0.45
+    lo, hi = wilson(5, 5)
+    assert 0.55 < lo < 0.6 and hi == 1.0
+    run = {
+        "tasks": {"a": {"instruction": "do a", "rate": 0.5, "successes": 1, "episodes": 2}},
+        "overall": {"rate": 0.5, "successes": 1, "episodes": 2},
+    }
+    table = markdown_table({"base": run, "gaze": run})
+    assert "| task | base | gaze |" in table and "| a (do a) | 50 % (1/2) | 50 % (1/2) |" in table
+
+
+def test_trained_runs_through_eval_overlap_figures_and_report(picked, tmp_path):
+    gaze = picked / "gaze" / "kinematic"
+    runs = {}
+    for name, lam in (("baseline", 0.0), ("gaze", 1.0)):
+        cfg = tiny_fit(picked, tmp_path / name, str(gaze), lambda_=lam, steps=6, log_every=2, eval_every=3)
+        runs[name] = fit(cfg, progress=False)
+    videos = tmp_path / "videos"
+    result = train_cli(
+        "eval",
+        runs["gaze"],
+        "--suite",
+        "robosuite:pick:red,pick:green",
+        "--episodes-per-task",
+        1,
+        "--workers",
+        2,
+        "--max-steps",
+        6,
+        "--missing-view",
+        "robot0_eye_in_hand",
+        "--video-dir",
+        videos,
+        "--no-progress",
+    )
+    saved = json.loads((runs["gaze"] / "eval" / "eval-missing-wrist_image.json").read_text())
+    assert saved["overall"]["episodes"] == 2 and last_rate(result).startswith("success rate:")
+    assert sorted(p.name for p in videos.iterdir()) == [
+        "pick-green-seed100000.mp4",
+        "pick-red-seed100000.mp4",
+    ]
+    train_cli(
+        "eval",
+        runs["baseline"],
+        "--suite",
+        "robosuite:pick:red,pick:green",
+        "--episodes-per-task",
+        1,
+        "--max-steps",
+        4,
+        "--missing-view",
+        "robot0_eye_in_hand",
+        "--no-progress",
+    )
+    figures = tmp_path / "figures"
+    for run in runs.values():
+        train_cli("overlap", run, "--dataset", picked, "--gaze", gaze, "--episodes", "all", "--k", 2)
+    train_cli(
+        "overlap",
+        runs["gaze"],
+        "--dataset",
+        picked,
+        "--gaze",
+        gaze,
+        "--episodes",
+        "all",
+        "--k",
+        2,
+        "--figures",
+        figures,
+        "--baseline",
+        runs["baseline"],
+        "--frames",
+        2,
+    )
+    assert (figures / "overlap-per-camera.png").is_file() and len(list(figures.glob("frame-*.png"))) == 2
+    out = tmp_path / "report"
+    train_cli("report", runs["baseline"], runs["gaze"], "--out", out)
+    text = (out / "report.md").read_text()
+    assert "| task | baseline | gaze |" in text and "## Success per task: missing-wrist_image" in text
+    assert "kinematic, lambda 1.0" in text and "(k=2, chance 0.125)" in text
+    assert {p.name for p in out.glob("*.png")} == {
+        "curves.png",
+        "overlap.png",
+        "success-missing-wrist_image.png",
+    }
