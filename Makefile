@@ -18,8 +18,27 @@ GRID    ?= 16
 WINDOW  ?= 2
 WORKERS ?= 2
 PREP_ARGS ?=
+# make fit / make eval knobs
+GAZE      ?= $(DATASET)/gaze/$(SOURCE)
+FIT_ARGS  ?=
+RUN       ?= runs/$(notdir $(DATASET))-$(SOURCE)
+SUITE     ?= libero_spatial
+EVAL_ARGS ?=
 
-.PHONY: help install system-deps test lint bench prep demo-data demo
+# make demo: the whole loop on CPU. `pick` puts two cubes in the scene and only the instruction says
+# which one to lift, so the policy has to use language. Knobs below; configs/demo.json is the policy.
+DEMO_TASK     ?= pick
+DEMO_EPISODES ?= 30
+DEMO_SIZE     ?= 64
+DEMO_GRID     ?= 8
+DEMO_EVAL     ?= 5
+DEMO_DATA     := demo_data/sim-$(DEMO_TASK)
+DEMO_GAZE     := $(DEMO_DATA)/gaze/kinematic
+DEMO_RUNS     ?= runs/demo
+DEMO_SUITE    ?= robosuite:pick:red,pick:green
+GT            := HF_HUB_OFFLINE=1 $(BIN)/gaze-train
+
+.PHONY: help install system-deps test lint bench prep fit eval demo-data demo
 
 help:  ## list targets
 	@grep -E '^[a-z-]+:.*##' $(MAKEFILE_LIST) | sed 's/:.*## /\t/' | column -t -s $$'\t'
@@ -37,18 +56,21 @@ install: system-deps  ## .venv with Python 3.12 and an editable install (EXTRAS=
 	@test -x $(BIN)/python || uv venv -q --python "$(PYTHON312)" $(VENV)
 	uv pip install -q --python $(BIN)/python -e ".[$(EXTRAS)]"
 
-test: install  ## run the test suite (about 3 minutes on 2 cores)
+test: install  ## run the test suite (about 5 minutes on 2 cores)
 	HF_HUB_OFFLINE=1 $(BIN)/python -m pytest -n 2 -q tests
 
 lint: install  ## ruff check + format check
 	$(BIN)/ruff check gaze_prep gaze_train tests bench
 	$(BIN)/ruff format --check gaze_prep gaze_train tests bench
 
-bench: install  ## benchmarks that print ratios measured in one run
+bench: install $(DEMO_DATA)  ## benchmarks that print ratios measured in one run (train_overhead uses the demo data)
 	HF_HUB_OFFLINE=1 $(BIN)/python bench/prep_throughput.py
 	$(BIN)/python bench/glc_throughput.py
 	$(BIN)/python bench/sim_throughput.py
 	$(BIN)/python bench/expert_success.py
+	HF_HUB_OFFLINE=1 $(BIN)/gaze-prep annotate $(DEMO_DATA) --source kinematic \
+	  -o objects=observation.object_pos --patch-grid $(DEMO_GRID) --workers $(WORKERS)
+	HF_HUB_OFFLINE=1 $(BIN)/python bench/train_overhead.py --dataset $(DEMO_DATA)
 
 demo_data/lingzu:
 	@mkdir -p demo_data && cp -r ../shared/datasets/lingzu-teleop-5ep $@ 2>/dev/null || \
@@ -61,12 +83,26 @@ prep: install $(if $(filter demo_data/lingzu,$(DATASET)),demo_data/lingzu)  ## a
 	  --window $(WINDOW) --workers $(WORKERS) $(PREP_ARGS)
 	HF_HUB_OFFLINE=1 $(BIN)/gaze-prep inspect $(DATASET)/gaze/$(SOURCE)
 
-DEMO_TASK     ?= lift
-DEMO_EPISODES ?= 10
-demo_data/sim-$(DEMO_TASK):
-	HF_HUB_OFFLINE=1 $(BIN)/gaze-train sim record --task $(DEMO_TASK) --episodes $(DEMO_EPISODES) --out $@
+fit: install  ## train a policy on DATASET with GAZE (FIT_ARGS, e.g. --steps 20000 --batch-size 64)
+	$(GT) fit $(DATASET) --gaze $(GAZE) --output $(RUN) $(FIT_ARGS)
 
-demo: install demo_data/sim-$(DEMO_TASK)  ## record the built-in sim dataset once (cached), annotate it with kinematic gaze
-	HF_HUB_OFFLINE=1 $(BIN)/gaze-prep annotate demo_data/sim-$(DEMO_TASK) --source kinematic \
-	  -o objects=observation.object_pos --workers $(WORKERS)
-	HF_HUB_OFFLINE=1 $(BIN)/gaze-prep inspect demo_data/sim-$(DEMO_TASK)/gaze/kinematic
+eval: install  ## evaluate RUN in SUITE (EVAL_ARGS, e.g. --episodes-per-task 50 --workers 8)
+	$(GT) eval $(RUN) --suite $(SUITE) $(EVAL_ARGS)
+
+$(DEMO_DATA):
+	$(GT) sim record --task $(DEMO_TASK) --episodes $(DEMO_EPISODES) --size $(DEMO_SIZE) --out $@
+
+demo: install $(DEMO_DATA)  ## record, annotate, train (lambda 0 / 0.1 / uniform), overlap, evaluate, report (~20 min on 2 cores)
+	HF_HUB_OFFLINE=1 $(BIN)/gaze-prep annotate $(DEMO_DATA) --source kinematic \
+	  -o objects=observation.object_pos --patch-grid $(DEMO_GRID) --workers $(WORKERS)
+	$(GT) fit $(DEMO_DATA) --config configs/demo.json --gaze $(DEMO_GAZE) --lambda 0 --output $(DEMO_RUNS)/baseline --overwrite
+	$(GT) fit $(DEMO_DATA) --config configs/demo.json --gaze $(DEMO_GAZE) --lambda 0.1 --output $(DEMO_RUNS)/gaze --overwrite
+	$(GT) fit $(DEMO_DATA) --config configs/demo.json --gaze uniform --lambda 0.1 --output $(DEMO_RUNS)/uniform --overwrite
+	for run in baseline uniform; do \
+	  $(GT) overlap $(DEMO_RUNS)/$$run --dataset $(DEMO_DATA) --gaze $(DEMO_GAZE) || exit 1; done
+	$(GT) overlap $(DEMO_RUNS)/gaze --dataset $(DEMO_DATA) --gaze $(DEMO_GAZE) \
+	  --figures $(DEMO_RUNS)/figures --baseline $(DEMO_RUNS)/baseline
+	for run in baseline gaze uniform; do \
+	  $(GT) eval $(DEMO_RUNS)/$$run --suite $(DEMO_SUITE) --episodes-per-task $(DEMO_EVAL) --max-steps 150 \
+	    --workers $(WORKERS) --video-dir $(DEMO_RUNS)/$$run/videos || exit 1; done
+	$(GT) report $(DEMO_RUNS)/baseline $(DEMO_RUNS)/gaze $(DEMO_RUNS)/uniform --out $(DEMO_RUNS)/report

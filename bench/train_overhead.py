@@ -1,6 +1,6 @@
 """What the gaze prior costs the trainer, as ratios measured in one run on one machine.
 
-    python bench/train_overhead.py [--dataset demo_data/sim-lift] [--gaze DATASET/gaze/kinematic]
+    python bench/train_overhead.py [--dataset demo_data/sim-pick] [--gaze DATASET/gaze/kinematic]
 
 1. step time with lambda > 0 / step time with lambda = 0 (same batches, same policy; target <= 1.05);
 2. loader items/s with gaze rows / without (LeRobotDataset streaming, in-process; target >= 0.95);
@@ -8,8 +8,9 @@
    config, 8-frame clips ending at each sample) / step time with the precomputed sidecar. The online
    figure leaves out decoding the 7 extra frames per clip, so the real online cost is higher still.
 
-The policy is the default `PolicyConfig` (dim 128, depth 4, 16 x 16 tokens per view). Blocks of steps of
-the compared settings alternate, so drifting CPU clocks affect both alike.
+The policy is the default `PolicyConfig` (dim 128, depth 4, 8 px patches) on the sidecar's token grid
+(`make demo` annotates an 8 x 8 grid). Blocks of steps of the compared settings rotate, so drifting CPU
+clocks affect all of them alike.
 """
 
 from __future__ import annotations
@@ -44,7 +45,7 @@ def glc_gaze(glc: GLC, clips: torch.Tensor, grid: int) -> torch.Tensor:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--dataset", default="demo_data/sim-lift")
+    ap.add_argument("--dataset", default="demo_data/sim-pick")
     ap.add_argument("--gaze", default=None, help="sidecar [default: DATASET/gaze/kinematic]")
     ap.add_argument("--batch-size", type=int, default=16)
     ap.add_argument("--steps", type=int, default=6, help="timed steps per block")
@@ -53,7 +54,11 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(max(1, os.cpu_count() or 1))
     gaze = args.gaze or str(Path(args.dataset) / "gaze" / "kinematic")
-    cfg = FitConfig(dataset=args.dataset, gaze=gaze, batch_size=args.batch_size, policy=PolicyConfig())
+    from gaze_prep.sidecar import GazeSidecar
+
+    sidecar = GazeSidecar(gaze)
+    policy_cfg = PolicyConfig(grid=sidecar.grid, geometry=sidecar.geometry)
+    cfg = FitConfig(dataset=args.dataset, gaze=gaze, batch_size=args.batch_size, policy=policy_cfg)
     run = resolve(cfg)
     info = read_dataset(args.dataset)
     cached = TrainSet(item_spec(cfg, cfg.train_episodes_list), info.reader, cache_frames=True)

@@ -73,7 +73,10 @@ def fit(
         bool, typer.Option(help="Decode every frame once into RAM (small datasets, CPU).")
     ] = False,
     resume: Annotated[
-        bool, typer.Option(help="Continue the run in --output from its last checkpoint.")
+        bool,
+        typer.Option(
+            help="Continue the run in --output from its last checkpoint (saved config; --steps may grow)."
+        ),
     ] = False,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing run in --output.")] = False,
     wandb: Annotated[bool, typer.Option(help="Also log to Weights & Biases.")] = False,
@@ -335,3 +338,7 @@ def sim_calibrate(
 
 def main() -> None:
     app(prog_name="gaze-train")
+
+
+if __name__ == "__main__":  # `accelerate launch -m gaze_train.cli fit ...`
+    main()
