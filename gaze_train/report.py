@@ -194,7 +194,14 @@ def write_report(runs: list[Path], out: Path) -> Path:
             if train and val
             else f"| {r['name']} | {_variant(r['config'])} | - | - | - | {ov_text} |"
         )
-    lines += ["", "![learning curves](curves.png)", ""]
+    lines += [
+        "",
+        "![learning curves](curves.png)",
+        "",
+        "Training-time KL and overlap are measured against each run's own gaze (flat for a uniform-gaze "
+        "run); the overlap column is against the sidecar given to `gaze-train overlap`.",
+        "",
+    ]
 
     with_overlap = [r for r in loaded if r["overlap"]]
     if with_overlap:
