@@ -24,7 +24,7 @@ def main() -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--episodes", type=int, default=20)
-    parser.add_argument("--tasks", default="lift,stack,pickplace,libero_spatial")
+    parser.add_argument("--tasks", default="lift,stack,pick,pickplace,libero_spatial")
     args = parser.parse_args()
     # `libero_spatial` alone means all ten LIBERO-Spatial tasks (seeds index the benchmark's init states)
     tasks = [

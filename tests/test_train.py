@@ -296,3 +296,28 @@ def test_minilm_language_is_frozen_and_not_saved():
         "language.proj.weight",
         "language.proj.bias",
     }
+
+
+def test_resnet_trunk_loads_local_weights_and_keeps_the_grid(tmp_path):
+    import torchvision
+
+    weights = tmp_path / "resnet18.pt"
+    torch.save(torchvision.models.resnet18(weights=None).state_dict(), weights)
+    model = tiny_model(vision="resnet18", vision_weights=str(weights), patch_px=16)  # 64 px -> layer3 is 4x4
+    _, attn = model.encode(torch.rand(2, 2, 3, 64, 64), torch.randn(2, 3), ["pick", "cube"])
+    assert attn.shape == (2, 2, TINY_GRID * TINY_GRID)
+    with pytest.raises(ConfigError, match="no such ResNet-18 weights file"):
+        tiny_model(vision="resnet18", vision_weights=str(tmp_path / "missing.pt"))
+
+
+def test_spawned_loader_workers_train_like_the_main_process(tiny_dataset, tmp_path):
+    """Streaming items through 2 spawned DataLoader workers gives the same run as reading in-process."""
+    runs = [
+        fit(
+            tiny_fit(tiny_dataset, tmp_path / f"w{n}", steps=3, cache_frames=False, num_workers=n),
+            progress=False,
+        )
+        for n in (0, 2)
+    ]
+    a, b = (load_file(resolve_checkpoint(r) / "model.safetensors") for r in runs)
+    assert all(torch.equal(a[k], b[k]) for k in a)
