@@ -212,6 +212,7 @@ def eval_(
     if policy != "replay" and not suite:
         raise ConfigError("--suite is required (e.g. libero_spatial or robosuite:lift)")
     settings = EvalSettings(
+        suite=suite or "",
         policy=policy,
         checkpoint=target,
         dataset=None if dataset is None else str(dataset),

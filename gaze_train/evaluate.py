@@ -38,6 +38,7 @@ LIGHT_SCALE = (0.45, 0.4, 0.3)  # diffuse light multipliers per channel: dimmer 
 
 @dataclass
 class EvalSettings:
+    suite: str = ""  # what --suite said (labels the result)
     policy: str = "checkpoint"  # checkpoint | scripted | replay
     checkpoint: str | None = None  # run directory or checkpoint directory
     dataset: str | None = None  # replay: the recorded dataset
@@ -66,6 +67,12 @@ class EvalSettings:
         if self.perturb:
             parts.append(self.perturb)
         return "+".join(parts) or "standard"
+
+    @property
+    def key(self) -> str:
+        """Names the result file: one per suite and protocol, so other evaluations never overwrite it."""
+        suite = self.suite or (f"replay-{Path(self.dataset).name}" if self.dataset else self.policy)
+        return f"{re.sub(r'[^A-Za-z0-9_.]+', '-', suite).strip('-')}-{self.protocol}"
 
 
 # --- what to run -----------------------------------------------------------------------------------------
@@ -213,6 +220,12 @@ class Worker:
             )
         return self.envs[task]
 
+    def close(self) -> None:
+        # Free the renderers while EGL is still up; left to interpreter exit they print tracebacks.
+        for env in self.envs.values():
+            env.close()
+        self.envs.clear()
+
     def actions_of(self, episode_index: int) -> np.ndarray:
         if episode_index not in self.replay_actions:
             from gaze_prep.lerobot_io import LeRobotReader
@@ -304,8 +317,11 @@ _WORKER: Worker | None = None
 
 
 def _init_worker(settings: dict[str, Any]) -> None:
+    import atexit
+
     global _WORKER
     _WORKER = Worker(EvalSettings(**settings))
+    atexit.register(_WORKER.close)
 
 
 def _run_job(job: dict[str, Any]) -> dict[str, Any]:
@@ -379,8 +395,11 @@ def evaluate(s: EvalSettings, progress: bool = True) -> dict[str, Any]:
 
         if s.workers <= 1:
             worker = Worker(s)
-            for job in jobs:
-                done(worker.run(job))
+            try:
+                for job in jobs:
+                    done(worker.run(job))
+            finally:
+                worker.close()
         else:
             import multiprocessing as mp
 
@@ -391,7 +410,9 @@ def evaluate(s: EvalSettings, progress: bool = True) -> dict[str, Any]:
     return {
         "policy": s.policy,
         "checkpoint": s.checkpoint,
+        "suite": s.suite,
         "protocol": s.protocol,
+        "key": s.key,
         "settings": asdict(s),
         **summary,
         "episodes": results,
@@ -420,8 +441,9 @@ def markdown_table(columns: dict[str, dict[str, Any]]) -> str:
 
 def write_result(result: dict[str, Any], out: Path, name: str) -> tuple[Path, Path]:
     out.mkdir(parents=True, exist_ok=True)
-    stem = out / f"eval-{result['protocol']}"
-    json_path, md_path = stem.with_suffix(".json"), stem.with_suffix(".md")
+    json_path, md_path = out / f"eval-{result['key']}.json", out / f"eval-{result['key']}.md"
     json_path.write_text(json.dumps(result, indent=2) + "\n")
-    md_path.write_text(f"# {name}: {result['protocol']}\n\n" + markdown_table({name: result}))
+    md_path.write_text(
+        f"# {name}: {result['suite']}, {result['protocol']}\n\n" + markdown_table({name: result})
+    )
     return json_path, md_path

@@ -128,8 +128,8 @@ def load_run(run: Path) -> dict[str, Any]:
         "config": cfg,
         "metrics": _read_jsonl(run / "metrics.jsonl"),
         "evals": {
-            json.loads(p.read_text())["protocol"]: json.loads(p.read_text())
-            for p in sorted((run / "eval").glob("eval-*.json"))
+            result["key"]: result
+            for result in (json.loads(p.read_text()) for p in sorted((run / "eval").glob("eval-*.json")))
         },
         "overlap": [json.loads(p.read_text()) for p in sorted(run.glob("overlap-k*.json"))],
     }
@@ -217,10 +217,11 @@ def write_report(runs: list[Path], out: Path) -> Path:
         plt.close(fig)
         lines += ["## Attention-gaze overlap (held-out episodes)", "", "![overlap](overlap.png)", ""]
 
-    protocols = sorted({p for r in loaded for p in r["evals"]}, key=lambda p: (p != "standard", p))
-    for protocol in protocols:
-        columns = {r["name"]: r["evals"][protocol] for r in loaded if protocol in r["evals"]}
-        lines += [f"## Success per task: {protocol}", "", markdown_table(columns)]
+    keys = sorted({k for r in loaded for k in r["evals"]}, key=lambda k: (not k.endswith("-standard"), k))
+    for key in keys:
+        columns = {r["name"]: r["evals"][key] for r in loaded if key in r["evals"]}
+        first = next(iter(columns.values()))
+        lines += [f"## Success per task: {first['suite']}, {first['protocol']}", "", markdown_table(columns)]
         tasks = sorted({t for c in columns.values() for t in c["tasks"]})
         fig, ax = plt.subplots(figsize=(2 + 1.2 * len(tasks) * len(columns) / 2, 3))
         width = 0.8 / len(columns)
@@ -232,10 +233,10 @@ def write_report(runs: list[Path], out: Path) -> Path:
         ax.set_ylabel("success")
         ax.legend(fontsize=7)
         fig.tight_layout()
-        png = f"success-{protocol}.png"
+        png = f"success-{key}.png"
         fig.savefig(out / png, dpi=110)
         plt.close(fig)
-        lines += [f"![success {protocol}]({png})", ""]
+        lines += [f"![success {first['protocol']}]({png})", ""]
     path = out / "report.md"
     path.write_text("\n".join(lines) + "\n")
     return path

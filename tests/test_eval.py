@@ -78,7 +78,9 @@ def test_scripted_and_replay_policies_reach_their_known_success(picked, tmp_path
         "--no-progress",
     )
     assert last_rate(result) == "success rate: 100.0% (6/6)"
-    saved = json.loads((tmp_path / "scripted" / "eval-standard.json").read_text())
+    saved = json.loads(
+        (tmp_path / "scripted" / "eval-robosuite-lift-pick-red-pick-green-standard.json").read_text()
+    )
     assert saved["tasks"]["pick:green"]["instruction"] == "pick up the green cube"
     assert saved["tasks"]["lift"]["ci95"][0] > 0.3  # 2/2 successes: Wilson interval [0.34, 1]
     result = train_cli(
@@ -182,7 +184,9 @@ def test_trained_runs_through_eval_overlap_figures_and_report(picked, tmp_path):
         videos,
         "--no-progress",
     )
-    saved = json.loads((runs["gaze"] / "eval" / "eval-missing-wrist_image.json").read_text())
+    saved = json.loads(
+        (runs["gaze"] / "eval" / "eval-robosuite-pick-red-pick-green-missing-wrist_image.json").read_text()
+    )
     assert saved["overall"]["episodes"] == 2 and last_rate(result).startswith("success rate:")
     assert sorted(p.name for p in videos.iterdir()) == [
         "pick-green-seed100000.mp4",
@@ -226,10 +230,13 @@ def test_trained_runs_through_eval_overlap_figures_and_report(picked, tmp_path):
     out = tmp_path / "report"
     train_cli("report", runs["baseline"], runs["gaze"], "--out", out)
     text = (out / "report.md").read_text()
-    assert "| task | baseline | gaze |" in text and "## Success per task: missing-wrist_image" in text
+    assert (
+        "| task | baseline | gaze |" in text
+        and "## Success per task: robosuite:pick:red,pick:green, missing-wrist_image" in text
+    )
     assert "kinematic, lambda 1.0" in text and "(k=2, chance 0.125)" in text
     assert {p.name for p in out.glob("*.png")} == {
         "curves.png",
         "overlap.png",
-        "success-missing-wrist_image.png",
+        "success-robosuite-pick-red-pick-green-missing-wrist_image.png",
     }
