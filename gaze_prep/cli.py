@@ -69,10 +69,10 @@ def annotate(
         str, typer.Option(help="Gaze source: uniform, center, saliency, fixations, glc.")
     ] = "saliency",
     output: Annotated[
-        Path | None, typer.Option(help="Sidecar directory [default: DATASET/gaze/NAME].")
+        Path | None, typer.Option(help="Sidecar directory (default: DATASET/gaze/NAME).")
     ] = None,
     name: Annotated[
-        str | None, typer.Option(help="Sidecar name under DATASET/gaze/ [default: the source].")
+        str | None, typer.Option(help="Sidecar name under DATASET/gaze/ (default: the source).")
     ] = None,
     patch_grid: Annotated[int, typer.Option(help="P: the policy sees P x P tokens per camera.")] = 16,
     window: Annotated[
@@ -92,8 +92,8 @@ def annotate(
         Coverage,
         typer.Option(help="exact: every pixel counts; floor: the paper's Algorithm 1 (drops edge pixels)."),
     ] = Coverage.exact,
-    cameras: Annotated[str | None, typer.Option(help="Comma-separated camera keys [default: all].")] = None,
-    episodes: Annotated[str | None, typer.Option(help="Episodes, e.g. 0:10 or 1,4,7 [default: all].")] = None,
+    cameras: Annotated[str | None, typer.Option(help="Comma-separated camera keys (default: all).")] = None,
+    episodes: Annotated[str | None, typer.Option(help="Episodes, e.g. 0:10 or 1,4,7 (default: all).")] = None,
     fixations: Annotated[
         Path | None, typer.Option(help="Fixation table for --source fixations (CSV/Parquet).")
     ] = None,
@@ -218,9 +218,9 @@ def render(
     sidecar: Annotated[Path, typer.Argument(help="Sidecar directory.")],
     episode: Annotated[int, typer.Option(help="Episode index to render.")],
     dataset: Annotated[
-        Path | None, typer.Option(help="Dataset directory [default: the sidecar's grandparent].")
+        Path | None, typer.Option(help="Dataset directory (default: the sidecar's grandparent).")
     ] = None,
-    out: Annotated[Path | None, typer.Option(help="Output folder [default: SIDECAR/render].")] = None,
+    out: Annotated[Path | None, typer.Option(help="Output folder (default: SIDECAR/render).")] = None,
     frames: Annotated[int, typer.Option(help="Frames in the PNG grid (evenly spaced).")] = 8,
     mp4: Annotated[bool, typer.Option(help="Also write an MP4 of every frame.")] = False,
 ) -> None:

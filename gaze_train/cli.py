@@ -43,21 +43,21 @@ def fit(
         Path | None,
         typer.Option(help="JSON file with any FitConfig fields (policy nested); flags override it."),
     ] = None,
-    output: Annotated[Path | None, typer.Option(help="Run directory [default: runs/DATASET-GAZE].")] = None,
-    steps: Annotated[int | None, typer.Option(help="Total optimiser steps [2000].")] = None,
-    batch_size: Annotated[int | None, typer.Option(help="Batch size per process [32].")] = None,
+    output: Annotated[Path | None, typer.Option(help="Run directory (default: runs/DATASET-GAZE).")] = None,
+    steps: Annotated[int | None, typer.Option(help="Total optimiser steps (2000).")] = None,
+    batch_size: Annotated[int | None, typer.Option(help="Batch size per process (32).")] = None,
     lambda_: Annotated[
-        float | None, typer.Option("--lambda", help="Weight of mean_views KL(G || S) [0.1].")
+        float | None, typer.Option("--lambda", help="Weight of mean_views KL(G || S) (0.1).")
     ] = None,
-    lambda_warmup: Annotated[int | None, typer.Option(help="Steps of linear lambda warm-up [0].")] = None,
+    lambda_warmup: Annotated[int | None, typer.Option(help="Steps of linear lambda warm-up (0).")] = None,
     foveate: Annotated[
         bool, typer.Option(help="Blur the periphery around the gaze peak instead of the KL (lambda 0).")
     ] = False,
-    lr: Annotated[float | None, typer.Option(help="Peak AdamW learning rate [3e-4].")] = None,
+    lr: Annotated[float | None, typer.Option(help="Peak AdamW learning rate (3e-4).")] = None,
     seed: Annotated[
-        int | None, typer.Option(help="Seed of weights, batches and the episode split [0].")
+        int | None, typer.Option(help="Seed of weights, batches and the episode split (0).")
     ] = None,
-    workers: Annotated[int | None, typer.Option(help="DataLoader worker processes, spawned [0].")] = None,
+    workers: Annotated[int | None, typer.Option(help="DataLoader worker processes, spawned (0).")] = None,
     language: Annotated[str | None, typer.Option(help="learned | minilm (frozen all-MiniLM-L6-v2).")] = None,
     action_head: Annotated[str | None, typer.Option(help="l1 | flow (flow matching).")] = None,
     attention_layers: Annotated[
@@ -186,17 +186,17 @@ def eval_(
     episodes_per_task: Annotated[int, typer.Option(help="Episodes (seeds / init states) per task.")] = 5,
     workers: Annotated[int, typer.Option(help="Processes, each with its own renderer.")] = 1,
     seed: Annotated[
-        int | None, typer.Option(help="First seed [LIBERO: 0 = init state 0; robosuite: 100000].")
+        int | None, typer.Option(help="First seed (LIBERO: 0 = init state 0; robosuite: 100000).")
     ] = None,
-    max_steps: Annotated[int | None, typer.Option(help="Step limit [scene default].")] = None,
-    size: Annotated[int | None, typer.Option(help="Image size [the training dataset's].")] = None,
+    max_steps: Annotated[int | None, typer.Option(help="Step limit (scene default).")] = None,
+    size: Annotated[int | None, typer.Option(help="Image size (the training dataset's).")] = None,
     missing_view: Annotated[
         str | None,
         typer.Option(help="Blank this camera (scene name, e.g. robot0_eye_in_hand, or dataset key)."),
     ] = None,
     paraphrase: Annotated[bool, typer.Option(help="Rewrite instructions with verb substitutions.")] = False,
     perturb: Annotated[str | None, typer.Option(help="lighting | noise.")] = None,
-    output: Annotated[Path | None, typer.Option(help="Result folder [RUN_DIR/eval, else eval/].")] = None,
+    output: Annotated[Path | None, typer.Option(help="Result folder (RUN_DIR/eval, else eval/).")] = None,
     video_dir: Annotated[Path | None, typer.Option(help="Write videos (attention overlaid) here.")] = None,
     videos_per_task: Annotated[int, typer.Option(help="Episodes per task with a video.")] = 1,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
@@ -269,8 +269,8 @@ def sim_record(
     cameras: Annotated[
         str | None,
         typer.Option(
-            help="KEY=SCENE_CAMERA,... [default: observation.images.image=agentview,"
-            "observation.images.wrist_image=robot0_eye_in_hand]."
+            help="KEY=SCENE_CAMERA,... (default: observation.images.image=agentview,"
+            "observation.images.wrist_image=robot0_eye_in_hand)."
         ),
     ] = None,
     size: Annotated[int, typer.Option(help="Square image size.")] = 128,
@@ -300,7 +300,7 @@ def sim_record(
 def sim_replay(
     dataset: Annotated[Path, typer.Argument(help="A dataset written by `gaze-train sim record`.")],
     episodes: Annotated[
-        str | None, typer.Option(help="Comma-separated episode indices [default: all].")
+        str | None, typer.Option(help="Comma-separated episode indices (default: all).")
     ] = None,
 ) -> None:
     """Replay recorded actions from each episode's seed; the last line is the success rate."""

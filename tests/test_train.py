@@ -321,3 +321,19 @@ def test_spawned_loader_workers_train_like_the_main_process(tiny_dataset, tmp_pa
     ]
     a, b = (load_file(resolve_checkpoint(r) / "model.safetensors") for r in runs)
     assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_help_texts_keep_their_defaults():
+    """Rich reads `[...]` in help text as markup and drops it; defaults are written in parentheses."""
+    from gaze_prep.cli import app as prep_app
+
+    wide = {"COLUMNS": "250"}
+    assert "(default: runs/DATASET-GAZE)" in CliRunner().invoke(app, ["fit", "--help"], env=wide).stdout
+    assert (
+        "(LIBERO: 0 = init state 0; robosuite: 100000)"
+        in CliRunner().invoke(app, ["eval", "--help"], env=wide).stdout
+    )
+    assert (
+        "(default: DATASET/gaze/NAME)"
+        in CliRunner().invoke(prep_app, ["annotate", "--help"], env=wide).stdout
+    )
