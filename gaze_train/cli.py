@@ -17,7 +17,7 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 sim = typer.Typer(
-    help="robosuite scenes: record scripted demonstrations as LeRobot datasets, replay them.",
+    help="robosuite and LIBERO scenes: record scripted demonstrations as LeRobot datasets, replay them, calibrate cameras.",
     no_args_is_help=True,
 )
 app.add_typer(sim, name="sim")
@@ -201,7 +201,7 @@ def eval_(
     videos_per_task: Annotated[int, typer.Option(help="Episodes per task with a video.")] = 1,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
 ) -> None:
-    """Closed-loop success per task with 95 % intervals; writes eval-PROTOCOL.json and .md."""
+    """Closed-loop success per task with 95 % intervals; writes eval-SUITE-PROTOCOL.json and .md."""
     from gaze_train.errors import ConfigError
     from gaze_train.evaluate import EvalSettings, evaluate, parse_suite, write_result
 
