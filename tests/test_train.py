@@ -337,3 +337,19 @@ def test_help_texts_keep_their_defaults():
         "(default: DATASET/gaze/NAME)"
         in CliRunner().invoke(prep_app, ["annotate", "--help"], env=wide).stdout
     )
+
+
+def test_minilm_run_reloads_and_reads_new_instructions(tiny_dataset, tmp_path):
+    run = fit(
+        tiny_fit(tiny_dataset, tmp_path / "run", steps=2, policy={"language": "minilm"}), progress=False
+    )
+    policy = load_policy(run)
+    obs = {
+        "observation.images.front": np.zeros((48, 64, 3), np.uint8),
+        "observation.images.wrist": np.zeros((32, 32, 3), np.uint8),
+        "observation.state": np.zeros(2, np.float32),
+    }
+    a = policy.predict_chunk(torch.zeros(1, 2, 3, 16, 16), torch.zeros(1, 2), ["move the square (0)"])[0]
+    b = policy.predict_chunk(torch.zeros(1, 2, 3, 16, 16), torch.zeros(1, 2), ["slide the block away"])[0]
+    assert not torch.allclose(a, b)  # a sentence encoder: unseen words still mean something
+    assert np.isfinite(policy.select_action({**obs, "task": "slide the block away"})).all()
