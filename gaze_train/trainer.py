@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -84,29 +85,31 @@ def resolve(cfg: FitConfig) -> Run:
     return Run(cfg, out, info)
 
 
-def start_run(cfg: FitConfig, resume: bool, overwrite: bool = False) -> Run:
-    """A new run directory with its config, or (resume) the existing run's config with a new step count."""
+def open_run(cfg: FitConfig, resume: bool, overwrite: bool = False) -> Run:
+    """Resolve a new run, or (resume) the saved run's config with a new step count. Writes nothing, so
+    every process of a distributed launch can call it before one of them writes (`write_run`)."""
     out = Path(cfg.output) if cfg.output else None
     if resume:
         if out is None or not (out / CONFIG).is_file():
             raise RunError(f"--resume: no run at {out} (no {CONFIG}); start it without --resume")
         saved = load_run_config(out)
         saved.steps = cfg.steps  # the only thing a resumed run may change: train longer
-        run = resolve(saved)
-        run.cfg.save(out / CONFIG)
-        return run
+        return resolve(saved)
     run = resolve(cfg)
     if (run.dir / CONFIG).exists() and not overwrite:
         raise RunError(
             f"{run.dir}: a run exists here; pass --resume to continue it or --overwrite to replace it"
         )
-    if overwrite and run.dir.exists():
+    return run
+
+
+def write_run(run: Run, resume: bool, overwrite: bool) -> None:
+    if overwrite and not resume and run.dir.exists():
         import shutil
 
         shutil.rmtree(run.dir)
     run.dir.mkdir(parents=True, exist_ok=True)
     run.cfg.save(run.dir / CONFIG)
-    return run
 
 
 def item_spec(cfg: FitConfig, episodes: list[int], gaze: str | None = None) -> ItemSpec:
@@ -194,13 +197,21 @@ def fit(
     from accelerate import Accelerator
     from accelerate.utils import set_seed
 
-    run = start_run(cfg, resume, overwrite)
+    run = open_run(cfg, resume, overwrite)
     cfg = run.cfg
     precision = cfg.mixed_precision
     if precision == "auto":
         precision = "bf16" if torch.cuda.is_available() else "no"
     trackers = ["tensorboard"] + (["wandb"] if cfg.wandb else [])
-    accelerator = Accelerator(mixed_precision=precision, log_with=trackers, project_dir=str(run.dir))
+    # accelerate joins a torchrun / `accelerate launch` group on CPU only when asked to stay on CPU.
+    cpu_group = not torch.cuda.is_available() and int(os.environ.get("WORLD_SIZE", "1")) > 1
+    accelerator = Accelerator(
+        mixed_precision=precision, log_with=trackers, project_dir=str(run.dir), cpu=cpu_group
+    )
+    accelerator.wait_for_everyone()  # every process has checked the run directory before one writes it
+    if accelerator.is_main_process:
+        write_run(run, resume, overwrite)
+    accelerator.wait_for_everyone()
     accelerator.init_trackers("logs", config=_flat(cfg.to_dict()))
     set_seed(cfg.seed)
 

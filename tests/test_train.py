@@ -353,3 +353,40 @@ def test_minilm_run_reloads_and_reads_new_instructions(tiny_dataset, tmp_path):
     b = policy.predict_chunk(torch.zeros(1, 2, 3, 16, 16), torch.zeros(1, 2), ["slide the block away"])[0]
     assert not torch.allclose(a, b)  # a sentence encoder: unseen words still mean something
     assert np.isfinite(policy.select_action({**obs, "task": "slide the block away"})).all()
+
+
+def test_torchrun_two_cpu_processes_share_one_run(tiny_dataset, tmp_path):
+    """DDP over gloo: both processes train, one writes config, metrics and checkpoints."""
+    import os
+    import subprocess
+    import sys
+
+    out = tmp_path / "ddp"
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--nproc_per_node",
+        "2",
+        "-m",
+        "gaze_train.cli",
+        "fit",
+        str(tiny_dataset),
+        "--output",
+        str(out),
+        "--steps",
+        "4",
+        "--batch-size",
+        "4",
+        "--grid",
+        "4",
+        "--cache-frames",
+        "--no-progress",
+    ]
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"}
+    done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert done.stdout.count(f"run: {out}") == 2  # both ranks finished
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [(r["split"], r["step"]) for r in rows] == [("train", 4), ("val", 4)]  # one writer
+    assert resolve_checkpoint(out).name == "step-000004"
