@@ -5,8 +5,9 @@
 1. step time with lambda > 0 / step time with lambda = 0 (same batches, same policy; target <= 1.05);
 2. loader items/s with gaze rows / without (LeRobotDataset streaming, in-process; target >= 0.95);
 3. step time when gaze is computed inside the loop by a GLC model (the paper's Algorithm 2; GLC's small
-   config, 8-frame clips ending at each sample) / step time with the precomputed sidecar. The online
-   figure leaves out decoding the 7 extra frames per clip, so the real online cost is higher still.
+   config, one 8-frame clip per sample and view) / step time with the precomputed sidecar. The clip
+   repeats the sample's frame: decoding the 7 earlier frames a real clip needs is left out, so the real
+   online cost is higher still.
 
 The policy is the default `PolicyConfig` (dim 128, depth 4, 8 px patches) on the sidecar's token grid
 (`make demo` annotates an 8 x 8 grid). Blocks of steps of the compared settings rotate, so drifting CPU
@@ -83,27 +84,24 @@ def main() -> None:
     glc_config = GLCConfig.small()
     glc, size = GLC(glc_config).eval(), glc_config.size
 
+    def update(batch: dict, lam: float) -> None:
+        losses = step_losses(policy, batch, cfg, lam, autocast)
+        optimizer.zero_grad(set_to_none=True)
+        losses["loss"].backward()
+        optimizer.step()
+
     def online(k: int) -> None:
         batch = dict(batches[k % 4])
-        imgs = batch["images"]  # [B, V, 3, S, S]; a clip = 8 copies resized to GLC's input
+        imgs = batch["images"]  # [B, V, 3, S, S]; a clip = the frame 8 times, resized to GLC's input
         b, v = imgs.shape[:2]
         frames = torch.nn.functional.interpolate(imgs.flatten(0, 1), size=(size, size), mode="bilinear")
         clips = frames[:, :, None].expand(-1, -1, 8, -1, -1).contiguous()
         batch["gaze"] = glc_gaze(glc, clips, cfg.policy.grid).view(b, v, -1)
         batch["gaze_valid"] = torch.ones(b, v, dtype=torch.bool)
-        losses = step_losses(policy, batch, cfg, 0.1, autocast)
-        optimizer.zero_grad(set_to_none=True)
-        losses["loss"].backward()
-        optimizer.step()
+        update(batch, 0.1)
 
     def plain(lam: float):
-        def run_step(k: int) -> None:
-            losses = step_losses(policy, batches[k % 4], cfg, lam, autocast)
-            optimizer.zero_grad(set_to_none=True)
-            losses["loss"].backward()
-            optimizer.step()
-
-        return run_step
+        return lambda k: update(batches[k % 4], lam)
 
     settings = [("lambda0", plain(0.0)), ("lambda", plain(0.1)), ("online", online)]
     for block in range(args.blocks):

@@ -87,6 +87,7 @@ class LeRobotReader:
         self.total_frames = total_frames
         self.cameras = cameras
         self.episodes = episodes
+        self.meta: Any = None  # set by `open`; a reader rebuilt with `from_dict` has none
 
     @classmethod
     def open(cls, root: str | Path) -> LeRobotReader:
@@ -107,7 +108,9 @@ class LeRobotReader:
             raise DatasetError(f"{root}: lerobot cannot read the metadata ({type(exc).__name__}: {exc})")
         cameras = _cameras(meta.features)
         episodes = _episodes(root, meta, cameras)
-        return cls(root, version, int(meta.fps), int(meta.total_frames), cameras, episodes)
+        reader = cls(root, version, int(meta.fps), int(meta.total_frames), cameras, episodes)
+        reader.meta = meta  # lerobot's parsed metadata, for callers in this process (not in to_dict)
+        return reader
 
     def to_dict(self) -> dict[str, Any]:
         return {

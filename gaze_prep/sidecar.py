@@ -257,7 +257,7 @@ class GazeSidecar:
     """A complete sidecar opened for reading.
 
     Rows are fetched by global dataset `index`. Small sidecars (under `cache_bytes`) are read into memory
-    once; larger ones are read chunk-wise through zarr.
+    once, at the first `rows` call; larger ones are read chunk-wise through zarr.
     """
 
     def __init__(self, path: str | Path, cache_bytes: int = 1 << 30):
@@ -290,9 +290,10 @@ class GazeSidecar:
         self.cameras: list[str] = [c["key"] for c in self.manifest["cameras"]]
         self.grid: int = self.manifest["patches"]["grid"]
         self.geometry: str = self.manifest["patches"]["geometry"]
+        # Read into memory on the first `rows` call, not here: opening a sidecar to check its manifest
+        # (the trainer does that before it reads any row) must not load the arrays.
+        self._cache_wanted = self._patches.nbytes <= cache_bytes
         self._cache: tuple[np.ndarray, np.ndarray] | None = None
-        if self._patches.nbytes <= cache_bytes:
-            self._cache = (self._patches[:], self._valid[:])
 
     def __len__(self) -> int:
         return self._patches.shape[0]
@@ -321,6 +322,8 @@ class GazeSidecar:
 
     def rows(self, indices: np.ndarray | list[int] | slice) -> tuple[np.ndarray, np.ndarray]:
         """(patches `[k, C, P*P]`, valid `[k, C]`) for global dataset indices."""
+        if self._cache is None and self._cache_wanted:
+            self._cache = (self._patches[:], self._valid[:])
         if self._cache is not None:
             return self._cache[0][indices], self._cache[1][indices]
         if isinstance(indices, slice):

@@ -101,3 +101,11 @@ def load_run_config(run: Path) -> FitConfig:
     if not (run / CONFIG).is_file():
         raise RunError(f"{run}: not a gaze-train run directory (no {CONFIG})")
     return FitConfig.load(run / CONFIG)
+
+
+def run_config_of(path: Path) -> FitConfig | None:
+    """The run config of a run directory or of a checkpoint inside one (None for a bare checkpoint)."""
+    for candidate in (path, path.parent.parent):
+        if (candidate / CONFIG).is_file():
+            return load_run_config(candidate)
+    return None

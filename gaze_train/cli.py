@@ -31,6 +31,12 @@ def version() -> None:
     typer.echo(__version__)
 
 
+def _override(target, **values) -> None:
+    for name, value in values.items():
+        if value is not None:
+            setattr(target, name, value)
+
+
 @app.command()
 @friendly
 def fit(
@@ -89,29 +95,26 @@ def fit(
 
     cfg = FitConfig.load(config) if config else FitConfig()
     cfg.dataset, cfg.gaze = str(dataset), gaze
-    overrides = {
-        "output": None if output is None else str(output),
-        "steps": steps,
-        "batch_size": batch_size,
-        "lambda_": lambda_,
-        "lambda_warmup": lambda_warmup,
-        "lr": lr,
-        "seed": seed,
-        "num_workers": workers,
-    }
-    for name, value in overrides.items():
-        if value is not None:
-            setattr(cfg, name, value)
-    policy_overrides = {
-        "language": language,
-        "action_head": action_head,
-        "attention_layers": attention_layers,
-        "grid": grid,
-        "geometry": geometry,
-    }
-    for name, value in policy_overrides.items():
-        if value is not None:
-            setattr(cfg.policy, name, value)
+    # Flags given on the command line override the config file; flags left out keep its values.
+    _override(
+        cfg,
+        output=None if output is None else str(output),
+        steps=steps,
+        batch_size=batch_size,
+        lambda_=lambda_,
+        lambda_warmup=lambda_warmup,
+        lr=lr,
+        seed=seed,
+        num_workers=workers,
+    )
+    _override(
+        cfg.policy,
+        language=language,
+        action_head=action_head,
+        attention_layers=attention_layers,
+        grid=grid,
+        geometry=geometry,
+    )
     cfg.foveate = cfg.foveate or foveate
     cfg.cache_frames = cfg.cache_frames or cache_frames
     cfg.wandb = cfg.wandb or wandb

@@ -43,7 +43,7 @@ class DatasetInfo:
     """What the trainer needs to know about a dataset before building a policy for it."""
 
     reader: LeRobotReader
-    tasks: list[str]  # task_index -> instruction
+    tasks: dict[int, str]  # task_index -> instruction
     stats: dict[str, dict[str, np.ndarray]]
     state_dim: int
     action_dim: int
@@ -53,21 +53,23 @@ class DatasetInfo:
         return [ep.index for ep in self.reader.episodes]
 
 
+def task_table(meta) -> dict[int, str]:
+    """task_index -> instruction, from lerobot's metadata (its `tasks` frame is indexed by the text)."""
+    return {int(meta.tasks.loc[t, "task_index"]): str(t) for t in meta.tasks.index}
+
+
 def read_dataset(root: str | Path) -> DatasetInfo:
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     reader = LeRobotReader.open(root)
-    from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
-
-    meta = LeRobotDatasetMetadata(f"local/{Path(root).name}", root=root)
+    meta = reader.meta
     for key in ("observation.state", "action"):
         if key not in meta.features:
             raise ConfigError(
                 f"{root}: the dataset has no {key!r} feature; gaze-train needs state and action"
             )
-    tasks = sorted(meta.tasks.index, key=lambda t: int(meta.tasks.loc[t, "task_index"]))
     return DatasetInfo(
         reader=reader,
-        tasks=[str(t) for t in tasks],
+        tasks=task_table(meta),
         stats={k: {s: np.asarray(v) for s, v in d.items()} for k, d in (meta.stats or {}).items()},
         state_dim=int(np.prod(meta.features["observation.state"]["shape"])),
         action_dim=int(np.prod(meta.features["action"]["shape"])),
@@ -155,7 +157,7 @@ class TrainSet(Dataset):
             item["gaze_valid"] = torch.ones(len(self.spec.cameras), dtype=torch.bool)
         elif self.spec.gaze != "none":
             patches, valid = self.sidecar.rows([int(item["index"])])
-            order = [self.sidecar.cameras.index(c) for c in self.spec.cameras]
+            order = self._sidecar_order
             item["gaze"] = torch.from_numpy(np.ascontiguousarray(patches[0, order]))
             item["gaze_valid"] = torch.from_numpy(np.ascontiguousarray(valid[0, order]))
         return item
@@ -208,13 +210,11 @@ class TrainSet(Dataset):
     def sidecar(self) -> GazeSidecar:
         if self._sidecar is None:
             self._sidecar = GazeSidecar(self.spec.gaze)
+            self._sidecar_order = [self._sidecar.cameras.index(c) for c in self.spec.cameras]
         return self._sidecar
 
     def _decode_all(self, reader: LeRobotReader, eps) -> dict[str, Any]:
-        from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
-
-        meta = LeRobotDatasetMetadata(f"local/{Path(self.spec.root).name}", root=self.spec.root)
-        tasks = {int(meta.tasks.loc[t, "task_index"]): str(t) for t in meta.tasks.index}
+        tasks = task_table(reader.meta)
         images, state, action, task_index, episode_end = [], [], [], [], []
         offset = 0
         for ep in eps:

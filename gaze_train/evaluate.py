@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from gaze_train.errors import ConfigError
+from gaze_train.sim.record import SIM_META, read_sim_meta, recorded_actions
 
 PARAPHRASES = Path(__file__).with_name("paraphrases.json")
 ROBOSUITE_SEED = 100_000
@@ -100,7 +101,7 @@ def first_seed(task: str, seed: int | None) -> int:
 
 def episode_jobs(s: EvalSettings) -> list[dict[str, Any]]:
     if s.policy == "replay":
-        meta = _sim_meta(Path(s.dataset))
+        meta = read_sim_meta(s.dataset)
         episodes = meta["episodes"][: s.episodes_per_task] if s.episodes_per_task > 0 else meta["episodes"]
         return [
             {
@@ -118,22 +119,16 @@ def episode_jobs(s: EvalSettings) -> list[dict[str, Any]]:
     ]
 
 
-def _sim_meta(dataset: Path) -> dict:
-    path = dataset / "meta" / "sim.json"
-    if not path.is_file():
-        raise ConfigError(f"{dataset}: no meta/sim.json; only datasets from `gaze-train sim record` replay")
-    return json.loads(path.read_text())
-
-
 def scene_defaults(s: EvalSettings) -> EvalSettings:
     """Image size, cameras and control rate of the dataset the policy learned from (when it was recorded here)."""
     dataset = s.dataset
     if s.policy == "checkpoint" and dataset is None:
-        from gaze_train.overlap import run_of
+        from gaze_train.checkpoint import run_config_of
 
-        cfg = run_of(Path(s.checkpoint))
+        cfg = run_config_of(Path(s.checkpoint))
         dataset = cfg.dataset if cfg else None
-    meta = _sim_meta(Path(dataset)) if dataset and (Path(dataset) / "meta" / "sim.json").is_file() else {}
+    recorded_here = dataset and (Path(dataset) / "meta" / SIM_META).is_file()
+    meta = read_sim_meta(dataset) if recorded_here else {}
     if s.size is None:
         s.size = int(meta.get("size", 128))
     if s.cameras is None and meta.get("cameras"):
@@ -171,13 +166,6 @@ def resolve_view(view: str, cameras: dict[str, str]) -> str:
     )
 
 
-def apply_lighting(env) -> None:
-    model = env.sim.model
-    if not hasattr(env, "_light_original"):
-        env._light_original = model.light_diffuse.copy()
-    model.light_diffuse[:] = env._light_original * np.asarray(LIGHT_SCALE)
-
-
 def perturb_observation(obs: dict, s: EvalSettings, cameras: list[str], rng: np.random.Generator) -> dict:
     out = dict(obs)
     for key in cameras:
@@ -209,6 +197,7 @@ class Worker:
             torch.set_num_threads(max(1, (os.cpu_count() or 1) // max(1, s.workers)))
             self.policy = load_policy(s.checkpoint, s.device)
         self.replay_actions: dict[int, np.ndarray] = {}
+        self.reader = None  # replay: the dataset, opened once
 
     def env(self, task: str):
         if task not in self.envs:
@@ -228,11 +217,11 @@ class Worker:
 
     def actions_of(self, episode_index: int) -> np.ndarray:
         if episode_index not in self.replay_actions:
-            from gaze_prep.lerobot_io import LeRobotReader
+            if self.reader is None:
+                from gaze_prep.lerobot_io import LeRobotReader
 
-            reader = LeRobotReader.open(self.s.dataset)
-            table = reader.episode_table(reader.episode(episode_index))
-            self.replay_actions[episode_index] = np.asarray(table["action"].to_pylist(), np.float32)
+                self.reader = LeRobotReader.open(self.s.dataset)
+            self.replay_actions[episode_index] = recorded_actions(self.reader, episode_index)
         return self.replay_actions[episode_index]
 
     def run(self, job: dict[str, Any]) -> dict[str, Any]:
@@ -240,8 +229,7 @@ class Worker:
         rng = np.random.default_rng(job["seed"])
         obs = env.reset(job["seed"])
         if s.perturb == "lighting":
-            apply_lighting(env)
-            obs = env.observation() if not env.render else _rerender(env)
+            obs = env.scale_lights(LIGHT_SCALE)
         instruction = paraphrase(env.instruction, job["seed"]) if s.paraphrase else env.instruction
         act = self._actor(env, job, instruction)
         frames: list[np.ndarray] = []
@@ -304,13 +292,6 @@ class Worker:
         path = out / f"{job['task'].replace(':', '-')}-seed{job['seed']}.mp4"
         write_mp4(path, frames, fps)
         return path
-
-
-def _rerender(env) -> dict:
-    # Changed lights show only in a new render: ask robosuite for fresh observations of the same state.
-    robosuite_env = getattr(env.env, "env", env.env)  # LIBERO wraps the robosuite environment once more
-    env.obs = robosuite_env._get_observations(force_update=True)
-    return env.observation()
 
 
 _WORKER: Worker | None = None

@@ -9,7 +9,7 @@ import numpy as np
 import torch
 
 from gaze_train.attention import topk_overlap
-from gaze_train.checkpoint import CONFIG, load_policy, load_run_config, resolve_checkpoint
+from gaze_train.checkpoint import load_policy, resolve_checkpoint, run_config_of
 from gaze_train.config import FitConfig
 from gaze_train.data import ItemSpec, TrainSet, open_sidecar, read_dataset
 from gaze_train.errors import ConfigError
@@ -36,14 +36,6 @@ class OverlapResult:
             c: (float(np.nanmean(o)), float(np.nanstd(o)))
             for c, o in zip(self.cameras, self.overlap.T, strict=True)
         }
-
-
-def run_of(path: Path) -> FitConfig | None:
-    """The run config of a run directory or of a checkpoint inside one."""
-    for candidate in (path, path.parent.parent):
-        if (candidate / CONFIG).is_file():
-            return load_run_config(candidate)
-    return None
 
 
 def select_episodes(which: str, all_episodes: list[int], cfg: FitConfig | None) -> list[int]:
@@ -76,7 +68,7 @@ def measure_overlap(
     info = read_dataset(dataset)
     open_sidecar(gaze, info, policy.cfg)  # refuses a sidecar of another dataset or token grid
     cfg = policy.cfg
-    chosen = select_episodes(episodes, info.episodes, run_of(Path(run)))
+    chosen = select_episodes(episodes, info.episodes, run_config_of(Path(run)))
     spec = ItemSpec(
         str(dataset),
         tuple(chosen),

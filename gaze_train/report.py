@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from gaze_prep.render import patches_to_frame
 from gaze_train.errors import RunError
 from gaze_train.evaluate import markdown_table
 
@@ -26,12 +27,6 @@ def _pyplot():
     import matplotlib.pyplot as plt
 
     return plt
-
-
-def heat_on_canvas(dist: np.ndarray, grid: int, size: int) -> np.ndarray:
-    """A P*P distribution as a `size x size` image over the policy's canvas (nearest upsampling)."""
-    cells = dist.reshape(grid, grid)
-    return np.kron(cells, np.ones((size // grid, size // grid)))
 
 
 # --- overlap -----------------------------------------------------------------------------------------------
@@ -95,7 +90,7 @@ def overlap_figures(result, out: Path, grid: int, baseline=None, n_frames: int =
             axes[c, 0].set_ylabel(cam.split(".")[-1], fontsize=8)
             for j, m in enumerate(maps, start=1):
                 axes[c, j].imshow(frame)
-                axes[c, j].imshow(heat_on_canvas(m, grid, size), cmap="jet", alpha=0.5)
+                axes[c, j].imshow(patches_to_frame(m, grid, (size, size), "stretch"), cmap="jet", alpha=0.5)
             for j, title in enumerate(columns):
                 axes[c, j].set_xticks([])
                 axes[c, j].set_yticks([])

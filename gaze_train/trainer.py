@@ -57,29 +57,25 @@ def resolve(cfg: FitConfig) -> Run:
     if not cfg.dataset:
         raise ConfigError("no dataset given")
     check_gaze_option(cfg.gaze)
+    cfg.check()
     info = read_dataset(cfg.dataset)
     p = cfg.policy
+    sidecar = open_sidecar(cfg.gaze, info, p) if cfg.uses_sidecar else None
     known = [c.key for c in info.reader.cameras]
     if not p.cameras:
-        if cfg.uses_sidecar:
-            from gaze_prep.sidecar import GazeSidecar
-
-            p.cameras = [c for c in GazeSidecar(cfg.gaze).cameras if c in known]
-        else:
-            p.cameras = known
+        p.cameras = [c for c in sidecar.cameras if c in known] if sidecar else known
     unknown = [c for c in p.cameras if c not in known]
     if unknown or not p.cameras:
         raise ConfigError(f"{cfg.dataset}: no camera(s) {unknown or p.cameras} (cameras: {', '.join(known)})")
     p.state_dim, p.action_dim = info.state_dim, info.action_dim
     if p.language == "learned" and not p.vocab:
-        p.vocab = build_vocab(info.tasks)
-    cfg.check()
-    if cfg.uses_sidecar:
-        open_sidecar(cfg.gaze, info, p)
+        p.vocab = build_vocab(list(info.tasks.values()))
     if not cfg.train_episodes_list:
         cfg.train_episodes_list, cfg.val_episodes_list = split_episodes(
             info.episodes, cfg.val_episodes, cfg.seed
         )
+    for e in cfg.train_episodes_list + cfg.val_episodes_list:  # missing files: one line, before any write
+        info.reader.check_episode(info.reader.episode(e), p.cameras)
     out = Path(cfg.output or Path("runs") / f"{Path(cfg.dataset).name}-{Path(cfg.gaze).name}")
     cfg.output = str(out)
     return Run(cfg, out, info)

@@ -13,9 +13,8 @@ from typer.testing import CliRunner
 
 from gaze_train.cli import app as train_app
 from gaze_train.evaluate import (
+    LIGHT_SCALE,
     EvalSettings,
-    _rerender,
-    apply_lighting,
     markdown_table,
     paraphrase,
     perturb_observation,
@@ -141,8 +140,7 @@ def test_missing_view_blanks_exactly_one_camera_and_perturbations():
     noisy = perturb_observation(obs, EvalSettings(perturb="noise"), cams, rng)
     diff = noisy[AGENT].astype(float) - obs[AGENT]
     assert 8 < diff.std() < 16  # 5 % of 255, a little less where clipping at 0 / 255 bites
-    apply_lighting(env)
-    dim = _rerender(env)
+    dim = env.scale_lights(LIGHT_SCALE)
     assert dim[AGENT].mean() < 0.8 * obs[AGENT].mean()
     env.close()
 

@@ -390,3 +390,13 @@ def test_torchrun_two_cpu_processes_share_one_run(tiny_dataset, tmp_path):
     rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
     assert [(r["split"], r["step"]) for r in rows] == [("train", 4), ("val", 4)]  # one writer
     assert resolve_checkpoint(out).name == "step-000004"
+
+
+def test_missing_video_is_one_line_before_anything_is_written(tiny_dataset, tmp_path):
+    video = next((tiny_dataset / "videos" / "observation.images.wrist").rglob("*.mp4"))
+    video.unlink()
+    result = train_cli("fit", tiny_dataset, "--grid", TINY_GRID, "--output", tmp_path / "run", expect=2)
+    assert result.stderr.strip().splitlines() == [
+        f"error: episode 0: video file {video.relative_to(tiny_dataset)} is missing"
+    ]
+    assert not (tmp_path / "run").exists()

@@ -130,8 +130,13 @@ class SimEnv:
         self.obs: dict = {}
 
     @property
+    def robosuite_env(self):
+        """The robosuite environment itself (LIBERO wraps it once more)."""
+        return self.env
+
+    @property
     def sim(self):
-        return self.env.sim
+        return self.robosuite_env.sim
 
     @property
     def instruction(self) -> str:
@@ -175,6 +180,17 @@ class SimEnv:
             for key, cam in self.cameras.items():
                 out[key] = self.frame(self.obs[f"{cam}_image"])
         return out
+
+    def scale_lights(self, rgb: tuple[float, float, float]) -> dict:
+        """Multiply every light's diffuse colour by `rgb` (relative to the scene's own lights) and return
+        the observation rendered again under them."""
+        model = self.sim.model
+        if not hasattr(self, "_lights"):
+            self._lights = model.light_diffuse.copy()
+        model.light_diffuse[:] = self._lights * np.asarray(rgb)
+        if self.render:  # changed lights show only in a new render of the same state
+            self.obs = self.robosuite_env._get_observations(force_update=True)
+        return self.observation()
 
     def object_id(self, name: str) -> int:
         return [o.name.lower() for o in self.env.objects].index(name)
@@ -337,8 +353,8 @@ class LiberoEnv(SimEnv):
         self.obs = {}
 
     @property
-    def sim(self):
-        return self.env.env.sim
+    def robosuite_env(self):
+        return self.env.env
 
     def reset(self, seed: int) -> dict:
         self.env.seed(seed)
@@ -355,7 +371,7 @@ class LiberoEnv(SimEnv):
         return bool(self.env.check_success())
 
     def object_positions(self) -> np.ndarray:
-        names = self.env.env.obj_of_interest
+        names = self.robosuite_env.obj_of_interest
         return np.stack([self.obs[f"{name}_pos"] for name in names]).astype(np.float64)
 
 

@@ -173,17 +173,28 @@ def record(
     return RecordSummary(out, len(kept), attempts, sum(e["steps"] for e in kept))
 
 
+def read_sim_meta(dataset: str | Path) -> dict:
+    """`meta/sim.json` of a dataset written by `record` (task, cameras, seeds...)."""
+    path = Path(dataset) / "meta" / SIM_META
+    if not path.is_file():
+        raise GazePrepError(
+            f"{dataset}: no meta/{SIM_META}; only datasets from `gaze-train sim record` can be replayed"
+        )
+    return json.loads(path.read_text())
+
+
+def recorded_actions(reader, episode_index: int) -> np.ndarray:
+    """The actions of one episode `[T, A]`, exactly as the simulator received them."""
+    table = reader.episode_table(reader.episode(episode_index))
+    return np.asarray(table["action"].to_pylist(), np.float32)
+
+
 def replay(dataset: Path, episodes: list[int] | None = None) -> list[tuple[int, bool]]:
     """Re-run each episode's recorded actions from its seed; success per episode."""
     from gaze_prep.lerobot_io import LeRobotReader
     from gaze_train.sim.env import make_env
 
-    meta_path = Path(dataset) / "meta" / SIM_META
-    if not meta_path.is_file():
-        raise GazePrepError(
-            f"{dataset}: no meta/{SIM_META}; only datasets from `gaze-train sim record` can be replayed"
-        )
-    meta = json.loads(meta_path.read_text())
+    meta = read_sim_meta(dataset)
     reader = LeRobotReader.open(dataset)
     env = make_env(
         meta["task"],
@@ -197,9 +208,7 @@ def replay(dataset: Path, episodes: list[int] | None = None) -> list[tuple[int, 
     for info in meta["episodes"]:
         if episodes is not None and info["episode_index"] not in episodes:
             continue
-        actions = np.asarray(
-            reader.episode_table(reader.episode(info["episode_index"]))["action"].to_pylist(), np.float32
-        )
+        actions = recorded_actions(reader, info["episode_index"])
         env.reset(info["seed"])
         for action in actions:
             env.step(action)
