@@ -6,7 +6,6 @@ imported inside the commands so that `--help` answers at once.
 
 from __future__ import annotations
 
-import functools
 import sys
 from enum import StrEnum
 from pathlib import Path
@@ -14,8 +13,8 @@ from typing import Annotated
 
 import typer
 
+from gaze_common.cli import friendly, key_values
 from gaze_prep.aggregate import WindowWeights
-from gaze_prep.errors import GazePrepError
 from gaze_prep.patches import Coverage, Geometry
 
 app = typer.Typer(
@@ -32,33 +31,6 @@ class ExecutorChoice(StrEnum):
     local = "local"
     slurm = "slurm"
     ray = "ray"
-
-
-def friendly(fn):
-    """User errors become one line on stderr and exit status 2; bugs keep their traceback."""
-
-    @functools.wraps(fn)
-    def wrapper(*args, **kwargs):
-        try:
-            return fn(*args, **kwargs)
-        except GazePrepError as exc:
-            typer.echo(f"error: {exc}", err=True)
-            raise typer.Exit(2)
-        except KeyboardInterrupt:
-            typer.echo("interrupted; run the same command again to resume", err=True)
-            raise typer.Exit(130)
-
-    return wrapper
-
-
-def _key_values(items: list[str] | None, flag: str) -> dict[str, str]:
-    out = {}
-    for item in items or []:
-        if "=" not in item:
-            raise GazePrepError(f"{flag} {item!r}: expected KEY=VALUE")
-        key, value = item.split("=", 1)
-        out[key.strip()] = value.strip()
-    return out
 
 
 @app.command()
@@ -122,7 +94,7 @@ def annotate(
     """Run a gaze source over every episode and write the sidecar. Rerun the same command to resume."""
     from gaze_prep.runner import AnnotateSettings, describe_plan, plan, run_job
 
-    options = _key_values(option, "--option")
+    options = key_values(option, "--option")
     if fixations is not None:
         options["file"] = str(fixations)
     if checkpoint is not None:
@@ -156,7 +128,7 @@ def annotate(
         executor.value,
         workers,
         overwrite,
-        _key_values(executor_option, "--executor-option"),
+        key_values(executor_option, "--executor-option"),
         progress=progress,
     )
     if summary.already_complete:

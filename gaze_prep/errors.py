@@ -1,11 +1,13 @@
 """One error hierarchy for everything a user can get wrong.
 
-The CLI catches `GazePrepError` and prints its message as one line; anything else is a bug and keeps
-its traceback. Messages say which file / episode / camera and what to do about it.
+Both CLIs catch the shared root (`gaze_common.errors.GazeVlaError`) and print its message as one line;
+anything else is a bug and keeps its traceback. Messages say which file / episode / camera and what to do about it.
 """
 
+from gaze_common.errors import GazeVlaError
 
-class GazePrepError(Exception):
+
+class GazePrepError(GazeVlaError):
     """Base class: a problem with the user's input or environment, explained in one line."""
 
 

@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from gaze_prep.cli import friendly  # one-line errors, the same in both command lines
+from gaze_common.cli import friendly
 
 app = typer.Typer(
     name="gaze-train",

@@ -1,14 +1,15 @@
-"""Errors a user can fix (bad paths, mismatched sidecars, wrong options).
+"""Errors a user can fix (bad paths, mismatched sidecars, wrong options, scenes that cannot be built).
 
-They subclass gaze-prep's base error so that both command lines print them as one `error:` line.
+They share gaze-prep's root (`gaze_common.errors.GazeVlaError`), so both command lines print them as one
+`error:` line.
 """
 
 from __future__ import annotations
 
-from gaze_prep.errors import GazePrepError
+from gaze_common.errors import GazeVlaError
 
 
-class GazeTrainError(GazePrepError):
+class GazeTrainError(GazeVlaError):
     """Base class of gaze-train's user-facing errors."""
 
 
@@ -22,3 +23,7 @@ class GazeMismatchError(GazeTrainError):
 
 class RunError(GazeTrainError):
     """A run directory or checkpoint that is missing, incomplete or of another kind."""
+
+
+class SimError(GazeTrainError):
+    """A simulated scene, task or recording that cannot be made as asked (unknown task, missing assets)."""
