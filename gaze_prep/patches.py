@@ -7,12 +7,16 @@ falls in each patch, so `G = A_y H A_x^T` covers every pixel exactly once at any
 `coverage="floor"` keeps the paper's behaviour for exact reproduction.
 
 The token geometry says where the frame sits in the square image the policy tokenises:
-`stretch` resizes it to the square; `pad-center` letterboxes it (Pi-0); `pad-topleft` pads right and
-bottom (SmolVLA). Padding tokens get zero mass.
+`stretch` resizes it to the square; `pad-center` letterboxes it (Pi0, Pi0.5: lerobot's
+`resize_with_pad_torch`); `pad-bottomright` pads left and top, so the content sits bottom-right (SmolVLA:
+lerobot's `resize_with_pad`); `pad-topleft` pads right and bottom (content top-left; no lerobot policy).
+Padding tokens get zero mass. `canvas_box` is the one rule for where the frame lands: projection here,
+`render`, the lean policy's canvases and the lerobot adapters all use it.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from enum import StrEnum
 from functools import lru_cache
 
@@ -20,9 +24,42 @@ import numpy as np
 
 
 class Geometry(StrEnum):
-    stretch = "stretch"
-    pad_center = "pad-center"
-    pad_topleft = "pad-topleft"
+    stretch = "stretch"  # resized to the square, aspect ratio lost
+    pad_center = "pad-center"  # letterboxed, content centred (Pi0 / Pi0.5)
+    pad_bottomright = "pad-bottomright"  # padded left and top, content bottom-right (SmolVLA)
+    pad_topleft = "pad-topleft"  # padded right and bottom, content top-left
+
+
+@dataclass(frozen=True)
+class CanvasBox:
+    """Where a frame's content sits on a `side x side` canvas, in whole canvas pixels."""
+
+    top: int
+    left: int
+    height: int
+    width: int
+
+
+def canvas_box(frame_hw: tuple[int, int], side: int, geometry: Geometry | str) -> CanvasBox:
+    """The content box of a `frame_hw` frame on a square canvas of `side` pixels.
+
+    The padded geometries scale the frame to fit with lerobot's rounding (`int(length / ratio)`, as its
+    `resize_with_pad` and `resize_with_pad_torch` do), then place it: centred (the odd pixel of padding
+    going bottom/right, like `divmod` there), bottom-right or top-left.
+    """
+    geometry = Geometry(geometry)
+    fh, fw = frame_hw
+    if geometry is Geometry.stretch:
+        return CanvasBox(0, 0, side, side)
+    ratio = max(fh / side, fw / side)
+    h, w = max(1, int(fh / ratio)), max(1, int(fw / ratio))
+    if geometry is Geometry.pad_center:
+        top, left = (side - h) // 2, (side - w) // 2
+    elif geometry is Geometry.pad_bottomright:
+        top, left = side - h, side - w
+    else:
+        top, left = 0, 0
+    return CanvasBox(top, left, h, w)
 
 
 class Coverage(StrEnum):
@@ -69,9 +106,10 @@ def projection_matrices(
         return _floor_weights(h, grid), _floor_weights(w, grid)
     if geometry is Geometry.stretch:
         return axis_overlap(h, fh, fh, 0.0, grid), axis_overlap(w, fw, fw, 0.0, grid)
+    # The canvas in frame pixels: the content keeps its size, the padding is whole pixels.
     side = max(fh, fw)
-    oy, ox = ((side - fh) / 2, (side - fw) / 2) if geometry is Geometry.pad_center else (0.0, 0.0)
-    return axis_overlap(h, fh, side, oy, grid), axis_overlap(w, fw, side, ox, grid)
+    box = canvas_box((fh, fw), side, geometry)
+    return axis_overlap(h, fh, side, box.top, grid), axis_overlap(w, fw, side, box.left, grid)
 
 
 def uniform_patches(

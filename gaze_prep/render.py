@@ -13,19 +13,22 @@ import numpy as np
 
 from gaze_prep.errors import GazePrepError
 from gaze_prep.lerobot_io import LeRobotReader
+from gaze_prep.patches import Geometry, canvas_box
 from gaze_prep.sidecar import GazeSidecar
 
 
-def patches_to_frame(dist: np.ndarray, grid: int, frame_hw: tuple[int, int], geometry: str) -> np.ndarray:
+def patches_to_frame(
+    dist: np.ndarray, grid: int, frame_hw: tuple[int, int], geometry: Geometry | str
+) -> np.ndarray:
     """A P*P distribution drawn as an image over the frame it came from (inverse of the geometry)."""
     fh, fw = frame_hw
     cells = dist.reshape(grid, grid)
-    if geometry == "stretch":
+    if Geometry(geometry) is Geometry.stretch:
         return cv2.resize(cells, (fw, fh), interpolation=cv2.INTER_NEAREST)
-    side = max(fh, fw)
+    side = max(fh, fw)  # the canvas in frame pixels, as `project` uses it
     canvas = cv2.resize(cells, (side, side), interpolation=cv2.INTER_NEAREST)
-    oy, ox = ((side - fh) // 2, (side - fw) // 2) if geometry == "pad-center" else (0, 0)
-    return canvas[oy : oy + fh, ox : ox + fw]
+    box = canvas_box((fh, fw), side, geometry)
+    return canvas[box.top : box.top + box.height, box.left : box.left + box.width]
 
 
 def overlay(frame: np.ndarray, heat: np.ndarray, peak: tuple[float, float] | None) -> np.ndarray:

@@ -14,13 +14,28 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from gaze_prep.patches import Geometry
 from gaze_train.errors import ConfigError
 
 
 @dataclass
 class PolicyConfig:
-    """The lean VLA. Sizes default to a CPU-trainable policy; scale `dim`/`depth` up on GPUs."""
+    """The policy: the lean VLA (sizes default to a CPU-trainable policy; scale `dim`/`depth` up on GPUs)
+    or, with `backbone`, one of lerobot's VLAs through its gaze adapter (`gaze_train.backbones`)."""
 
+    # "lean" or a lerobot VLA ("smolvla"); see gaze_train.backbones.base.BACKBONES.
+    backbone: str = "lean"
+    # lerobot backbones: a local VLM directory (config + processor, SmolVLA's `vlm_model_name`), a local
+    # lerobot policy checkpoint to start from, and where the KL pulls (gaze_train.backbones.base.GazeLayer).
+    vlm: str | None = None
+    pretrained: str | None = None
+    gaze_layer: str = "last"
+    per_head: bool = False  # the mean of per-head KLs instead of the KL of the head-averaged attention
+    # Unlike lerobot's default (True), which freezes every parameter the KL reaches.
+    train_expert_only: bool = False
+    freeze_vision_encoder: bool = True
+    # Any other fields of the lerobot policy's config (e.g. {"num_vlm_layers": 2}).
+    lerobot: dict[str, Any] = field(default_factory=dict)
     # Filled from the dataset (and checked against the sidecar) when a run starts.
     cameras: list[str] = field(default_factory=list)  # dataset keys, in the sidecar's order
     state_dim: int = 0
@@ -29,7 +44,7 @@ class PolicyConfig:
     # equal the sidecar's grid and geometry, which say where gaze mass lands on those tokens.
     grid: int = 16
     patch_px: int = 8
-    geometry: str = "stretch"  # stretch | pad-center | pad-topleft (gaze_prep.patches.Geometry)
+    geometry: Geometry = Geometry.stretch  # stretch | pad-center | pad-bottomright | pad-topleft
     # Vision trunk: "patch" (a learned patch embedding) or "resnet18" (torchvision, weights from a local file).
     vision: str = "patch"
     vision_weights: str | None = None
@@ -60,9 +75,17 @@ class PolicyConfig:
     def tokens_per_view(self) -> int:
         return self.grid * self.grid
 
+    def __post_init__(self) -> None:
+        try:  # JSON gives a string
+            self.geometry = Geometry(self.geometry)
+        except ValueError:
+            allowed = ", ".join(g.value for g in Geometry)
+            raise ConfigError(f"policy.geometry={self.geometry!r}: expected one of {allowed}")
+
     def check(self) -> None:
         choices = {
-            "geometry": ("stretch", "pad-center", "pad-topleft"),
+            "backbone": ("lean", "smolvla", "pi0", "pi05"),
+            "gaze_layer": ("last", "penultimate", "expert"),
             "vision": ("patch", "resnet18"),
             "language": ("learned", "minilm"),
             "attention_layers": ("last", "mean"),

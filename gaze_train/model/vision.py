@@ -1,7 +1,7 @@
 """Per-view visual tokens on exactly the sidecar's P x P grid.
 
 `to_canvas` places a camera frame on the square image the tokens tile, by the same rule gaze-prep used
-to project gaze onto patches (`gaze_prep.patches.Geometry`): token (r, c) of the policy sees the pixels
+to project gaze onto patches (`gaze_prep.patches.canvas_box`): token (r, c) of the policy sees the pixels
 whose gaze mass is `G[r * P + c]`. Training batches and `select_action` both go through it.
 """
 
@@ -14,26 +14,17 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from gaze_prep.patches import Geometry, canvas_box
 from gaze_train.errors import ConfigError
 
 
-def to_canvas(images: torch.Tensor, size: int, geometry: str) -> torch.Tensor:
+def to_canvas(images: torch.Tensor, size: int, geometry: Geometry | str) -> torch.Tensor:
     """Float images `[..., 3, h, w]` in [0, 1] -> `[..., 3, size, size]` by the token geometry."""
     *lead, c, h, w = images.shape
     x = images.reshape(-1, c, h, w).float()
-    if geometry == "stretch":
-        out = _resize(x, size, size)
-    else:
-        side = max(h, w)
-        nh, nw = max(1, round(h * size / side)), max(1, round(w * size / side))
-        x = _resize(x, nh, nw)
-        if geometry == "pad-center":
-            top, left = (size - nh) // 2, (size - nw) // 2
-        elif geometry == "pad-topleft":
-            top, left = 0, 0
-        else:
-            raise ConfigError(f"unknown token geometry {geometry!r}")
-        out = F.pad(x, (left, size - nw - left, top, size - nh - top))
+    box = canvas_box((h, w), size, geometry)
+    x = _resize(x, box.height, box.width)
+    out = F.pad(x, (box.left, size - box.width - box.left, box.top, size - box.height - box.top))
     return out.reshape(*lead, c, size, size)
 
 

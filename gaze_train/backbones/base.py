@@ -1,0 +1,249 @@
+"""The shared protocol of the gaze adapters: gaze_train/backbones/base.py.
+
+Every backbone (the lean VLA, lerobot's SmolVLA, Pi0, Pi0.5) turns one training forward pass into the
+attention S `[B, V, N]` of its language queries over each camera's N = P*P image tokens, laid out row-major
+like the sidecar's patches, and is pulled toward gaze by the one KL of `gaze_train.losses.gaze_kl`. What
+differs per backbone (where its attention is computed, which rows are language, which columns belong to
+which camera, its token geometry) lives in its own module; what they share is here:
+
+- `GazeLayer`: which attention is regularised (`last`, `penultimate` VLM layer, or `expert`: the action
+  expert's queries over the image keys);
+- `attention_probs`: softmax(Q K^T * scale) recomputed in float32 from the layer's own q and k (so bf16
+  training keeps S a distribution to KL precision), masked the way the backbones mask;
+- `AttentionCapture`: holds the FIRST capture of a step. Under gradient checkpointing the attention
+  function runs again during backward; those re-runs are ignored;
+- `TokenLayout` + `camera_attention`: real query rows kept (padding, Pi0.5's state digits dropped), each
+  (row, head) renormalised over each camera's image columns, then averaged over rows and (unless
+  per-head) heads, as the lean policy averages its heads;
+- `gaze_loss` / `gaze_overlap`: the lean trainer's KL and top-k overlap, reused (same invalid-view
+  masking, same epsilon); per-head S `[B, V, H, N]` becomes H views per camera;
+- `check_kl_reaches`: refuses a set-up in which no trainable parameter receives KL gradient, naming the
+  flag to change (lerobot's SmolVLA defaults freeze everything the KL reaches);
+- `BACKBONES`: the registry `gaze-train fit --policy NAME` looks up (modules import lazily, so `--help`
+  never imports lerobot's policies).
+
+An adapter module provides `GRID`-independent facts through `BackboneEntry` and, for the trainer, a
+`build_policy(cfg, info)` returning a `TrainablePolicy`.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Iterable
+from dataclasses import dataclass
+from enum import StrEnum
+from typing import Any, Protocol
+
+import torch
+from torch import nn
+
+from gaze_prep.patches import Geometry
+from gaze_train.attention import topk_overlap
+from gaze_train.errors import ConfigError, GazeTrainError
+from gaze_train.losses import EPS, gaze_kl
+
+
+class GazeLayer(StrEnum):
+    last = "last"  # the VLM's last layer: trains the keys the expert reads, and the layers below
+    penultimate = "penultimate"  # the layer before: its output is on the action path
+    expert = "expert"  # the action expert's queries over the image keys (the last expert layer)
+
+
+class GazeRows(StrEnum):
+    task_text = "task-text"  # the instruction's own tokens (Pi0.5: without its state digits)
+    all_lang = "all-lang"  # every real (non-padding) language token
+
+
+class NoKLGradient(GazeTrainError):
+    """The set-up leaves no trainable parameter that the gaze KL reaches."""
+
+
+# --- attention ------------------------------------------------------------------------------------------
+
+
+def attention_probs(q: torch.Tensor, k: torch.Tensor, keep: torch.Tensor, scale: float) -> torch.Tensor:
+    """float32 softmax(q k^T * scale) over the keys: q `[B, H, Lq, d]`, k `[B, H, Lk, d]` (GQA already
+    expanded), keep `[B, Lq, Lk]` bool -> `[B, H, Lq, Lk]`.
+
+    Masked keys get float32's lowest value, as SmolVLA and Gemma do, so a fully masked row comes out
+    uniform rather than NaN: such rows are dropped by `camera_attention`, never trusted.
+    """
+    logits = torch.matmul(q.float(), k.float().transpose(-1, -2)) * scale
+    logits = logits.masked_fill(~keep[:, None], torch.finfo(torch.float32).min)
+    return logits.softmax(dim=-1)
+
+
+class AttentionCapture:
+    """One step's attention, captured once.
+
+    `arm()` before the forward pass, the backbone's wrapped attention function calls `offer()` at the
+    chosen layer, `take()` after the forward returns (and disarms). Offers while disarmed or after the
+    first are ignored: with gradient checkpointing the attention re-runs during backward, and a capture
+    from that re-run would belong to no loss.
+    """
+
+    def __init__(self, where: str):
+        self.where = where
+        self._armed = False
+        self._value: Any = None
+
+    def arm(self) -> None:
+        self._armed, self._value = True, None
+
+    @property
+    def wants(self) -> bool:
+        """True until the first offer of an armed step (check it before computing what to offer)."""
+        return self._armed and self._value is None
+
+    def offer(self, value: Any) -> None:
+        if self.wants:
+            self._value = value
+
+    def take(self) -> Any:
+        value, self._armed, self._value = self._value, False, None
+        if value is None:
+            raise GazeTrainError(
+                f"no attention was captured at {self.where} during the forward pass "
+                "(is the layer outside the model, or the capture not armed?)"
+            )
+        return value
+
+    def disarm(self) -> None:
+        self._armed, self._value = False, None
+
+
+@dataclass(frozen=True)
+class TokenLayout:
+    """Where each camera's image tokens sit among the captured keys, in the sidecar's camera order.
+
+    `image_cols[c]` is the `(start, stop)` key range of camera c, `stop - start == grid * grid`, the
+    tokens row-major over the canvas (what gaze-prep's patches are).
+    """
+
+    image_cols: tuple[tuple[int, int], ...]
+    grid: int
+
+    def __post_init__(self) -> None:
+        for start, stop in self.image_cols:
+            if stop - start != self.grid * self.grid:
+                raise ConfigError(
+                    f"image columns {start}:{stop} are not a {self.grid}x{self.grid} grid of tokens"
+                )
+
+
+def camera_attention(
+    probs: torch.Tensor, rows: torch.Tensor, layout: TokenLayout, per_head: bool = False
+) -> torch.Tensor:
+    """S per camera from captured attention probabilities.
+
+    probs `[B, H, Lq, Lk]` (float32, each row a distribution over all Lk keys); rows `[B, Lq]` bool, the
+    query rows to keep (real language tokens, or the expert's action tokens). Each kept (row, head) is
+    restricted to a camera's columns and renormalised there, then averaged over the kept rows and
+    (unless `per_head`) the heads. -> `[B, V, N]`, or `[B, V, H, N]` with `per_head`.
+    """
+    w = rows.to(probs.dtype)
+    w = w / w.sum(dim=1, keepdim=True).clamp_min(1.0)  # a sample with no kept row gives all zeros
+    views = []
+    for start, stop in layout.image_cols:
+        cam = probs[..., start:stop]  # [B, H, Lq, N]
+        cam = cam / cam.sum(dim=-1, keepdim=True).clamp_min(EPS)
+        views.append(torch.einsum("bhqn,bq->bhn", cam, w))
+    s = torch.stack(views, dim=1)  # [B, V, H, N]
+    return s if per_head else s.mean(dim=2)
+
+
+def gaze_loss(gaze: torch.Tensor, attn: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """The lean trainer's KL(G || S) (`gaze_train.losses.gaze_kl`): gaze `[B, V, N]`, valid `[B, V]`,
+    attn `[B, V, N]` or per head `[B, V, H, N]` (every head its own view: the mean per-head KL)."""
+    if attn.dim() == 4:
+        h = attn.shape[2]
+        gaze = gaze[:, :, None].expand(-1, -1, h, -1).flatten(1, 2)
+        valid = valid[:, :, None].expand(-1, -1, h).flatten(1, 2)
+        attn = attn.flatten(1, 2)
+    return gaze_kl(gaze, attn, valid)
+
+
+def gaze_overlap(gaze: torch.Tensor, attn: torch.Tensor, valid: torch.Tensor, k: int) -> torch.Tensor:
+    """Mean top-k overlap over valid views (the lean trainer's metric); per-head S is head-averaged."""
+    s = attn.detach().float()
+    if s.dim() == 4:
+        s = s.mean(dim=2)
+    overlap = topk_overlap(s, gaze, k)
+    v = valid.to(overlap.dtype)
+    return (overlap * v).sum() / v.sum().clamp_min(1.0)
+
+
+def check_kl_reaches(kl: torch.Tensor, named: Iterable[tuple[str, nn.Parameter]], fix: str) -> list[str]:
+    """Names of the trainable parameters with a non-zero KL gradient; refuses when there is none.
+
+    Run once, on the first step with lambda > 0 (it costs one extra backward of the KL alone). `fix` says
+    what to change, e.g. "pass --policy.train_expert_only=false".
+    """
+    trainable = [(n, p) for n, p in named if p.requires_grad]
+    reached: list[str] = []
+    if kl.requires_grad and trainable:
+        grads = torch.autograd.grad(kl, [p for _, p in trainable], retain_graph=True, allow_unused=True)
+        reached = [n for (n, _), g in zip(trainable, grads, strict=True) if g is not None and bool(g.any())]
+    if not reached:
+        raise NoKLGradient(
+            f"the gaze KL reaches no trainable parameter (the attention it regularises is frozen): {fix}"
+        )
+    return reached
+
+
+# --- what the trainer needs of a backbone ---------------------------------------------------------------
+
+
+class TrainablePolicy(Protocol):
+    """The contract of `gaze-train fit`, `overlap` and `eval` with a policy (the lean `GazePolicy` is one).
+
+    forward(images `[B, V, 3, S, S]` canvases in [0, 1], state `[B, D]`, tasks, action `[B, H, A]`,
+    action_is_pad `[B, H]`) -> (action loss, S `[B, V, N]` or `[B, V, H, N]`); `predict_chunk` and
+    `select_action` as `GazePolicy`'s; `cfg` is the `PolicyConfig` saved in checkpoints.
+    """
+
+    cfg: Any
+
+    def __call__(self, *args: Any) -> tuple[torch.Tensor, torch.Tensor]: ...
+    def predict_chunk(
+        self, images: torch.Tensor, state: torch.Tensor, tasks: list[str]
+    ) -> tuple[torch.Tensor, torch.Tensor]: ...
+    def select_action(self, observation: dict) -> Any: ...
+    def reset(self) -> None: ...
+
+
+@dataclass(frozen=True)
+class BackboneEntry:
+    """One `--policy` choice. `module` is imported only when the backbone is used."""
+
+    name: str
+    module: str  # provides build_policy(cfg: FitConfig, stats) -> TrainablePolicy and GRID / GEOMETRY
+    grid: int  # tokens per side of each camera at the backbone's default resolution
+    geometry: Geometry  # how its preprocessing places a frame on the square it tokenises
+    kl_defaults: str  # what `gaze-train fit` changes from the backbone's own defaults so the KL reaches
+
+
+BACKBONES: dict[str, BackboneEntry] = {
+    "lean": BackboneEntry(
+        "lean", "gaze_train.backbones.lean", 16, Geometry.stretch, "every parameter trains"
+    ),
+    "smolvla": BackboneEntry(
+        "smolvla",
+        "gaze_train.backbones.smolvla",
+        8,
+        Geometry.pad_bottomright,
+        "train_expert_only=false (lerobot's default freezes the whole VLM)",
+    ),
+    # "pi0" / "pi05": gaze_train.backbones.pi0 / .pi05 (16x16, pad-center), added by the Pi0 adapters.
+}
+
+
+def backbone(name: str) -> BackboneEntry:
+    try:
+        return BACKBONES[name]
+    except KeyError:
+        raise ConfigError(f"--policy {name!r}: expected one of {', '.join(BACKBONES)}")
+
+
+def backbone_module(name: str):
+    return importlib.import_module(backbone(name).module)

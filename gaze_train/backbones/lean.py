@@ -1,0 +1,12 @@
+"""The project's own lean VLA as a backbone: its attention S is built for the KL (`gaze_train.attention`)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from gaze_train.config import PolicyConfig
+from gaze_train.model import GazePolicy
+
+
+def build_policy(cfg: PolicyConfig, stats: dict[str, dict[str, np.ndarray]] | None = None) -> GazePolicy:
+    return GazePolicy(cfg, stats)
