@@ -76,24 +76,32 @@ def attention_probs(q: torch.Tensor, k: torch.Tensor, keep: torch.Tensor, scale:
 class AttentionCapture:
     """One step's attention, captured once.
 
-    `arm()` before the forward pass, the backbone's wrapped attention function calls `offer()` at the
-    chosen layer, `take()` after the forward returns (and disarms). Offers while disarmed or after the
-    first are ignored: with gradient checkpointing the attention re-runs during backward, and a capture
-    from that re-run would belong to no loss.
+    `arm()` before the forward pass, the backbone's wrapped attention function asks `should_compute` and
+    calls `offer()` at the chosen layer, `take()` after the forward returns. Only the first offer after
+    `arm()` is kept. With gradient checkpointing the attention re-runs during backward: the adapter must
+    compute its capture again there (non-reentrant checkpointing checks that the re-run saves the same
+    tensors), so `should_compute` stays true while gradients are on until the next `arm()` or `close()`,
+    and those offers are dropped: a capture from the re-run would belong to no loss.
     """
 
     def __init__(self, where: str):
         self.where = where
         self._armed = False
+        self._open = False
         self._value: Any = None
 
     def arm(self) -> None:
-        self._armed, self._value = True, None
+        self._armed, self._open, self._value = True, True, None
 
     @property
     def wants(self) -> bool:
-        """True until the first offer of an armed step (check it before computing what to offer)."""
+        """True until the first offer of an armed step."""
         return self._armed and self._value is None
+
+    @property
+    def should_compute(self) -> bool:
+        """Compute (and offer) the capture now: the first call of a step, or a checkpointing re-run."""
+        return self.wants or (self._open and torch.is_grad_enabled())
 
     def offer(self, value: Any) -> None:
         if self.wants:
@@ -108,8 +116,9 @@ class AttentionCapture:
             )
         return value
 
-    def disarm(self) -> None:
-        self._armed, self._value = False, None
+    def close(self) -> None:
+        """No capture until the next `arm()` (inference, or a forward that failed)."""
+        self._armed, self._open, self._value = False, False, None
 
 
 @dataclass(frozen=True)

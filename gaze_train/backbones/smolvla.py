@@ -1,0 +1,200 @@
+"""Gaze adapter for lerobot 0.6.1's SmolVLA (`lerobot.policies.smolvla`), used unmodified.
+
+Where SmolVLA computes attention: `SmolVLMWithExpertModel.eager_attention_forward(mask, B, head_dim, q,
+k, v)`, a bound method its layer loop looks up on every call (`get_attention_interface`); it does not
+return the probabilities and is not told the layer. So the adapter shadows, on the one instance, that
+method and the two per-layer methods that call it (`forward_attn_layer`, `forward_cross_attn_layer`, which
+do receive `layer_idx`), and recomputes softmax(Q K^T / sqrt(d)) in float32 for the rows it needs from the
+very q and k the layer passes. The original functions still compute the layer's output.
+
+Prefix token layout (`VLAFlowMatching.embed_prefix`): per camera, in `config.image_features` order,
+[2 special tokens if `add_image_special_tokens`] 64 image tokens (8 x 8 row-major after the connector's
+pixel shuffle) [1 special token], then the language tokens (right-padded), then one state token; the
+action expert's chunk follows in training. Images reach SigLIP through `resize_with_pad`, which pads left
+and top: geometry `pad-bottomright`.
+
+What each `gaze_layer` touches (see docs/design-notes.md): the expert reads each VLM layer's keys and
+values, computed from the previous layer's output, so the last layer's own output is unused; `last` trains
+the keys the expert reads (and the layers below), `penultimate` a layer whose output is on the action
+path, `expert` the expert's own queries over the image keys.
+"""
+
+from __future__ import annotations
+
+from contextlib import contextmanager
+from typing import Any
+
+import torch
+
+from gaze_prep.patches import Geometry
+from gaze_train.backbones.base import (
+    AttentionCapture,
+    GazeLayer,
+    TokenLayout,
+    attention_probs,
+    camera_attention,
+)
+from gaze_train.errors import ConfigError
+
+GEOMETRY = Geometry.pad_bottomright
+LANG_TOKENS = "observation.language.tokens"
+LANG_MASK = "observation.language.attention_mask"
+
+
+def tokens_per_side(policy) -> int:
+    """Image tokens per side of one camera: SigLIP's patch grid shrunk by the connector's pixel shuffle."""
+    vlm_cfg = policy.model.vlm_with_expert.config
+    v = vlm_cfg.vision_config
+    patches = v.image_size // v.patch_size
+    if patches % vlm_cfg.scale_factor:
+        raise ConfigError(
+            f"SmolVLM: {patches} patches per side do not divide by scale {vlm_cfg.scale_factor}"
+        )
+    return patches // vlm_cfg.scale_factor
+
+
+def geometry_of(policy) -> Geometry:
+    """`resize_with_pad` places frames bottom-right; without it SigLIP gets frames as they are (square)."""
+    return GEOMETRY if policy.config.resize_imgs_with_padding is not None else Geometry.stretch
+
+
+def canvas_side(policy) -> int:
+    return policy.model.vlm_with_expert.config.vision_config.image_size
+
+
+class SmolVLAAttention:
+    """Captures S `[B, V, N]` (or `[B, V, H, N]`) of one SmolVLAPolicy at `layer` during its forward.
+
+    `cameras`: the policy's image keys (e.g. "observation.images.front") in the sidecar's order.
+    Use: `with adapter.capturing(batch): loss, out = policy.forward(batch)`, then `adapter.attention()`.
+    """
+
+    def __init__(self, policy, cameras: list[str], layer: GazeLayer | str = GazeLayer.last, per_head=False):
+        self.policy = policy
+        self.vlm = policy.model.vlm_with_expert
+        self.layer = GazeLayer(layer)
+        self.per_head = per_head
+        self.cameras = list(cameras)
+        self.grid = tokens_per_side(policy)
+        self.geometry = geometry_of(policy)
+        n = self.vlm.num_vlm_layers
+        if self.layer is GazeLayer.penultimate and n < 2:
+            raise ConfigError("gaze_layer=penultimate needs a VLM of at least 2 layers")
+        if self.layer is GazeLayer.expert:
+            models = [self.vlm.get_vlm_model().text_model, self.vlm.lm_expert]
+            expert_layers = self.vlm.get_model_layers(models)[1]
+            self.layer_idx = max(i for i, e in enumerate(expert_layers) if e is not None)
+        else:
+            self.layer_idx = n - 1 if self.layer is GazeLayer.last else n - 2
+        self.capture = AttentionCapture(f"SmolVLA layer {self.layer_idx} ({self.layer})")
+        self._call: dict[str, Any] | None = None  # the layer call in progress
+        self._rows: torch.Tensor | None = None
+        self._layout: TokenLayout | None = None
+        self._install()
+
+    # --- wrapping ---------------------------------------------------------------------------------------
+
+    def _install(self) -> None:
+        vlm = self.vlm
+        if getattr(vlm, "_gaze_adapter", None) is not None:
+            raise ConfigError("this SmolVLA already has a gaze adapter")
+        vlm._gaze_adapter = self
+        attn_layer, cross_layer = vlm.forward_attn_layer, vlm.forward_cross_attn_layer
+        eager = vlm.eager_attention_forward
+
+        def forward_attn_layer(model_layers, inputs_embeds, layer_idx, *args, **kwargs):
+            prefix = inputs_embeds[0].shape[1] if inputs_embeds[0] is not None else 0
+            with self._in_layer(layer_idx, "self", prefix):
+                return attn_layer(model_layers, inputs_embeds, layer_idx, *args, **kwargs)
+
+        def forward_cross_attn_layer(model_layers, inputs_embeds, layer_idx, *args, **kwargs):
+            prefix = inputs_embeds[0].shape[1] if inputs_embeds[0] is not None else 0
+            with self._in_layer(layer_idx, "cross", prefix):
+                return cross_layer(model_layers, inputs_embeds, layer_idx, *args, **kwargs)
+
+        def eager_attention_forward(attention_mask, batch_size, head_dim, q, k, v):
+            if (
+                self.capture.should_compute
+                and self._call is not None
+                and self._call["layer"] == self.layer_idx
+            ):
+                self._offer(attention_mask, head_dim, q, k)
+            if self._call is not None:
+                self._call["n"] += 1
+            return eager(attention_mask, batch_size, head_dim, q, k, v)
+
+        vlm.forward_attn_layer = forward_attn_layer
+        vlm.forward_cross_attn_layer = forward_cross_attn_layer
+        vlm.eager_attention_forward = eager_attention_forward
+
+    @contextmanager
+    def _in_layer(self, layer_idx: int, kind: str, prefix: int):
+        self._call = {"layer": layer_idx, "kind": kind, "prefix": prefix, "n": 0}
+        try:
+            yield
+        finally:
+            self._call = None
+
+    def _offer(self, mask: torch.Tensor, head_dim: int, q: torch.Tensor, k: torch.Tensor) -> None:
+        """q `[B, Lq, H, d]`, k `[B, Lk, Hkv, d]` as the layer passes them (RoPE applied)."""
+        call, layout, rows = self._call, self._layout, self._rows
+        if call is None or layout is None or rows is None or call["prefix"] == 0:
+            return  # the inference passes (cached prefix or suffix only) are not regularised
+        prefix = call["prefix"]
+        if self.layer is GazeLayer.expert:
+            if call["kind"] == "cross":
+                if call["n"] != 1:  # the first call of a cross layer is the prefix's self-attention
+                    return
+                q_rows, sel = q, torch.ones(q.shape[:2], dtype=torch.bool, device=q.device)
+                keep = mask
+            else:  # a self-attention layer: the expert's rows follow the prefix
+                q_rows = q[:, prefix:]
+                sel = torch.ones(q_rows.shape[:2], dtype=torch.bool, device=q.device)
+                keep = mask[:, prefix:]
+        else:
+            if call["kind"] == "cross" and call["n"] != 0:  # the second call is the expert's
+                return
+            start, stop = self._lang_span
+            q_rows, sel, keep = q[:, start:stop], rows, mask[:, start:stop]
+        groups = q.shape[2] // k.shape[2]
+        k_full = k.repeat_interleave(groups, dim=2)
+        probs = attention_probs(
+            q_rows.transpose(1, 2), k_full.transpose(1, 2), keep[:, :, : k.shape[1]], head_dim**-0.5
+        )
+        self.capture.offer((probs, sel))
+
+    # --- one step ---------------------------------------------------------------------------------------
+
+    def layout_of(self, batch: dict[str, torch.Tensor]) -> tuple[TokenLayout, tuple[int, int]]:
+        """Image key columns per camera (sidecar order) and the language rows' span, for this batch."""
+        cfg = self.policy.config
+        present = [key for key in cfg.image_features if key in batch]
+        missing = [c for c in self.cameras if c not in present]
+        if missing:
+            raise ConfigError(f"the batch has no image {missing[0]!r} (images: {', '.join(present)})")
+        n_tok = self.grid * self.grid
+        before, after = (2, 1) if cfg.add_image_special_tokens else (0, 0)
+        per_image = before + n_tok + after
+        n_empty = min(cfg.empty_cameras, len(cfg.image_features) - len(present))
+        starts = {key: i * per_image + before for i, key in enumerate(present)}
+        cols = tuple((starts[c], starts[c] + n_tok) for c in self.cameras)
+        lang_start = (len(present) + n_empty) * per_image
+        return TokenLayout(cols, self.grid), (lang_start, lang_start + batch[LANG_TOKENS].shape[1])
+
+    @contextmanager
+    def capturing(self, batch: dict[str, torch.Tensor]):
+        """Arm the capture for one forward pass of `policy.forward(batch)` (a preprocessed batch)."""
+        self._layout, self._lang_span = self.layout_of(batch)
+        self._rows = batch[LANG_MASK].bool()
+        self.capture.arm()
+        try:
+            yield self
+        except BaseException:
+            self.capture.close()
+            raise
+
+    def attention(self) -> torch.Tensor:
+        """S of the armed forward pass: `[B, V, N]` (`[B, V, H, N]` per head), float32."""
+        probs, rows = self.capture.take()
+        assert self._layout is not None
+        return camera_attention(probs, rows, self._layout, self.per_head)

@@ -1,0 +1,48 @@
+"""Builders for the SmolVLA tests: lerobot's own SmolVLAPolicy on a tiny local SmolVLM (random weights)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+CAMERAS = ["observation.images.front", "observation.images.wrist"]
+TASKS = ["pick up the red cube", "lift the green cube from the table"]
+
+
+def tiny_vlm_dir(root: Path) -> Path:
+    from gaze_train.backbones.tiny_vlm import write_tiny_smolvlm
+
+    return write_tiny_smolvlm(root, TASKS)
+
+
+def smolvla_config(vlm: Path, frame_hw=(96, 128), state_dim=3, action_dim=2, **changes):
+    from lerobot.configs.types import FeatureType, PolicyFeature
+    from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
+
+    base = dict(vlm_model_name=str(vlm), load_vlm_weights=False, chunk_size=4, n_action_steps=4, device="cpu")
+    cfg = SmolVLAConfig(**{**base, **changes})
+    cfg.input_features = {key: PolicyFeature(FeatureType.VISUAL, (3, *frame_hw)) for key in CAMERAS}
+    cfg.input_features["observation.state"] = PolicyFeature(FeatureType.STATE, (state_dim,))
+    cfg.output_features = {"action": PolicyFeature(FeatureType.ACTION, (action_dim,))}
+    return cfg
+
+
+def smolvla_policy(vlm: Path, **changes):
+    from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
+
+    torch.manual_seed(0)
+    return SmolVLAPolicy(smolvla_config(vlm, **changes))
+
+
+def preprocessed_batch(policy, batch_size=2, frame_hw=(96, 128), seed=0) -> dict:
+    """A batch as lerobot's SmolVLA preprocessor makes it (tokenised tasks, normalised state/action)."""
+    from lerobot.policies.smolvla.processor_smolvla import make_smolvla_pre_post_processors
+
+    g = torch.Generator().manual_seed(seed)
+    pre, _ = make_smolvla_pre_post_processors(policy.config, dataset_stats=None)
+    raw = {key: torch.rand(batch_size, 3, *frame_hw, generator=g) for key in CAMERAS}
+    raw["observation.state"] = torch.randn(batch_size, 3, generator=g)
+    raw["action"] = torch.randn(batch_size, policy.config.chunk_size, 2, generator=g)
+    raw["task"] = [TASKS[i % len(TASKS)] for i in range(batch_size)]
+    return pre(raw)

@@ -1,0 +1,153 @@
+"""The SmolVLA gaze adapter on lerobot's own SmolVLAPolicy (tiny local SmolVLM, random weights, CPU)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from smolvla_helpers import CAMERAS, preprocessed_batch, smolvla_policy, tiny_vlm_dir
+
+from gaze_prep.patches import Geometry, project
+from gaze_train.backbones.base import NoKLGradient, check_kl_reaches, gaze_loss
+
+pytest.importorskip("num2words", reason="lerobot[smolvla] (num2words) is not installed: run make install")
+
+
+@pytest.fixture(scope="module")
+def vlm(tmp_path_factory):
+    return tiny_vlm_dir(tmp_path_factory.mktemp("vlm"))
+
+
+def captured(policy, batch, layer="last", per_head=False):
+    from gaze_train.backbones.smolvla import SmolVLAAttention
+
+    adapter = SmolVLAAttention(policy, CAMERAS, layer, per_head)
+    with adapter.capturing(batch):
+        loss, _ = policy.forward(batch)
+    return adapter, loss, adapter.attention()
+
+
+def independent_attention(policy, batch, layer_idx: int) -> torch.Tensor:
+    """S recomputed from the layer's own q_proj / k_proj outputs (forward hooks), by hand."""
+    from lerobot.policies.smolvla.smolvlm_with_expert import apply_rope
+
+    vlm = policy.model.vlm_with_expert
+    attn = vlm.get_vlm_model().text_model.layers[layer_idx].self_attn
+    seen = {}
+    hooks = [
+        attn.q_proj.register_forward_hook(lambda m, i, o: seen.setdefault("q", o)),
+        attn.k_proj.register_forward_hook(lambda m, i, o: seen.setdefault("k", o)),
+    ]
+    torch.manual_seed(1)
+    policy.forward(batch)
+    for h in hooks:
+        h.remove()
+    lang = batch["observation.language.attention_mask"].bool()
+    b, n_lang = lang.shape
+    n_img = 64 * len(CAMERAS)
+    pad = torch.cat([torch.ones(b, n_img, dtype=torch.bool), lang, torch.ones(b, 1, dtype=torch.bool)], 1)
+    pos = pad.long().cumsum(1) - 1
+    hd = vlm.config.text_config.head_dim
+    q = apply_rope(seen["q"].view(b, pad.shape[1], -1, hd), pos)
+    k = apply_rope(seen["k"].view(b, pad.shape[1], -1, hd), pos)
+    k = k.repeat_interleave(q.shape[2] // k.shape[2], dim=2)
+    logits = torch.einsum("bqhd,bkhd->bhqk", q.float(), k.float()) / hd**0.5
+    # Language queries see the images and the real language tokens (not the state, not padding).
+    keys = pad.clone()
+    keys[:, -1] = False
+    logits = logits.masked_fill(~keys[:, None, None, :], float("-inf"))
+    p = logits.softmax(-1)[:, :, n_img : n_img + n_lang]  # [B, H, lang, keys]
+    views = []
+    for c in range(len(CAMERAS)):
+        cam = p[..., c * 64 : (c + 1) * 64]
+        cam = cam / cam.sum(-1, keepdim=True)
+        w = lang.float() / lang.float().sum(1, keepdim=True)
+        views.append(torch.einsum("bhqn,bq->bn", cam, w) / cam.shape[1])
+    return torch.stack(views, 1)
+
+
+@pytest.mark.parametrize("layer", ["last", "penultimate"])
+def test_captured_attention_is_softmax_of_the_layers_own_q_and_k(vlm, layer):
+    policy = smolvla_policy(vlm, train_expert_only=False)
+    batch = preprocessed_batch(policy)
+    assert not batch["observation.language.attention_mask"].all()  # padded rows exist and must be dropped
+    torch.manual_seed(1)
+    adapter, _, s = captured(policy, batch, layer)
+    assert s.shape == (2, 2, 64) and torch.allclose(s.sum(-1), torch.ones(2, 2))
+    expected = independent_attention(policy, batch, adapter.layer_idx)
+    assert torch.allclose(s, expected, atol=1e-5)
+    _, _, per_head = captured(smolvla_policy(vlm, train_expert_only=False), batch, layer, per_head=True)
+    assert per_head.shape == (2, 2, 4, 64) and torch.allclose(per_head.mean(2), expected, atol=1e-5)
+
+
+def test_capture_keeps_the_first_call_under_gradient_checkpointing(vlm):
+    from gaze_train.backbones.smolvla import SmolVLAAttention
+
+    policy = smolvla_policy(vlm, train_expert_only=False)
+    batch = preprocessed_batch(policy)
+    adapter = SmolVLAAttention(policy, CAMERAS, "last")
+    calls = []
+    offer = adapter.capture.offer
+    adapter.capture.offer = lambda v: (calls.append(adapter.capture.wants), offer(v))
+    with adapter.capturing(batch):
+        loss, _ = torch.utils.checkpoint.checkpoint(policy.forward, batch, use_reentrant=False)
+    s = adapter.attention()
+    (loss + gaze_loss(torch.full_like(s, 1 / 64), s, torch.ones(2, 2, dtype=torch.bool))).backward()
+    # The backward re-ran the layer and its capture (as checkpointing requires); the capture dropped it.
+    assert calls == [True, False] and not adapter.capture.wants
+
+
+def marker_token(policy, key: str, frame: torch.Tensor, y: int, x: int) -> int:
+    """The image token of camera `key` whose embedding the marker pixel changes most, through lerobot's
+    own preprocessing (`prepare_images` -> resize_with_pad) and SigLIP + connector."""
+    vlm = policy.model.vlm_with_expert
+    marked = frame.clone()
+    marked[:, y, x] = torch.tensor([1.0, 0.0, 1.0])
+    embs = []
+    for img in (frame, marked):
+        batch = {k: (img if k == key else frame)[None] for k in CAMERAS}
+        images, _ = policy.prepare_images(batch)
+        with torch.no_grad():
+            embs.append(vlm.embed_image(images[CAMERAS.index(key)])[0])
+    return int((embs[1] - embs[0]).norm(dim=-1).argmax())
+
+
+def test_marker_pixel_lands_on_the_token_the_pad_bottomright_sidecar_gives_mass(vlm):
+    policy = smolvla_policy(vlm)
+    h, w = 96, 128  # 4:3: resize_with_pad puts 128 rows of padding on top of a 512 canvas
+    frame = torch.full((3, h, w), 0.2)
+    moved = 0
+    for y, x in [(5, 7), (40, 100), (90, 60), (20, 125)]:
+        heat = np.zeros((1, h, w))
+        heat[0, y, x] = 1.0
+        token = marker_token(policy, CAMERAS[0], frame, y, x)
+        g = project(heat, (h, w), 8, Geometry.pad_bottomright)[0]
+        assert token == int(g.argmax()), (y, x)
+        moved += token != int(project(heat, (h, w), 8, Geometry.pad_topleft)[0].argmax())
+    assert moved == 4  # the old "SmolVLA" geometry (content top-left) puts each of them 2 rows off
+
+
+def test_kl_gradient_reaches_the_vlm_below_the_last_layer_and_the_frozen_default_is_refused(vlm):
+    gaze = torch.zeros(2, 2, 64)
+    gaze[..., 10] = 1.0
+    valid = torch.tensor([[True, True], [True, False]])
+    policy = smolvla_policy(vlm, train_expert_only=False)
+    batch = preprocessed_batch(policy)
+    _, _, s = captured(policy, batch, "last")
+    reached = check_kl_reaches(gaze_loss(gaze, s, valid), policy.named_parameters(), "fix")
+    assert any("text_model.layers.0." in n for n in reached)
+    assert any("connector" in n for n in reached)
+    # lerobot freezes the last VLM layer itself, and the expert is not upstream of the VLM's attention.
+    assert not any("text_model.layers.1." in n or "lm_expert" in n for n in reached)
+
+    expert = smolvla_policy(vlm, train_expert_only=False)
+    _, _, s = captured(expert, batch, "expert")
+    reached = check_kl_reaches(gaze_loss(gaze, s, valid), expert.named_parameters(), "fix")
+    assert any("lm_expert.layers.1.self_attn.q_proj" in n for n in reached)
+
+    frozen = smolvla_policy(vlm)  # lerobot's defaults: train_expert_only=True, frozen vision
+    _, _, s = captured(frozen, batch, "last")
+    with pytest.raises(NoKLGradient, match="train_expert_only=false"):
+        check_kl_reaches(
+            gaze_loss(gaze, s, valid), frozen.named_parameters(), "pass --policy.train_expert_only=false"
+        )
