@@ -1,0 +1,121 @@
+"""What every gaze_* policy shares: its extra config fields and the gaze term of its `forward`.
+
+The term follows the adapter protocol of `gaze_train.backbones.base`: the adapter captures S during the
+base policy's own forward, G comes from the sidecar by the batch's global `index` (which lerobot's
+preprocessor passes through), and the KL is the lean trainer's (`gaze_loss`).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from gaze_train.backbones.base import (
+    GazeLayer,
+    NoKLGradient,
+    check_kl_reaches,
+    gaze_loss,
+    gaze_overlap,
+)
+from gaze_train.errors import ConfigError, GazeMismatchError
+
+
+@dataclass
+class GazeFields:
+    # A gaze-prep sidecar of the training dataset (DATASET/gaze/SOURCE); None trains the base policy.
+    gaze_sidecar: str | None = None
+    gaze_lambda: float = 0.1
+    gaze_layer: str = "last"  # last | penultimate | expert (see the README's "Your lerobot VLA")
+    gaze_per_head: bool = False  # mean of per-head KLs instead of the KL of the head average
+    gaze_overlap_k: int = 10
+    # The dataset the sidecar was made for (default: the sidecar's DATASET/gaze/SOURCE parent).
+    gaze_dataset_root: str | None = None
+
+    def check_gaze_fields(self) -> None:
+        if self.gaze_lambda < 0:
+            raise ConfigError(f"--policy.gaze_lambda={self.gaze_lambda} must be >= 0")
+        try:
+            GazeLayer(self.gaze_layer)
+        except ValueError:
+            raise ConfigError(
+                f"--policy.gaze_layer={self.gaze_layer!r}: expected {', '.join(g.value for g in GazeLayer)}"
+            )
+
+
+def base_config_dict(config) -> dict[str, Any]:
+    """The config as the base policy type would save it (what `export` writes)."""
+    import dataclasses
+
+    names = {f.name for f in dataclasses.fields(GazeFields)}
+    return {k: v for k, v in dataclasses.asdict(config).items() if k not in names}
+
+
+class GazeTerm:
+    """lambda * KL(G || S) for one policy: the sidecar opened and checked once, rows by batch index."""
+
+    def __init__(self, config, adapter, fix: str):
+        from gaze_prep.lerobot_io import LeRobotReader
+        from gaze_prep.sidecar import GazeSidecar
+
+        self.lam = float(config.gaze_lambda)
+        self.k = int(config.gaze_overlap_k)
+        self.adapter = adapter
+        self.fix = fix
+        self.checked = False
+        path = Path(os.path.expanduser(config.gaze_sidecar))
+        self.sidecar = GazeSidecar(path)
+        root = Path(config.gaze_dataset_root) if config.gaze_dataset_root else self.sidecar.path.parent.parent
+        if not (root / "meta" / "info.json").is_file():
+            raise ConfigError(
+                f"{path}: cannot find the dataset it was made for at {root}; pass --policy.gaze_dataset_root"
+            )
+        self.sidecar.check_dataset(LeRobotReader.open(root).fingerprint())
+        if self.sidecar.grid != adapter.grid or str(self.sidecar.geometry) != str(adapter.geometry):
+            raise GazeMismatchError(
+                f"{path}: gaze patches are {self.sidecar.grid}x{self.sidecar.grid} {self.sidecar.geometry}, "
+                f"the policy tokenises each camera as {adapter.grid}x{adapter.grid} {adapter.geometry}; re-run "
+                f"gaze-prep annotate {root} --patch-grid {adapter.grid} --geometry {adapter.geometry} "
+                f"(with the same --source) --overwrite"
+            )
+        missing = [c for c in adapter.cameras if c not in self.sidecar.cameras]
+        if missing:
+            raise GazeMismatchError(
+                f"{path}: no gaze for camera {missing[0]} (it has {self.sidecar.cameras})"
+            )
+        self.columns = [self.sidecar.cameras.index(c) for c in adapter.cameras]
+
+    def gaze_of(self, index: torch.Tensor, device) -> tuple[torch.Tensor, torch.Tensor]:
+        idx = index.detach().cpu().numpy().astype(np.int64).reshape(-1)
+        if idx.min() < 0 or idx.max() >= len(self.sidecar):
+            raise GazeMismatchError(
+                f"{self.sidecar.path}: batch index {int(idx.max())} is outside the sidecar's "
+                f"{len(self.sidecar)} frames (a different dataset?)"
+            )
+        uniq, inverse = np.unique(idx, return_inverse=True)
+        patches, valid = self.sidecar.rows(uniq)
+        g = torch.as_tensor(np.asarray(patches)[inverse][:, self.columns], device=device)
+        v = torch.as_tensor(np.asarray(valid)[inverse][:, self.columns], device=device).bool()
+        return g.float(), v
+
+    def add_to(self, loss: torch.Tensor, batch: dict, named_parameters) -> tuple[torch.Tensor, dict]:
+        """loss + lambda * KL for the forward just captured; also the logged `gaze_kl`, `gaze_overlap`."""
+        if "index" not in batch:
+            raise ConfigError("the batch has no 'index' to look gaze up by (is it a LeRobotDataset batch?)")
+        s = self.adapter.attention()
+        g, valid = self.gaze_of(batch["index"], s.device)
+        kl = gaze_loss(g, s if self.lam > 0 else s.detach(), valid)
+        if self.lam > 0 and not self.checked:
+            try:
+                check_kl_reaches(kl, named_parameters(), self.fix)
+            except NoKLGradient:
+                raise
+            self.checked = True
+        stats = {"gaze_kl": float(kl.detach()), "gaze_overlap": float(gaze_overlap(g, s, valid, self.k))}
+        if self.lam > 0:
+            loss = loss + self.lam * kl  # with reduction="none" the (batch-mean) KL is added to every sample
+        return loss, stats

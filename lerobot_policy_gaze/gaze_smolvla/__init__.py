@@ -1,0 +1,1 @@
+"""`gaze_smolvla`: lerobot's SmolVLA with the gaze KL on its language-to-image attention."""

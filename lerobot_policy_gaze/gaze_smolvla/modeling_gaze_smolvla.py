@@ -1,0 +1,57 @@
+"""`gaze_smolvla`'s policy: SmolVLAPolicy whose training forward adds lambda * KL(G || S).
+
+No parameter is added, so the weights are SmolVLA's: `gaze-train export` rewrites the config's type and a
+stock `SmolVLAPolicy.from_pretrained` loads the result; inference never reads gaze.
+"""
+
+from __future__ import annotations
+
+from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
+
+from gaze_train.backbones.base import GazeLayer, NoKLGradient
+from gaze_train.backbones.smolvla import SmolVLAAttention
+from lerobot_policy_gaze.common import GazeTerm
+from lerobot_policy_gaze.gaze_smolvla.configuration_gaze_smolvla import GazeSmolVLAConfig
+
+FIX = (
+    "pass --policy.train_expert_only=false (lerobot's default freezes the VLM), or --policy.gaze_layer=expert"
+)
+
+
+class GazeSmolVLAPolicy(SmolVLAPolicy):
+    config_class = GazeSmolVLAConfig
+    name = "gaze_smolvla"
+
+    def __init__(self, config: GazeSmolVLAConfig, **kwargs):
+        # Refuse before building: with the VLM frozen, nothing upstream of its attention can learn.
+        if (
+            config.gaze_sidecar
+            and config.gaze_lambda > 0
+            and config.train_expert_only
+            and GazeLayer(config.gaze_layer) is not GazeLayer.expert
+        ):
+            raise NoKLGradient(
+                f"gaze_smolvla: train_expert_only=true freezes every parameter the gaze KL at "
+                f"gaze_layer={config.gaze_layer} reaches: {FIX}"
+            )
+        super().__init__(config, **kwargs)
+        self._gaze: GazeTerm | None = None
+
+    def _gaze_term(self) -> GazeTerm:
+        if self._gaze is None:
+            cameras = [k for k in self.config.image_features]
+            adapter = SmolVLAAttention(self, cameras, self.config.gaze_layer, self.config.gaze_per_head)
+            self._gaze = GazeTerm(self.config, adapter, FIX)
+        return self._gaze
+
+    def forward(self, batch, noise=None, time=None, reduction: str = "mean"):
+        if not self.config.gaze_sidecar:
+            return super().forward(batch, noise, time, reduction)
+        term = self._gaze_term()
+        term.adapter.cameras = [k for k in self.config.image_features if k in term.sidecar.cameras]
+        with term.adapter.capturing(batch):
+            loss, out = super().forward(batch, noise, time, reduction)
+        loss, stats = term.add_to(loss, batch, self.named_parameters)
+        out.update(stats)
+        out["loss"] = float(loss.detach().mean())
+        return loss, out
