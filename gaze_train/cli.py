@@ -39,6 +39,21 @@ def _override(target, **values) -> None:
 
 @app.command()
 @friendly
+def export(
+    checkpoint: Annotated[
+        Path, typer.Argument(help="A lerobot-train output, checkpoint or pretrained_model directory of a gaze_* policy.")
+    ],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Directory to write the base-type checkpoint to.")],
+    overwrite: Annotated[bool, typer.Option(help="Replace --out if it exists.")] = False,
+) -> None:
+    """Write a gaze_smolvla (gaze_pi0, gaze_pi05) checkpoint as its base lerobot type: stock lerobot loads it, no sidecar needed."""
+    from lerobot_policy_gaze.export import export_base
+
+    typer.echo(f"exported: {export_base(checkpoint, out, overwrite)}")
+
+
+@app.command()
+@friendly
 def fit(
     dataset: Annotated[Path, typer.Argument(help="LeRobot v3.0 dataset directory.")],
     gaze: Annotated[
@@ -73,7 +88,7 @@ def fit(
         int | None, typer.Option(help="Tokens per side of each view; must equal the sidecar's.")
     ] = None,
     geometry: Annotated[
-        str | None, typer.Option(help="stretch | pad-center | pad-topleft; must equal the sidecar's.")
+        str | None, typer.Option(help="stretch | pad-center | pad-bottomright | pad-topleft; must equal the sidecar's.")
     ] = None,
     cache_frames: Annotated[
         bool, typer.Option(help="Decode every frame once into RAM (small datasets, CPU).")

@@ -1,0 +1,59 @@
+"""`gaze-train export`: a gaze_* checkpoint as its base policy type, for stock lerobot.
+
+A gaze_* policy adds no parameters, so its weights and processors are the base policy's; only the config's
+`type` and the gaze fields differ. The export copies the `pretrained_model` directory, rewrites
+`config.json` as the base type without the gaze fields, and leaves out `train_config.json` (it names the
+plugin's type and the sidecar). `SmolVLAPolicy.from_pretrained(OUT)` / `lerobot-eval --policy.path=OUT`
+then load it with no plugin and no sidecar.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+from gaze_train.errors import ConfigError
+
+BASE_TYPES = {"gaze_smolvla": "smolvla", "gaze_pi0": "pi0", "gaze_pi05": "pi05"}
+GAZE_FIELDS = (
+    "gaze_sidecar",
+    "gaze_lambda",
+    "gaze_layer",
+    "gaze_per_head",
+    "gaze_overlap_k",
+    "gaze_dataset_root",
+)
+SKIP = {"train_config.json"}
+
+
+def pretrained_dir(path: Path) -> Path:
+    """A lerobot-train output or checkpoint directory -> its `pretrained_model` directory."""
+    for candidate in (path, path / "pretrained_model", path / "checkpoints" / "last" / "pretrained_model"):
+        if (candidate / "config.json").is_file() and (candidate / "model.safetensors").is_file():
+            return candidate
+    raise ConfigError(f"{path}: no lerobot checkpoint here (config.json + model.safetensors)")
+
+
+def export_base(checkpoint: Path, out: Path, overwrite: bool = False) -> Path:
+    src = pretrained_dir(Path(checkpoint))
+    config = json.loads((src / "config.json").read_text())
+    kind = config.get("type")
+    if kind not in BASE_TYPES:
+        raise ConfigError(f"{src / 'config.json'}: type {kind!r} is not a gaze policy ({', '.join(BASE_TYPES)})")
+    out = Path(out)
+    if out.exists() and not overwrite:
+        raise ConfigError(f"{out} exists; pass --overwrite to replace it")
+    tmp = out.with_name(f".{out.name}.tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    for f in src.iterdir():
+        if f.is_file() and f.name not in SKIP and f.name != "config.json":
+            shutil.copy2(f, tmp / f.name)
+    config["type"] = BASE_TYPES[kind]
+    for name in GAZE_FIELDS:
+        config.pop(name, None)
+    (tmp / "config.json").write_text(json.dumps(config, indent=4) + "\n")
+    shutil.rmtree(out, ignore_errors=True)
+    tmp.replace(out)
+    return out
