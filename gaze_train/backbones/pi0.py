@@ -181,28 +181,31 @@ class _Captured:
     scaling: float
 
 
-class PiGazeAdapter:
+class PiAttention:
     """Attention S of a lerobot Pi0 / Pi0.5 over each sidecar camera's 16 x 16 image tokens.
 
-    Use: `with adapter.capturing(): loss, info = policy.forward(batch)`, then `adapter.attention(batch)`
-    -> `[B, V, N]` (or `[B, V, H, N]` with `per_head`), V the sidecar's cameras in `cameras` order.
+    `cameras`: the policy's image keys in the sidecar's order. Use: `with adapter.capturing(batch):
+    loss, info = policy.forward(batch)` (a preprocessed batch), then `adapter.attention()` -> `[B, V, N]`
+    (or `[B, V, H, N]` with `per_head`), float32, each row a distribution over one camera's tokens.
     """
 
     def __init__(
         self,
         policy: Any,
         cameras: Sequence[str],
-        gaze_layer: GazeLayer | str = GazeLayer.last,
-        gaze_rows: GazeRows | str = GazeRows.task_text,
+        layer: GazeLayer | str = GazeLayer.last,
         per_head: bool = False,
+        rows: GazeRows | str = GazeRows.task_text,
     ):
         kind = policy.config.type
         if kind not in KINDS:
-            raise ConfigError(f"PiGazeAdapter: a pi0 or pi05 policy expected, got {kind!r}")
+            raise ConfigError(f"PiAttention: a pi0 or pi05 policy expected, got {kind!r}")
         self.policy, self.kind = policy, kind
         self.cameras = list(cameras)
-        self.layer, self.rows, self.per_head = GazeLayer(gaze_layer), GazeRows(gaze_rows), per_head
+        self.layer, self.rows, self.per_head = GazeLayer(layer), GazeRows(rows), per_head
         missing = [c for c in self.cameras if c not in policy.config.image_features]
+        self._layout: TokenLayout | None = None
+        self._rows: torch.Tensor | None = None
         if missing:
             raise ConfigError(
                 f"sidecar cameras {missing} are not image inputs of the {kind} policy "
@@ -244,6 +247,7 @@ class PiGazeAdapter:
         self._lang_len = batch[OBS_LANGUAGE_TOKENS].shape[1]
         self._n_images = len(self.policy.config.image_features)
         self._prefix_len = self._n_images * self.grid * self.grid + self._lang_len
+        self._layout, self._rows = self.layout(batch), self.query_rows(batch)
         original = modeling_gemma.eager_attention_forward
 
         def eager_attention_forward(module, query, key, value, attention_mask, scaling, *args, **kwargs):
@@ -283,8 +287,8 @@ class PiGazeAdapter:
             )
         return batch[TASK_ROWS].bool() & batch[OBS_LANGUAGE_ATTENTION_MASK].bool()
 
-    def attention(self, batch: dict[str, Any]) -> torch.Tensor:
-        """S `[B, V, N]` (or `[B, V, H, N]`) from the capture of the last `capturing()` pass."""
+    def attention(self) -> torch.Tensor:
+        """S `[B, V, N]` (or `[B, V, H, N]`) of the last `capturing()` pass."""
         c: _Captured = self.capture.take()
         length = c.key.shape[2]
         expected = self._prefix_len + self.policy.config.chunk_size + (1 if self.kind == "pi0" else 0)
@@ -298,8 +302,7 @@ class PiGazeAdapter:
         k = modeling_repeat_kv(c.key, c.module.num_key_value_groups)
         keep = c.mask[:, 0, r0:r1, :] == 0  # lerobot's 4-D mask: 0 where allowed, a large negative else
         probs = attention_probs(c.query[:, :, r0:r1], k, keep, c.scaling)  # [B, H, R, L] float32
-        rows = self.query_rows(batch).to(probs.device)
-        return camera_attention(probs, rows, self.layout(batch), self.per_head)
+        return camera_attention(probs, self._rows.to(probs.device), self._layout, self.per_head)
 
 
 def modeling_repeat_kv(key: torch.Tensor, groups: int) -> torch.Tensor:
