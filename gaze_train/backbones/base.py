@@ -234,7 +234,20 @@ BACKBONES: dict[str, BackboneEntry] = {
         Geometry.pad_bottomright,
         "train_expert_only=false (lerobot's default freezes the whole VLM)",
     ),
-    # "pi0" / "pi05": gaze_train.backbones.pi0 / .pi05 (16x16, pad-center), added by the Pi0 adapters.
+    "pi0": BackboneEntry(
+        "pi0",
+        "gaze_train.backbones.pi0",
+        16,
+        Geometry.pad_center,
+        "train_expert_only=false (lerobot's default for Pi0; PEFT's default targets miss the VLM)",
+    ),
+    "pi05": BackboneEntry(
+        "pi05",
+        "gaze_train.backbones.pi05",
+        16,
+        Geometry.pad_center,
+        "train_expert_only=false (lerobot's default for Pi0.5; PEFT's default targets miss the VLM)",
+    ),
 }
 
 

@@ -35,6 +35,7 @@ the batch in `config.image_features` order, then the missing ones). Frames are l
 from __future__ import annotations
 
 import contextlib
+import os
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -97,7 +98,7 @@ def task_rows(tokenizer: Any, prompts: Sequence[str], kind: str, **encode: Any) 
     return inside & enc["attention_mask"].bool()
 
 
-def _gaze_tokenizer_step_class():
+def gaze_tokenizer_step_class():
     """`TokenizerProcessorStep` that also writes TASK_ROWS (a class built on first use: lerobot imports
     transformers, which `--help` paths must not pay for)."""
     global _GAZE_STEP
@@ -140,10 +141,13 @@ _GAZE_STEP: Any = None
 
 
 def make_pi_processors(config: Any, dataset_stats: dict | None, tokenizer: Any):
-    """lerobot's own Pi0 / Pi0.5 pre/post-processor factory, with the tokenizer given as an object
-    (lerobot hard-codes `google/paligemma-3b-pt-224`, which would download) and the tokenizer step
-    writing TASK_ROWS. Every other step is lerobot's."""
-    kind = config.type
+    """lerobot's own Pi0 / Pi0.5 pre/post-processor factory with the PaliGemma tokenizer named by the caller
+    and the tokenizer step writing TASK_ROWS; every other step is lerobot's.
+
+    `tokenizer`: a local tokenizer directory or hub id (recorded in the saved pipeline, so it reloads), or
+    a tokenizer object (tests). lerobot hard-codes `google/paligemma-3b-pt-224`, a download when not cached.
+    """
+    kind = config.type.removeprefix("gaze_")
     if kind == "pi0":
         from lerobot.policies.pi0 import processor_pi0 as module
 
@@ -153,11 +157,16 @@ def make_pi_processors(config: Any, dataset_stats: dict | None, tokenizer: Any):
 
         factory = module.make_pi05_pre_post_processors
     else:
-        raise ConfigError(f"make_pi_processors: a pi0 or pi05 config expected, got {kind!r}")
-    step_cls = _gaze_tokenizer_step_class()
+        raise ConfigError(f"make_pi_processors: a pi0 or pi05 config expected, got {config.type!r}")
+    step_cls = gaze_tokenizer_step_class()
+    source = (
+        {"tokenizer_name": str(tokenizer)}
+        if isinstance(tokenizer, str | os.PathLike)
+        else {"tokenizer": tokenizer}
+    )
 
     def tokenizer_step(tokenizer_name: str | None = None, **kwargs: Any):
-        return step_cls(tokenizer=tokenizer, prompt_kind=kind, **kwargs)
+        return step_cls(prompt_kind=kind, **source, **kwargs)
 
     saved = module.TokenizerProcessorStep
     module.TokenizerProcessorStep = tokenizer_step
@@ -197,7 +206,7 @@ class PiAttention:
         per_head: bool = False,
         rows: GazeRows | str = GazeRows.task_text,
     ):
-        kind = policy.config.type
+        kind = policy.config.type.removeprefix("gaze_")
         if kind not in KINDS:
             raise ConfigError(f"PiAttention: a pi0 or pi05 policy expected, got {kind!r}")
         self.policy, self.kind = policy, kind
@@ -220,6 +229,9 @@ class PiAttention:
         self.target = layers[index].self_attn
         vision = pwe.paligemma.config.vision_config
         self.grid = vision.image_size // vision.patch_size
+        self.geometry = (
+            GEOMETRY  # resize_with_pad_torch; square frames at the resolution are left as they are
+        )
         self.capture = AttentionCapture(f"{kind} PaliGemma layer {index} ({self.layer})")
         self._prefix_len: int | None = None
 

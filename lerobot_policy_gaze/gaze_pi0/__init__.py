@@ -1,0 +1,1 @@
+"""`gaze_pi0`: lerobot's Pi0 with the gaze KL on its language-to-image attention."""

@@ -1,0 +1,25 @@
+"""`gaze_pi0`'s policy: PI0Policy whose training forward adds lambda * KL(G || S).
+
+No parameter is added, so the weights are Pi0's: exported with the base type, a stock
+`PI0Policy.from_pretrained` loads them; inference never reads gaze.
+"""
+
+from __future__ import annotations
+
+from lerobot.policies.pi0.modeling_pi0 import PI0Policy
+
+from lerobot_policy_gaze.gaze_pi0.configuration_gaze_pi0 import GazePI0Config
+from lerobot_policy_gaze.pi_common import gaze_forward, refuse_frozen
+
+
+class GazePI0Policy(PI0Policy):
+    config_class = GazePI0Config
+    name = "gaze_pi0"
+
+    def __init__(self, config: GazePI0Config, **kwargs):
+        refuse_frozen(config, "pi0")
+        super().__init__(config, **kwargs)
+        self._gaze = None
+
+    def forward(self, batch, reduction: str = "mean"):
+        return gaze_forward(self, super().forward, batch, reduction)

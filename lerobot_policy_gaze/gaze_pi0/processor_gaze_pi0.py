@@ -1,0 +1,12 @@
+"""`gaze_pi0`'s processors: lerobot's own Pi0 factory, with the tokenizer from `--policy.gaze_tokenizer`
+and a tokenizer step that also marks the instruction's tokens (`gaze_train.backbones.pi0.TASK_ROWS`)."""
+
+from __future__ import annotations
+
+from gaze_train.backbones.pi0 import gaze_tokenizer_step_class, make_pi_processors
+
+gaze_tokenizer_step_class()  # registered on import, so a saved pipeline that names it loads
+
+
+def make_gaze_pi0_pre_post_processors(config, dataset_stats=None):
+    return make_pi_processors(config, dataset_stats, config.gaze_tokenizer)

@@ -1,0 +1,25 @@
+"""`--policy.type=gaze_pi05`: Pi0.5's config plus the gaze term's settings."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from lerobot.configs.policies import PreTrainedConfig
+from lerobot.policies.pi05.configuration_pi05 import PI05Config
+from lerobot_policy_gaze.common import GazeFields
+
+from lerobot_policy_gaze.pi_common import PiGazeFields
+
+
+@PreTrainedConfig.register_subclass("gaze_pi05")
+@dataclass
+class GazePI05Config(GazeFields, PiGazeFields, PI05Config):
+    """Pi0.5 trained with loss + gaze_lambda * KL(G || S); S from `gaze_layer` (last | penultimate | expert)
+    over each camera's 16 x 16 tokens (annotate with --patch-grid 16 --geometry pad-center). The KL needs
+    trainable parameters upstream of S: keep `train_expert_only=false` (Pi0.5's default) for last and
+    penultimate."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        self.check_gaze_fields()
+        self.check_pi_fields()

@@ -1,0 +1,25 @@
+"""`gaze_pi05`'s policy: PI05Policy whose training forward adds lambda * KL(G || S).
+
+No parameter is added, so the weights are Pi0.5's: exported with the base type, a stock
+`PI05Policy.from_pretrained` loads them; inference never reads gaze.
+"""
+
+from __future__ import annotations
+
+from lerobot.policies.pi05.modeling_pi05 import PI05Policy
+
+from lerobot_policy_gaze.gaze_pi05.configuration_gaze_pi05 import GazePI05Config
+from lerobot_policy_gaze.pi_common import gaze_forward, refuse_frozen
+
+
+class GazePI05Policy(PI05Policy):
+    config_class = GazePI05Config
+    name = "gaze_pi05"
+
+    def __init__(self, config: GazePI05Config, **kwargs):
+        refuse_frozen(config, "pi05")
+        super().__init__(config, **kwargs)
+        self._gaze = None
+
+    def forward(self, batch, reduction: str = "mean"):
+        return gaze_forward(self, super().forward, batch, reduction)

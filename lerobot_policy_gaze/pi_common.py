@@ -1,0 +1,73 @@
+"""What `gaze_pi0` and `gaze_pi05` share: their extra config fields, the refusal, the gaze forward.
+
+Pi0 and Pi0.5 run the same PaliGemma + expert layer loop, so one adapter (`gaze_train.backbones.pi0`)
+serves both; only the prompt (which language rows are the instruction) and the suffix differ.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from lerobot_policy_gaze.common import GazeTerm
+
+from gaze_train.backbones.base import GazeLayer, GazeRows, NoKLGradient
+from gaze_train.backbones.pi0 import PiAttention, kl_fix
+from gaze_train.errors import ConfigError
+
+# lerobot's Pi0 / Pi0.5 processors load this tokenizer by name; a local directory works the same way.
+PALIGEMMA_TOKENIZER = "google/paligemma-3b-pt-224"
+
+
+@dataclass
+class PiGazeFields:
+    # Which language rows are queries: the instruction's own tokens, or every real token of the prompt
+    # (Pi0.5's prompt also holds the discretised state).
+    gaze_rows: str = "task-text"
+    # The PaliGemma tokenizer: a hub id (from the local cache when offline) or a local directory.
+    gaze_tokenizer: str = PALIGEMMA_TOKENIZER
+
+    def check_pi_fields(self) -> None:
+        try:
+            GazeRows(self.gaze_rows)
+        except ValueError:
+            raise ConfigError(
+                f"--policy.gaze_rows={self.gaze_rows!r}: expected {', '.join(r.value for r in GazeRows)}"
+            )
+
+
+def refuse_frozen(config, kind: str) -> None:
+    """Refuse before building: with the VLM frozen, nothing upstream of its attention can learn."""
+    if (
+        config.gaze_sidecar
+        and config.gaze_lambda > 0
+        and config.train_expert_only
+        and GazeLayer(config.gaze_layer) is not GazeLayer.expert
+    ):
+        raise NoKLGradient(
+            f"gaze_{kind}: train_expert_only=true freezes every parameter the gaze KL at "
+            f"gaze_layer={config.gaze_layer} reaches: {kl_fix(kind, config.gaze_layer)}"
+        )
+
+
+def gaze_forward(policy, parent_forward, batch, reduction: str):
+    """The base policy's forward inside the capture, plus lambda * KL and the logged gaze statistics."""
+    if not policy.config.gaze_sidecar:
+        return parent_forward(batch, reduction=reduction)
+    if policy._gaze is None:
+        kind = policy.config.type.removeprefix("gaze_")
+        adapter = PiAttention(
+            policy,
+            list(policy.config.image_features),
+            policy.config.gaze_layer,
+            policy.config.gaze_per_head,
+            policy.config.gaze_rows,
+        )
+        policy._gaze = GazeTerm(policy.config, adapter, kl_fix(kind, policy.config.gaze_layer))
+    term = policy._gaze
+    term.adapter.cameras = [k for k in policy.config.image_features if k in term.sidecar.cameras]
+    with term.adapter.capturing(batch):
+        loss, out = parent_forward(batch, reduction=reduction)
+    loss, stats = term.add_to(loss, batch, policy.named_parameters)
+    out.update(stats)
+    out["loss"] = float(loss.detach().mean())
+    return loss, out
