@@ -1,0 +1,86 @@
+"""`lerobot-train --policy.type=gaze_pi0`: lerobot's own training loop with the gaze term (tiny Pi0, CPU).
+
+lerobot builds Pi0 at full size; the run happens in-process under `tiny_pi_patches` (the same three
+size patches the adapter tests use), everything else is `lerobot-train` as a user runs it: plugin
+discovery, the dataset, `gaze_pi0`'s processors and forward, the checkpoint.
+"""
+
+from __future__ import annotations
+
+import sys
+
+import pytest
+from helpers import annotate_fixations
+from pi_fixtures import tiny_pi_patches, tiny_tokenizer
+
+import lerobot_policy_gaze  # noqa: F401  (registers gaze_pi0 as lerobot-train would)
+from gaze_train.backbones.base import NoKLGradient
+
+
+def lerobot_train(monkeypatch, *args: str) -> None:
+    from lerobot.scripts import lerobot_train as script
+
+    monkeypatch.setattr(sys, "argv", ["lerobot-train", *args])
+    with tiny_pi_patches():
+        script.main()
+
+
+def common_args(dataset, sidecar, tokenizer, out) -> list[str]:
+    return [
+        "--policy.type=gaze_pi0",
+        f"--policy.gaze_sidecar={sidecar}",
+        f"--policy.gaze_tokenizer={tokenizer}",
+        "--policy.push_to_hub=false",
+        "--policy.device=cpu",
+        "--policy.chunk_size=4",
+        "--policy.n_action_steps=4",
+        "--policy.tokenizer_max_length=16",
+        "--dataset.repo_id=local/tiny",
+        f"--dataset.root={dataset}",
+        "--dataset.video_backend=pyav",
+        "--batch_size=2",
+        "--num_workers=0",
+        f"--output_dir={out}",
+    ]
+
+
+def test_lerobot_train_gaze_pi0_logs_the_kl_and_writes_a_checkpoint(
+    tiny_dataset, tmp_path, monkeypatch, capsys, caplog
+):
+    sidecar = annotate_fixations(tiny_dataset, tmp_path, "--patch-grid", "16", "--geometry", "pad-center")
+    tokenizer = tmp_path / "tokenizer"
+    tiny_tokenizer().save_pretrained(tokenizer)
+    out = tmp_path / "run"
+    caplog.set_level("INFO")
+    lerobot_train(
+        monkeypatch,
+        *common_args(tiny_dataset, sidecar, tokenizer, out),
+        "--policy.gaze_lambda=0.1",
+        "--steps=2",
+        "--log_freq=1",
+        "--save_freq=2",
+    )
+    logged = caplog.text + capsys.readouterr().err
+    assert "gaze_kl:" in logged and "gaze_overlap:" in logged
+    model = out / "checkpoints" / "last" / "pretrained_model"
+    assert (model / "model.safetensors").is_file()
+    assert '"type": "gaze_pi0"' in (model / "config.json").read_text()
+
+    # A sidecar made for another token grid is refused, with the annotate command to re-run.
+    annotate_fixations(
+        tiny_dataset, tmp_path, "--patch-grid", "8", "--geometry", "pad-center", "--name", "coarse"
+    )
+    wrong = tiny_dataset / "gaze" / "coarse"
+    with pytest.raises(Exception, match="--patch-grid 16 --geometry pad-center"):
+        lerobot_train(monkeypatch, *common_args(tiny_dataset, wrong, tokenizer, tmp_path / "r2"), "--steps=1")
+
+
+def test_lerobot_train_gaze_pi0_refuses_a_frozen_vlm(tiny_dataset, tmp_path, monkeypatch):
+    sidecar = annotate_fixations(tiny_dataset, tmp_path, "--patch-grid", "16", "--geometry", "pad-center")
+    with pytest.raises(NoKLGradient, match="train_expert_only=false"):
+        lerobot_train(
+            monkeypatch,
+            *common_args(tiny_dataset, sidecar, tmp_path / "tok", tmp_path / "run"),
+            "--policy.train_expert_only=true",
+            "--steps=1",
+        )
