@@ -235,3 +235,15 @@ def test_gradient_checkpointing_captures_once_and_backpropagates(pi0, monkeypatc
     assert torch.allclose(s, plain, atol=1e-6)
     q = pi0.model.paligemma_with_expert.paligemma.model.language_model.layers[-1].self_attn.q_proj
     assert q.weight.grad is not None and q.weight.grad.abs().sum() > 0
+
+
+def test_bf16_policy_gets_float32_attention_from_its_own_q_and_k():
+    """Under bf16 Gemma returns bf16 probabilities; S is recomputed in float32 from the layer's q and k."""
+    policy = tiny_pi("pi0", CAMERAS, dtype="bfloat16")
+    q_proj = policy.model.paligemma_with_expert.paligemma.model.language_model.layers[-1].self_attn.q_proj
+    assert q_proj.weight.dtype == torch.bfloat16
+    batch = batch_for(policy)
+    adapter, loss, s = captured(policy, batch, "last", per_head=True)
+    assert s.dtype == torch.float32 and torch.allclose(s.sum(-1), torch.ones(2, 2, 8), atol=1e-6)
+    expected = independent_attention(policy, batch, adapter.layer_index, instruction_rows(batch), False)
+    assert torch.allclose(s, expected, atol=1e-5)
