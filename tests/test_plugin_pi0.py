@@ -10,11 +10,14 @@ from __future__ import annotations
 import sys
 
 import pytest
+import torch
+from conftest import TINY_CAMERAS
 from helpers import annotate_fixations
 from pi_fixtures import tiny_pi_patches, tiny_tokenizer
 
 import lerobot_policy_gaze  # noqa: F401  (registers gaze_pi0 as lerobot-train would)
 from gaze_train.backbones.base import NoKLGradient
+from lerobot_policy_gaze.pi_common import export_pi_checkpoint
 
 
 def lerobot_train(monkeypatch, *args: str) -> None:
@@ -65,6 +68,25 @@ def test_lerobot_train_gaze_pi0_logs_the_kl_and_writes_a_checkpoint(
     model = out / "checkpoints" / "last" / "pretrained_model"
     assert (model / "model.safetensors").is_file()
     assert '"type": "gaze_pi0"' in (model / "config.json").read_text()
+
+    # Exported as `pi0`, stock lerobot loads it (weights, config, pre/post-processors) and acts, no gaze.
+    from lerobot.policies.factory import make_pre_post_processors
+    from lerobot.policies.pi0.modeling_pi0 import PI0Policy
+    from safetensors.torch import load_file
+
+    exported = export_pi_checkpoint(model, tmp_path / "exported")
+    with tiny_pi_patches():
+        policy = PI0Policy.from_pretrained(exported)
+    assert type(policy.config).__name__ == "PI0Config"
+    trained = load_file(model / "model.safetensors")
+    for name, p in policy.state_dict().items():
+        assert torch.equal(p, trained[name]), name
+    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(exported))
+    assert "GazeTokenizerProcessorStep" not in [type(s).__name__ for s in pre.steps]
+    obs = {key: torch.rand(1, 3, h, w) for key, (h, w) in TINY_CAMERAS.items()}
+    obs |= {"observation.state": torch.zeros(1, 2), "task": ["move the square (0)"]}
+    action = post(policy.select_action(pre(obs)))
+    assert action.shape == (1, 2) and torch.isfinite(action).all()
 
     # A sidecar made for another token grid is refused, with the annotate command to re-run.
     annotate_fixations(

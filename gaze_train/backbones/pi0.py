@@ -60,6 +60,7 @@ OBS_LANGUAGE_TOKENS = "observation.language.tokens"
 OBS_LANGUAGE_ATTENTION_MASK = "observation.language.attention_mask"
 # Written by GazeTokenizerProcessorStep: bool [B, L], True on the tokens of the instruction text.
 TASK_ROWS = "observation.language.task_rows"
+GAZE_TOKENIZER_STEP = "gaze_pi_tokenizer_processor"  # its registry name in saved pipelines
 PI05_TASK_PREFIX = "Task: "
 PI05_STATE_MARK = ", State: "
 
@@ -108,7 +109,7 @@ def gaze_tokenizer_step_class():
 
     from lerobot.processor import ProcessorStepRegistry, TokenizerProcessorStep
 
-    @ProcessorStepRegistry.register(name="gaze_pi_tokenizer_processor")
+    @ProcessorStepRegistry.register(name=GAZE_TOKENIZER_STEP)
     @_dataclass
     class GazeTokenizerProcessorStep(TokenizerProcessorStep):
         """lerobot's tokenizer step, plus the instruction-token mask the gaze adapter keeps rows by."""

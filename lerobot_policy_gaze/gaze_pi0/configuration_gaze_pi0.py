@@ -6,8 +6,8 @@ from dataclasses import dataclass
 
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.policies.pi0.configuration_pi0 import PI0Config
-from lerobot_policy_gaze.common import GazeFields
 
+from lerobot_policy_gaze.common import GazeFields
 from lerobot_policy_gaze.pi_common import PiGazeFields
 
 

@@ -6,8 +6,8 @@ from dataclasses import dataclass
 
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.policies.pi05.configuration_pi05 import PI05Config
-from lerobot_policy_gaze.common import GazeFields
 
+from lerobot_policy_gaze.common import GazeFields
 from lerobot_policy_gaze.pi_common import PiGazeFields
 
 
