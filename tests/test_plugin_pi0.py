@@ -15,7 +15,6 @@ from conftest import TINY_CAMERAS
 from helpers import annotate_fixations
 from pi_fixtures import tiny_pi_patches, tiny_tokenizer
 
-import lerobot_policy_gaze  # noqa: F401  (registers gaze_pi0 as lerobot-train would)
 from gaze_train.backbones.base import NoKLGradient
 from lerobot_policy_gaze.pi_common import export_pi_checkpoint
 

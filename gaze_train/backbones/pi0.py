@@ -273,7 +273,7 @@ class PiAttention:
         try:
             yield
         except BaseException:
-            self.capture.disarm()
+            self.capture.close()
             raise
         finally:
             modeling_gemma.eager_attention_forward = original
