@@ -128,9 +128,19 @@ def test_dense_tiling_covers_every_frame_once_per_pass(n, step, passes):
     assert (np.diff(plan, axis=1) == step).all()
 
 
-def test_clip_span_is_a_duration():
-    assert sample_step(30, 64 / 30, 8) == 8  # the official 64 frames at 30 fps
-    assert sample_step(10, 64 / 30, 8) == 3 and sample_step(20, 64 / 30, 8) == 5
+@pytest.mark.parametrize("fps", [5, 10, 15, 20, 24, 25, 30, 50, 60])
+def test_clip_stride_follows_the_official_linspace_rule(fps):
+    # PySlowFast / GLC: a clip of 8 * 8 / 30 * fps frames, sampled at torch.linspace(start, end, 8).long()
+    clip_size = 8 * 8 / 30 * fps
+    official = torch.linspace(0, clip_size - 1, 8).long().numpy()
+    step = sample_step(fps, 64 / 30, 8)
+    assert step == round(float(official[-1] - official[0]) / 7)
+    first = clip_plan(1000, step, 8)[0]
+    # a non-integer official stride is rounded: each sample within half a frame per step of the official
+    assert np.abs(first - official).max() <= 0.5 * 7 + 1
+    if fps == 30:  # the official clip exactly: a stride of 9, not 8
+        assert step == 9 and np.array_equal(first, official)
+        assert np.array_equal(official, [0, 9, 18, 27, 36, 45, 54, 63])
 
 
 def test_crop_geometry_and_its_inverse():

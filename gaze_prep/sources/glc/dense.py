@@ -1,12 +1,14 @@
 """Dense GLC inference over an episode: every frame gets a gaze map with the fewest forward passes.
 
-A clip is `F` frames (8) sampled every `r` frames, so it spans `F * r` frames; `r` comes from a span in
-seconds (official: 64 frames at 30 fps = 2.13 s, r = 8) so that 10, 20 and 30 fps data see the same
-amount of time. Clips are tiled in blocks of `F * r` frames: within a block, the clips starting at
-offsets 0 .. r-1 together cover each frame exactly once. One pass therefore costs ceil(n / (F*r)) * r
-clips, i.e. n / F forward passes, the minimum when each pass yields F maps. `passes > 1` repeats the
-tiling shifted by a fraction of a block and averages, for smoother maps. Frames past the episode's
-ends are padded by repeating the edge frame; their outputs are dropped.
+A clip is `F` frames (8) sampled every `r` frames. The official GLC clip takes
+`linspace(start, start + 63, 8)` of a 30 fps stream: it spans 64 frames (2.13 s), first to last sample
+inclusive, with a stride of 63 / 7 = 9 frames. `sample_step` applies that rule at any fps, from the
+span in seconds, so that 10, 20 and 30 fps data see the same amount of time. Clips are tiled in blocks of
+`F * r` frames: within a block, the clips starting at offsets 0 .. r-1 together cover each frame exactly
+once. One pass therefore costs ceil(n / (F*r)) * r clips, i.e. n / F forward passes, the minimum when
+each pass yields F maps. `passes > 1` repeats the tiling shifted by a fraction of a block and averages,
+for smoother maps. Frames past the episode's ends are padded by repeating the edge frame; their outputs
+are dropped.
 """
 
 from __future__ import annotations
@@ -27,8 +29,14 @@ MEAN, STD = 0.45, 0.225  # GLC's input normalisation, the same for the three cha
 
 
 def sample_step(fps: float, span_s: float, clip_frames: int) -> int:
-    """r: frames between the sampled frames of one clip."""
-    return max(1, round(span_s * fps / clip_frames))
+    """r: frames between the sampled frames of one clip.
+
+    PySlowFast (GLC's code base) takes a clip of `span_s * fps` frames and samples it at
+    `linspace(start, start + span_s * fps - 1, clip_frames)`; r is that spacing in whole frames
+    (9 for 64 frames at 30 fps)."""
+    if clip_frames < 2:
+        return 1
+    return max(1, round((span_s * fps - 1) / (clip_frames - 1)))
 
 
 def clip_plan(n: int, step: int, clip_frames: int = 8, passes: int = 1) -> np.ndarray:
