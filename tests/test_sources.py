@@ -106,10 +106,40 @@ def test_fixations_follow_glc_label_shape(tiny_dataset, tmp_path):
         tmp_path / "fix.csv", [{"episode_index": 0, "frame_index": 0, "camera": FRONT, "x": 0.5, "y": 0.5}]
     )
     heat = predict(reader, build_source("fixations", {"file": str(csv)}), 0, FRONT).heatmaps[0]
-    row = heat[24] / heat[24].max()
+    assert heat.shape == (64, 85)  # 64 label pixels on the 48-pixel side, the 64-pixel side in proportion
+    row = heat[32] / heat[32].max()
     # kernel 19 -> cut off beyond 9.5 px; sigma 3.2 -> exp(-1/(2*3.2^2)) one pixel from the centre
     assert np.count_nonzero(row) == 19
-    assert row[33] == pytest.approx(np.exp(-1 / (2 * 3.2**2)), rel=1e-3)
+    assert row[43] == pytest.approx(np.exp(-1 / (2 * 3.2**2)), rel=1e-3)
+
+
+def glc_label_std_in_frame_pixels(short_side: int) -> float:
+    """GLC's label written out: cv2-style 19-tap Gaussian (sigma 3.2) on the 64x64 map of the
+    short-side square crop; its standard deviation in frame pixels along one axis."""
+    taps = np.arange(-9, 10)
+    g = np.exp(-(taps**2) / (2 * 3.2**2))
+    g /= g.sum()
+    std_label_px = np.sqrt((g * taps**2).sum())
+    return std_label_px * short_side / 64
+
+
+def test_fixation_labels_have_glc_width_on_both_axes(tiny_dataset, tmp_path):
+    # The front camera is 48x64 (4:3): scaling the label to the long side made it 1.33x too wide.
+    reader = LeRobotReader.open(tiny_dataset)
+    csv = write_fixations(
+        tmp_path / "fix.csv", [{"episode_index": 0, "frame_index": 0, "camera": FRONT, "x": 32.0, "y": 24.0}]
+    )
+    heat = predict(reader, build_source("fixations", {"file": str(csv)}), 0, FRONT).heatmaps[0]
+    heat = heat / heat.sum()
+    h, w = heat.shape
+    ys = (np.arange(h) + 0.5) * 48 / h  # pixel centres in frame pixels
+    xs = (np.arange(w) + 0.5) * 64 / w
+    py, px = heat.sum(1), heat.sum(0)
+    std_y = np.sqrt((py * (ys - (py * ys).sum()) ** 2).sum())
+    std_x = np.sqrt((px * (xs - (px * xs).sum()) ** 2).sum())
+    expected = glc_label_std_in_frame_pixels(48)
+    assert std_y == pytest.approx(expected, rel=0.01)
+    assert std_x == pytest.approx(expected, rel=0.01)
 
 
 def test_fixation_table_errors(tiny_dataset, tmp_path):

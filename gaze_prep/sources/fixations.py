@@ -3,8 +3,9 @@
 The table (CSV or Parquet) has one row per fixation sample with the columns
 `episode_index, frame_index | timestamp, camera, x, y`. `timestamp` is seconds from the episode's start
 and is rounded to the nearest frame; `x, y` are pixels of that camera's frame (origin top-left) or
-normalised to [0, 1]. Heatmaps follow GLC's labels: a Gaussian of kernel 19 (sigma from OpenCV's rule,
-3.2) on a map a quarter of GLC's 256-pixel input, i.e. 64 pixels. Several samples in one frame add up.
+normalised to [0, 1]. Heatmaps follow GLC's labels (`gaze_prep.sources.labels`): a Gaussian of kernel 19
+(sigma from OpenCV's rule, 3.2) at GLC's label scale, 64 pixels on the frame's shorter side, the pixel of
+GLC's 64 x 64 map of its centre crop. Several samples in one frame add up.
 Frames with no sample get a uniform map and `valid = False`.
 """
 
@@ -21,7 +22,8 @@ import pyarrow.parquet as pq
 
 from gaze_prep.errors import SourceConfigError
 from gaze_prep.lerobot_io import CameraInfo, LeRobotReader
-from gaze_prep.sources.base import CameraGaze, EpisodeContext, GazeSource, aspect_shape, sha256_file
+from gaze_prep.sources.base import CameraGaze, EpisodeContext, GazeSource, sha256_file
+from gaze_prep.sources.labels import gaussian_label, label_shape
 
 
 class FixationsSource(GazeSource):
@@ -34,7 +36,7 @@ class FixationsSource(GazeSource):
         """Args:
         file: the fixation table (.csv or .parquet).
         units: `pixels`, `normalized`, or `auto` (normalised when every x and y lies in [0, 1]).
-        resolution: heatmap size on the frame's longer side (GLC labels: 64).
+        resolution: heatmap size on the frame's shorter side (GLC's label map of its crop: 64).
         kernel: Gaussian kernel size in heatmap pixels (GLC: 19); the Gaussian is cut off outside it.
         sigma: Gaussian sigma in heatmap pixels; 0 derives it from the kernel as OpenCV does.
         """
@@ -106,7 +108,7 @@ class FixationsSource(GazeSource):
 
     def predict(self, ctx: EpisodeContext, camera: CameraInfo) -> CameraGaze:
         n = ctx.episode.length
-        h, w = aspect_shape(camera, self.config.resolution)
+        h, w = label_shape(camera, self.config.resolution)
         heatmaps = np.zeros((n, h, w), np.float32)
         samples = self._by_episode.get((ctx.episode.index, camera.key))
         if samples is not None:
@@ -115,21 +117,10 @@ class FixationsSource(GazeSource):
             ys = samples["y"].to_numpy() * h
             inside = (frames >= 0) & (frames < n) & (xs >= 0) & (xs <= w) & (ys >= 0) & (ys <= h)
             for t, cx, cy in zip(frames[inside], xs[inside], ys[inside], strict=True):
-                heatmaps[t] += self._gaussian((h, w), cx, cy)
+                heatmaps[t] += gaussian_label((h, w), cx, cy, self.config.kernel, self.config.sigma)
         valid = heatmaps.reshape(n, -1).sum(axis=1) > 0
         heatmaps[~valid] = 1.0
         return CameraGaze(heatmaps, valid)
-
-    def _gaussian(self, shape: tuple[int, int], cx: float, cy: float) -> np.ndarray:
-        """A k-tap Gaussian centred on the pixel that holds (cx, cy), as GLC draws its labels."""
-        k = self.config.kernel
-        sigma = self.config.sigma or 0.3 * ((k - 1) * 0.5 - 1) + 0.8  # OpenCV's default for a k-tap kernel
-        cy_px, cx_px = min(int(cy), shape[0] - 1), min(int(cx), shape[1] - 1)
-        dy = np.arange(shape[0]) - cy_px
-        dx = np.arange(shape[1]) - cx_px
-        gy = np.where(np.abs(dy) <= k // 2, np.exp(-(dy**2) / (2 * sigma**2)), 0.0)
-        gx = np.where(np.abs(dx) <= k // 2, np.exp(-(dx**2) / (2 * sigma**2)), 0.0)
-        return np.outer(gy, gx).astype(np.float32)
 
 
 def _read_table(path: Path) -> pa.Table:
