@@ -38,7 +38,12 @@ def test_sidecar_rows_follow_the_global_index(tiny_dataset, tmp_path):
             assert abs(frames[f"{key}.peak_x"][i] * w - x) <= 1.5, (key, i)
             assert abs(frames[f"{key}.peak_y"][i] * h - y) <= 1.5, (key, i)
             token = np.argmax(a["patches"][i, c])
-            assert (token // 8, token % 8) == (int(y / h * 8), int(x / w * 8)), (key, i)
+            # the token holding the square's centre; either side of a token edge within half a label
+            # pixel (GLC labels centre on the label pixel that holds the point)
+            half = 0.5 * min(h, w) / 64
+            rows = {int((y - half) / h * 8), int((y + half) / h * 8)}
+            cols = {int((x - half) / w * 8), int((x + half) / w * 8)}
+            assert token // 8 in rows and token % 8 in cols, (key, i)
     manifest = json.loads((out / "manifest.json").read_text())
     assert [c["key"] for c in manifest["cameras"]] == [FRONT, WRIST]
     assert manifest["source"]["inputs"]["file"].startswith("sha256:")
