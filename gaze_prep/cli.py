@@ -66,7 +66,7 @@ def _key_values(items: list[str] | None, flag: str) -> dict[str, str]:
 def annotate(
     dataset: Annotated[Path, typer.Argument(help="LeRobot v3.0 dataset directory (holds meta/info.json).")],
     source: Annotated[
-        str, typer.Option(help="Gaze source: uniform, center, saliency, fixations, glc.")
+        str, typer.Option(help="Gaze source: uniform, center, saliency, fixations, feature, kinematic, glc.")
     ] = "saliency",
     output: Annotated[
         Path | None, typer.Option(help="Sidecar directory (default: DATASET/gaze/NAME).")

@@ -38,8 +38,13 @@ def topk_overlap(attn: torch.Tensor, gaze: torch.Tensor, k: int = 10) -> torch.T
     """Gaze mass inside the k most attended tokens (paper, Appendix C.1).
 
     attn, gaze: `[..., N]` -> `[...]` in [0, 1]. 1 means the model's k most attended patches hold all of
-    the gaze; a uniform gaze gives k / N whatever the attention.
+    the gaze; a uniform gaze gives k / N whatever the attention. Tokens tied with the k-th largest
+    attention share the slots left (the expectation over random tie breaking), so a flat attention
+    scores k / N of the gaze, not the gaze on the k lowest (top-left) tokens.
     """
     k = min(k, attn.shape[-1])
-    top = attn.topk(k, dim=-1).indices
-    return gaze.gather(-1, top).sum(-1)
+    kth = attn.topk(k, dim=-1).values[..., -1:]
+    tied = torch.isclose(attn, kth, rtol=1e-5, atol=0.0)
+    above = (attn > kth) & ~tied
+    share = (k - above.sum(-1)).to(gaze.dtype) / tied.sum(-1).to(gaze.dtype)
+    return (gaze * above).sum(-1) + share * (gaze * tied).sum(-1)

@@ -57,7 +57,11 @@ def fit(
     ] = None,
     lambda_warmup: Annotated[int | None, typer.Option(help="Steps of linear lambda warm-up (0).")] = None,
     foveate: Annotated[
-        bool, typer.Option(help="Blur the periphery around the gaze peak instead of the KL (lambda 0).")
+        bool,
+        typer.Option(
+            help="Blur the periphery around the gaze peak instead of the KL (lambda 0); views with "
+            "flat gaze stay sharp."
+        ),
     ] = False,
     lr: Annotated[float | None, typer.Option(help="Peak AdamW learning rate (3e-4).")] = None,
     seed: Annotated[

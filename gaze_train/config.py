@@ -137,6 +137,10 @@ class FitConfig:
             raise ConfigError(f"lambda={self.lambda_} must be >= 0")
         if self.foveate and self.gaze == "none":
             raise ConfigError("--foveate needs gaze to foveate around: pass --gaze SIDECAR")
+        if self.foveate and self.gaze == "uniform":
+            raise ConfigError(
+                "--foveate with uniform gaze: a flat map has no peak to keep sharp; pass --gaze SIDECAR"
+            )
         if self.mixed_precision not in ("auto", "no", "bf16", "fp16"):
             raise ConfigError(f"mixed_precision={self.mixed_precision!r}: expected auto, no, bf16 or fp16")
         self.policy.check()

@@ -1,8 +1,11 @@
 """The paper's foveated comparison: gaze shapes the input instead of the attention.
 
 Each view is blurred except for a Gaussian region around its gaze peak, so the policy sees detail only
-where the gaze source looked. Views without a valid gaze estimate stay sharp. Gaze exists only in
-training data, so this is a training-time input transform; inference sees the plain images.
+where the gaze source looked. The peak is the centroid of the tokens tied at the gaze's maximum (one
+token, unless the row has ties: an argmax would pick the lowest, top-left, index). Views without a valid
+gaze estimate stay sharp, and so do views whose gaze is flat (the same mass on every token that has any,
+e.g. uniform gaze): a flat row has no peak. Gaze exists only in training data, so this is a
+training-time input transform; inference sees the plain images.
 """
 
 from __future__ import annotations
@@ -19,9 +22,14 @@ def foveate(
     sigma: radius of the sharp region as a fraction of the image side.
     """
     b, v, c, s, _ = images.shape
-    peak = gaze.argmax(-1)
-    cy = ((peak // grid).float() + 0.5) * s / grid
-    cx = ((peak % grid).float() + 0.5) * s / grid
+    # the peak: the centroid of the tokens tied at the maximum (one token unless the gaze has ties)
+    at_max = torch.isclose(gaze, gaze.amax(-1, keepdim=True), rtol=1e-3, atol=0.0).float()
+    token = torch.arange(gaze.shape[-1], device=gaze.device)
+    n_max = at_max.sum(-1)
+    cy = ((at_max * (token // grid + 0.5)).sum(-1) / n_max) * s / grid
+    cx = ((at_max * (token % grid + 0.5)).sum(-1) / n_max) * s / grid
+    # a flat row (every token with mass tied at the maximum) has no peak: the view stays sharp
+    valid = valid & ((n_max < (gaze > 0).sum(-1)) | (n_max == 1))
     coords = torch.arange(s, device=images.device, dtype=torch.float32) + 0.5
     dy = (coords[None, None, :] - cy[..., None]) ** 2  # [B, V, S]
     dx = (coords[None, None, :] - cx[..., None]) ** 2
@@ -30,3 +38,4 @@ def foveate(
     kernel = max(3, (s // 8) | 1)
     blurred = gaussian_blur(images.flatten(0, 1), [kernel, kernel], [s / 32.0, s / 32.0]).view_as(images)
     return mask * images + (1 - mask) * blurred
+

@@ -2,7 +2,8 @@
 
 - `tiny_dataset`: built with `LeRobotDataset.create`: two cameras of different sizes, four episodes
   that share one mp4 per camera (so per-episode time offsets matter), frames whose content encodes the
-  global index (a bright square that moves with it), actions = the square's next position.
+  global index (a bright square that moves with it), actions = the square's next position, a constant
+  state (so a policy can only learn the actions through its vision).
 - `lingzu`: a copy of ../shared/datasets/lingzu-teleop-5ep, a dataset from the wild (one 640x480
   camera called `image`, one episode per file, MPEG-4 video).
 """
@@ -61,7 +62,8 @@ def build_tiny_dataset(root: Path) -> Path:
                 key: square_frame(index, size, shift=7 * c)
                 for c, (key, size) in enumerate(TINY_CAMERAS.items())
             }
-            frame["observation.state"] = np.array([index, ep], np.float32)
+            # A state that says nothing about the frame: the actions can only be read from the images.
+            frame["observation.state"] = np.zeros(2, np.float32)
             # Where the square goes next in the front view: actions that the images determine.
             frame["action"] = (
                 np.array(square_center(index + 1, TINY_CAMERAS["observation.images.front"]), np.float32) / 64

@@ -174,3 +174,88 @@ def test_contract_refuses_non_distributions(bad, message):
         check_gaze(CameraGaze(heat, np.ones(3, bool)), 3, "episode 0")
     with pytest.raises(GazeValueError, match="expected heatmaps"):
         check_gaze(CameraGaze(heat, np.ones(3, bool)), 4, "episode 0")
+
+
+GAZE_CAMERAS = {"observation.images.top": (24, 32), "observation.images.side": (32, 32)}
+
+
+def recorded_gaze(index: int, c: int) -> tuple[float, float]:
+    """The tiny gaze-feature dataset's recorded (x, y), normalised; NaN on every fourth frame."""
+    if index % 4 == 3:
+        return float("nan"), float("nan")
+    return ((index * 0.13 + 0.3 * c) % 0.9 + 0.05, (index * 0.07 + 0.2 * c) % 0.9 + 0.05)
+
+
+@pytest.fixture(scope="module")
+def gaze_feature_dataset(tmp_path_factory):
+    """A LeRobot dataset that carries eye-tracking as a feature: `observation.gaze` = (x, y) per camera."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    features = {
+        key: {"dtype": "image", "shape": (h, w, 3), "names": ["height", "width", "channels"]}
+        for key, (h, w) in GAZE_CAMERAS.items()
+    }
+    features["observation.state"] = {"dtype": "float32", "shape": (2,), "names": ["a", "b"]}
+    features["action"] = {"dtype": "float32", "shape": (2,), "names": ["a", "b"]}
+    features["observation.gaze"] = {"dtype": "float32", "shape": (4,), "names": ["x0", "y0", "x1", "y1"]}
+    root = tmp_path_factory.mktemp("gazefeat") / "gazefeat"
+    ds = LeRobotDataset.create("local/gazefeat", fps=10, features=features, root=root, use_videos=False)
+    index = 0
+    for _ in range(2):
+        for _ in range(6):
+            frame = {key: np.full((h, w, 3), 40, np.uint8) for key, (h, w) in GAZE_CAMERAS.items()}
+            frame["observation.state"] = np.zeros(2, np.float32)
+            frame["action"] = np.zeros(2, np.float32)
+            frame["observation.gaze"] = np.array(
+                [v for c in range(2) for v in recorded_gaze(index, c)], np.float32
+            )
+            frame["task"] = "look"
+            ds.add_frame(frame)
+            index += 1
+        ds.save_episode()
+    ds.finalize()
+    return root
+
+
+def test_feature_source_reads_recorded_gaze(gaze_feature_dataset, tmp_path):
+    from helpers import arrays, cli
+
+    out = tmp_path / "sidecar"
+    cli(
+        "annotate",
+        gaze_feature_dataset,
+        "--source",
+        "feature",
+        "-o",
+        "key=observation.gaze",
+        "--patch-grid",
+        "4",
+        "--window",
+        "0",
+        "--output",
+        out,
+        "--no-progress",
+    )
+    a = arrays(out)
+    cams = list(GAZE_CAMERAS)
+    for index in range(12):
+        for c, key in enumerate(cams):
+            x, y = recorded_gaze(index, c)
+            assert a["valid"][index, c] == np.isfinite(x), (index, key)  # missing -> invalid
+            if np.isfinite(x):
+                token = int(np.argmax(a["patches"][index, c]))
+                assert (token // 4, token % 4) == (int(y * 4), int(x * 4)), (index, key)
+    # the same GLC label as an imported fixation table with that point
+    reader = LeRobotReader.open(gaze_feature_dataset)
+    x, y = recorded_gaze(1, 0)
+    table = write_fixations(
+        tmp_path / "fix.csv", [{"episode_index": 0, "frame_index": 1, "camera": cams[0], "x": x, "y": y}]
+    )
+    fix = predict(reader, build_source("fixations", {"file": str(table), "units": "normalized"}), 0, cams[0])
+    feat = predict(reader, build_source("feature", {"key": "observation.gaze"}), 0, cams[0])
+    assert feat.heatmaps.shape == fix.heatmaps.shape == (6, 64, 85)
+    assert np.allclose(feat.heatmaps[1], fix.heatmaps[1], atol=1e-6)
+    with pytest.raises(SourceConfigError, match="no feature 'observation.eye'"):
+        build_source("feature", {"key": "observation.eye"}).prepare(reader, cams)
+    with pytest.raises(SourceConfigError, match="needs 2"):
+        build_source("feature", {"key": "observation.gaze", "cameras": cams[0]}).prepare(reader, cams)

@@ -13,8 +13,9 @@ from safetensors.torch import load_file
 from train_helpers import TINY_GRID, tiny_fit, tiny_policy
 from typer.testing import CliRunner
 
+from gaze_prep.sidecar import GazeSidecar
 from gaze_train.attention import topk_overlap
-from gaze_train.checkpoint import load_policy, resolve_checkpoint
+from gaze_train.checkpoint import load_policy, load_run_config, resolve_checkpoint
 from gaze_train.cli import app
 from gaze_train.data import ItemSpec, StreamBatches, TrainSet, read_dataset
 from gaze_train.errors import ConfigError, GazeMismatchError
@@ -22,7 +23,7 @@ from gaze_train.foveate import foveate
 from gaze_train.losses import gaze_kl
 from gaze_train.model import GazePolicy
 from gaze_train.overlap import measure_overlap
-from gaze_train.trainer import fit
+from gaze_train.trainer import fit, item_spec
 
 
 def train_cli(*args, expect: int = 0):
@@ -68,8 +69,33 @@ def test_cached_items_equal_lerobot_items(tiny_dataset, sidecar):
         assert torch.equal(a["gaze"], b["gaze"]) and torch.equal(a["gaze_valid"], b["gaze_valid"])
         assert (a["images"] - b["images"]).abs().max() <= 0.5 / 255 + 1e-6  # uint8 cache of the canvas
     assert cached[6]["action_is_pad"].tolist() == [False, True, True, True, True, True]
-    # gaze rows are the sidecar's rows for the item's global index
-    assert torch.allclose(cached[0]["gaze"].sum(-1), torch.ones(2))
+    # gaze rows are the sidecar's rows for the item's global index, not a neighbour's
+    rows, _ = GazeSidecar(sidecar).rows(list(range(12, 12 + 22)))
+    for i in range(22):
+        assert torch.equal(cached[i]["gaze"], torch.from_numpy(rows[i]))
+
+
+def test_training_image_and_its_gaze_row_peak_at_the_same_place(tiny_dataset, sidecar):
+    # the sidecar's grid and geometry (stretch): the image's brightest token is where the square is
+    info = read_dataset(tiny_dataset)
+    spec = ItemSpec(
+        str(tiny_dataset),
+        (0, 1, 2, 3),
+        ("observation.images.front",),
+        2,
+        16,
+        TINY_GRID,
+        "stretch",
+        str(sidecar),
+    )
+    items = TrainSet(spec, info.reader, cache_frames=True)
+    hits = 0
+    for i in range(len(items)):
+        item = items[i]
+        bright = torch.nn.functional.avg_pool2d(item["images"][0].mean(0)[None], 16 // TINY_GRID).flatten()
+        hits += int(bright.argmax()) == int(item["gaze"][0].argmax())
+    # the 8x8 square straddles a token edge in some frames; a join off by one frame misses most
+    assert hits >= 0.8 * len(items), f"{hits}/{len(items)}"
 
 
 def test_stream_batches_resume_and_shards():
@@ -146,6 +172,17 @@ def test_topk_overlap_hand_computed():
     assert topk_overlap(attn, gaze, k=1).item() == pytest.approx(0.0)
     assert topk_overlap(attn, gaze, k=2).item() == pytest.approx(0.6)
     assert topk_overlap(attn, torch.full((4,), 0.25), k=2).item() == pytest.approx(0.5)
+    # k=3: tokens 2 and 3 tie for the last slot and share it: 0.6 + 0.5 * (0.4 + 0.0)
+    assert topk_overlap(attn, gaze, k=3).item() == pytest.approx(0.8)
+
+
+def test_flat_attention_is_not_attention_on_the_top_left():
+    gaze = torch.zeros(2, 16)
+    gaze[0, 0] = 1.0  # all gaze on the top-left token
+    gaze[1, 15] = 1.0  # all gaze on the bottom-right token
+    flat = torch.full((2, 16), 1 / 16)
+    # plain topk would give 1.0 and 0.0: ties went to the lowest (top-left) indices
+    assert torch.allclose(topk_overlap(flat, gaze, k=4), torch.full((2,), 4 / 16))
 
 
 def test_foveate_keeps_the_gaze_peak_sharp():
@@ -157,6 +194,18 @@ def test_foveate_keeps_the_gaze_peak_sharp():
     assert torch.allclose(out[0, 0, :, 2:4, 2:4], images[0, 0, :, 2:4, 2:4], atol=0.1)
     assert (out[0, 0, :, 24:28, 24:28] - 0.5).abs().max() < 0.2
     assert torch.equal(out[0, 1], images[0, 1])  # no valid gaze: left as it is
+
+
+def test_foveate_keeps_a_view_with_flat_gaze_sharp():
+    images = torch.rand(1, 2, 3, 32, 32)
+    gaze = torch.full((1, 2, 16), 1 / 16)  # uniform: no peak (argmax would say the top-left patch)
+    gaze[0, 1] = torch.tensor([0.0, 0.0] + [1 / 14] * 14)  # flat on the tokens that see the frame
+    out = foveate(images, gaze, torch.tensor([[True, True]]), grid=4, sigma=0.1)
+    assert torch.equal(out, images)
+    gaze[0, 0, 5] += 0.1  # a real peak is foveated
+    assert not torch.equal(
+        foveate(images, gaze, torch.tensor([[True, True]]), grid=4, sigma=0.1)[0, 0], images[0, 0]
+    )
 
 
 @pytest.mark.parametrize("head", ["l1", "flow"])
@@ -189,6 +238,16 @@ def test_tiny_policy_overfits_tiny_dataset(tiny_dataset, tmp_path):
     )
     losses = [m["action_loss"] for m in metrics(run)]
     assert losses[-1] < 0.25 * losses[0], losses
+    # the state is constant: the fit must come from the images, so another frame's images must hurt
+    policy = load_policy(run)
+    cfg = load_run_config(run)
+    items = TrainSet(item_spec(cfg, cfg.train_episodes_list), read_dataset(tiny_dataset).reader, True)
+    batch = torch.utils.data.default_collate([items[i] for i in range(len(items))])
+    with torch.no_grad():
+        args = (batch["state"], batch["task"], batch["action"], batch["action_is_pad"])
+        own = policy(batch["images"], *args)[0].item()
+        other = policy(batch["images"].roll(7, dims=0), *args)[0].item()
+    assert own < 0.5 * other, (own, other)
     assert (run / "checkpoints" / "last").read_text().strip() == "step-000150"
     assert list((run / "logs").rglob("events.out.tfevents.*"))  # TensorBoard
 
@@ -200,11 +259,12 @@ def test_gaze_kl_raises_topk_overlap(tiny_dataset, sidecar, tmp_path):
             tiny_fit(tiny_dataset, tmp_path / f"run-{lam}", str(sidecar), lambda_=lam, steps=60),
             progress=False,
         )
-        overlaps[lam] = measure_overlap(run, tiny_dataset, sidecar, k=2, episodes="train").mean
+        overlaps[lam] = measure_overlap(run, tiny_dataset, sidecar, k=2, episodes="val").mean
         logged = metrics(run)
         assert {"kl", "overlap", "action_loss"} <= set(logged[-1])
         assert metrics(run, "val")  # held-out episode metrics
-    # chance level for k=2 of 16 tokens is 0.125; the KL pulls the top-2 attention onto the square
+    # held-out episode; chance level for k=2 of 16 tokens is 0.125; the KL pulls the top-2 attention
+    # onto the square
     assert overlaps[1.0] > 0.6 and overlaps[1.0] > overlaps[0.0] + 0.4, overlaps
 
 
@@ -269,7 +329,8 @@ def test_fit_cli_config_file_resume_and_overlap(tiny_dataset, sidecar, tmp_path)
         .stdout.strip()
         .splitlines()[-1]
     )
-    assert 0.0 <= float(last) <= 1.0
+    # the CLI prints the overlap measure_overlap computes on the run's held-out episodes
+    assert float(last) == pytest.approx(measure_overlap(out, tiny_dataset, sidecar, k=3).mean, abs=1e-6)
     config.write_text(json.dumps({"batch_sise": 8}))
     assert "unknown field(s) batch_sise" in train_cli(*args, expect=2).stderr
 
@@ -277,7 +338,9 @@ def test_fit_cli_config_file_resume_and_overlap(tiny_dataset, sidecar, tmp_path)
 def test_uniform_gaze_and_foveate_variants_train(tiny_dataset, sidecar, tmp_path):
     run = fit(tiny_fit(tiny_dataset, tmp_path / "u", "uniform", steps=5, log_every=1), progress=False)
     logged = metrics(run)
-    assert logged[-1]["kl"] > 0 and logged[-1]["lambda"] == pytest.approx(0.1)
+    assert logged[-1]["lambda"] == pytest.approx(0.1)
+    # G is uniform on the 16 tokens: the top-10 overlap is 10/16 whatever the attention
+    assert all(m["overlap"] == pytest.approx(10 / 16, abs=1e-5) for m in logged)
     run = fit(
         tiny_fit(tiny_dataset, tmp_path / "f", str(sidecar), steps=5, foveate=True, log_every=1),
         progress=False,
@@ -285,6 +348,8 @@ def test_uniform_gaze_and_foveate_variants_train(tiny_dataset, sidecar, tmp_path
     assert metrics(run)[-1]["lambda"] == 0.0
     with pytest.raises(ConfigError, match="--foveate needs gaze"):
         fit(tiny_fit(tiny_dataset, tmp_path / "n", "none", foveate=True), progress=False)
+    with pytest.raises(ConfigError, match="no peak"):
+        fit(tiny_fit(tiny_dataset, tmp_path / "n", "uniform", foveate=True), progress=False)
 
 
 def test_minilm_language_is_frozen_and_not_saved():

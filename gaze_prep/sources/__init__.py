@@ -13,6 +13,7 @@ SOURCES: dict[str, str] = {
     "center": "gaze_prep.sources.baselines:CenterSource",
     "saliency": "gaze_prep.sources.saliency:SaliencySource",
     "fixations": "gaze_prep.sources.fixations:FixationsSource",
+    "feature": "gaze_prep.sources.feature:FeatureSource",
     "glc": "gaze_prep.sources.glc.source:GLCSource",
     "kinematic": "gaze_prep.sources.kinematic:KinematicSource",
 }
