@@ -1,3 +1,3 @@
-"""gaze-train: a lean VLA trainer with a KL(gaze || attention) regulariser (issues 5 and 6)."""
+"""gaze-train: a lean VLA trainer with a KL(gaze || attention) regulariser, its evaluation and simulation."""
 
 __version__ = "0.1.0"

@@ -337,6 +337,7 @@ def summarise(results: list[dict[str, Any]]) -> dict[str, Any]:
         t["mean_steps"] = float(np.mean(t.pop("steps")))
     n, k = len(results), sum(int(r["success"]) for r in results)
     overall = {"episodes": n, "successes": k, "rate": k / max(n, 1), "ci95": list(wilson(k, n))}
+    overall["mean_steps"] = float(np.mean([r["steps"] for r in results])) if results else float("nan")
     return {"tasks": tasks, "overall": overall}
 
 
@@ -401,23 +402,30 @@ def evaluate(s: EvalSettings, progress: bool = True) -> dict[str, Any]:
 
 
 def markdown_table(columns: dict[str, dict[str, Any]]) -> str:
-    """Rows = tasks, columns = runs (the paper's layout): `rate % (k/n)` per cell, plus a mean row."""
+    """Rows = tasks, columns = runs (the paper's layout), plus a row over all tasks. Each cell:
+    `rate % (k/n)`, the 95 % Wilson interval, and the mean episode length in steps."""
     names = list(columns)
     tasks = sorted({t for c in columns.values() for t in c["tasks"]})
     lines = ["| task | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
     for t in tasks:
-        cells = []
-        for n in names:
-            r = columns[n]["tasks"].get(t)
-            cells.append(f"{100 * r['rate']:.0f} % ({r['successes']}/{r['episodes']})" if r else "-")
+        cells = [_cell(columns[n]["tasks"].get(t)) for n in names]
         instruction = next(c["tasks"][t]["instruction"] for c in columns.values() if t in c["tasks"])
         lines.append(f"| {t} ({instruction}) | " + " | ".join(cells) + " |")
-    means = [
-        f"**{100 * columns[n]['overall']['rate']:.0f} %** ({columns[n]['overall']['successes']}/{columns[n]['overall']['episodes']})"
-        for n in names
-    ]
-    lines.append("| **all** | " + " | ".join(means) + " |")
+    lines.append("| **all** | " + " | ".join(_cell(columns[n]["overall"], bold=True) for n in names) + " |")
+    lines.append("")
+    lines.append("Cells: success rate (successes/episodes) [95 % Wilson interval], mean steps per episode.")
     return "\n".join(lines) + "\n"
+
+
+def _cell(r: dict[str, Any] | None, bold: bool = False) -> str:
+    if r is None:
+        return "-"
+    rate = f"{100 * r['rate']:.0f} %"
+    lo, hi = r.get("ci95") or wilson(r["successes"], r["episodes"])
+    cell = f"{f'**{rate}**' if bold else rate} ({r['successes']}/{r['episodes']}) [{100 * lo:.0f}-{100 * hi:.0f} %]"
+    if r.get("mean_steps") is not None:
+        cell += f", {r['mean_steps']:.0f} steps"
+    return cell
 
 
 def write_result(result: dict[str, Any], out: Path, name: str) -> tuple[Path, Path]:

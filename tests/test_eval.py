@@ -19,6 +19,7 @@ from gaze_train.evaluate import (
     paraphrase,
     perturb_observation,
     resolve_view,
+    summarise,
     wilson,
 )
 from gaze_train.sim.env import DEFAULT_CAMERAS
@@ -150,12 +151,18 @@ def test_wilson_interval_and_markdown_table():
     assert lo == 0.0 and 0.4 < hi < 0.45
     lo, hi = wilson(5, 5)
     assert 0.55 < lo < 0.6 and hi == 1.0
-    run = {
-        "tasks": {"a": {"instruction": "do a", "rate": 0.5, "successes": 1, "episodes": 2}},
-        "overall": {"rate": 0.5, "successes": 1, "episodes": 2},
-    }
+    run = summarise(
+        [
+            {"task": "a", "instruction": "do a", "success": True, "steps": 40},
+            {"task": "a", "instruction": "do a", "success": False, "steps": 150},
+        ]
+    )
+    lo, hi = wilson(1, 2)
+    assert run["tasks"]["a"]["ci95"] == [lo, hi] and run["overall"]["mean_steps"] == 95
     table = markdown_table({"base": run, "gaze": run})
-    assert "| task | base | gaze |" in table and "| a (do a) | 50 % (1/2) | 50 % (1/2) |" in table
+    cell = f"50 % (1/2) [{100 * lo:.0f}-{100 * hi:.0f} %], 95 steps"
+    assert "| task | base | gaze |" in table and f"| a (do a) | {cell} | {cell} |" in table
+    assert f"| **all** | **{cell[:4]}**{cell[4:]} |" in table
 
 
 def test_trained_runs_through_eval_overlap_figures_and_report(picked, tmp_path):

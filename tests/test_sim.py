@@ -39,8 +39,9 @@ def test_scene_renders_upright_and_projection_hits_the_cube(lift_env):
     image = obs[AGENT]
     assert image.shape == (96, 96, 3) and image.dtype == np.uint8
     k, e = lift_env.calibration(AGENT)
-    (u, v), in_front = project(obs["objects"], k[None], e[None])[0][0], True
-    assert in_front and 0 <= u < 96 and 0 <= v < 96
+    uv, in_front = project(obs["objects"][:1], k[None], e[None])
+    (u, v) = uv[0]
+    assert in_front[0] and 0 <= u < 96 and 0 <= v < 96
     r, g, b = image[int(v), int(u)].astype(int)
     # red dominates on the cube's lit and shaded faces alike; the table and the robot are grey
     assert r > 60 and r > 1.8 * g and r > 1.8 * b, (

@@ -161,7 +161,9 @@ class SimEnv:
         return self.observation()
 
     def success(self) -> bool:
-        if self.spec.env_name == "Stack" and self.spec.target:  # pick: the named cube 4 cm above the table
+        # pick: the named cube's centre more than 4 cm above the table top. Resting, the centre is at the
+        # half size (red 2 cm, green 2.5 cm), so this is a lift of 2 cm (red) or 1.5 cm (green).
+        if self.spec.env_name == "Stack" and self.spec.target:
             table = self.env.model.mujoco_arena.table_offset[2]
             return bool(self.object_positions()[0][2] > table + 0.04)
         ok = bool(self.env._check_success())

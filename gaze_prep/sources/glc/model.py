@@ -1,8 +1,8 @@
 """The GLC network (Lai et al., BMVC 2022): an MViT-B 16x4 encoder with a global token, a Global-Local
 Correlation block, and a transformer decoder that upsamples back to one gaze map per input frame.
 
-Written from the architecture description in issue 3 so that the official checkpoints load with strict
-key matching. Module and parameter names are the checkpoint's (`blocks.0.attn.qkv`, `global_embed.bn_0`,
+Written from the paper's architecture description so that the official checkpoints load with strict key
+matching. Module and parameter names are the checkpoint's (`blocks.0.attn.qkv`, `global_embed.bn_0`,
 `decode_block1.attn.upsample_q`, ...). Token sequences always carry the global token first.
 
 Shapes for the released config (input `(B, 3, 8, 256, 256)`):
