@@ -2,16 +2,18 @@
 
     python bench/train_overhead.py [--dataset demo_data/sim-pick] [--gaze DATASET/gaze/kinematic]
 
-1. step time with lambda > 0 / step time with lambda = 0 (same batches, same policy; target <= 1.05);
+1. step time with lambda > 0 / step time of a run with `--gaze none` (same batches without their gaze
+   rows, same policy: no KL, no top-k, no gaze work at all; target <= 1.05);
 2. loader items/s with gaze rows / without (LeRobotDataset streaming, in-process; target >= 0.95);
-3. step time when gaze is computed inside the loop by a GLC model (the paper's Algorithm 2; GLC's small
-   config, one 8-frame clip per sample and view) / step time with the precomputed sidecar. The clip
-   repeats the sample's frame: decoding the 7 earlier frames a real clip needs is left out, so the real
-   online cost is higher still.
+3. step time when gaze is computed inside the loop by GLC (the paper's Algorithm 2: the full released
+   network by default, `--glc small` for a quick look) on one clip per sample and view made of 8
+   distinct frames of the sample's episode (the sample's frame and the 7 before it at GLC's stride) /
+   step time with the precomputed sidecar. The clips are assembled before timing: decoding the frames
+   a real clip needs is left out, so the real online cost is higher still.
 
 The policy is the default `PolicyConfig` (dim 128, depth 4, 8 px patches) on the sidecar's token grid
-(`make demo` annotates an 8 x 8 grid). Blocks of steps of the compared settings rotate, so drifting CPU
-clocks affect all of them alike.
+(`make demo` annotates an 8 x 8 grid). The arms take turns in blocks whose order rotates and reverses,
+so drifting CPU clocks affect all of them alike.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 from gaze_prep.sources.glc import GLC, GLCConfig, heatmaps_from_logits  # noqa: E402
+from gaze_prep.sources.glc.dense import sample_step  # noqa: E402
 from gaze_train.config import FitConfig, PolicyConfig  # noqa: E402
 from gaze_train.data import TrainSet, read_dataset  # noqa: E402
 from gaze_train.model import GazePolicy  # noqa: E402
@@ -52,6 +55,8 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=6, help="timed steps per block")
     ap.add_argument("--blocks", type=int, default=6)
     ap.add_argument("--items", type=int, default=150, help="items per loader block")
+    ap.add_argument("--glc", choices=["full", "small"], default="full", help="GLC network of the online arm")
+    ap.add_argument("--online-steps", type=int, default=1, help="timed online-GLC steps per block")
     args = ap.parse_args()
     torch.set_num_threads(max(1, os.cpu_count() or 1))
     gaze = args.gaze or str(Path(args.dataset) / "gaze" / "kinematic")
@@ -72,17 +77,45 @@ def main() -> None:
     policy = GazePolicy(cfg.policy, run.info.stats)
     optimizer = build_optimizer(policy, cfg)
 
-    def timed(fn) -> float:
-        fn(0)  # warm-up
+    warm: set[str] = set()
+
+    def timed(name: str, fn, steps: int) -> float:
+        if name not in warm:  # one warm-up step per arm
+            fn(0)
+            warm.add(name)
         start = time.perf_counter()
-        for k in range(args.steps):
+        for k in range(steps):
             fn(k)
-        return (time.perf_counter() - start) / args.steps
+        return (time.perf_counter() - start) / steps
 
     autocast = contextlib.nullcontext
-    step = {"lambda0": [], "lambda": [], "online": []}
-    glc_config = GLCConfig.small()
+    step = {"none": [], "lambda": [], "online": []}
+    glc_config = GLCConfig() if args.glc == "full" else GLCConfig.small()
     glc, size = GLC(glc_config).eval(), glc_config.size
+    stride = sample_step(info.reader.fps, 64 / 30, glc_config.frames)
+    position = {int(cached[i]["index"]): i for i in range(len(cached))}
+    episode_start = {
+        g: ep.from_index for ep in info.reader.episodes for g in range(ep.from_index, ep.to_index)
+    }
+
+    def clip_frames(batch: dict) -> torch.Tensor:
+        """Each sample's clip per view `[B * V, 3, 8, size, size]`: its frame and the 7 before it at GLC's
+        stride (clamped to the episode's first frame; an earlier frame outside the training split is
+        replaced by the nearest one inside it)."""
+        clips = []
+        for g in batch["index"].tolist():
+            idx = [max(episode_start[g], g - stride * (7 - j)) for j in range(8)]
+            idx = [i if i in position else g for i in idx]
+            clips.append(torch.stack([cached[position[i]]["images"] for i in idx], dim=2))  # [V, 3, 8, S, S]
+        x = torch.stack(clips).flatten(0, 1)
+        n, c, t, h, w = x.shape
+        x = x.permute(0, 2, 1, 3, 4).reshape(n * t, c, h, w)
+        x = torch.nn.functional.interpolate(x, size=(size, size), mode="bilinear")
+        return x.view(n, t, c, size, size).permute(0, 2, 1, 3, 4).contiguous()
+
+    online_clips = [clip_frames(b) for b in batches[:2]]
+    distinct = torch.stack([(c[:, :, 1:] != c[:, :, :-1]).flatten(2).any(-1) for c in online_clips])
+    print(f"online-GLC clips: {float(distinct.float().mean()):.0%} of consecutive clip frames differ")
 
     def update(batch: dict, lam: float) -> None:
         losses = step_losses(policy, batch, cfg, lam, autocast)
@@ -91,23 +124,23 @@ def main() -> None:
         optimizer.step()
 
     def online(k: int) -> None:
-        batch = dict(batches[k % 4])
-        imgs = batch["images"]  # [B, V, 3, S, S]; a clip = the frame 8 times, resized to GLC's input
-        b, v = imgs.shape[:2]
-        frames = torch.nn.functional.interpolate(imgs.flatten(0, 1), size=(size, size), mode="bilinear")
-        clips = frames[:, :, None].expand(-1, -1, 8, -1, -1).contiguous()
-        batch["gaze"] = glc_gaze(glc, clips, cfg.policy.grid).view(b, v, -1)
+        batch = dict(batches[k % 2])
+        b, v = batch["images"].shape[:2]
+        batch["gaze"] = glc_gaze(glc, online_clips[k % 2], cfg.policy.grid).view(b, v, -1)
         batch["gaze_valid"] = torch.ones(b, v, dtype=torch.bool)
         update(batch, 0.1)
 
-    def plain(lam: float):
-        return lambda k: update(batches[k % 4], lam)
-
-    settings = [("lambda0", plain(0.0)), ("lambda", plain(0.1)), ("online", online)]
+    no_gaze = [{k: v for k, v in b.items() if k not in ("gaze", "gaze_valid")} for b in batches]
+    settings = [
+        ("none", lambda k: update(no_gaze[k % 4], 0.0), args.steps),
+        ("lambda", lambda k: update(batches[k % 4], 0.1), args.steps),
+        ("online", online, args.online_steps),
+    ]
     for block in range(args.blocks):
-        for name, fn in settings[block % 3 :] + settings[: block % 3]:  # rotate who goes first
-            step[name].append(timed(fn))
-    t0, t1, t_online = (float(np.median(step[k])) for k in ("lambda0", "lambda", "online"))
+        order = settings[block % 3 :] + settings[: block % 3]  # rotate who goes first ...
+        for name, fn, steps in order if block % 2 == 0 else order[::-1]:  # ... and reverse every other block
+            step[name].append(timed(name, fn, steps))
+    t0, t1, t_online = (float(np.median(step[k])) for k in ("none", "lambda", "online"))
 
     rates = {"with": [], "without": []}
     spec_with = item_spec(cfg, cfg.train_episodes_list)
@@ -130,7 +163,7 @@ def main() -> None:
         f"grid {cfg.policy.grid}, {torch.get_num_threads()} threads"
     )
     print(
-        f"step time  lambda=0: {t0 * 1e3:.1f} ms   lambda=0.1: {t1 * 1e3:.1f} ms   "
+        f"step time  --gaze none: {t0 * 1e3:.1f} ms   lambda=0.1: {t1 * 1e3:.1f} ms   "
         f"ratio {t1 / t0:.3f} (target <= 1.05)"
     )
     print(
@@ -138,7 +171,7 @@ def main() -> None:
         f"ratio {r_with / r_without:.3f} (target >= 0.95)"
     )
     print(
-        f"online GLC (small) gaze in the loop: {t_online * 1e3:.1f} ms/step   "
+        f"online GLC ({args.glc}, 8 distinct frames per clip) gaze in the loop: {t_online * 1e3:.1f} ms/step   "
         f"ratio to the sidecar {t_online / t1:.2f}"
     )
 
