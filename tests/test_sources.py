@@ -106,10 +106,40 @@ def test_fixations_follow_glc_label_shape(tiny_dataset, tmp_path):
         tmp_path / "fix.csv", [{"episode_index": 0, "frame_index": 0, "camera": FRONT, "x": 0.5, "y": 0.5}]
     )
     heat = predict(reader, build_source("fixations", {"file": str(csv)}), 0, FRONT).heatmaps[0]
-    row = heat[24] / heat[24].max()
+    assert heat.shape == (64, 85)  # 64 label pixels on the 48-pixel side, the 64-pixel side in proportion
+    row = heat[32] / heat[32].max()
     # kernel 19 -> cut off beyond 9.5 px; sigma 3.2 -> exp(-1/(2*3.2^2)) one pixel from the centre
     assert np.count_nonzero(row) == 19
-    assert row[33] == pytest.approx(np.exp(-1 / (2 * 3.2**2)), rel=1e-3)
+    assert row[43] == pytest.approx(np.exp(-1 / (2 * 3.2**2)), rel=1e-3)
+
+
+def glc_label_std_in_frame_pixels(short_side: int) -> float:
+    """GLC's label written out: cv2-style 19-tap Gaussian (sigma 3.2) on the 64x64 map of the
+    short-side square crop; its standard deviation in frame pixels along one axis."""
+    taps = np.arange(-9, 10)
+    g = np.exp(-(taps**2) / (2 * 3.2**2))
+    g /= g.sum()
+    std_label_px = np.sqrt((g * taps**2).sum())
+    return std_label_px * short_side / 64
+
+
+def test_fixation_labels_have_glc_width_on_both_axes(tiny_dataset, tmp_path):
+    # The front camera is 48x64 (4:3): scaling the label to the long side made it 1.33x too wide.
+    reader = LeRobotReader.open(tiny_dataset)
+    csv = write_fixations(
+        tmp_path / "fix.csv", [{"episode_index": 0, "frame_index": 0, "camera": FRONT, "x": 32.0, "y": 24.0}]
+    )
+    heat = predict(reader, build_source("fixations", {"file": str(csv)}), 0, FRONT).heatmaps[0]
+    heat = heat / heat.sum()
+    h, w = heat.shape
+    ys = (np.arange(h) + 0.5) * 48 / h  # pixel centres in frame pixels
+    xs = (np.arange(w) + 0.5) * 64 / w
+    py, px = heat.sum(1), heat.sum(0)
+    std_y = np.sqrt((py * (ys - (py * ys).sum()) ** 2).sum())
+    std_x = np.sqrt((px * (xs - (px * xs).sum()) ** 2).sum())
+    expected = glc_label_std_in_frame_pixels(48)
+    assert std_y == pytest.approx(expected, rel=0.01)
+    assert std_x == pytest.approx(expected, rel=0.01)
 
 
 def test_fixation_table_errors(tiny_dataset, tmp_path):
@@ -144,3 +174,88 @@ def test_contract_refuses_non_distributions(bad, message):
         check_gaze(CameraGaze(heat, np.ones(3, bool)), 3, "episode 0")
     with pytest.raises(GazeValueError, match="expected heatmaps"):
         check_gaze(CameraGaze(heat, np.ones(3, bool)), 4, "episode 0")
+
+
+GAZE_CAMERAS = {"observation.images.top": (24, 32), "observation.images.side": (32, 32)}
+
+
+def recorded_gaze(index: int, c: int) -> tuple[float, float]:
+    """The tiny gaze-feature dataset's recorded (x, y), normalised; NaN on every fourth frame."""
+    if index % 4 == 3:
+        return float("nan"), float("nan")
+    return ((index * 0.13 + 0.3 * c) % 0.9 + 0.05, (index * 0.07 + 0.2 * c) % 0.9 + 0.05)
+
+
+@pytest.fixture(scope="module")
+def gaze_feature_dataset(tmp_path_factory):
+    """A LeRobot dataset that carries eye-tracking as a feature: `observation.gaze` = (x, y) per camera."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    features = {
+        key: {"dtype": "image", "shape": (h, w, 3), "names": ["height", "width", "channels"]}
+        for key, (h, w) in GAZE_CAMERAS.items()
+    }
+    features["observation.state"] = {"dtype": "float32", "shape": (2,), "names": ["a", "b"]}
+    features["action"] = {"dtype": "float32", "shape": (2,), "names": ["a", "b"]}
+    features["observation.gaze"] = {"dtype": "float32", "shape": (4,), "names": ["x0", "y0", "x1", "y1"]}
+    root = tmp_path_factory.mktemp("gazefeat") / "gazefeat"
+    ds = LeRobotDataset.create("local/gazefeat", fps=10, features=features, root=root, use_videos=False)
+    index = 0
+    for _ in range(2):
+        for _ in range(6):
+            frame = {key: np.full((h, w, 3), 40, np.uint8) for key, (h, w) in GAZE_CAMERAS.items()}
+            frame["observation.state"] = np.zeros(2, np.float32)
+            frame["action"] = np.zeros(2, np.float32)
+            frame["observation.gaze"] = np.array(
+                [v for c in range(2) for v in recorded_gaze(index, c)], np.float32
+            )
+            frame["task"] = "look"
+            ds.add_frame(frame)
+            index += 1
+        ds.save_episode()
+    ds.finalize()
+    return root
+
+
+def test_feature_source_reads_recorded_gaze(gaze_feature_dataset, tmp_path):
+    from helpers import arrays, cli
+
+    out = tmp_path / "sidecar"
+    cli(
+        "annotate",
+        gaze_feature_dataset,
+        "--source",
+        "feature",
+        "-o",
+        "key=observation.gaze",
+        "--patch-grid",
+        "4",
+        "--window",
+        "0",
+        "--output",
+        out,
+        "--no-progress",
+    )
+    a = arrays(out)
+    cams = list(GAZE_CAMERAS)
+    for index in range(12):
+        for c, key in enumerate(cams):
+            x, y = recorded_gaze(index, c)
+            assert a["valid"][index, c] == np.isfinite(x), (index, key)  # missing -> invalid
+            if np.isfinite(x):
+                token = int(np.argmax(a["patches"][index, c]))
+                assert (token // 4, token % 4) == (int(y * 4), int(x * 4)), (index, key)
+    # the same GLC label as an imported fixation table with that point
+    reader = LeRobotReader.open(gaze_feature_dataset)
+    x, y = recorded_gaze(1, 0)
+    table = write_fixations(
+        tmp_path / "fix.csv", [{"episode_index": 0, "frame_index": 1, "camera": cams[0], "x": x, "y": y}]
+    )
+    fix = predict(reader, build_source("fixations", {"file": str(table), "units": "normalized"}), 0, cams[0])
+    feat = predict(reader, build_source("feature", {"key": "observation.gaze"}), 0, cams[0])
+    assert feat.heatmaps.shape == fix.heatmaps.shape == (6, 64, 85)
+    assert np.allclose(feat.heatmaps[1], fix.heatmaps[1], atol=1e-6)
+    with pytest.raises(SourceConfigError, match="no feature 'observation.eye'"):
+        build_source("feature", {"key": "observation.eye"}).prepare(reader, cams)
+    with pytest.raises(SourceConfigError, match="needs 2"):
+        build_source("feature", {"key": "observation.gaze", "cameras": cams[0]}).prepare(reader, cams)
