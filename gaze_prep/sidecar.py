@@ -321,15 +321,55 @@ class GazeSidecar:
             )
 
     def rows(self, indices: np.ndarray | list[int] | slice) -> tuple[np.ndarray, np.ndarray]:
-        """(patches `[k, C, P*P]`, valid `[k, C]`) for global dataset indices."""
+        """(patches `[k, C, P*P]`, valid `[k, C]`) for global dataset indices.
+
+        Rows that are not distributions (NaN, negative, not summing to 1) are refused, never returned:
+        a trainer fed one would learn NaN weights."""
         if self._cache is None and self._cache_wanted:
             self._cache = (self._patches[:], self._valid[:])
         if self._cache is not None:
-            return self._cache[0][indices], self._cache[1][indices]
-        if isinstance(indices, slice):
-            return self._patches[indices], self._valid[indices]
-        idx = np.asarray(indices, dtype=np.int64)
-        return self._patches.oindex[idx], self._valid.oindex[idx]
+            patches, valid = self._cache[0][indices], self._cache[1][indices]
+        elif isinstance(indices, slice):
+            patches, valid = self._patches[indices], self._valid[indices]
+        else:
+            idx = np.asarray(indices, dtype=np.int64)
+            patches, valid = self._patches.oindex[idx], self._valid.oindex[idx]
+        bad = not_distributions(patches)
+        if bad.any():
+            row, cam = np.argwhere(bad)[0]
+            at = np.arange(len(self))[indices][row] if isinstance(indices, slice) else indices[row]
+            raise SidecarError(self._bad_row_message(int(at), int(cam), patches[row, cam]))
+        return patches, valid
+
+    def check_rows(self, index_ranges: list[tuple[int, int]] | None = None) -> None:
+        """Refuse the sidecar if any row in `[from, to)` ranges (default: all) is not a distribution,
+        naming the first one. Reads chunk by chunk, so it works on sidecars larger than memory."""
+        for lo, hi in index_ranges or [(0, len(self))]:
+            for start in range(lo, hi, ROWS_PER_CHUNK):
+                block = self._patches[start : min(hi, start + ROWS_PER_CHUNK)]
+                bad = not_distributions(block)
+                if bad.any():
+                    row, cam = np.argwhere(bad)[0]
+                    count = int(bad.any(axis=1).sum())
+                    message = self._bad_row_message(start + int(row), int(cam), block[row, cam])
+                    raise SidecarError(f"{message} ({count} such rows in frames {start}..)")
+
+    def locate(self, index: int) -> tuple[int, int]:
+        """(episode_index, frame_index) of a global dataset index, from episodes.parquet."""
+        table = pq.read_table(self.path / EPISODES, columns=["episode_index", "from_index", "to_index"])
+        for ep, lo, hi in zip(*(table[c].to_pylist() for c in table.column_names), strict=True):
+            if lo <= index < hi:
+                return int(ep), index - int(lo)
+        return -1, -1
+
+    def _bad_row_message(self, index: int, cam: int, row: np.ndarray) -> str:
+        episode, frame = self.locate(index)
+        where = f"episode {episode} frame {frame} (index {index})" if episode >= 0 else f"index {index}"
+        return (
+            f"{self.path}: gaze of {where}, camera {self.cameras[cam]} is not a distribution "
+            f"({describe_row(row)}); re-run gaze-prep annotate --overwrite (gaze-prep validate lists "
+            "every bad row)"
+        )
 
     def heatmaps(self, indices: slice) -> np.ndarray | None:
         return self._group["heatmaps"][indices] if "heatmaps" in self._group else None
@@ -339,6 +379,22 @@ class GazeSidecar:
 
     def episodes(self) -> pa.Table:
         return pq.read_table(self.path / EPISODES)
+
+
+def not_distributions(patches: np.ndarray) -> np.ndarray:
+    """`[..., C]` mask of rows of `patches [..., C, P*P]` that break the spec: non-finite, negative, or
+    not summing to 1 within 1e-4."""
+    sums = patches.sum(axis=-1, dtype=np.float64)
+    with np.errstate(invalid="ignore"):
+        return ~np.isfinite(sums) | (np.abs(sums - 1) > 1e-4) | (patches.min(axis=-1, initial=0.0) < 0)
+
+
+def describe_row(row: np.ndarray) -> str:
+    if not np.isfinite(row).all():
+        return f"{int((~np.isfinite(row)).sum())} non-finite values"
+    if row.min() < 0:
+        return f"negative values, min {row.min():.3g}"
+    return f"sum {row.sum(dtype=np.float64):.6f}"
 
 
 def _first_difference(a: Any, b: Any) -> str:
@@ -377,17 +433,22 @@ def validate(path: str | Path, fingerprint: dict[str, Any] | None = None) -> lis
         )
     if problems:
         return problems
+    bad_rows, first = 0, None
     for start in range(0, total, ROWS_PER_CHUNK):
         block = sidecar._patches[start : start + ROWS_PER_CHUNK]
-        sums = block.sum(axis=-1, dtype=np.float64)
-        bad = np.argwhere((np.abs(sums - 1) > 1e-4) | (block.min(axis=-1) < 0) | ~np.isfinite(sums))
-        if len(bad):
-            row, cam = bad[0]
-            problems.append(
-                f"patches: row {start + row} camera {manifest['cameras'][cam]['key']} is not a "
-                f"distribution (sum {sums[row, cam]:.6f}); {len(bad)} such rows"
-            )
-            break
+        bad = not_distributions(block)
+        bad_rows += int(bad.sum())
+        if first is None and bad.any():
+            row, cam = np.argwhere(bad)[0]
+            first = (start + int(row), int(cam), block[row, cam])
+    if first is not None:
+        index, cam, row = first
+        episode, frame = sidecar.locate(index)
+        problems.append(
+            f"patches: row {index} (episode {episode} frame {frame}) camera "
+            f"{manifest['cameras'][cam]['key']} is not a distribution ({describe_row(row)}); "
+            f"{bad_rows} such rows"
+        )
     frames = pq.read_table(sidecar.path / FRAMES, columns=["index", "episode_index", "frame_index"])
     if frames.num_rows != total or not np.array_equal(frames["index"].to_numpy(), np.arange(total)):
         problems.append(f"frames.parquet: index column is not 0..{total - 1} in order")

@@ -92,6 +92,7 @@ def open_sidecar(path: str | Path, info: DatasetInfo, policy: PolicyConfig) -> G
             f"{policy.geometry!r}; re-annotate with --patch-grid {policy.grid} --geometry {policy.geometry} "
             f"or train with --grid {sidecar.grid} --geometry {sidecar.geometry}"
         )
+    sidecar.check_rows()  # a NaN or unnormalised row would train a NaN policy: refuse it up front
     return sidecar
 
 

@@ -253,6 +253,7 @@ def fit(
             batch = to_device(next(batches), accelerator.device)
             lam = cfg.lambda_at(step)
             losses = step_losses(policy, batch, cfg, lam, accelerator.autocast)
+            check_finite(losses, step, batch, accelerator, run.dir)
             optimizer.zero_grad(set_to_none=True)
             accelerator.backward(losses["loss"])
             if cfg.grad_clip > 0:
@@ -299,6 +300,25 @@ def fit(
         metrics_file.close()
     accelerator.end_training()
     return run.dir
+
+
+def check_finite(losses: dict[str, torch.Tensor], step: int, batch: dict, accelerator, run: Path) -> None:
+    """Stop before the update when the loss is NaN or infinite (on any process): one NaN step turns
+    every weight NaN, and a run that went on would save and report a broken policy."""
+    bad = torch.tensor(float(not torch.isfinite(losses["loss"].detach()).all()), device=accelerator.device)
+    if accelerator.num_processes > 1:
+        bad = accelerator.reduce(bad, reduction="sum")
+    if bad.item() == 0:
+        return
+    values = ", ".join(f"{k} {float(v.detach()):.4g}" for k, v in losses.items())
+    frames = batch["index"].tolist() if isinstance(batch.get("index"), torch.Tensor) else []
+    last = last_checkpoint(run)
+    raise RunError(
+        f"step {step + 1}: the loss is not finite ({values}) on a batch of frames "
+        f"{frames[:4]}{'...' if len(frames) > 4 else ''}; training stopped before the update, nothing "
+        f"of this step was saved (last good checkpoint: {last.name if last else 'none'}); look for NaN "
+        "in the dataset's state/actions or the gaze (gaze-prep validate), or lower --lr"
+    )
 
 
 def _log(accelerator, metrics_file, step: int, split: str, values: dict[str, float]) -> None:
