@@ -120,7 +120,10 @@ def annotate(
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
 ) -> None:
     """Run a gaze source over every episode and write the sidecar. Rerun the same command to resume."""
+    from gaze_prep.bounds import check_workers
     from gaze_prep.runner import AnnotateSettings, describe_plan, plan, run_job
+
+    check_workers(workers)
 
     options = _key_values(option, "--option")
     if fixations is not None:

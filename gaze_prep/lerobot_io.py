@@ -155,6 +155,8 @@ class LeRobotReader:
             "total_frames": self.total_frames,
             "total_episodes": len(self.episodes),
             "episode_lengths": [ep.length for ep in self.episodes],
+            # Where each episode sits in the global index: equal lengths do not mean equal rows.
+            "episode_ranges": [[ep.from_index, ep.to_index] for ep in self.episodes],
             "cameras": {c.key: [c.height, c.width] for c in self.cameras},
         }
         return {**body, "digest": fingerprint_digest(body)}

@@ -25,6 +25,7 @@ import numpy as np
 
 from gaze_prep import __version__
 from gaze_prep.aggregate import WindowWeights, aggregate
+from gaze_prep.bounds import check_grid_fits, check_settings, check_workers
 from gaze_prep.errors import DatasetError, EpisodeError, GazePrepError, SidecarError
 from gaze_prep.lerobot_io import EpisodeInfo, LeRobotReader
 from gaze_prep.patches import Coverage, Geometry, entropy, project, resample, uniform_patches
@@ -130,8 +131,9 @@ def parse_episodes(spec: str | None, available: list[int]) -> list[int]:
 
 def plan(settings: AnnotateSettings) -> Job:
     """Resolve and check a job without writing anything."""
-    if settings.grid < 1:
-        raise GazePrepError("--patch-grid must be >= 1")
+    check_settings(settings)
+    # Built before the dataset is read: a bad source option is reported at once.
+    source = build_source(settings.source, settings.source_options)
     if settings.coverage is Coverage.floor and settings.geometry is not Geometry.stretch:
         raise GazePrepError(
             "--coverage floor reproduces the paper's Algorithm 1 and needs --geometry stretch"
@@ -142,10 +144,10 @@ def plan(settings: AnnotateSettings) -> Job:
     cameras = settings.cameras or [c.key for c in reader.cameras]
     for key in cameras:
         reader.camera(key)  # raises with the list of cameras
+    check_grid_fits(settings.grid, reader, cameras)
     selected = parse_episodes(settings.episodes, [e.index for e in reader.episodes])
     if not selected:
         raise DatasetError(f"{reader.root}: no episodes selected")
-    source = build_source(settings.source, settings.source_options)
     source.prepare(reader, cameras)
     preflight: dict[int, str] = {}
     for index in selected:
@@ -466,6 +468,12 @@ def prepare_output(job: Job, overwrite: bool) -> bool:
         existing["episodes"] = {"selected": existing["episodes"]["selected"]}
         if _identity(existing) == identity:
             return False
+        if existing.get("spec_version") != SPEC_VERSION:
+            raise SidecarError(
+                f"{out}: the sidecar there was written by another gaze-prep (spec "
+                f"{existing.get('spec_version')}, this one writes {SPEC_VERSION}); it stays readable; "
+                "pass --overwrite to rewrite it"
+            )
         raise SidecarError(
             f"{out}: a sidecar made with other settings is already there; pass --overwrite to "
             "replace it or --name/--output to write another one"
@@ -508,6 +516,7 @@ def run_job(
     """Run a planned job to a complete sidecar (or submit it, for SLURM)."""
     start = time.perf_counter()
     out = job.out
+    check_workers(workers)
     if not prepare_output(job, overwrite):
         return RunSummary(out, len(job.selected), 0, job.frames_selected(), 0.0, already_complete=True)
     todo = [i for i in job.selected if i not in job.preflight_errors]
@@ -638,4 +647,5 @@ def describe_plan(job: Job, workers: int, executor: str) -> str:
         f"output    {job.out}",
         f"executor  {executor}, {workers} worker(s)",
     ]
+    lines += [f"note      {line}" for line in job.source.notes()]
     return "\n".join(lines)

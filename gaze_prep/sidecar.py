@@ -25,7 +25,7 @@ import pyarrow.parquet as pq
 from gaze_prep.errors import SidecarError
 from gaze_prep.lerobot_io import fingerprint_digest
 
-SPEC_VERSION = "1.0"
+SPEC_VERSION = "1.1"
 MANIFEST = "manifest.json"
 ZARR = "gaze.zarr"
 FRAMES = "frames.parquet"
@@ -299,23 +299,37 @@ class GazeSidecar:
         return self._patches.shape[0]
 
     def check_dataset(self, fingerprint: dict[str, Any]) -> None:
-        """Refuse a dataset this sidecar was not computed for, naming what differs."""
-        mine = self.manifest["dataset"]
+        """Refuse a dataset this sidecar was not computed for, naming what differs.
+
+        Spec 1.0 manifests have no `episode_ranges`; their ranges are read from episodes.parquet, which
+        has always recorded them, so older sidecars get the same check."""
+        mine = dict(self.manifest["dataset"])
+        recorded = "episode_ranges" in mine
+        if not recorded:
+            table = self.episodes()
+            mine["episode_ranges"] = [
+                [int(a), int(b)]
+                for a, b in zip(table["from_index"].to_pylist(), table["to_index"].to_pylist(), strict=True)
+            ]
         for field, what in [
             ("codebase_version", "LeRobot format version"),
             ("fps", "fps"),
             ("total_frames", "number of frames"),
             ("total_episodes", "number of episodes"),
             ("episode_lengths", "episode lengths"),
+            ("episode_ranges", "episode index ranges"),
             ("cameras", "cameras or frame sizes"),
         ]:
             if mine.get(field) != fingerprint.get(field):
                 detail = _first_difference(mine.get(field), fingerprint.get(field))
                 raise SidecarError(
-                    f"{self.path}: sidecar does not match the dataset: {what} differ ({detail}); "
-                    "the dataset changed since annotation, re-run gaze-prep annotate --overwrite"
+                    f"{self.path}: sidecar does not match the dataset: {what} differ ({detail}); it was "
+                    "made for another dataset, or this one changed since annotation; annotate this "
+                    "dataset (gaze-prep annotate --overwrite) or pass the sidecar of this dataset"
                 )
-        if mine.get("digest") != fingerprint_digest(fingerprint):
+        # The digest covers the fields the writer recorded (a 1.0 digest has no ranges in it).
+        body = {k: v for k, v in fingerprint.items() if k in mine and (recorded or k != "episode_ranges")}
+        if mine.get("digest") != fingerprint_digest(body):
             raise SidecarError(
                 f"{self.path}: sidecar does not match the dataset (fingerprint digest differs)"
             )

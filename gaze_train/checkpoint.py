@@ -8,7 +8,9 @@
 
 Weights are safetensors; the optimizer/scheduler/RNG state is a torch file of tensors and numbers only,
 loaded with `weights_only=True`. A checkpoint is written to a temporary folder and renamed, so `last`
-never names a half-written one.
+never names a half-written one. `checksums.json` holds the sha256 of every file of the checkpoint;
+loading verifies it (bit rot, a truncated copy) and refuses weights that are not finite, so a damaged
+checkpoint is one line, never a NaN policy evaluated as if it were trained.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from pathlib import Path
 import torch
 from safetensors.torch import load_file, save_file
 
+from gaze_prep.sources.base import sha256_file
 from gaze_train.config import FitConfig, PolicyConfig
 from gaze_train.errors import RunError
 from gaze_train.model import GazePolicy
@@ -30,6 +33,7 @@ LAST = "last"
 WEIGHTS = "model.safetensors"
 POLICY = "policy.json"
 STATE = "training_state.pt"
+CHECKSUMS = "checksums.json"
 
 
 def checkpoint_name(step: int) -> str:
@@ -45,6 +49,8 @@ def save_checkpoint(run: Path, step: int, policy: GazePolicy, state: dict, keep:
     save_file({k: v.detach().cpu().contiguous() for k, v in policy.state_dict().items()}, tmp / WEIGHTS)
     (tmp / POLICY).write_text(json.dumps(vars(policy.cfg), indent=2) + "\n")
     torch.save(state, tmp / STATE)
+    sums = {name: sha256_file(tmp / name) for name in (WEIGHTS, POLICY, STATE)}
+    (tmp / CHECKSUMS).write_text(json.dumps(sums, indent=2) + "\n")
     shutil.rmtree(final, ignore_errors=True)
     tmp.replace(final)
     pointer = root / f".{LAST}.tmp"
@@ -86,15 +92,54 @@ def load_policy(path: str | Path, device: str | torch.device = "cpu") -> GazePol
         raise RunError(f"{ckpt / POLICY}: cannot read the policy config ({exc})")
     policy = GazePolicy(cfg)
     try:
-        policy.load_state_dict(load_file(ckpt / WEIGHTS), strict=True)
+        policy.load_state_dict(read_weights(ckpt), strict=True)
     except RuntimeError as exc:  # keys or shapes of another architecture (or another gaze-vla version)
         first = str(exc).strip().splitlines()[1:2] or [str(exc)]
         raise RunError(f"{ckpt / WEIGHTS}: weights do not fit the policy in {POLICY} ({first[0].strip()})")
     return policy.to(device).eval()
 
 
+def read_weights(ckpt: Path) -> dict[str, torch.Tensor]:
+    """The checkpoint's weights, checked: checksum (when recorded), readable, finite."""
+    verify_checksum(ckpt, WEIGHTS)
+    try:
+        tensors = load_file(ckpt / WEIGHTS)
+    except Exception as exc:  # safetensors raises its own error type (and OSError) for broken files
+        raise RunError(f"{ckpt / WEIGHTS}: not a readable safetensors file ({exc}); use another checkpoint")
+    for name, value in tensors.items():
+        if value.is_floating_point() and not torch.isfinite(value).all():
+            raise RunError(
+                f"{ckpt / WEIGHTS}: weight {name} holds NaN or infinite values; this checkpoint cannot "
+                "be used (resume from or evaluate an earlier one)"
+            )
+    return tensors
+
+
 def load_training_state(ckpt: Path) -> dict:
-    return torch.load(ckpt / STATE, map_location="cpu", weights_only=True)
+    verify_checksum(ckpt, STATE)
+    try:
+        return torch.load(ckpt / STATE, map_location="cpu", weights_only=True)
+    except Exception as exc:  # a truncated or foreign file: torch raises several types
+        raise RunError(f"{ckpt / STATE}: cannot read the training state ({type(exc).__name__}); {exc}")
+
+
+def verify_checksum(ckpt: Path, name: str) -> None:
+    """Compare a file with the sha256 recorded when the checkpoint was written. Checkpoints written
+    before checksums existed have no checksums.json and are only checked for readable, finite weights."""
+    sums_file = ckpt / CHECKSUMS
+    if not sums_file.is_file():
+        return
+    try:
+        expected = json.loads(sums_file.read_text())[name]
+    except (json.JSONDecodeError, KeyError, TypeError):
+        raise RunError(f"{sums_file}: unreadable or has no entry for {name}; the checkpoint is damaged")
+    if not (ckpt / name).is_file():
+        raise RunError(f"{ckpt / name}: missing from the checkpoint")
+    if sha256_file(ckpt / name) != expected:
+        raise RunError(
+            f"{ckpt / name}: checksum mismatch (the file changed or was damaged after it was written); "
+            "use another checkpoint"
+        )
 
 
 def load_run_config(run: Path) -> FitConfig:

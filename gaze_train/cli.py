@@ -37,14 +37,18 @@ def _override(target, **values) -> None:
             setattr(target, name, value)
 
 
+def _same_path(saved: str, given: str | Path) -> bool:
+    return Path(saved).resolve() == Path(given).resolve()
+
+
 @app.command()
 @friendly
 def fit(
     dataset: Annotated[Path, typer.Argument(help="LeRobot v3.0 dataset directory.")],
     gaze: Annotated[
-        str,
-        typer.Option(help="none (baseline, lambda 0), uniform, or a gaze-prep sidecar directory."),
-    ] = "none",
+        str | None,
+        typer.Option(help="none (baseline, lambda 0), uniform, or a gaze-prep sidecar directory (none)."),
+    ] = None,
     config: Annotated[
         Path | None,
         typer.Option(help="JSON file with any FitConfig fields (policy nested); flags override it."),
@@ -81,7 +85,8 @@ def fit(
     resume: Annotated[
         bool,
         typer.Option(
-            help="Continue the run in --output from its last checkpoint (saved config; --steps may grow)."
+            help="Continue the run in --output from its last checkpoint with its own config.json; flags "
+            "given change those settings (printed), e.g. --steps to train longer."
         ),
     ] = False,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing run in --output.")] = False,
@@ -90,11 +95,25 @@ def fit(
     stop_after: Annotated[int | None, typer.Option(hidden=True)] = None,
 ) -> None:
     """Train a policy with action loss + lambda * KL(gaze || attention). Multi-GPU: `accelerate launch -m gaze_train.cli fit ...`."""
+    from gaze_train.checkpoint import load_run_config
     from gaze_train.config import FitConfig
+    from gaze_train.errors import ConfigError
     from gaze_train.trainer import fit as run_fit
 
-    cfg = FitConfig.load(config) if config else FitConfig()
-    cfg.dataset, cfg.gaze = str(dataset), gaze
+    if resume:  # the run's own settings; only the flags given below change them
+        if output is None:
+            raise ConfigError("--resume needs --output RUN_DIR: the run directory to continue")
+        if config is not None:
+            raise ConfigError(
+                "--resume uses the run's own config.json; change settings with flags, not --config"
+            )
+        cfg = load_run_config(output)
+    else:
+        cfg = FitConfig.load(config) if config else FitConfig()
+    if not (resume and _same_path(cfg.dataset, dataset)):
+        cfg.dataset = str(dataset)
+    if not resume or (gaze is not None and not _same_path(cfg.gaze, gaze)):
+        cfg.gaze = gaze or "none"
     # Flags given on the command line override the config file; flags left out keep its values.
     _override(
         cfg,

@@ -96,6 +96,10 @@ class FitConfig:
     lr: float = 3e-4
     weight_decay: float = 1e-4
     warmup_steps: int = 100
+    # Length of the cosine LR decay; 0 = `steps`, fixed when the run starts. A resumed run with a larger
+    # --steps keeps it, so the extension trains at the decay's final LR and the schedule of the steps
+    # already taken never changes (gaze_train/resume.py).
+    schedule_steps: int = 0
     grad_clip: float = 1.0
     seed: int = 0
     num_workers: int = 0  # DataLoader workers (spawned); 0 reads in the training process

@@ -11,7 +11,7 @@ import json
 import math
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +23,7 @@ from gaze_train.checkpoint import (
     last_checkpoint,
     load_run_config,
     load_training_state,
+    read_weights,
     save_checkpoint,
 )
 from gaze_train.config import FitConfig
@@ -43,6 +44,7 @@ from gaze_train.foveate import foveate
 from gaze_train.losses import gaze_kl
 from gaze_train.model import GazePolicy
 from gaze_train.model.language import build_vocab
+from gaze_train.resume import resumed_config, trim_metrics
 
 
 @dataclass
@@ -50,6 +52,7 @@ class Run:
     cfg: FitConfig
     dir: Path
     info: DatasetInfo
+    changes: list[str] = field(default_factory=list)  # resume: the settings the flags changed
 
 
 def resolve(cfg: FitConfig) -> Run:
@@ -58,6 +61,8 @@ def resolve(cfg: FitConfig) -> Run:
         raise ConfigError("no dataset given")
     check_gaze_option(cfg.gaze)
     cfg.check()
+    if cfg.schedule_steps <= 0:  # fixed now, so that extending the run later keeps the same schedule
+        cfg.schedule_steps = cfg.steps
     info = read_dataset(cfg.dataset)
     p = cfg.policy
     sidecar = open_sidecar(cfg.gaze, info, p) if cfg.uses_sidecar else None
@@ -82,15 +87,18 @@ def resolve(cfg: FitConfig) -> Run:
 
 
 def open_run(cfg: FitConfig, resume: bool, overwrite: bool = False) -> Run:
-    """Resolve a new run, or (resume) the saved run's config with a new step count. Writes nothing, so
-    every process of a distributed launch can call it before one of them writes (`write_run`)."""
+    """Resolve a new run, or (resume) the saved run's config with the changes `cfg` asks for. Writes
+    nothing, so every process of a distributed launch can call it before one of them writes."""
     out = Path(cfg.output) if cfg.output else None
     if resume:
-        if out is None or not (out / CONFIG).is_file():
+        if out is None:
+            raise RunError("--resume needs --output RUN_DIR: the run directory to continue")
+        if not (out / CONFIG).is_file():
             raise RunError(f"--resume: no run at {out} (no {CONFIG}); start it without --resume")
-        saved = load_run_config(out)
-        saved.steps = cfg.steps  # the only thing a resumed run may change: train longer
-        return resolve(saved)
+        merged, changes = resumed_config(load_run_config(out), cfg, out)
+        run = resolve(merged)
+        run.changes = changes
+        return run
     run = resolve(cfg)
     if (run.dir / CONFIG).exists() and not overwrite:
         raise RunError(
@@ -105,7 +113,8 @@ def write_run(run: Run, resume: bool, overwrite: bool) -> None:
 
         shutil.rmtree(run.dir)
     run.dir.mkdir(parents=True, exist_ok=True)
-    run.cfg.save(run.dir / CONFIG)
+    if not resume:  # a resumed run rewrites config.json only once it has saved a checkpoint
+        run.cfg.save(run.dir / CONFIG)
 
 
 def item_spec(cfg: FitConfig, episodes: list[int], gaze: str | None = None) -> ItemSpec:
@@ -214,19 +223,25 @@ def fit(
     policy = GazePolicy(cfg.policy, run.info.stats).to(accelerator.device)
     optimizer = build_optimizer(policy, cfg)
     scheduler = torch.optim.lr_scheduler.LambdaLR(
-        optimizer, lambda s: lr_factor(s, cfg.warmup_steps, cfg.steps)
+        optimizer, lambda s: lr_factor(s, cfg.warmup_steps, cfg.schedule_steps)
     )
     start = 0
     ckpt = last_checkpoint(run.dir) if resume else None
     state = None
     if ckpt is not None:
-        from safetensors.torch import load_file
-
-        policy.load_state_dict(load_file(ckpt / "model.safetensors"))
+        policy.load_state_dict(read_weights(ckpt))
         state = load_training_state(ckpt)
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
         start = int(state["step"])
+    if start > cfg.steps:
+        raise RunError(
+            f"{run.dir}: the run is at step {start}; --steps {cfg.steps} would go back (use >= {start})"
+        )
+    if accelerator.is_main_process and resume:
+        trim_metrics(run.dir / "metrics.jsonl", start)
+        changed = "; ".join(run.changes) if run.changes else "no settings changed"
+        accelerator.print(f"resume: {run.dir} from step {start}; {changed}")
     policy, optimizer = accelerator.prepare(policy, optimizer)
     model = accelerator.unwrap_model(policy)
 
@@ -247,6 +262,7 @@ def fit(
     bar = _progress(progress and accelerator.is_main_process)
     task = bar.add_task("fit", total=cfg.steps, completed=start, loss="-", rate="-")
     tick, tick_step = time.perf_counter(), start
+    config_saved = False
     policy.train()
     with bar:
         for step in range(start, end):
@@ -296,6 +312,9 @@ def fit(
                     if torch.cuda.is_available():
                         training_state["cuda_rng"] = torch.cuda.get_rng_state()
                     save_checkpoint(run.dir, done, model, training_state, cfg.keep_checkpoints)
+                    if resume and not config_saved:  # its settings are now those of a checkpoint
+                        cfg.save(run.dir / CONFIG)
+                        config_saved = True
     if metrics_file is not None:
         metrics_file.close()
     accelerator.end_training()

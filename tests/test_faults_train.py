@@ -18,7 +18,7 @@ from typer.testing import CliRunner
 
 from gaze_prep.errors import SidecarError
 from gaze_prep.sidecar import GazeSidecar, validate
-from gaze_train.checkpoint import load_policy, resolve_checkpoint
+from gaze_train.checkpoint import resolve_checkpoint
 from gaze_train.cli import app
 from gaze_train.errors import RunError
 from gaze_train.trainer import fit
@@ -51,7 +51,9 @@ def same_weights(a, b) -> bool:
 
 
 def metric_steps(run):
-    return [(r["step"], r["split"]) for r in map(json.loads, (run / "metrics.jsonl").read_text().splitlines())]
+    return [
+        (r["step"], r["split"]) for r in map(json.loads, (run / "metrics.jsonl").read_text().splitlines())
+    ]
 
 
 # --- item 1: non-finite gaze and losses -----------------------------------------------------------------
@@ -93,3 +95,75 @@ def test_non_finite_loss_stops_training_before_saving_nan_weights(tiny_dataset, 
         fit(tiny_fit(tiny_dataset, run, steps=40, save_every=1, val_episodes=0), progress=False)
     for ckpt in (run / "checkpoints").glob("step-*"):  # whatever was saved before the bad batch is finite
         assert all(torch.isfinite(v).all() for v in load_file(ckpt / "model.safetensors").values())
+
+
+# --- items 2-4: relocatable runs, resume settings, exact extension -----------------------------------
+
+
+def test_a_copied_run_resumes_in_place_and_leaves_the_original_alone(tiny_dataset, tmp_path):
+    common = dict(steps=12, save_every=4, keep_checkpoints=1, val_episodes=0)
+    whole = fit(tiny_fit(tiny_dataset, tmp_path / "whole", **common), progress=False)
+    original = tmp_path / "original"
+    fit(tiny_fit(tiny_dataset, original, **common), progress=False, stop_after=4)
+    copy = tmp_path / "moved" / "copy"
+    shutil.copytree(original, copy)
+    before = {p.relative_to(original): p.read_bytes() for p in original.rglob("*") if p.is_file()}
+    result = train_cli("fit", tiny_dataset, "--output", copy, "--resume", "--no-progress")
+    assert "resume: " in result.stdout and "from step 4; no settings changed" in result.stdout
+    after = {p.relative_to(original): p.read_bytes() for p in original.rglob("*") if p.is_file()}
+    assert after == before  # not one byte of the original run changed, its checkpoint is still there
+    assert resolve_checkpoint(copy).name == "step-000012"
+    assert json.loads((copy / "config.json").read_text())["output"] == str(copy)
+    assert same_weights(copy, whole)
+
+
+def test_resume_keeps_the_runs_settings_and_says_what_changed(tiny_dataset, tmp_path):
+    out = tmp_path / "run"
+    config = tmp_path / "fit.json"
+    settings = dict(batch_size=8, cache_frames=True, save_every=3, log_every=3, val_episodes=0)
+    config.write_text(
+        json.dumps(
+            {**settings, "policy": {"grid": TINY_GRID, "patch_px": 4, "dim": 32, "depth": 1, "heads": 2}}
+        )
+    )
+    args = ["fit", tiny_dataset, "--output", out, "--no-progress"]
+    train_cli(*args, "--config", config, "--steps", 3)
+    saved = (out / "config.json").read_text()
+    # --resume without --steps: the run's own 3 steps (not the default 2000); nothing to do
+    result = train_cli(*args, "--resume")
+    assert "no settings changed" in result.stdout and (out / "config.json").read_text() == saved
+    # a setting the checkpoint fixes is refused in one line, and config.json stays as it was
+    line = one_line(train_cli(*args, "--resume", "--steps", 6, "--lr", 1.0, expect=2))
+    assert "lr cannot change on resume" in line
+    assert "--resume needs --output" in one_line(train_cli("fit", tiny_dataset, "--resume", expect=2))
+    # a failure before any step leaves config.json untouched even though --steps changed
+    video = next((tiny_dataset / "videos" / "observation.images.wrist").rglob("*.mp4"))
+    moved = video.with_suffix(".bak")
+    video.rename(moved)
+    train_cli(*args, "--resume", "--steps", 6, expect=2)
+    assert (out / "config.json").read_text() == saved
+    moved.rename(video)
+    result = train_cli(*args, "--resume", "--steps", 6, "--batch-size", 4)
+    assert "steps 3 -> 6" in result.stdout and "batch_size 8 -> 4" in result.stdout
+    new = json.loads((out / "config.json").read_text())
+    assert (new["steps"], new["batch_size"], new["schedule_steps"]) == (6, 4, 3)
+    assert resolve_checkpoint(out).name == "step-000006"
+
+
+def test_extending_a_run_is_exact_and_logs_each_step_once(tiny_dataset, tmp_path):
+    common = dict(save_every=6, log_every=2, eval_every=6, lambda_=0.5, warmup_steps=2)
+    # the uninterrupted reference: 12 steps whose LR decay is over the first 6 (what extension means)
+    whole = fit(
+        tiny_fit(tiny_dataset, tmp_path / "whole", steps=12, schedule_steps=6, **common), progress=False
+    )
+    parted = tmp_path / "parted"
+    fit(tiny_fit(tiny_dataset, parted, steps=6, **common), progress=False)
+    # killed at step 9 after logging steps 8 and 9 but before a checkpoint: resume from step 6
+    fit(tiny_fit(tiny_dataset, parted, steps=12, **common), resume=True, progress=False, stop_after=9)
+    shutil.rmtree(parted / "checkpoints" / "step-000009")
+    (parted / "checkpoints" / "last").write_text("step-000006\n")
+    fit(tiny_fit(tiny_dataset, parted, steps=12, **common), resume=True, progress=False)
+    assert same_weights(parted, whole)
+    steps = metric_steps(parted)
+    assert len(steps) == len(set(steps)), steps  # no row twice
+    assert [s for s in steps if s[1] == "train"] == [s for s in metric_steps(whole) if s[1] == "train"]

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import math
 import types
 import typing
 from abc import ABC, abstractmethod
@@ -67,8 +68,13 @@ class GazeSource(ABC):
     class Config:
         pass
 
+    # Bounds of the numeric options (name -> Bound), checked when the source is built: before the
+    # dataset is read, so a bad value is one line and nothing is written.
+    limits: ClassVar[dict[str, Bound]] = {}
+
     def __init__(self, config: Config):
         self.config = config
+        check_limits(self.name, config, self.limits)
 
     @classmethod
     def from_options(cls, options: dict[str, str]) -> GazeSource:
@@ -101,6 +107,10 @@ class GazeSource(ABC):
         """sha256 of the files this source reads (checkpoints, fixation tables), keyed by option."""
         return {}
 
+    def notes(self) -> list[str]:
+        """Lines about the inputs worth telling the user after `prepare` (e.g. rows dropped)."""
+        return []
+
     # How many episodes the runner hands to `predict_many` at once (a source that batches across
     # episodes raises it; results do not depend on it).
     episodes_per_call: int = 1
@@ -112,6 +122,42 @@ class GazeSource(ABC):
     def predict_many(self, items: list[tuple[EpisodeContext, CameraInfo]]) -> list[CameraGaze]:
         """Several (episode, camera) pairs at once; sources that batch work across them override this."""
         return [self.predict(ctx, camera) for ctx, camera in items]
+
+
+@dataclass(frozen=True)
+class Bound:
+    """`low <= value` (`low < value` when `open_low`) and `value <= high`; None = unbounded."""
+
+    low: float | None = None
+    high: float | None = None
+    open_low: bool = False
+
+    def holds(self, value: float) -> bool:
+        if self.low is not None and (value <= self.low if self.open_low else value < self.low):
+            return False
+        return self.high is None or value <= self.high
+
+    def __str__(self) -> str:
+        low = None if self.low is None else f"{'>' if self.open_low else '>='} {self.low:g}"
+        high = None if self.high is None else f"<= {self.high:g}"
+        return " and ".join(x for x in (low, high) if x)
+
+
+POSITIVE = Bound(0, open_low=True)
+NON_NEGATIVE = Bound(0)
+AT_LEAST_ONE = Bound(1)
+
+
+def check_limits(source: str, config: Any, limits: dict[str, Bound]) -> None:
+    """Refuse NaN/infinite floats and values outside `limits`, naming the option and its bound."""
+    for f in dataclasses.fields(config):
+        value = getattr(config, f.name)
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            continue
+        bound = limits.get(f.name)
+        if not math.isfinite(value) or (bound is not None and not bound.holds(value)):
+            must = f"must be {bound}" if bound is not None else "must be a finite number"
+            raise SourceConfigError(f"source {source!r}: --option {f.name}={value} {must}")
 
 
 def check_gaze(gaze: CameraGaze, n_frames: int, where: str) -> None:

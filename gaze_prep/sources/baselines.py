@@ -11,7 +11,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from gaze_prep.lerobot_io import CameraInfo
-from gaze_prep.sources.base import CameraGaze, EpisodeContext, GazeSource, aspect_shape
+from gaze_prep.sources.base import (
+    AT_LEAST_ONE,
+    POSITIVE,
+    CameraGaze,
+    EpisodeContext,
+    GazeSource,
+    aspect_shape,
+)
 
 
 class UniformSource(GazeSource):
@@ -29,6 +36,7 @@ class CenterSource(GazeSource):
     """An isotropic Gaussian at the frame centre, the same on every frame."""
 
     name = "center"
+    limits = {"sigma": POSITIVE, "resolution": AT_LEAST_ONE}
 
     @dataclass
     class Config:

@@ -15,19 +15,26 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.compute as pc
-import pyarrow.csv as pacsv
-import pyarrow.parquet as pq
 
 from gaze_prep.errors import SourceConfigError
 from gaze_prep.lerobot_io import CameraInfo, LeRobotReader
-from gaze_prep.sources.base import CameraGaze, EpisodeContext, GazeSource, aspect_shape, sha256_file
+from gaze_prep.sources.base import (
+    AT_LEAST_ONE,
+    NON_NEGATIVE,
+    CameraGaze,
+    EpisodeContext,
+    GazeSource,
+    aspect_shape,
+    sha256_file,
+)
+from gaze_prep.sources.fixation_table import group_samples, load_fixations
 
 
 class FixationsSource(GazeSource):
     """Gaussian heatmaps around recorded fixations."""
 
     name = "fixations"
+    limits = {"resolution": AT_LEAST_ONE, "kernel": AT_LEAST_ONE, "sigma": NON_NEGATIVE}
 
     @dataclass
     class Config:
@@ -57,52 +64,14 @@ class FixationsSource(GazeSource):
         return {"file": sha256_file(Path(self.config.file))}
 
     def prepare(self, reader: LeRobotReader, cameras: list[str]) -> None:
-        table = _read_table(Path(self.config.file))
-        path = self.config.file
-        time_column = "frame_index" if "frame_index" in table.column_names else "timestamp"
-        missing = {"episode_index", "camera", "x", "y", time_column} - set(table.column_names)
-        if missing:
-            raise SourceConfigError(
-                f"{path}: missing column(s) {', '.join(sorted(missing))} (need episode_index, "
-                "frame_index or timestamp, camera, x, y)"
-            )
-        unknown = set(table["camera"].to_pylist()) - {c.key for c in reader.cameras}
-        if unknown:
-            raise SourceConfigError(
-                f"{path}: camera(s) {', '.join(sorted(map(str, unknown)))} are not in the "
-                f"dataset (cameras: {', '.join(c.key for c in reader.cameras)})"
-            )
-        x = table["x"].to_numpy().astype(np.float64)
-        y = table["y"].to_numpy().astype(np.float64)
-        normalized = self.config.units == "normalized" or (
-            self.config.units == "auto"
-            and x.size > 0
-            and x.min() >= 0
-            and x.max() <= 1
-            and y.min() >= 0
-            and y.max() <= 1
-        )
-        if time_column == "timestamp":
-            frame = np.rint(table["timestamp"].to_numpy().astype(np.float64) * reader.fps).astype(np.int64)
-        else:
-            frame = table["frame_index"].to_numpy().astype(np.int64)
-        if not normalized:  # pixels -> [0, 1] with each camera's own frame size
-            sizes = {c.key: (c.width, c.height) for c in reader.cameras}
-            cams = table["camera"].to_pylist()
-            x = x / np.array([sizes[c][0] for c in cams])
-            y = y / np.array([sizes[c][1] for c in cams])
-        self.normalized_input = normalized
-        samples = pa.table(
-            {
-                "episode_index": table["episode_index"].cast(pa.int64()),
-                "camera": table["camera"],
-                "frame": frame,
-                "x": x,
-                "y": y,
-            }
-        )
-        for (ep, cam), group in _group(samples):
+        fixations = load_fixations(Path(self.config.file), reader, self.config.units)
+        self.normalized_input = fixations.normalized_input
+        self._notes = fixations.notes()
+        for (ep, cam), group in group_samples(fixations.samples):
             self._by_episode[(ep, cam)] = group
+
+    def notes(self) -> list[str]:
+        return getattr(self, "_notes", [])
 
     def predict(self, ctx: EpisodeContext, camera: CameraInfo) -> CameraGaze:
         n = ctx.episode.length
@@ -130,24 +99,3 @@ class FixationsSource(GazeSource):
         gy = np.where(np.abs(dy) <= k // 2, np.exp(-(dy**2) / (2 * sigma**2)), 0.0)
         gx = np.where(np.abs(dx) <= k // 2, np.exp(-(dx**2) / (2 * sigma**2)), 0.0)
         return np.outer(gy, gx).astype(np.float32)
-
-
-def _read_table(path: Path) -> pa.Table:
-    if not path.is_file():
-        raise SourceConfigError(f"{path}: fixation table not found")
-    try:
-        if path.suffix.lower() == ".parquet":
-            return pq.read_table(path)
-        return pacsv.read_csv(path)
-    except (pa.ArrowInvalid, OSError) as exc:
-        raise SourceConfigError(f"{path}: cannot read the fixation table ({exc})")
-
-
-def _group(samples: pa.Table):
-    keys = samples.group_by(["episode_index", "camera"]).aggregate([]).to_pylist()
-    for key in keys:
-        mask = pc.and_(
-            pc.equal(samples["episode_index"], key["episode_index"]),
-            pc.equal(samples["camera"], key["camera"]),
-        )
-        yield (int(key["episode_index"]), str(key["camera"])), samples.filter(mask)

@@ -18,7 +18,16 @@ import numpy as np
 
 from gaze_prep.errors import EpisodeError, SourceConfigError
 from gaze_prep.lerobot_io import CameraInfo, LeRobotReader
-from gaze_prep.sources.base import CameraGaze, EpisodeContext, GazeSource, aspect_shape, sha256_file
+from gaze_prep.sources.base import (
+    AT_LEAST_ONE,
+    NON_NEGATIVE,
+    POSITIVE,
+    CameraGaze,
+    EpisodeContext,
+    GazeSource,
+    aspect_shape,
+    sha256_file,
+)
 
 
 def column(table, key: str, width: int | None = None) -> np.ndarray:
@@ -100,6 +109,12 @@ class KinematicSource(GazeSource):
     """Gaussian heatmaps at the projected upcoming grasp / release site."""
 
     name = "kinematic"
+    limits = {
+        "lookahead": NON_NEGATIVE,
+        "sigma_deg": POSITIVE,
+        "sigma_px": NON_NEGATIVE,
+        "resolution": AT_LEAST_ONE,
+    }
 
     @dataclass
     class Config:

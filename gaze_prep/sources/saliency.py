@@ -14,13 +14,14 @@ import cv2
 import numpy as np
 
 from gaze_prep.lerobot_io import CameraInfo
-from gaze_prep.sources.base import CameraGaze, EpisodeContext, GazeSource, aspect_shape
+from gaze_prep.sources.base import POSITIVE, Bound, CameraGaze, EpisodeContext, GazeSource, aspect_shape
 
 
 class SaliencySource(GazeSource):
     """Spectral-residual saliency of every frame."""
 
     name = "saliency"
+    limits = {"resolution": Bound(4), "blur": POSITIVE}  # the spectral residual needs a few pixels
 
     @dataclass
     class Config:

@@ -10,13 +10,27 @@ import numpy as np
 
 from gaze_prep.errors import SourceConfigError
 from gaze_prep.lerobot_io import CameraInfo, LeRobotReader
-from gaze_prep.sources.base import CameraGaze, EpisodeContext, GazeSource, sha256_file
+from gaze_prep.sources.base import (
+    AT_LEAST_ONE,
+    POSITIVE,
+    CameraGaze,
+    EpisodeContext,
+    GazeSource,
+    sha256_file,
+)
 
 
 class GLCSource(GazeSource):
     """GLC predictions on the centre crop GLC sees, placed on the full frame (zero mass outside it)."""
 
     name = "glc"
+    limits = {
+        "span": POSITIVE,
+        "passes": AT_LEAST_ONE,
+        "temperature": POSITIVE,
+        "batch_size": AT_LEAST_ONE,
+        "episode_batch": AT_LEAST_ONE,
+    }
     # Settings that change speed, not results: left out of the manifest, so a job may resume elsewhere.
     runtime_options: ClassVar[tuple[str, ...]] = ("device", "batch_size", "compile", "episode_batch")
 
@@ -48,8 +62,6 @@ class GLCSource(GazeSource):
         super().__init__(config)
         if config.checkpoint is None:
             raise SourceConfigError("source 'glc' needs weights: --checkpoint PATH (an official GLC .pyth)")
-        if config.passes < 1 or config.batch_size < 1 or config.span <= 0:
-            raise SourceConfigError("glc: passes and batch_size must be >= 1 and span > 0")
         self.model = None
         self.episodes_per_call = max(1, config.episode_batch)
 

@@ -1,0 +1,92 @@
+"""`gaze-train fit --resume`: the saved run's settings, with the changes the flags ask for.
+
+A run directory is self-contained and relocatable: a resumed run writes only into the directory it was
+pointed at (the `output` saved in config.json is where the run was first made, nothing more). It keeps
+every setting of its config.json unless a flag changes it, and says what changed. Settings baked into
+the checkpoint (the policy, the episode split, the LR schedule and optimiser hyper-parameters, whose
+values the optimiser state restores) cannot change on resume: that would silently not take effect or
+load weights into another architecture.
+
+Extending a run (`--steps` larger than it was) is exact by design: the LR decay keeps its original length
+(`schedule_steps`), so steps already taken keep their LR and the extension trains at the decay's final
+LR. The result equals an uninterrupted run with the new `--steps` and the old `schedule_steps`.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+from gaze_train.config import FitConfig
+from gaze_train.errors import RunError
+
+# Fields filled in when a run starts (from the dataset); empty in a fresh FitConfig.
+RESOLVED = ("train_episodes_list", "val_episodes_list")
+RESOLVED_POLICY = ("cameras", "state_dim", "action_dim", "vocab")
+# What the checkpoint fixes: changing it on resume is refused.
+FROZEN = ("lr", "weight_decay", "warmup_steps", "schedule_steps", "val_episodes", *RESOLVED)
+
+
+def resumed_config(saved: FitConfig, wanted: FitConfig, run_dir: Path) -> tuple[FitConfig, list[str]]:
+    """The config a resumed run trains with, and the changes to `saved` as 'field old -> new' lines.
+
+    `wanted` is the saved config with the command line's flags applied (the CLI builds it that way);
+    its resolved fields may be empty (a config built in Python), which means "keep the saved ones"."""
+    saved = copy.deepcopy(saved)
+    if saved.schedule_steps <= 0:  # a run from before schedule_steps: its decay was over its steps
+        saved.schedule_steps = saved.steps
+    merged = copy.deepcopy(wanted)
+    merged.output = str(run_dir)  # relocatable: where the run is now, not where it was made
+    for name in RESOLVED:
+        if not getattr(merged, name):
+            setattr(merged, name, list(getattr(saved, name)))
+    for name in RESOLVED_POLICY:
+        if not getattr(merged.policy, name):
+            setattr(merged.policy, name, copy.deepcopy(getattr(saved.policy, name)))
+    if merged.schedule_steps <= 0:
+        merged.schedule_steps = saved.schedule_steps
+    before, after = _flat(saved.to_dict()), _flat(merged.to_dict())
+    changes = []
+    for key in before:
+        if key == "output" or before[key] == after.get(key):
+            continue
+        if key in FROZEN or key.startswith("policy."):
+            raise RunError(
+                f"--resume: {key} cannot change on resume ({_short(before[key])} in {run_dir / 'config.json'}, "
+                f"{_short(after.get(key))} asked); it is fixed by the checkpoint; start a new run in "
+                "another --output"
+            )
+        changes.append(f"{key} {_short(before[key])} -> {_short(after.get(key))}")
+    return merged, changes
+
+
+def trim_metrics(path: Path, step: int) -> None:
+    """Drop the rows logged after `step` (the checkpoint a run resumes from): the resumed run logs
+    those steps again, and report/TensorBoard readers must not see them twice."""
+    if not path.is_file():
+        return
+    lines = path.read_text().splitlines()
+    kept = [line for line in lines if line.strip() and json.loads(line).get("step", 0) <= step]
+    if len(kept) == len(lines):
+        return
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text("".join(line + "\n" for line in kept))
+    tmp.replace(path)
+
+
+def _flat(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out |= _flat(v, f"{prefix}{k}.")
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def _short(value: Any) -> str:
+    text = json.dumps(value)
+    return text if len(text) <= 60 else text[:57] + "..."
