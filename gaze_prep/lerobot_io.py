@@ -57,9 +57,13 @@ class EpisodeInfo:
 
 
 def _safe_relative(root: Path, relative: str, what: str) -> str:
-    """Refuse metadata paths that would escape the dataset directory (absolute paths, `..`)."""
-    resolved = (root / relative).resolve()
-    if not resolved.is_relative_to(root.resolve()):
+    """Refuse metadata paths that would escape the dataset directory (absolute paths, `..`).
+
+    The check is on the path as written, not on where symlinks lead: a dataset may keep its files as
+    links (a hub cache does), and those are the dataset owner's choice, not the metadata's."""
+    if Path(relative).is_absolute() or not Path(os.path.normpath(root / relative)).is_relative_to(
+        os.path.normpath(root)
+    ):
         raise DatasetError(f"{root}: {what} path {relative!r} from the metadata points outside the dataset")
     return relative
 
@@ -98,6 +102,7 @@ class LeRobotReader:
             raise DatasetError(
                 f"{root} is a LeRobot {version} dataset; gaze-prep reads v3.0 only; " + CONVERTER_HINT
             )
+        _check_metadata_files(root)
         # Local datasets only: never let lerobot fall back to the hub for a missing file.
         os.environ.setdefault("HF_HUB_OFFLINE", "1")
         from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
@@ -253,6 +258,21 @@ def _read_info(root: Path) -> dict[str, Any]:
         return json.loads(info_path.read_text())
     except json.JSONDecodeError as exc:
         raise DatasetError(f"{info_path}: invalid JSON ({exc})")
+
+
+def _check_metadata_files(root: Path) -> None:
+    """lerobot reports a missing metadata file as a failed hub download; say which file is missing."""
+    episodes = root / "meta" / "episodes"
+    if not episodes.is_dir() or not any(episodes.rglob("*.parquet")):
+        raise DatasetError(
+            f"{root}: the dataset is incomplete: meta/episodes/ (the per-episode metadata parquet files) "
+            "is missing or empty; copy the whole dataset directory again"
+        )
+    if not (root / "meta" / "tasks.parquet").is_file():
+        raise DatasetError(
+            f"{root}: the dataset is incomplete: meta/tasks.parquet is missing; copy the whole dataset "
+            "directory again"
+        )
 
 
 def _cameras(features: dict[str, dict]) -> list[CameraInfo]:

@@ -55,7 +55,6 @@ def render_episode(
     sidecar.check_dataset(reader.fingerprint())
     ep = reader.episode(episode)
     out = Path(out) if out else sidecar.path / "render"
-    out.mkdir(parents=True, exist_ok=True)
     patches, valid = sidecar.rows(slice(ep.from_index, ep.to_index))
     heatmaps = sidecar.heatmaps(slice(ep.from_index, ep.to_index))
     table = sidecar.frames().slice(ep.from_index, ep.length)
@@ -84,14 +83,24 @@ def render_episode(
         videos[key] = frames_all
     width = max(r.shape[1] for r in rows)
     grid = np.concatenate([np.pad(r, ((0, 0), (0, width - r.shape[1]), (0, 0))) for r in rows], axis=0)
+    # The folder is made only now that every frame was drawn: a failed render leaves nothing behind.
+    created = not out.exists()
+    out.mkdir(parents=True, exist_ok=True)
     png = out / f"episode-{episode:06d}.png"
-    cv2.imwrite(str(png), grid[..., ::-1])
     written = [png]
-    if mp4:
-        for key, frames in videos.items():
-            path = out / f"episode-{episode:06d}-{key.replace('/', '_')}.mp4"
-            write_mp4(path, frames, reader.fps)
-            written.append(path)
+    try:
+        cv2.imwrite(str(png), grid[..., ::-1])
+        if mp4:
+            for key, frames in videos.items():
+                path = out / f"episode-{episode:06d}-{key.replace('/', '_')}.mp4"
+                written.append(path)
+                write_mp4(path, frames, reader.fps)
+    except BaseException:
+        for path in written:
+            path.unlink(missing_ok=True)
+        if created and not any(out.iterdir()):
+            out.rmdir()
+        raise
     return written
 
 

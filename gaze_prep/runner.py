@@ -28,6 +28,8 @@ from gaze_prep.aggregate import WindowWeights, aggregate
 from gaze_prep.bounds import check_grid_fits, check_settings, check_workers
 from gaze_prep.errors import DatasetError, EpisodeError, GazePrepError, SidecarError
 from gaze_prep.lerobot_io import EpisodeInfo, LeRobotReader
+from gaze_prep.lifetime import die_with_parent, mark_main_process
+from gaze_prep.output import output_errors, output_lock
 from gaze_prep.patches import Coverage, Geometry, entropy, project, resample, uniform_patches
 from gaze_prep.sidecar import (
     MANIFEST,
@@ -266,6 +268,7 @@ class AnnotateShard(_JobStep):
     name = "gaze annotate"
 
     def run(self, data=None, rank: int = 0, world_size: int = 1):
+        die_with_parent()  # a pool worker must not outlive the annotate process (kill -9 of it alone)
         job = self.load_job()
         out = Path(job["out"])
         if self.job_file not in _WORKER_STATE:  # once per process: pool workers serve many tasks
@@ -468,6 +471,14 @@ def prepare_output(job: Job, overwrite: bool) -> bool:
         existing["episodes"] = {"selected": existing["episodes"]["selected"]}
         if _identity(existing) == identity:
             return False
+        if (
+            existing.get("dataset") != job.manifest["dataset"]
+            and existing.get("spec_version") == SPEC_VERSION
+        ):
+            raise SidecarError(
+                f"{out}: the sidecar there was made for another dataset (or this one changed since); "
+                "pass --overwrite to recompute it for this dataset, or --name/--output to keep both"
+            )
         if existing.get("spec_version") != SPEC_VERSION:
             raise SidecarError(
                 f"{out}: the sidecar there was written by another gaze-prep (spec "
@@ -513,10 +524,26 @@ def run_job(
     executor_options: dict[str, str] | None = None,
     progress: bool = True,
 ) -> RunSummary:
-    """Run a planned job to a complete sidecar (or submit it, for SLURM)."""
+    """Run a planned job to a complete sidecar (or submit it, for SLURM), holding the output's lock."""
+    check_workers(workers)
+    mark_main_process()  # workers started from here die with this process
+    with output_lock(job.out), output_errors(job.out):
+        summary = _run_job(job, executor, workers, overwrite, executor_options, progress)
+        if (job.out / MANIFEST).exists() and (job.out / WORK).exists() and not summary.submitted:
+            shutil.rmtree(job.out / WORK)  # left by a run killed after publishing: a sidecar holds none
+        return summary
+
+
+def _run_job(
+    job: Job,
+    executor: str,
+    workers: int,
+    overwrite: bool,
+    executor_options: dict[str, str] | None,
+    progress: bool,
+) -> RunSummary:
     start = time.perf_counter()
     out = job.out
-    check_workers(workers)
     if not prepare_output(job, overwrite):
         return RunSummary(out, len(job.selected), 0, job.frames_selected(), 0.0, already_complete=True)
     todo = [i for i in job.selected if i not in job.preflight_errors]
@@ -555,6 +582,8 @@ def run_job(
     _watch(job, thread, progress)
     thread.join()
     if failure:
+        if not any(staged_path(out, i).exists() for i in job.selected):
+            shutil.rmtree(out / WORK, ignore_errors=True)  # nothing to resume: do not block a rerun
         raise failure[0]
     errors = {i: error_path(out, i).read_text().strip() for i in job.selected if error_path(out, i).exists()}
     missing = [i for i in todo if not staged_path(out, i).exists() and i not in errors]

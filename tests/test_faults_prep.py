@@ -2,7 +2,15 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
@@ -154,3 +162,161 @@ def test_relaid_episodes_are_refused_also_for_1_0_sidecars(tiny_dataset):
             GazeSidecar(sidecar).check_dataset(fingerprint)
     result = cli("validate", out, "--dataset", tiny_dataset, expect=1)
     assert "episode index ranges differ" in result.stderr and "made for another dataset" in result.stderr
+
+
+# --- item 9: one writer per output ---------------------------------------------------------------------
+
+
+def test_a_second_annotate_on_a_locked_output_is_refused_and_stale_work_is_cleared(tiny_dataset):
+    out = tiny_dataset / "gaze" / "center"
+    holder = subprocess.Popen(  # another process holding the output, as a running annotate does
+        [
+            sys.executable,
+            "-c",
+            "import sys, time\nfrom pathlib import Path\nfrom gaze_prep.output import output_lock\n"
+            "with output_lock(Path(sys.argv[1])):\n    print('locked', flush=True)\n    time.sleep(600)",
+            str(out),
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        line = one_line(cli("annotate", tiny_dataset, "--source", "center", "--no-progress", expect=2))
+        assert "another gaze-prep annotate is writing this sidecar" in line
+        assert list(out.iterdir()) == []  # the refused run touched nothing
+    finally:
+        holder.kill()
+        holder.wait()
+    cli("annotate", tiny_dataset, "--source", "center", "--no-progress")
+    # a run killed between publishing the manifest and removing .work/: the rerun clears it
+    (out / ".work" / "episodes").mkdir(parents=True)
+    assert "already complete" in cli("annotate", tiny_dataset, "--source", "center", "--no-progress").stdout
+    assert not (out / ".work").exists()
+
+
+# --- item 10: workers die with the main process ----------------------------------------------------------
+
+
+def descendants(pid: int) -> set[int]:
+    children: dict[int, list[int]] = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        with contextlib.suppress(OSError):
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+            children.setdefault(int(fields[1]), []).append(int(stat.parent.name))
+    found, todo = set(), [pid]
+    while todo:
+        for child in children.get(todo.pop(), []):
+            found.add(child)
+            todo.append(child)
+    return found
+
+
+def alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state not in ("Z", "X")
+
+
+def test_workers_die_when_only_the_main_process_is_killed(lingzu):
+    command = [sys.executable, "-m", "gaze_prep.cli", "annotate", str(lingzu), "--source", "saliency"]
+    command += ["--workers", "2", "--no-progress"]
+    out = lingzu / "gaze" / "saliency"
+    env = {**os.environ, "HF_HUB_OFFLINE": "1"}
+    proc = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
+    deadline = time.time() + 240
+    while time.time() < deadline and not list((out / ".work" / "episodes").glob("*.npz")):
+        assert proc.poll() is None, proc.stderr.read().decode()
+        time.sleep(0.02)
+    workers = descendants(proc.pid)
+    assert len(workers) >= 2  # the pool (and datatrove's manager)
+    os.kill(proc.pid, signal.SIGKILL)  # the main process only, not its group
+    proc.wait()
+    deadline = time.time() + 20
+    while time.time() < deadline and any(alive(p) for p in workers):
+        time.sleep(0.1)
+    assert not [p for p in workers if alive(p)], "orphaned workers outlived the main process"
+    assert len(list((out / ".work" / "episodes").glob("*.npz"))) < 5
+    cli(*command[3:])  # the same command resumes
+    cli(*command[3:], "--name", "reference", "--workers", "1")
+    resumed, reference = arrays(out), arrays(lingzu / "gaze" / "reference")
+    assert all(np.array_equal(resumed[k], reference[k]) for k in ("patches", "valid"))
+
+
+# --- item 11: output path problems -------------------------------------------------------------------
+
+
+def test_a_file_where_the_output_directory_should_be_is_one_line(tiny_dataset, tmp_path):
+    blocker = tmp_path / "blocker"
+    blocker.write_text("not a directory")
+    for output in (blocker, blocker / "sidecar"):
+        line = one_line(cli("annotate", tiny_dataset, "--source", "center", "--output", output, expect=2))
+        assert "a file stands where a directory is expected" in line, line
+    assert blocker.read_text() == "not a directory"
+
+
+@pytest.fixture
+def small_mount(tmp_path):
+    """A real tmpfs of 160 kB mounted for the test (needs root and mount rights, as in CI here)."""
+    where = tmp_path / "mnt"
+    where.mkdir()
+    done = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", "size=160k", "tmpfs", str(where)], capture_output=True
+    )
+    if done.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here (needs root): {done.stderr.decode().strip()}")
+    yield where
+    subprocess.run(["umount", "-l", str(where)], check=True)
+
+
+def test_read_only_and_full_disks_are_one_line_without_leftovers(tiny_dataset, small_mount):
+    subprocess.run(["mount", "-o", "remount,ro", str(small_mount)], check=True)
+    args = ["annotate", tiny_dataset, "--source", "center", "--heatmap-size", "64", "--no-progress"]
+    line = one_line(cli(*args, "--output", small_mount / "gaze", expect=2))
+    assert "read-only" in line and "pass --output to a writable directory" in line
+    subprocess.run(["mount", "-o", "remount,rw", str(small_mount)], check=True)
+    # 43 frames x 2 cameras of 64x64 float16 heatmaps (700 kB) do not fit in 160 kB
+    line = one_line(cli(*args, "--output", small_mount / "gaze", expect=2))
+    assert "No space left on device" in line and "rerun the same command to resume" in line
+    assert not list(small_mount.rglob("*.tmp-*")), list(small_mount.rglob("*"))
+    subprocess.run(["mount", "-o", "remount,size=8m", str(small_mount)], check=True)
+    cli(*args, "--output", small_mount / "gaze")  # resumes once there is room
+    assert validate(small_mount / "gaze") == []
+    assert not (small_mount / "gaze" / ".work").exists()
+
+
+# --- item 12: messages that say what is wrong ---------------------------------------------------------
+
+
+def test_missing_episode_metadata_is_named_not_blamed_on_the_hub(tiny_dataset):
+    shutil.rmtree(tiny_dataset / "meta" / "episodes")
+    line = one_line(cli("annotate", tiny_dataset, "--source", "center", expect=2))
+    assert "meta/episodes/" in line and "is missing" in line and "hub" not in line.lower()
+
+
+def test_a_symlinked_video_inside_the_dataset_is_read(tiny_dataset, tmp_path):
+    video = next((tiny_dataset / "videos" / WRIST).rglob("*.mp4"))
+    elsewhere = tmp_path / "cache" / "wrist.mp4"
+    elsewhere.parent.mkdir()
+    video.rename(elsewhere)
+    video.symlink_to(elsewhere)  # as a hub cache lays out its files
+    cli("annotate", tiny_dataset, "--source", "saliency", "--cameras", WRIST, "--no-progress")
+    assert validate(tiny_dataset / "gaze" / "saliency") == []
+
+
+def test_a_failed_render_leaves_no_output_folder(tiny_dataset, tmp_path):
+    cli("annotate", tiny_dataset, "--source", "center", "--no-progress")
+    next((tiny_dataset / "videos" / FRONT).rglob("*.mp4")).write_bytes(b"\x00garbage" * 100)
+    out = tmp_path / "render"
+    line = one_line(cli("render", tiny_dataset / "gaze" / "center", "--episode", "1", "--out", out, expect=2))
+    assert "episode 1" in line and "cannot decode" in line
+    assert not out.exists()
+
+
+def test_annotating_over_another_datasets_sidecar_says_so(tiny_dataset):
+    cli("annotate", tiny_dataset, "--source", "center", "--no-progress")
+    relay_episodes(tiny_dataset)
+    line = one_line(cli("annotate", tiny_dataset, "--source", "center", "--no-progress", expect=2))
+    assert "made for another dataset (or this one changed since)" in line

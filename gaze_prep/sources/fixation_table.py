@@ -33,13 +33,16 @@ class FixationTable:
     normalized_input: bool
     dropped: dict[str, int] = field(default_factory=dict)  # reason -> rows
     total: int = 0
+    units: str = "auto"
 
     def notes(self) -> list[str]:
+        read = "normalized" if self.normalized_input else "pixels"
+        units = f"x/y read as {read}" + (" (units=auto)" if self.units == "auto" else "")
         if not self.dropped:
-            return [f"fixations: all {self.total} rows used"]
+            return [f"fixations: all {self.total} rows used, {units}"]
         reasons = ", ".join(f"{n} {why}" for why, n in self.dropped.items())
         kept = self.samples.num_rows
-        return [f"fixations: {kept} of {self.total} rows used; dropped {reasons}"]
+        return [f"fixations: {kept} of {self.total} rows used, {units}; dropped {reasons}"]
 
 
 def read_table(path: Path) -> pa.Table:
@@ -91,15 +94,11 @@ def load_fixations(path: Path, reader: LeRobotReader, units: str) -> FixationTab
     frame = frame.astype(np.int64)
     length = np.array([lengths.get(int(e), 0) for e in ep_int])
     drop((frame < 0) | (frame >= length), f"with a {time_column} outside the episode")
-    finite = keep & np.isfinite(x) & np.isfinite(y)
-    normalized = units == "normalized" or (
-        units == "auto"
-        and finite.any()
-        and x[finite].min() >= 0
-        and x[finite].max() <= 1
-        and y[finite].min() >= 0
-        and y[finite].max() <= 1
-    )
+    # auto: normalised when most placeable rows lie in [0, 1]^2. A pixel table has almost no point
+    # inside its top-left pixel, and one stray row must not flip a normalised table to pixels.
+    with np.errstate(invalid="ignore"):
+        unit_square = keep & (x >= 0) & (x <= 1) & (y >= 0) & (y <= 1)
+    normalized = units == "normalized" or (units == "auto" and unit_square.sum() >= 0.5 * keep.sum())
     if not normalized:  # pixels -> [0, 1] with each camera's own frame size
         sizes = {c.key: (c.width, c.height) for c in reader.cameras}
         x = x / np.array([sizes[c][0] for c in cams])
@@ -119,7 +118,7 @@ def load_fixations(path: Path, reader: LeRobotReader, units: str) -> FixationTab
             "y": y[idx],
         }
     )
-    return FixationTable(samples, bool(normalized), dropped, table.num_rows)
+    return FixationTable(samples, bool(normalized), dropped, table.num_rows, units)
 
 
 def _numbers(column: pa.ChunkedArray) -> np.ndarray:
