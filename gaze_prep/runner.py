@@ -25,8 +25,11 @@ import numpy as np
 
 from gaze_prep import __version__
 from gaze_prep.aggregate import WindowWeights, aggregate
+from gaze_prep.bounds import check_grid_fits, check_settings, check_workers
 from gaze_prep.errors import DatasetError, EpisodeError, GazePrepError, SidecarError
 from gaze_prep.lerobot_io import EpisodeInfo, LeRobotReader
+from gaze_prep.lifetime import die_with_parent, mark_main_process
+from gaze_prep.output import output_errors, output_lock
 from gaze_prep.patches import Coverage, Geometry, entropy, project, resample, uniform_patches
 from gaze_prep.sidecar import (
     MANIFEST,
@@ -130,8 +133,9 @@ def parse_episodes(spec: str | None, available: list[int]) -> list[int]:
 
 def plan(settings: AnnotateSettings) -> Job:
     """Resolve and check a job without writing anything."""
-    if settings.grid < 1:
-        raise GazePrepError("--patch-grid must be >= 1")
+    check_settings(settings)
+    # Built before the dataset is read: a bad source option is reported at once.
+    source = build_source(settings.source, settings.source_options)
     if settings.coverage is Coverage.floor and settings.geometry is not Geometry.stretch:
         raise GazePrepError(
             "--coverage floor reproduces the paper's Algorithm 1 and needs --geometry stretch"
@@ -142,10 +146,10 @@ def plan(settings: AnnotateSettings) -> Job:
     cameras = settings.cameras or [c.key for c in reader.cameras]
     for key in cameras:
         reader.camera(key)  # raises with the list of cameras
+    check_grid_fits(settings.grid, reader, cameras)
     selected = parse_episodes(settings.episodes, [e.index for e in reader.episodes])
     if not selected:
         raise DatasetError(f"{reader.root}: no episodes selected")
-    source = build_source(settings.source, settings.source_options)
     source.prepare(reader, cameras)
     preflight: dict[int, str] = {}
     for index in selected:
@@ -264,6 +268,7 @@ class AnnotateShard(_JobStep):
     name = "gaze annotate"
 
     def run(self, data=None, rank: int = 0, world_size: int = 1):
+        die_with_parent()  # a pool worker must not outlive the annotate process (kill -9 of it alone)
         job = self.load_job()
         out = Path(job["out"])
         if self.job_file not in _WORKER_STATE:  # once per process: pool workers serve many tasks
@@ -466,6 +471,20 @@ def prepare_output(job: Job, overwrite: bool) -> bool:
         existing["episodes"] = {"selected": existing["episodes"]["selected"]}
         if _identity(existing) == identity:
             return False
+        if (
+            existing.get("dataset") != job.manifest["dataset"]
+            and existing.get("spec_version") == SPEC_VERSION
+        ):
+            raise SidecarError(
+                f"{out}: the sidecar there was made for another dataset (or this one changed since); "
+                "pass --overwrite to recompute it for this dataset, or --name/--output to keep both"
+            )
+        if existing.get("spec_version") != SPEC_VERSION:
+            raise SidecarError(
+                f"{out}: the sidecar there was written by another gaze-prep (spec "
+                f"{existing.get('spec_version')}, this one writes {SPEC_VERSION}); it stays readable; "
+                "pass --overwrite to rewrite it"
+            )
         raise SidecarError(
             f"{out}: a sidecar made with other settings is already there; pass --overwrite to "
             "replace it or --name/--output to write another one"
@@ -505,7 +524,24 @@ def run_job(
     executor_options: dict[str, str] | None = None,
     progress: bool = True,
 ) -> RunSummary:
-    """Run a planned job to a complete sidecar (or submit it, for SLURM)."""
+    """Run a planned job to a complete sidecar (or submit it, for SLURM), holding the output's lock."""
+    check_workers(workers)
+    mark_main_process()  # workers started from here die with this process
+    with output_lock(job.out), output_errors(job.out):
+        summary = _run_job(job, executor, workers, overwrite, executor_options, progress)
+        if (job.out / MANIFEST).exists() and (job.out / WORK).exists() and not summary.submitted:
+            shutil.rmtree(job.out / WORK)  # left by a run killed after publishing: a sidecar holds none
+        return summary
+
+
+def _run_job(
+    job: Job,
+    executor: str,
+    workers: int,
+    overwrite: bool,
+    executor_options: dict[str, str] | None,
+    progress: bool,
+) -> RunSummary:
     start = time.perf_counter()
     out = job.out
     if not prepare_output(job, overwrite):
@@ -546,6 +582,8 @@ def run_job(
     _watch(job, thread, progress)
     thread.join()
     if failure:
+        if not any(staged_path(out, i).exists() for i in job.selected):
+            shutil.rmtree(out / WORK, ignore_errors=True)  # nothing to resume: do not block a rerun
         raise failure[0]
     errors = {i: error_path(out, i).read_text().strip() for i in job.selected if error_path(out, i).exists()}
     missing = [i for i in todo if not staged_path(out, i).exists() and i not in errors]
@@ -638,4 +676,5 @@ def describe_plan(job: Job, workers: int, executor: str) -> str:
         f"output    {job.out}",
         f"executor  {executor}, {workers} worker(s)",
     ]
+    lines += [f"note      {line}" for line in job.source.notes()]
     return "\n".join(lines)
