@@ -84,7 +84,9 @@ def load_policy(path: str | Path, device: str | torch.device = "cpu") -> GazePol
         cfg = PolicyConfig(**json.loads((ckpt / POLICY).read_text()))
     except (FileNotFoundError, TypeError, json.JSONDecodeError) as exc:
         raise RunError(f"{ckpt / POLICY}: cannot read the policy config ({exc})")
-    policy = GazePolicy(cfg)
+    from gaze_train.backbones.base import backbone_module
+
+    policy = backbone_module(cfg.backbone).build_policy(cfg)
     try:
         policy.load_state_dict(load_file(ckpt / WEIGHTS), strict=True)
     except RuntimeError as exc:  # keys or shapes of another architecture (or another gaze-vla version)

@@ -41,7 +41,10 @@ def _override(target, **values) -> None:
 @friendly
 def export(
     checkpoint: Annotated[
-        Path, typer.Argument(help="A lerobot-train output, checkpoint or pretrained_model directory of a gaze_* policy.")
+        Path,
+        typer.Argument(
+            help="A lerobot-train output, checkpoint or pretrained_model directory of a gaze_* policy."
+        ),
     ],
     out: Annotated[Path, typer.Option("--out", "-o", help="Directory to write the base-type checkpoint to.")],
     overwrite: Annotated[bool, typer.Option(help="Replace --out if it exists.")] = False,
@@ -88,11 +91,38 @@ def fit(
         int | None, typer.Option(help="Tokens per side of each view; must equal the sidecar's.")
     ] = None,
     geometry: Annotated[
-        str | None, typer.Option(help="stretch | pad-center | pad-bottomright | pad-topleft; must equal the sidecar's.")
+        str | None,
+        typer.Option(help="stretch | pad-center | pad-bottomright | pad-topleft; must equal the sidecar's."),
     ] = None,
     cache_frames: Annotated[
         bool, typer.Option(help="Decode every frame once into RAM (small datasets, CPU).")
     ] = False,
+    policy: Annotated[
+        str | None,
+        typer.Option(
+            help="lean (this project's VLA) | smolvla (lerobot's SmolVLA, unmodified, through its gaze "
+            "adapter: 8x8 tokens per camera, geometry pad-bottomright; trains the VLM, i.e. "
+            "train_expert_only=false, unlike lerobot's default, so the KL reaches it) (lean)."
+        ),
+    ] = None,
+    vlm: Annotated[
+        Path | None,
+        typer.Option(help="smolvla: a local VLM directory (config + processor), SmolVLA's vlm_model_name."),
+    ] = None,
+    pretrained: Annotated[
+        Path | None, typer.Option(help="smolvla: a local lerobot SmolVLA checkpoint to start from.")
+    ] = None,
+    gaze_layer: Annotated[
+        str | None,
+        typer.Option(help="smolvla: last | penultimate | expert, the attention the KL pulls (last)."),
+    ] = None,
+    train_expert_only: Annotated[
+        bool | None,
+        typer.Option(
+            "--train-expert-only/--train-vlm",
+            help="smolvla: freeze the VLM as lerobot's default does (the KL then reaches only --gaze-layer expert) (--train-vlm).",
+        ),
+    ] = None,
     resume: Annotated[
         bool,
         typer.Option(
@@ -129,6 +159,11 @@ def fit(
         attention_layers=attention_layers,
         grid=grid,
         geometry=geometry,
+        backbone=policy,
+        vlm=None if vlm is None else str(vlm),
+        pretrained=None if pretrained is None else str(pretrained),
+        gaze_layer=gaze_layer,
+        train_expert_only=train_expert_only,
     )
     cfg.foveate = cfg.foveate or foveate
     cfg.cache_frames = cfg.cache_frames or cache_frames

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from gaze_train.attention import topk_overlap
+from gaze_train.backbones.base import backbone_module, check_kl_reaches, gaze_loss, gaze_overlap
 from gaze_train.checkpoint import (
     CONFIG,
     last_checkpoint,
@@ -40,7 +40,6 @@ from gaze_train.data import (
 )
 from gaze_train.errors import ConfigError, RunError
 from gaze_train.foveate import foveate
-from gaze_train.losses import gaze_kl
 from gaze_train.model import GazePolicy
 from gaze_train.model.language import build_vocab
 
@@ -60,6 +59,8 @@ def resolve(cfg: FitConfig) -> Run:
     cfg.check()
     info = read_dataset(cfg.dataset)
     p = cfg.policy
+    if p.backbone != "lean":  # a lerobot VLA fixes its own token grid and geometry
+        backbone_module(p.backbone).prepare_config(p)
     sidecar = open_sidecar(cfg.gaze, info, p) if cfg.uses_sidecar else None
     known = [c.key for c in info.reader.cameras]
     if not p.cameras:
@@ -158,10 +159,10 @@ def step_losses(policy, batch: dict, cfg: FitConfig, lam: float, autocast) -> di
     out = {"action_loss": action_loss, "loss": action_loss}
     if "gaze" in batch:
         valid = batch["gaze_valid"]
-        kl = gaze_kl(batch["gaze"], attn if lam > 0 else attn.detach(), valid)
-        overlap = topk_overlap(attn.detach().float(), batch["gaze"], cfg.overlap_k)
+        # gaze_loss is losses.gaze_kl, also for per-head attention [B, V, H, N] (lerobot backbones)
+        kl = gaze_loss(batch["gaze"], attn if lam > 0 else attn.detach(), valid)
         out["kl"] = kl
-        out["overlap"] = (overlap * valid).sum() / valid.sum().clamp_min(1)
+        out["overlap"] = gaze_overlap(batch["gaze"], attn, valid, cfg.overlap_k)
         if lam > 0:
             out["loss"] = action_loss + lam * kl
     return out
@@ -211,7 +212,8 @@ def fit(
     accelerator.init_trackers("logs", config=_flat(cfg.to_dict()))
     set_seed(cfg.seed)
 
-    policy = GazePolicy(cfg.policy, run.info.stats).to(accelerator.device)
+    backbone = backbone_module(cfg.policy.backbone)
+    policy = backbone.build_policy(cfg.policy, run.info.stats).to(accelerator.device)
     optimizer = build_optimizer(policy, cfg)
     scheduler = torch.optim.lr_scheduler.LambdaLR(
         optimizer, lambda s: lr_factor(s, cfg.warmup_steps, cfg.steps)
@@ -253,6 +255,8 @@ def fit(
             batch = to_device(next(batches), accelerator.device)
             lam = cfg.lambda_at(step)
             losses = step_losses(policy, batch, cfg, lam, accelerator.autocast)
+            if step == start and lam > 0 and "kl" in losses and hasattr(backbone, "FIT_FIX"):
+                check_kl_reaches(losses["kl"], model.named_parameters(), backbone.FIT_FIX)
             optimizer.zero_grad(set_to_none=True)
             accelerator.backward(losses["loss"])
             if cfg.grad_clip > 0:

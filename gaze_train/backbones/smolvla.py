@@ -198,3 +198,142 @@ class SmolVLAAttention:
         probs, rows = self.capture.take()
         assert self._layout is not None
         return camera_attention(probs, rows, self._layout, self.per_head)
+
+
+# --- `gaze-train fit --policy smolvla` -----------------------------------------------------------------
+
+FIT_FIX = "drop --train-expert-only (gaze-train's default trains the VLM), or use --gaze-layer expert"
+
+
+def prepare_config(p) -> None:
+    """Fix the token geometry a SmolVLA run tokenises with: 8 x 8 per camera of a 512 px canvas placed
+    bottom-right (what lerobot's resize_with_pad gives; at 512 px it is then a no-op)."""
+    if not p.vlm:
+        raise ConfigError("--policy smolvla needs --vlm DIR (a local SmolVLM directory: config + processor)")
+    from transformers import AutoConfig
+
+    vlm_cfg = AutoConfig.from_pretrained(p.vlm)
+    v = vlm_cfg.vision_config
+    p.grid = v.image_size // v.patch_size // vlm_cfg.scale_factor
+    p.patch_px = v.image_size // p.grid
+    p.geometry = GEOMETRY
+
+
+class SmolVLATrainable(torch.nn.Module):
+    """lerobot's SmolVLAPolicy behind the trainer's policy contract (`base.TrainablePolicy`).
+
+    Batches are the trainer's (canvases in [0, 1], raw state / action, task strings); SmolVLA's own
+    preprocessor (tokeniser, mean/std normaliser) turns them into its batch. The dataset's stats live in
+    buffers, so a checkpoint is self-contained.
+    """
+
+    def __init__(self, cfg, stats: dict | None = None):
+        super().__init__()
+        from lerobot.configs.types import FeatureType, PolicyFeature
+        from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
+        from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
+
+        self.cfg = cfg
+        size = cfg.grid * cfg.patch_px
+        fields = dict(
+            vlm_model_name=cfg.vlm,
+            load_vlm_weights=False,
+            train_expert_only=cfg.train_expert_only,
+            freeze_vision_encoder=cfg.freeze_vision_encoder,
+            chunk_size=cfg.chunk,
+            n_action_steps=cfg.n_action_steps,
+            resize_imgs_with_padding=(size, size),
+            device="cpu",
+        )
+        config = SmolVLAConfig(**{**fields, **cfg.lerobot})
+        config.input_features = {k: PolicyFeature(FeatureType.VISUAL, (3, size, size)) for k in cfg.cameras}
+        config.input_features["observation.state"] = PolicyFeature(FeatureType.STATE, (cfg.state_dim,))
+        config.output_features = {"action": PolicyFeature(FeatureType.ACTION, (cfg.action_dim,))}
+        if cfg.pretrained:
+            self.policy = SmolVLAPolicy.from_pretrained(cfg.pretrained, config=config)
+        else:
+            self.policy = SmolVLAPolicy(config)
+        self.adapter = SmolVLAAttention(self.policy, cfg.cameras, cfg.gaze_layer, cfg.per_head)
+        for name, dim in (("state", cfg.state_dim), ("action", cfg.action_dim)):
+            s = (stats or {}).get("observation.state" if name == "state" else "action", {})
+            self.register_buffer(f"{name}_mean", _stat(s, "mean", dim, 0.0))
+            self.register_buffer(f"{name}_std", _stat(s, "std", dim, 1.0))
+        self._pre = None
+        self._queue: list[torch.Tensor] = []
+
+    def _preprocess(self, images, state, tasks, action=None) -> dict:
+        if self._pre is None:  # built on first use, after a checkpoint's buffers are loaded
+            from lerobot.policies.smolvla.processor_smolvla import make_smolvla_pre_post_processors
+
+            stats = {
+                "observation.state": {"mean": self.state_mean.cpu(), "std": self.state_std.cpu()},
+                "action": {"mean": self.action_mean.cpu(), "std": self.action_std.cpu()},
+            }
+            self._pre, _ = make_smolvla_pre_post_processors(self.policy.config, dataset_stats=stats)
+        raw: dict = {key: images[:, i].float() for i, key in enumerate(self.cfg.cameras)}
+        raw["observation.state"] = state.float()
+        raw["action"] = (
+            action.float()
+            if action is not None
+            else torch.zeros(state.shape[0], self.cfg.chunk, self.cfg.action_dim, device=state.device)
+        )
+        raw["task"] = list(tasks)
+        batch = self._pre(raw)
+        return {k: v.to(state.device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
+
+    def forward(self, images, state, tasks, action, action_is_pad):
+        batch = self._preprocess(images, state, tasks, action)
+        batch["action_is_pad"] = action_is_pad
+        with self.adapter.capturing(batch):
+            loss, _ = self.policy.forward(batch)
+        return loss, self.adapter.attention()
+
+    @torch.no_grad()
+    def encode(self, images, state, tasks):
+        """(None, S): S from a training-style forward (the VLM layers' S does not depend on the actions)."""
+        batch = self._preprocess(images, state, tasks)
+        with self.adapter.capturing(batch):
+            self.policy.forward(batch)
+        s = self.adapter.attention()
+        return None, s.mean(2) if s.dim() == 4 else s
+
+    @torch.no_grad()
+    def predict_chunk(self, images, state, tasks):
+        batch = self._preprocess(images, state, tasks)
+        self.adapter.capture.close()
+        actions = self.policy.predict_action_chunk(batch)  # normalised units
+        actions = actions.float() * self.action_std + self.action_mean
+        return actions, self.encode(images, state, tasks)[1]
+
+    def reset(self) -> None:
+        self._queue.clear()
+        self.policy.reset()
+
+    @torch.no_grad()
+    def select_action(self, observation: dict):
+        from gaze_train.model.policy import image_tensor
+        from gaze_train.model.vision import to_canvas
+
+        if not self._queue:
+            device = self.state_mean.device
+            size = self.cfg.grid * self.cfg.patch_px
+            views = [
+                to_canvas(image_tensor(observation[k]).to(device), size, self.cfg.geometry)
+                for k in self.cfg.cameras
+            ]
+            state = torch.as_tensor(observation["observation.state"], dtype=torch.float32, device=device)
+            actions, _ = self.predict_chunk(torch.stack(views)[None], state[None], [observation["task"]])
+            self._queue.extend(actions[0, : self.cfg.n_action_steps].cpu())
+        return self._queue.pop(0).numpy()
+
+
+def _stat(s: dict, key: str, dim: int, default: float) -> torch.Tensor:
+    import numpy as np
+
+    value = np.asarray(s.get(key, np.full(dim, default)), np.float32).reshape(dim)
+    t = torch.as_tensor(value)
+    return t.clamp_min(1e-3) if key == "std" else t
+
+
+def build_policy(cfg, stats=None) -> SmolVLATrainable:
+    return SmolVLATrainable(cfg, stats)

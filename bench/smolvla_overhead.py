@@ -1,0 +1,121 @@
+"""Cost of the gaze term on lerobot's SmolVLA: training step with lambda > 0 / lambda = 0, and memory.
+
+One process, one model, the two arms alternated step by step (so contention hits both alike). The lambda
+> 0 arm captures S at `--layer`, computes the lean trainer's KL and backpropagates loss + 0.1 * KL; the
+lambda = 0 arm is SmolVLA's own forward and backward. Memory: peak CUDA allocation per arm on a GPU; on
+CPU the bytes autograd saves for backward per step (activation memory, the part the KL can add to).
+
+    python bench/smolvla_overhead.py                     # tiny random SmolVLM, CPU
+    python bench/smolvla_overhead.py --vlm DIR --device cuda --bf16 --batch 8
+      (any local SmolVLM directory, e.g. SmolVLM2-500M's config + processor; random weights)
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+CAMERAS = ["observation.images.front", "observation.images.wrist"]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--vlm", type=Path, help="local SmolVLM directory (default: write a tiny one)")
+    ap.add_argument("--batch", type=int, default=4)
+    ap.add_argument("--steps", type=int, default=10, help="timed steps per arm (after 2 warm-up rounds)")
+    ap.add_argument("--layer", default="last", choices=["last", "penultimate", "expert"])
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--bf16", action="store_true")
+    ap.add_argument("--num-vlm-layers", type=int, default=16)
+    args = ap.parse_args()
+
+    from lerobot.configs.types import FeatureType, PolicyFeature
+    from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
+    from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
+    from lerobot.policies.smolvla.processor_smolvla import make_smolvla_pre_post_processors
+
+    from gaze_train.backbones.base import gaze_loss
+    from gaze_train.backbones.smolvla import SmolVLAAttention
+    from gaze_train.backbones.tiny_vlm import write_tiny_smolvlm
+
+    tasks = ["pick up the red cube", "put the green cube in the bowl"]
+    vlm = args.vlm or write_tiny_smolvlm(Path(tempfile.mkdtemp()) / "vlm", tasks)
+    cfg = SmolVLAConfig(
+        vlm_model_name=str(vlm),
+        load_vlm_weights=False,
+        train_expert_only=False,
+        device=args.device,
+        num_vlm_layers=args.num_vlm_layers,
+    )
+    cfg.input_features = {k: PolicyFeature(FeatureType.VISUAL, (3, 480, 640)) for k in CAMERAS}
+    cfg.input_features["observation.state"] = PolicyFeature(FeatureType.STATE, (8,))
+    cfg.output_features = {"action": PolicyFeature(FeatureType.ACTION, (7,))}
+    torch.manual_seed(0)
+    policy = SmolVLAPolicy(cfg).to(args.device)
+    if args.bf16:
+        policy = policy.to(torch.bfloat16)
+    adapter = SmolVLAAttention(policy, CAMERAS, args.layer)
+    pre, _ = make_smolvla_pre_post_processors(cfg, dataset_stats=None)
+    b = args.batch
+    raw = {k: torch.rand(b, 3, 480, 640) for k in CAMERAS}
+    raw |= {"observation.state": torch.randn(b, 8), "action": torch.randn(b, cfg.chunk_size, 7)}
+    raw["task"] = [tasks[i % 2] for i in range(b)]
+    batch = pre(raw)
+    n = adapter.grid**2
+    gaze = torch.softmax(torch.randn(b, len(CAMERAS), n), -1).to(args.device)
+    valid = torch.ones(b, len(CAMERAS), dtype=torch.bool, device=args.device)
+    opt = torch.optim.AdamW([p for p in policy.parameters() if p.requires_grad], lr=1e-5)
+    cuda = args.device.startswith("cuda")
+
+    def step(lam: float) -> tuple[float, int]:
+        saved = [0]
+
+        def pack(t):
+            saved[0] += t.numel() * t.element_size()
+            return t
+
+        if cuda:
+            torch.cuda.synchronize()
+            torch.cuda.reset_peak_memory_stats()
+        t0 = time.perf_counter()
+        with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+            if lam > 0:
+                with adapter.capturing(batch):
+                    loss, _ = policy.forward(batch)
+                loss = loss + lam * gaze_loss(gaze, adapter.attention(), valid)
+            else:
+                adapter.capture.close()
+                loss, _ = policy.forward(batch)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        if cuda:
+            torch.cuda.synchronize()
+        memory = torch.cuda.max_memory_allocated() if cuda else saved[0]
+        return time.perf_counter() - t0, memory
+
+    for _ in range(2):
+        step(0.0), step(0.1)
+    times: dict[float, list[float]] = {0.0: [], 0.1: []}
+    memory: dict[float, int] = {0.0: 0, 0.1: 0}
+    for _ in range(args.steps):
+        for lam in (0.0, 0.1):
+            dt, mem = step(lam)
+            times[lam].append(dt)
+            memory[lam] = max(memory[lam], mem)
+    base, gz = statistics.median(times[0.0]), statistics.median(times[0.1])
+    kind = "peak CUDA memory" if cuda else "autograd-saved bytes"
+    params = sum(p.numel() for p in policy.parameters())
+    print(f"SmolVLA {params / 1e6:.1f} M parameters, batch {b}, 2 cameras, layer {args.layer}, {args.device}")
+    print(f"step lambda=0: {base * 1e3:.1f} ms   lambda=0.1: {gz * 1e3:.1f} ms   ratio {gz / base:.3f}")
+    print(f"{kind}: lambda=0 {memory[0.0] / 2**20:.1f} MiB   lambda=0.1 {memory[0.1] / 2**20:.1f} MiB   "
+          f"ratio {memory[0.1] / max(memory[0.0], 1):.3f}")  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
