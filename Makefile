@@ -54,20 +54,23 @@ install: system-deps  ## .venv with Python 3.12 and an editable install (EXTRAS=
 	@test -n "$(PYTHON312)" || { echo "error: no Python 3.12 found; set PYTHON312=/path/to/python3.12"; exit 1; }
 	@command -v uv >/dev/null || python3 -m pip install -q uv
 	@test -x $(BIN)/python || uv venv -q --python "$(PYTHON312)" $(VENV)
+	@# the distribution was called gaze-vla before it became lerobot_policy_gaze (lerobot's plugin prefix)
+	@uv pip uninstall -q --python $(BIN)/python gaze-vla 2>/dev/null || true
 	uv pip install -q --python $(BIN)/python -e ".[$(EXTRAS)]"
 
 test: install  ## run the test suite (about 5 minutes on 2 cores)
 	HF_HUB_OFFLINE=1 $(BIN)/python -m pytest -n 2 -q tests
 
 lint: install  ## ruff check + format check
-	$(BIN)/ruff check gaze_prep gaze_train tests bench
-	$(BIN)/ruff format --check gaze_prep gaze_train tests bench
+	$(BIN)/ruff check gaze_prep gaze_train lerobot_policy_gaze tests bench
+	$(BIN)/ruff format --check gaze_prep gaze_train lerobot_policy_gaze tests bench
 
 bench: install $(DEMO_DATA)  ## benchmarks that print ratios measured in one run (train_overhead uses the demo data)
 	HF_HUB_OFFLINE=1 $(BIN)/python bench/prep_throughput.py
 	$(BIN)/python bench/glc_throughput.py
 	$(BIN)/python bench/sim_throughput.py
 	$(BIN)/python bench/expert_success.py
+	HF_HUB_OFFLINE=1 $(BIN)/python bench/smolvla_overhead.py
 	HF_HUB_OFFLINE=1 $(BIN)/gaze-prep annotate $(DEMO_DATA) --source kinematic \
 	  -o objects=observation.object_pos --patch-grid $(DEMO_GRID) --workers $(WORKERS)
 	HF_HUB_OFFLINE=1 $(BIN)/python bench/train_overhead.py --dataset $(DEMO_DATA)
