@@ -8,6 +8,7 @@ preprocessor passes through), and the KL is the lean trainer's (`gaze_loss`).
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -17,7 +18,6 @@ import torch
 
 from gaze_train.backbones.base import (
     GazeLayer,
-    NoKLGradient,
     check_kl_reaches,
     gaze_loss,
     gaze_overlap,
@@ -58,13 +58,14 @@ def base_config_dict(config) -> dict[str, Any]:
 class GazeTerm:
     """lambda * KL(G || S) for one policy: the sidecar opened and checked once, rows by batch index."""
 
-    def __init__(self, config, adapter, fix: str):
+    def __init__(self, config, make_adapter: Callable[[list[str]], Any], fix: str):
+        """`make_adapter(cameras)` builds the backbone's adapter for the policy's cameras that have gaze
+        (in the policy's order); `fix` is what the refusal says when the KL reaches nothing."""
         from gaze_prep.lerobot_io import LeRobotReader
         from gaze_prep.sidecar import GazeSidecar
 
         self.lam = float(config.gaze_lambda)
         self.k = int(config.gaze_overlap_k)
-        self.adapter = adapter
         self.fix = fix
         self.checked = False
         path = Path(os.path.expanduser(config.gaze_sidecar))
@@ -75,6 +76,13 @@ class GazeTerm:
                 f"{path}: cannot find the dataset it was made for at {root}; pass --policy.gaze_dataset_root"
             )
         self.sidecar.check_dataset(LeRobotReader.open(root).fingerprint())
+        cameras = [key for key in config.image_features if key in self.sidecar.cameras]
+        if not cameras:
+            raise GazeMismatchError(
+                f"{path}: gaze for {self.sidecar.cameras}, none of the policy's cameras "
+                f"{list(config.image_features)}"
+            )
+        self.adapter = adapter = make_adapter(cameras)
         if self.sidecar.grid != adapter.grid or str(self.sidecar.geometry) != str(adapter.geometry):
             raise GazeMismatchError(
                 f"{path}: gaze patches are {self.sidecar.grid}x{self.sidecar.grid} {self.sidecar.geometry}, "
@@ -109,11 +117,8 @@ class GazeTerm:
         s = self.adapter.attention()
         g, valid = self.gaze_of(batch["index"], s.device)
         kl = gaze_loss(g, s if self.lam > 0 else s.detach(), valid)
-        if self.lam > 0 and not self.checked:
-            try:
-                check_kl_reaches(kl, named_parameters(), self.fix)
-            except NoKLGradient:
-                raise
+        if self.lam > 0 and not self.checked:  # once: a refusal on the first step, not a silent no-op
+            check_kl_reaches(kl, named_parameters(), self.fix)
             self.checked = True
         stats = {"gaze_kl": float(kl.detach()), "gaze_overlap": float(gaze_overlap(g, s, valid, self.k))}
         if self.lam > 0:

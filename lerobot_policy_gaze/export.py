@@ -36,11 +36,16 @@ def pretrained_dir(path: Path) -> Path:
 
 
 def export_base(checkpoint: Path, out: Path, overwrite: bool = False) -> Path:
+    """Export a lerobot-train gaze_* checkpoint, or a `gaze-train fit --policy smolvla` run/checkpoint."""
+    if (Path(checkpoint) / "policy.json").is_file() or (Path(checkpoint) / "checkpoints").is_dir():
+        return export_gaze_train_run(Path(checkpoint), Path(out), overwrite)
     src = pretrained_dir(Path(checkpoint))
     config = json.loads((src / "config.json").read_text())
     kind = config.get("type")
     if kind not in BASE_TYPES:
-        raise ConfigError(f"{src / 'config.json'}: type {kind!r} is not a gaze policy ({', '.join(BASE_TYPES)})")
+        raise ConfigError(
+            f"{src / 'config.json'}: type {kind!r} is not a gaze policy ({', '.join(BASE_TYPES)})"
+        )
     out = Path(out)
     if out.exists() and not overwrite:
         raise ConfigError(f"{out} exists; pass --overwrite to replace it")
@@ -54,6 +59,33 @@ def export_base(checkpoint: Path, out: Path, overwrite: bool = False) -> Path:
     for name in GAZE_FIELDS:
         config.pop(name, None)
     (tmp / "config.json").write_text(json.dumps(config, indent=4) + "\n")
+    shutil.rmtree(out, ignore_errors=True)
+    tmp.replace(out)
+    return out
+
+
+def export_gaze_train_run(run: Path, out: Path, overwrite: bool = False) -> Path:
+    """A gaze-train run of a lerobot backbone -> the lerobot policy with its processors (dataset stats)."""
+    from gaze_train.checkpoint import load_policy
+
+    policy = load_policy(run)
+    inner = getattr(policy, "policy", None)
+    if inner is None or not hasattr(inner, "save_pretrained"):
+        raise ConfigError(f"{run}: a lean-policy run; only lerobot backbones (--policy smolvla) export")
+    if out.exists() and not overwrite:
+        raise ConfigError(f"{out} exists; pass --overwrite to replace it")
+    from lerobot.policies.factory import make_pre_post_processors
+
+    stats = {
+        "observation.state": {"mean": policy.state_mean, "std": policy.state_std},
+        "action": {"mean": policy.action_mean, "std": policy.action_std},
+    }
+    pre, post = make_pre_post_processors(inner.config, dataset_stats=stats)
+    tmp = out.with_name(f".{out.name}.tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    inner.save_pretrained(tmp)
+    pre.save_pretrained(tmp)
+    post.save_pretrained(tmp)
     shutil.rmtree(out, ignore_errors=True)
     tmp.replace(out)
     return out

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
+import torch
 from helpers import annotate_fixations
 from train_helpers import tiny_fit
 
@@ -40,6 +42,25 @@ def test_fit_policy_smolvla_trains_resumes_and_is_measured(tiny_dataset, tmp_pat
     assert type(policy).__name__ == "SmolVLATrainable"
     result = measure_overlap(run, tiny_dataset, sidecar, k=10, episodes="val", batch_size=4)
     assert 0 <= result.mean <= 1
+    frames = {key: np.zeros((48, 64, 3), np.uint8) for key in cfg["cameras"]}
+    obs = frames | {"observation.state": np.zeros(2, np.float32), "task": "move the square (0)"}
+    assert policy.select_action(obs).shape == (2,)  # what gaze-train eval calls; no gaze anywhere
+
+    # Exported as a stock lerobot SmolVLA (weights + processors with the dataset's stats).
+    from lerobot.policies.factory import make_pre_post_processors
+    from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
+    from typer.testing import CliRunner
+
+    from gaze_train.cli import app
+
+    exported = tmp_path / "exported"
+    result = CliRunner().invoke(app, ["export", str(run), "--out", str(exported)])
+    assert result.exit_code == 0, result.output
+    stock = SmolVLAPolicy.from_pretrained(exported)
+    pre, post = make_pre_post_processors(stock.config, pretrained_path=exported)
+    images = {key: torch.rand(3, 512, 512) for key in cfg["cameras"]}
+    action = post(stock.select_action(pre(images | {"observation.state": torch.zeros(2), "task": "move"})))
+    assert action.shape == (1, 2) and torch.isfinite(action).all()
 
     # lerobot's own default (VLM frozen) leaves the KL nothing to train: refused on the first step.
     frozen = smolvla_fit(tiny_dataset, tmp_path / "frozen", sidecar, vlm)

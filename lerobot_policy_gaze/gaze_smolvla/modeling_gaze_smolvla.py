@@ -39,16 +39,16 @@ class GazeSmolVLAPolicy(SmolVLAPolicy):
 
     def _gaze_term(self) -> GazeTerm:
         if self._gaze is None:
-            cameras = [k for k in self.config.image_features]
-            adapter = SmolVLAAttention(self, cameras, self.config.gaze_layer, self.config.gaze_per_head)
-            self._gaze = GazeTerm(self.config, adapter, FIX)
+            cfg = self.config
+            self._gaze = GazeTerm(
+                cfg, lambda cameras: SmolVLAAttention(self, cameras, cfg.gaze_layer, cfg.gaze_per_head), FIX
+            )
         return self._gaze
 
     def forward(self, batch, noise=None, time=None, reduction: str = "mean"):
         if not self.config.gaze_sidecar:
             return super().forward(batch, noise, time, reduction)
         term = self._gaze_term()
-        term.adapter.cameras = [k for k in self.config.image_features if k in term.sidecar.cameras]
         with term.adapter.capturing(batch):
             loss, out = super().forward(batch, noise, time, reduction)
         loss, stats = term.add_to(loss, batch, self.named_parameters)
