@@ -31,7 +31,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
 
 from gaze_prep.lerobot_io import LeRobotReader
-from gaze_prep.patches import uniform_patches
+from gaze_prep.patches import Geometry, uniform_patches
 from gaze_prep.sidecar import GazeSidecar
 from gaze_train.config import PolicyConfig
 from gaze_train.errors import ConfigError, GazeMismatchError
@@ -88,8 +88,8 @@ def open_sidecar(path: str | Path, info: DatasetInfo, policy: PolicyConfig) -> G
     if sidecar.grid != policy.grid or sidecar.geometry != policy.geometry:
         raise GazeMismatchError(
             f"{path}: sidecar patches are a {sidecar.grid}x{sidecar.grid} grid with geometry "
-            f"{sidecar.geometry!r}, the policy tokenises a {policy.grid}x{policy.grid} grid with "
-            f"{policy.geometry!r}; re-annotate with --patch-grid {policy.grid} --geometry {policy.geometry} "
+            f"'{sidecar.geometry}', the policy tokenises a {policy.grid}x{policy.grid} grid with "
+            f"'{policy.geometry}'; re-annotate with --patch-grid {policy.grid} --geometry {policy.geometry} "
             f"or train with --grid {sidecar.grid} --geometry {sidecar.geometry}"
         )
     return sidecar
@@ -116,7 +116,7 @@ class ItemSpec:
     chunk: int
     image_size: int
     grid: int
-    geometry: str
+    geometry: Geometry
     gaze: str = "none"  # none | uniform | sidecar path
     video_backend: str = "pyav"
 
