@@ -58,9 +58,9 @@ def base_config_dict(config) -> dict[str, Any]:
 class GazeTerm:
     """lambda * KL(G || S) for one policy: the sidecar opened and checked once, rows by batch index."""
 
-    def __init__(self, config, make_adapter: Callable[[list[str]], Any], fix: str):
-        """`make_adapter(cameras)` builds the backbone's adapter for the policy's cameras that have gaze
-        (in the policy's order); `fix` is what the refusal says when the KL reaches nothing."""
+    def __init__(self, config, adapter: Any | Callable[[list[str]], Any], fix: str):
+        """`adapter`: the backbone's adapter, or `make_adapter(cameras)` building it for the policy's
+        cameras that have gaze (policy order); `fix` is what the refusal says when the KL reaches nothing."""
         from gaze_prep.lerobot_io import LeRobotReader
         from gaze_prep.sidecar import GazeSidecar
 
@@ -82,7 +82,14 @@ class GazeTerm:
                 f"{path}: gaze for {self.sidecar.cameras}, none of the policy's cameras "
                 f"{list(config.image_features)}"
             )
-        self.adapter = adapter = make_adapter(cameras)
+        if not hasattr(adapter, "capturing"):
+            adapter = adapter(cameras)
+        missing = [c for c in adapter.cameras if c not in self.sidecar.cameras]
+        if missing:
+            raise GazeMismatchError(
+                f"{path}: no gaze for camera {missing[0]} (it has {self.sidecar.cameras})"
+            )
+        self.adapter = adapter
         if self.sidecar.grid != adapter.grid or str(self.sidecar.geometry) != str(adapter.geometry):
             raise GazeMismatchError(
                 f"{path}: gaze patches are {self.sidecar.grid}x{self.sidecar.grid} {self.sidecar.geometry}, "
