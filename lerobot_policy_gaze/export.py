@@ -40,7 +40,9 @@ def export_base(checkpoint: Path, out: Path, overwrite: bool = False) -> Path:
     config = json.loads((src / "config.json").read_text())
     kind = config.get("type")
     if kind not in BASE_TYPES:
-        raise ConfigError(f"{src / 'config.json'}: type {kind!r} is not a gaze policy ({', '.join(BASE_TYPES)})")
+        raise ConfigError(
+            f"{src / 'config.json'}: type {kind!r} is not a gaze policy ({', '.join(BASE_TYPES)})"
+        )
     out = Path(out)
     if out.exists() and not overwrite:
         raise ConfigError(f"{out} exists; pass --overwrite to replace it")
@@ -53,6 +55,14 @@ def export_base(checkpoint: Path, out: Path, overwrite: bool = False) -> Path:
     config["type"] = BASE_TYPES[kind]
     for name in GAZE_FIELDS:
         config.pop(name, None)
+    if kind in ("gaze_pi0", "gaze_pi05"):
+        # Pi0 / Pi0.5 also carry gaze_rows / gaze_tokenizer and a gaze tokenizer step in their processors.
+        from lerobot_policy_gaze.pi_common import PI_GAZE_FIELDS, stock_pipeline_file
+
+        for name in PI_GAZE_FIELDS:
+            config.pop(name, None)
+        for f in tmp.glob("*processor*.json"):
+            stock_pipeline_file(f)
     (tmp / "config.json").write_text(json.dumps(config, indent=4) + "\n")
     shutil.rmtree(out, ignore_errors=True)
     tmp.replace(out)

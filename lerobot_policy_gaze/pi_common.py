@@ -7,14 +7,13 @@ serves both; only the prompt (which language rows are the instruction) and the s
 from __future__ import annotations
 
 import json
-import shutil
 from dataclasses import dataclass, fields
 from pathlib import Path
 
 from gaze_train.backbones.base import GazeLayer, GazeRows, NoKLGradient
 from gaze_train.backbones.pi0 import GAZE_TOKENIZER_STEP, PiAttention, kl_fix
 from gaze_train.errors import ConfigError
-from lerobot_policy_gaze.common import GazeFields, GazeTerm
+from lerobot_policy_gaze.common import GazeTerm
 
 # lerobot's Pi0 / Pi0.5 processors load this tokenizer by name; a local directory works the same way.
 PALIGEMMA_TOKENIZER = "google/paligemma-3b-pt-224"
@@ -75,37 +74,17 @@ def gaze_forward(policy, parent_forward, batch, reduction: str):
     return loss, out
 
 
-def export_pi_checkpoint(src: Path | str, dst: Path | str) -> Path:
-    """Copy a gaze_pi0 / gaze_pi05 `pretrained_model` directory as the base type (`pi0` / `pi05`), which
-    stock lerobot (`PI0Policy.from_pretrained`, `lerobot-eval --policy.path`) loads without this plugin.
+# What `gaze-train export` (lerobot_policy_gaze.export) changes beyond the shared gaze fields.
+PI_GAZE_FIELDS = tuple(f.name for f in fields(PiGazeFields))
 
-    The weights are the base policy's already (the gaze term adds none); the config loses its gaze
-    fields, and the saved pre-processor's gaze tokenizer step becomes lerobot's own `tokenizer_processor`
-    (same settings; the instruction-row mask it also wrote is only read in training). Writes to a
-    temporary directory renamed into place, so a failed export leaves nothing behind.
-    """
-    src, dst = Path(src), Path(dst)
-    config = json.loads((src / "config.json").read_text())
-    kind = str(config.get("type", ""))
-    if kind not in ("gaze_pi0", "gaze_pi05"):
-        raise ConfigError(
-            f"{src}: a gaze_pi0 or gaze_pi05 checkpoint expected, its config.json says {kind!r}"
-        )
-    if dst.exists():
-        raise ConfigError(f"{dst} exists: choose a new directory for the exported checkpoint")
-    tmp = dst.with_name(dst.name + ".partial")
-    shutil.rmtree(tmp, ignore_errors=True)
-    shutil.copytree(src, tmp)
-    gaze = {f.name for f in fields(GazeFields)} | {f.name for f in fields(PiGazeFields)}
-    base = {k: v for k, v in config.items() if k not in gaze}
-    base["type"] = kind.removeprefix("gaze_")
-    (tmp / "config.json").write_text(json.dumps(base, indent=4))
-    for path in tmp.glob("*processor*.json"):
-        pipeline = json.loads(path.read_text())
-        for step in pipeline.get("steps", []):
-            if step.get("registry_name") == GAZE_TOKENIZER_STEP:
-                step["registry_name"] = "tokenizer_processor"
-                step["config"].pop("prompt_kind", None)
-        path.write_text(json.dumps(pipeline, indent=2))
-    tmp.rename(dst)
-    return dst
+
+def stock_pipeline_file(path: Path) -> None:
+    """Rewrite a saved gaze_pi0 / gaze_pi05 processor pipeline as lerobot's own Pi0 / Pi0.5 one: the gaze
+    tokenizer step becomes `tokenizer_processor` with the same settings (the instruction-row mask it also
+    writes is read only in training), so stock lerobot loads it without this plugin."""
+    pipeline = json.loads(path.read_text())
+    for step in pipeline.get("steps", []):
+        if step.get("registry_name") == GAZE_TOKENIZER_STEP:
+            step["registry_name"] = "tokenizer_processor"
+            step["config"].pop("prompt_kind", None)
+    path.write_text(json.dumps(pipeline, indent=2))

@@ -16,7 +16,6 @@ from helpers import annotate_fixations
 from pi_fixtures import tiny_pi_patches, tiny_tokenizer
 
 from gaze_train.backbones.base import NoKLGradient
-from lerobot_policy_gaze.pi_common import export_pi_checkpoint
 
 
 def lerobot_train(monkeypatch, *args: str) -> None:
@@ -72,8 +71,15 @@ def test_lerobot_train_gaze_pi0_logs_the_kl_and_writes_a_checkpoint(
     from lerobot.policies.factory import make_pre_post_processors
     from lerobot.policies.pi0.modeling_pi0 import PI0Policy
     from safetensors.torch import load_file
+    from typer.testing import CliRunner
 
-    exported = export_pi_checkpoint(model, tmp_path / "exported")
+    from gaze_train.cli import app
+
+    exported = tmp_path / "exported"
+    result = CliRunner().invoke(app, ["export", str(out), "--out", str(exported)])
+    assert result.exit_code == 0, result.output
+    assert '"type": "pi0"' in (exported / "config.json").read_text()
+    assert "gaze_" not in (exported / "config.json").read_text()
     with tiny_pi_patches():
         policy = PI0Policy.from_pretrained(exported)
     assert type(policy.config).__name__ == "PI0Config"
