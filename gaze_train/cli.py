@@ -102,25 +102,33 @@ def fit(
         typer.Option(
             help="lean (this project's VLA) | smolvla (lerobot's SmolVLA, unmodified, through its gaze "
             "adapter: 8x8 tokens per camera, geometry pad-bottomright; trains the VLM, i.e. "
-            "train_expert_only=false, unlike lerobot's default, so the KL reaches it) (lean)."
+            "train_expert_only=false, unlike lerobot's default, so the KL reaches it) | pi0 | pi05 "
+            "(lerobot's Pi0 / Pi0.5: 16x16 tokens per camera, geometry pad-center; the VLM trains) (lean)."
         ),
     ] = None,
     vlm: Annotated[
         Path | None,
-        typer.Option(help="smolvla: a local VLM directory (config + processor), SmolVLA's vlm_model_name."),
+        typer.Option(
+            help="smolvla: a local VLM directory (config + processor), SmolVLA's vlm_model_name. "
+            "pi0 / pi05: a local PaliGemma tokenizer directory (default google/paligemma-3b-pt-224, "
+            "from the local Hugging Face cache)."
+        ),
     ] = None,
     pretrained: Annotated[
-        Path | None, typer.Option(help="smolvla: a local lerobot SmolVLA checkpoint to start from.")
+        Path | None,
+        typer.Option(help="smolvla / pi0 / pi05: a local lerobot checkpoint of that policy to start from."),
     ] = None,
     gaze_layer: Annotated[
         str | None,
-        typer.Option(help="smolvla: last | penultimate | expert, the attention the KL pulls (last)."),
+        typer.Option(
+            help="smolvla / pi0 / pi05: last | penultimate | expert, the attention the KL pulls (last)."
+        ),
     ] = None,
     train_expert_only: Annotated[
         bool | None,
         typer.Option(
             "--train-expert-only/--train-vlm",
-            help="smolvla: freeze the VLM as lerobot's default does (the KL then reaches only --gaze-layer expert) (--train-vlm).",
+            help="smolvla / pi0 / pi05: freeze the VLM as lerobot's train_expert_only=true does (the KL then reaches only --gaze-layer expert) (--train-vlm).",
         ),
     ] = None,
     resume: Annotated[

@@ -111,3 +111,33 @@ def test_lerobot_train_gaze_pi0_refuses_a_frozen_vlm(tiny_dataset, tmp_path, mon
             "--policy.train_expert_only=true",
             "--steps=1",
         )
+
+
+def test_gaze_train_fit_policy_pi0_trains_and_is_measured(tiny_dataset, tmp_path):
+    """`gaze-train fit --policy pi0` (in-process, tiny Pi0): the backbone fixes 16x16 pad-center, the KL is
+    logged, the checkpoint reloads as the same trainable and `overlap` measures it."""
+    import json
+
+    from train_helpers import tiny_fit
+
+    from gaze_train.checkpoint import load_policy
+    from gaze_train.overlap import measure_overlap
+    from gaze_train.trainer import fit
+
+    sidecar = annotate_fixations(tiny_dataset, tmp_path, "--patch-grid", "16", "--geometry", "pad-center")
+    tokenizer = tmp_path / "tokenizer"
+    tiny_tokenizer().save_pretrained(tokenizer)
+    policy = {"backbone": "pi0", "vlm": str(tokenizer), "chunk": 4, "n_action_steps": 2}
+    policy["lerobot"] = {"tokenizer_max_length": 16}
+    base = dict(steps=2, batch_size=2, log_every=1, eval_every=2, save_every=2, eval_batches=1, lr=1e-4)
+    with tiny_pi_patches():
+        run = fit(
+            tiny_fit(tiny_dataset, tmp_path / "run", str(sidecar), policy=policy, **base), progress=False
+        )
+        cfg = json.loads((run / "config.json").read_text())["policy"]
+        assert (cfg["grid"], cfg["geometry"], cfg["patch_px"]) == (16, "pad-center", 14)
+        lines = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+        assert all(m["kl"] > 0 and 0 <= m["overlap"] <= 1 for m in lines)
+        assert type(load_policy(run)).__name__ == "PiTrainable"
+        result = measure_overlap(run, tiny_dataset, sidecar, k=10, episodes="val", batch_size=2)
+    assert 0 <= result.mean <= 1

@@ -35,6 +35,7 @@ the batch in `config.image_features` order, then the missing ones). Frames are l
 from __future__ import annotations
 
 import contextlib
+import functools
 import os
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
@@ -337,3 +338,105 @@ def kl_fix(kind: str, gaze_layer: GazeLayer | str, flag: str = "--policy.") -> s
         f"the action expert); pass {flag}train_expert_only=false, or with PEFT add the VLM's "
         "language_model.layers.*.self_attn.(q|k)_proj to the targets, or use gaze_layer=expert"
     )
+
+
+# --- gaze-train fit --policy pi0 | pi05 ------------------------------------------------------------------
+
+FIT_FIX = "drop --train-expert-only (gaze-train's default trains the VLM), or use --gaze-layer expert"
+PALIGEMMA_TOKENIZER = "google/paligemma-3b-pt-224"  # what lerobot's Pi0 / Pi0.5 processors load
+STAT_KEYS = ("mean", "std", "q01", "q99")  # what lerobot's MEAN_STD (Pi0) / QUANTILES (Pi0.5) read
+
+
+def prepare_config(p) -> None:
+    """The token geometry a Pi0 / Pi0.5 run tokenises with: 16 x 16 per camera of a 224 px canvas, frames
+    letterboxed centred (what resize_with_pad_torch gives; at 224 px it is then a no-op)."""
+    p.grid, p.patch_px, p.geometry = GRID, 224 // GRID, GEOMETRY
+
+
+@functools.cache
+def _build_trainable_class():
+    from gaze_train.backbones.smolvla import SmolVLATrainable, _stat
+
+    class PiTrainable(SmolVLATrainable):
+        """lerobot's PI0Policy / PI05Policy behind the trainer's policy contract (`base.TrainablePolicy`),
+        with forward / encode / select_action shared with SmolVLA's. Batches go through lerobot's own Pi0 /
+        Pi0.5 pre-processor (`make_pi_processors`: PaliGemma tokenizer from `--vlm`, default
+        google/paligemma-3b-pt-224 from the local cache) and chunks back through its post-processor. The
+        dataset's stats live in buffers, so a checkpoint is self-contained."""
+
+        def __init__(self, cfg, stats: dict | None = None):
+            torch.nn.Module.__init__(self)
+            from lerobot.configs.types import FeatureType, PolicyFeature
+            from lerobot.policies.pi0.configuration_pi0 import PI0Config
+            from lerobot.policies.pi0.modeling_pi0 import PI0Policy
+            from lerobot.policies.pi05.configuration_pi05 import PI05Config
+            from lerobot.policies.pi05.modeling_pi05 import PI05Policy
+
+            self.cfg = cfg
+            size = cfg.grid * cfg.patch_px
+            config_cls, policy_cls = {"pi0": (PI0Config, PI0Policy), "pi05": (PI05Config, PI05Policy)}[
+                cfg.backbone
+            ]
+            fields = dict(
+                train_expert_only=cfg.train_expert_only,
+                freeze_vision_encoder=cfg.freeze_vision_encoder,
+                chunk_size=cfg.chunk,
+                n_action_steps=cfg.n_action_steps,
+                image_resolution=(size, size),
+                device="cpu",
+            )
+            config = config_cls(**{**fields, **cfg.lerobot})
+            config.input_features = {
+                k: PolicyFeature(FeatureType.VISUAL, (3, size, size)) for k in cfg.cameras
+            }
+            config.input_features["observation.state"] = PolicyFeature(FeatureType.STATE, (cfg.state_dim,))
+            config.output_features = {"action": PolicyFeature(FeatureType.ACTION, (cfg.action_dim,))}
+            if cfg.pretrained:
+                self.policy = policy_cls.from_pretrained(cfg.pretrained, config=config)
+            else:
+                self.policy = policy_cls(config)
+            self.adapter = PiAttention(self.policy, cfg.cameras, cfg.gaze_layer, cfg.per_head)
+            for name, dim in (("state", cfg.state_dim), ("action", cfg.action_dim)):
+                s = (stats or {}).get("observation.state" if name == "state" else "action", {})
+                s = {"q01": s.get("min", -1.0), "q99": s.get("max", 1.0), **s}  # quantiles, else the range
+                for key, default in zip(STAT_KEYS, (0.0, 1.0, -1.0, 1.0), strict=True):
+                    self.register_buffer(f"{name}_{key}", _stat(s, key, dim, default))
+            self._pre = self._post = None
+            self._queue: list[torch.Tensor] = []
+
+        def _stats(self) -> dict:
+            return {
+                feature: {key: getattr(self, f"{name}_{key}").cpu() for key in STAT_KEYS}
+                for name, feature in (("state", "observation.state"), ("action", "action"))
+            }
+
+        def _preprocess(self, images, state, tasks, action=None) -> dict:
+            if self._pre is None:  # built on first use, after a checkpoint's buffers are loaded
+                self._pre, self._post = make_pi_processors(
+                    self.policy.config, self._stats(), self.cfg.vlm or PALIGEMMA_TOKENIZER
+                )
+            raw: dict = {key: images[:, i].float() for i, key in enumerate(self.cfg.cameras)}
+            raw["observation.state"] = state.float()
+            raw["action"] = (
+                action.float()
+                if action is not None
+                else torch.zeros(state.shape[0], self.cfg.chunk, self.cfg.action_dim, device=state.device)
+            )
+            raw["task"] = list(tasks)
+            batch = self._pre(raw)
+            return {k: v.to(state.device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
+
+        @torch.no_grad()
+        def predict_chunk(self, images, state, tasks):
+            batch = self._preprocess(images, state, tasks)
+            self.adapter.capture.close()
+            actions = self.policy.predict_action_chunk(batch)  # normalised units
+            actions = self._post(actions).to(state.device).float()  # lerobot's own unnormalise
+            return actions, self.encode(images, state, tasks)[1]
+
+    return PiTrainable
+
+
+def build_policy(cfg, stats=None):
+    """`gaze-train fit --policy pi0 | pi05`: lerobot's policy behind the trainer contract."""
+    return _build_trainable_class()(cfg, stats)

@@ -7,8 +7,27 @@ tokens are kept as query rows (`pi0.task_rows`), and its suffix is the action ch
 
 from __future__ import annotations
 
-from gaze_train.backbones.pi0 import GEOMETRY, GRID, PiAttention, kl_fix, make_pi_processors
+from gaze_train.backbones.pi0 import (
+    FIT_FIX,
+    GEOMETRY,
+    GRID,
+    PiAttention,
+    build_policy,
+    kl_fix,
+    make_pi_processors,
+    prepare_config,
+)
 
 KIND = "pi05"
 
-__all__ = ["GEOMETRY", "GRID", "KIND", "PiAttention", "kl_fix", "make_pi_processors"]
+__all__ = [
+    "FIT_FIX",
+    "GEOMETRY",
+    "GRID",
+    "KIND",
+    "PiAttention",
+    "build_policy",
+    "kl_fix",
+    "make_pi_processors",
+    "prepare_config",
+]
