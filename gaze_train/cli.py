@@ -73,6 +73,16 @@ def fit(
     attention_layers: Annotated[
         str | None, typer.Option(help="last | mean: S from the final layer's keys or averaged over layers.")
     ] = None,
+    attention: Annotated[
+        str | None,
+        typer.Option(
+            help="readout | self: S is a language-query readout the head reads views through (readout), "
+            "or the final block's own attention rows from the language tokens to each view (self)."
+        ),
+    ] = None,
+    kl_heads: Annotated[
+        str | None, typer.Option(help="mean | each: KL on the head-mean attention or on every head (mean).")
+    ] = None,
     grid: Annotated[
         int | None, typer.Option(help="Tokens per side of each view; must equal the sidecar's.")
     ] = None,
@@ -107,6 +117,7 @@ def fit(
         batch_size=batch_size,
         lambda_=lambda_,
         lambda_warmup=lambda_warmup,
+        kl_heads=kl_heads,
         lr=lr,
         seed=seed,
         num_workers=workers,
@@ -116,6 +127,7 @@ def fit(
         language=language,
         action_head=action_head,
         attention_layers=attention_layers,
+        attention=attention,
         grid=grid,
         geometry=geometry,
     )

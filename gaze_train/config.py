@@ -46,6 +46,11 @@ class PolicyConfig:
     # Spatial attention S_i used by the action pathway and regularised toward gaze: from the final
     # layer's keys ("last") or averaged over every layer's keys ("mean", the paper's all-layer variant).
     attention_layers: str = "last"
+    # Which attention S is: "readout" (a language query Q_lang over the blocks' keys; the policy reads
+    # each view through S into the action head) or "self" (the paper's form: the block's own
+    # self-attention rows from the language tokens to each view's tokens, its real queries and keys;
+    # no readout, vision reaches the head only through the fused state and language tokens).
+    attention: str = "readout"
     # Action chunk of `chunk` steps; `n_action_steps` of them are executed before the next inference.
     chunk: int = 8
     n_action_steps: int = 4
@@ -66,6 +71,7 @@ class PolicyConfig:
             "vision": ("patch", "resnet18"),
             "language": ("learned", "minilm"),
             "attention_layers": ("last", "mean"),
+            "attention": ("readout", "self"),
             "action_head": ("l1", "flow"),
         }
         for name, allowed in choices.items():
@@ -89,6 +95,9 @@ class FitConfig:
     gaze: str = "none"
     lambda_: float = 0.1  # weight of mean_views KL(G || S); JSON key "lambda"
     lambda_warmup: int = 0  # steps over which lambda ramps linearly from 0
+    # KL on the head-mean attention ("mean": KL(G || mean_h S_h)) or on every head ("each": mean_h
+    # KL(G || S_h), so each head that reads a view is pulled toward gaze).
+    kl_heads: str = "mean"
     foveate: bool = False  # blur the periphery around the gaze peak instead of the KL (lambda forced to 0)
     foveate_sigma: float = 0.25  # radius of the sharp region, as a fraction of the image side
     steps: int = 2000
@@ -141,6 +150,8 @@ class FitConfig:
             raise ConfigError(
                 "--foveate with uniform gaze: a flat map has no peak to keep sharp; pass --gaze SIDECAR"
             )
+        if self.kl_heads not in ("mean", "each"):
+            raise ConfigError(f"kl_heads={self.kl_heads!r}: expected mean or each")
         if self.mixed_precision not in ("auto", "no", "bf16", "fp16"):
             raise ConfigError(f"mixed_precision={self.mixed_precision!r}: expected auto, no, bf16 or fp16")
         self.policy.check()

@@ -38,4 +38,3 @@ def foveate(
     kernel = max(3, (s // 8) | 1)
     blurred = gaussian_blur(images.flatten(0, 1), [kernel, kernel], [s / 32.0, s / 32.0]).view_as(images)
     return mask * images + (1 - mask) * blurred
-

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from gaze_train.attention import topk_overlap
+from gaze_train.attention import head_mean, topk_overlap
 from gaze_train.checkpoint import load_policy, resolve_checkpoint, run_config_of
 from gaze_train.config import FitConfig
 from gaze_train.data import ItemSpec, TrainSet, open_sidecar, read_dataset
@@ -86,7 +86,7 @@ def measure_overlap(
             [items[i] for i in range(start, min(start + batch_size, len(items)))]
         )
         _, attn = policy.encode(batch["images"].to(device), batch["state"].to(device), batch["task"])
-        attn = attn.float().cpu()
+        attn = head_mean(attn).float().cpu()
         o = topk_overlap(attn, batch["gaze"], k).numpy()
         o[~batch["gaze_valid"].numpy()] = np.nan
         out["index"].append(batch["index"].numpy())

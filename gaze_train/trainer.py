@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from gaze_train.attention import topk_overlap
+from gaze_train.attention import head_mean, topk_overlap
 from gaze_train.checkpoint import (
     CONFIG,
     last_checkpoint,
@@ -152,13 +152,15 @@ def step_losses(policy, batch: dict, cfg: FitConfig, lam: float, autocast) -> di
     if cfg.foveate:
         images = foveate(images, batch["gaze"], batch["gaze_valid"], cfg.policy.grid, cfg.foveate_sigma)
     with autocast():
-        action_loss, attn = policy(
+        action_loss, heads = policy(
             images, batch["state"], batch["task"], batch["action"], batch["action_is_pad"]
         )
+    attn = head_mean(heads)  # [B, V, H, N] per head -> [B, V, N]
     out = {"action_loss": action_loss, "loss": action_loss}
     if "gaze" in batch:
         valid = batch["gaze_valid"]
-        kl = gaze_kl(batch["gaze"], attn if lam > 0 else attn.detach(), valid)
+        regularised = heads if cfg.kl_heads == "each" and heads.dim() == 4 else attn
+        kl = gaze_kl(batch["gaze"], regularised if lam > 0 else regularised.detach(), valid)
         overlap = topk_overlap(attn.detach().float(), batch["gaze"], cfg.overlap_k)
         out["kl"] = kl
         out["overlap"] = (overlap * valid).sum() / valid.sum().clamp_min(1)

@@ -124,14 +124,15 @@ def tiny_model(**changes) -> GazePolicy:
 
 
 @pytest.mark.parametrize("layers", ["last", "mean"])
-def test_kl_gradient_reaches_language_query_and_keys(layers):
+@pytest.mark.parametrize("heads", ["mean", "each"])
+def test_kl_gradient_reaches_language_query_and_keys(layers, heads):
     model = tiny_model(attention_layers=layers)
     images, state = torch.rand(3, 2, 3, 16, 16), torch.randn(3, 3)
     _, attn = model.encode(images, state, ["pick cube", "pick", "cube cube"])
-    assert attn.shape == (3, 2, TINY_GRID * TINY_GRID)
-    assert torch.allclose(attn.sum(-1), torch.ones(3, 2), atol=1e-5)
+    assert attn.shape == (3, 2, 2, TINY_GRID * TINY_GRID)  # per head
+    assert torch.allclose(attn.sum(-1), torch.ones(3, 2, 2), atol=1e-5)
     gaze = torch.softmax(torch.randn(3, 2, TINY_GRID * TINY_GRID), -1)
-    gaze_kl(gaze, attn, torch.ones(3, 2, dtype=torch.bool)).backward()
+    gaze_kl(gaze, attn if heads == "each" else attn.mean(2), torch.ones(3, 2, dtype=torch.bool)).backward()
     d = model.cfg.dim
     for q in model.q_lang:
         assert q.weight.grad is not None and q.weight.grad.abs().sum() > 0
@@ -142,13 +143,53 @@ def test_kl_gradient_reaches_language_query_and_keys(layers):
     assert model.value.weight.grad is None
 
 
-def test_attention_drives_the_action_pathway():
-    """Changing S alone (through Q_lang) changes the actions: S is not a side branch."""
-    model = tiny_model().eval()
+@pytest.mark.parametrize("layers", ["last", "mean"])
+def test_self_attention_kl_reaches_the_blocks_own_queries_and_keys(layers):
+    model = tiny_model(attention="self", attention_layers=layers)
+    assert not hasattr(model, "q_lang") and not hasattr(model, "value")  # no readout in this form
+    images, state = torch.rand(3, 2, 3, 16, 16), torch.randn(3, 3)
+    tasks = ["pick cube", "pick", "cube cube"]
+    _, attn = model.encode(images, state, tasks)
+    assert attn.shape == (3, 2, 2, TINY_GRID * TINY_GRID)
+    assert torch.allclose(attn.sum(-1), torch.ones(3, 2, 2), atol=1e-5)
+    gaze = torch.softmax(torch.randn(3, 2, TINY_GRID * TINY_GRID), -1)
+    gaze_kl(gaze, attn, torch.ones(3, 2, dtype=torch.bool)).backward()
+    d, last = model.cfg.dim, model.blocks[-1]
+    g = last.qkv.weight.grad
+    assert g[:d].abs().sum() > 0 and g[d : 2 * d].abs().sum() > 0  # the final block's queries and keys
+    assert g[2 * d :].abs().sum() == 0  # not its values: S is its attention pattern, not what it mixes
+    assert all(p.grad is None for p in [*last.proj.parameters(), *last.mlp.parameters()])
+    assert all(p.grad is None for p in model.head.parameters())
+    # S is the block's real attention: its softmax over all tokens, restricted to a view, renormalised
+    model.zero_grad()
+    with torch.no_grad():
+        captured = {}
+        last.register_forward_hook(lambda m, inp, out: captured.update(q=out[2], k=out[3]))
+        _, attn = model.encode(images, state, tasks)
+        lang, keep = model.language(tasks)
+        n_lang = lang.shape[1]
+        q, k = captured["q"], captured["k"]
+        full = torch.softmax(q @ k.transpose(-2, -1) / q.shape[-1] ** 0.5, -1)  # [B, H, T, T]
+        n = TINY_GRID * TINY_GRID
+        view1 = full[:, :, :n_lang, n_lang + 1 + n : n_lang + 1 + 2 * n]  # language rows -> view 1
+        view1 = view1 / view1.sum(-1, keepdim=True)
+        w = keep.float()[:, None, :, None]
+        expected = (view1 * w).sum(2) / w.sum(2)
+    if layers == "last":
+        assert torch.allclose(attn[:, 1], expected, atol=1e-5)
+
+
+@pytest.mark.parametrize("attention", ["readout", "self"])
+def test_attention_drives_the_action_pathway(attention):
+    """Changing S alone changes the actions: S is not a side branch."""
+    model = tiny_model(attention=attention).eval()
     images, state = torch.rand(2, 2, 3, 16, 16), torch.randn(2, 3)
     before, attn_before = model.predict_chunk(images, state, ["pick cube"] * 2)
     with torch.no_grad():
-        model.q_lang[0].weight.mul_(-5.0)
+        if attention == "readout":
+            model.q_lang[0].weight.mul_(-5.0)
+        else:  # the final block's query rows
+            model.blocks[-1].qkv.weight[: model.cfg.dim].mul_(-5.0)
     after, attn_after = model.predict_chunk(images, state, ["pick cube"] * 2)
     assert not torch.allclose(attn_before, attn_after)
     assert not torch.allclose(before, after)
@@ -252,13 +293,20 @@ def test_tiny_policy_overfits_tiny_dataset(tiny_dataset, tmp_path):
     assert list((run / "logs").rglob("events.out.tfevents.*"))  # TensorBoard
 
 
-def test_gaze_kl_raises_topk_overlap(tiny_dataset, sidecar, tmp_path):
+@pytest.mark.parametrize(("attention", "kl_heads"), [("readout", "mean"), ("self", "each")])
+def test_gaze_kl_raises_topk_overlap(tiny_dataset, sidecar, tmp_path, attention, kl_heads):
     overlaps = {}
     for lam in (0.0, 1.0):
-        run = fit(
-            tiny_fit(tiny_dataset, tmp_path / f"run-{lam}", str(sidecar), lambda_=lam, steps=60),
-            progress=False,
+        cfg = tiny_fit(
+            tiny_dataset,
+            tmp_path / f"run-{lam}",
+            str(sidecar),
+            lambda_=lam,
+            steps=60,
+            kl_heads=kl_heads,
+            policy={"attention": attention},
         )
+        run = fit(cfg, progress=False)
         overlaps[lam] = measure_overlap(run, tiny_dataset, sidecar, k=2, episodes="val").mean
         logged = metrics(run)
         assert {"kl", "overlap", "action_loss"} <= set(logged[-1])

@@ -1,16 +1,26 @@
-"""The lean VLA: views + instruction + state -> an action chunk, read through language-queried attention.
+"""The lean VLA: views + instruction + state -> an action chunk, with a language->view attention S.
 
     images [B, V, 3, S, S] --ViewEncoder--> V x P*P tokens --+
     task strings ----------Language-------> L tokens --------+--> fusion transformer (depth blocks)
     state [B, D] ----------Linear---------> 1 token ---------+            |
                                                                           v
+`attention="readout"` (default):
       S_i = softmax(Q_lang K_i^T / sqrt(d))  with K_i the final block's keys of view i's tokens
       readout_i = S_i . V_i                   (V_i: the final block's output tokens of view i)
       context = [state token; language token; readout_1 .. readout_V] --> action head (L1 or flow)
+  Vision reaches the head on two paths: the readouts (through S, which the KL regularises) and the
+  fused state and language tokens, which attend to every visual token in every block (not regularised).
 
-S is the attention the KL term pulls toward gaze, and the only way visual tokens reach the action head
-other than through the fused state/language tokens. `attention_layers="mean"` averages S over every
-block's keys (each block with its own Q_lang projection), the paper's all-layer variant.
+`attention="self"` (the paper's form):
+      S_i = the final block's own attention rows from the language tokens to view i's tokens
+            (its real queries and keys, renormalised over view i, averaged over language tokens)
+      context = [state token; language token] --> action head
+  Vision reaches the head only through the fused state and language tokens. The KL constrains the
+  language tokens' attention over each view in the regularised block(s); the state token's attention,
+  and how much attention the language tokens give to vision versus words, stay free.
+
+`attention_layers="mean"` averages S over every block (readout: each block with its own Q_lang). S is
+returned per head `[B, V, H, N]`; the KL takes the head mean or every head (`FitConfig.kl_heads`).
 
 Normalisation (mean/std of state and action from the dataset's stats) lives in buffers, so a checkpoint
 is self-contained and `select_action` takes raw observations.
@@ -25,7 +35,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from gaze_train.attention import language_query, readout, spatial_attention
+from gaze_train.attention import language_query, language_self_attention, readout, spatial_attention
 from gaze_train.config import PolicyConfig
 from gaze_train.model.heads import FlowHead, L1Head
 from gaze_train.model.language import LearnedLanguage, MiniLMLanguage
@@ -46,8 +56,11 @@ class Block(nn.Module):
         self.mlp = nn.Sequential(nn.Linear(dim, hidden), nn.GELU(), nn.Linear(hidden, dim))
         self.dropout = dropout
 
-    def forward(self, x: torch.Tensor, keep: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """x `[B, T, d]`, keep `[B, T]` -> (x out, normed input `[B, T, d]`, keys `[B, H, T, dh]`)."""
+    def forward(
+        self, x: torch.Tensor, keep: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """x `[B, T, d]`, keep `[B, T]` -> (x out, normed input `[B, T, d]`, queries and keys
+        `[B, H, T, dh]`: the ones its own attention used)."""
         b, t, d = x.shape
         h = self.norm1(x)
         q, k, v = self.qkv(h).view(b, t, 3, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)
@@ -55,7 +68,7 @@ class Block(nn.Module):
         a = F.scaled_dot_product_attention(q, k, v, attn_mask=keep[:, None, None, :], dropout_p=p)
         x = x + self.proj(a.transpose(1, 2).reshape(b, t, d))
         x = x + self.mlp(self.norm2(x))
-        return x, h, k
+        return x, h, q, k
 
 
 class GazePolicy(nn.Module):
@@ -72,12 +85,13 @@ class GazePolicy(nn.Module):
         self.state_proj = nn.Linear(cfg.state_dim, d)
         self.type_embed = nn.Parameter(torch.zeros(3, d))  # language, state, vision
         self.blocks = nn.ModuleList(Block(d, cfg.heads, cfg.mlp_ratio, cfg.dropout) for _ in range(cfg.depth))
-        n_queries = cfg.depth if cfg.attention_layers == "mean" else 1
-        self.q_lang = nn.ModuleList(nn.Linear(d, d) for _ in range(n_queries))
-        self.value = nn.Linear(d, d)
-        self.read_proj = nn.Linear(d, d)
+        if cfg.attention == "readout":  # the self form has no readout: nothing here exists for it
+            n_queries = cfg.depth if cfg.attention_layers == "mean" else 1
+            self.q_lang = nn.ModuleList(nn.Linear(d, d) for _ in range(n_queries))
+            self.value = nn.Linear(d, d)
+            self.read_proj = nn.Linear(d, d)
         self.norm = nn.LayerNorm(d)
-        context = d * (2 + n_views)
+        context = d * (2 + n_views) if cfg.attention == "readout" else 2 * d
         if cfg.action_head == "flow":
             self.head: nn.Module = FlowHead(context, 2 * d, cfg.chunk, cfg.action_dim, cfg.flow_steps)
         else:
@@ -96,7 +110,7 @@ class GazePolicy(nn.Module):
     def encode(
         self, images: torch.Tensor, state: torch.Tensor, tasks: list[str]
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """(context `[B, C]`, attention S `[B, V, P*P]` averaged over heads) for canvas images in [0, 1]."""
+        """(context `[B, C]`, attention S per head `[B, V, H, P*P]`) for canvas images in [0, 1]."""
         cfg = self.cfg
         lang, lang_keep = self.language(tasks)
         b, n_lang = lang.shape[:2]
@@ -112,21 +126,27 @@ class GazePolicy(nn.Module):
         used = range(cfg.depth) if cfg.attention_layers == "mean" else [cfg.depth - 1]
         attn = None
         for i, block in enumerate(self.blocks):
-            x, h, k = block(x, keep)
+            x, h, q, k = block(x, keep)
             if i in used:
-                q_proj = self.q_lang[i if cfg.attention_layers == "mean" else 0]
-                q = q_proj(language_query(h[:, :n_lang], lang_keep))
                 keys = k[:, :, first_vis:].unflatten(2, (n_views, n_tok))  # [B, H, V, N, dh]
-                s = spatial_attention(q.view(b, cfg.heads, -1), keys)
+                if cfg.attention == "self":
+                    s = language_self_attention(q[:, :, :n_lang], keys, lang_keep)
+                else:
+                    q_proj = self.q_lang[i if cfg.attention_layers == "mean" else 0]
+                    ql = q_proj(language_query(h[:, :n_lang], lang_keep))
+                    s = spatial_attention(ql.view(b, cfg.heads, -1), keys)
                 attn = s if attn is None else attn + s
         attn = attn / len(used)  # [B, V, H, N]
 
         x = self.norm(x)
-        values = self.value(x[:, first_vis:]).view(b, n_views, n_tok, cfg.heads, -1).permute(0, 3, 1, 2, 4)
-        views = self.read_proj(readout(attn, values))  # [B, V, d]
         lang_out = language_query(x[:, :n_lang], lang_keep)
-        context = torch.cat([x[:, n_lang], lang_out, views.flatten(1)], dim=1)
-        return context, attn.mean(dim=2)
+        parts = [x[:, n_lang], lang_out]
+        if cfg.attention == "readout":
+            values = (
+                self.value(x[:, first_vis:]).view(b, n_views, n_tok, cfg.heads, -1).permute(0, 3, 1, 2, 4)
+            )
+            parts.append(self.read_proj(readout(attn, values)).flatten(1))  # [B, V * d]
+        return torch.cat(parts, dim=1), attn
 
     def normalize_action(self, action: torch.Tensor) -> torch.Tensor:
         return (action - self.action_mean) / self.action_std
@@ -139,7 +159,7 @@ class GazePolicy(nn.Module):
         action: torch.Tensor,
         action_is_pad: torch.Tensor,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """The training path: (action loss in normalised units, attention S `[B, V, P*P]`).
+        """The training path: (action loss in normalised units, attention S per head `[B, V, H, P*P]`).
 
         It is `forward` (not a helper) so that DistributedDataParallel sees the call and syncs gradients.
         """
@@ -152,10 +172,10 @@ class GazePolicy(nn.Module):
     def predict_chunk(
         self, images: torch.Tensor, state: torch.Tensor, tasks: list[str]
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """(actions `[B, H, A]` in dataset units, attention `[B, V, P*P]`) for canvas images."""
+        """(actions `[B, H, A]` in dataset units, head-mean attention `[B, V, P*P]`) for canvas images."""
         context, attn = self.encode(images, state, tasks)
         actions = self.head.sample(context).float() * self.action_std + self.action_mean
-        return actions, attn
+        return actions, attn.mean(2)
 
     def reset(self) -> None:
         """Forget queued actions (call at the start of every episode)."""
