@@ -34,11 +34,14 @@ DEMO_GRID     ?= 8
 DEMO_EVAL     ?= 5
 DEMO_DATA     := demo_data/sim-$(DEMO_TASK)
 DEMO_GAZE     := $(DEMO_DATA)/gaze/kinematic
-DEMO_RUNS     ?= runs/demo
+DEMO_ATTENTION ?= readout
+DEMO_RUNS     ?= runs/demo$(if $(filter self,$(DEMO_ATTENTION)),-self)
+DEMO_FIT      := --config configs/demo.json --attention $(DEMO_ATTENTION)
+DEMO_INDEPENDENT := --independent $(DEMO_DATA)/gaze/saliency --independent $(DEMO_DATA)/gaze/center
 DEMO_SUITE    ?= robosuite:pick:red,pick:green
 GT            := HF_HUB_OFFLINE=1 $(BIN)/gaze-train
 
-.PHONY: help install system-deps test lint bench prep fit eval demo-data demo
+.PHONY: help install system-deps test lint bench prep fit eval demo-data demo demo-both
 
 help:  ## list targets
 	@grep -E '^[a-z-]+:.*##' $(MAKEFILE_LIST) | sed 's/:.*## /\t/' | column -t -s $$'\t'
@@ -92,17 +95,26 @@ eval: install  ## evaluate RUN in SUITE (EVAL_ARGS, e.g. --episodes-per-task 50 
 $(DEMO_DATA):
 	$(GT) sim record --task $(DEMO_TASK) --episodes $(DEMO_EPISODES) --size $(DEMO_SIZE) --out $@
 
+# DEMO_ATTENTION=self trains the paper's form (the final block's own language->view attention) into
+# runs/demo-self; `make demo-both` runs both forms. Overlap is also measured against saliency and
+# center sidecars: gaze the runs were not trained on.
 demo: install $(DEMO_DATA)  ## record, annotate, train (lambda 0 / 0.1 / uniform), overlap, evaluate, report (~20 min on 2 cores)
 	HF_HUB_OFFLINE=1 $(BIN)/gaze-prep annotate $(DEMO_DATA) --source kinematic \
 	  -o objects=observation.object_pos --patch-grid $(DEMO_GRID) --workers $(WORKERS)
-	$(GT) fit $(DEMO_DATA) --config configs/demo.json --gaze $(DEMO_GAZE) --lambda 0 --output $(DEMO_RUNS)/baseline --overwrite
-	$(GT) fit $(DEMO_DATA) --config configs/demo.json --gaze $(DEMO_GAZE) --lambda 0.1 --output $(DEMO_RUNS)/gaze --overwrite
-	$(GT) fit $(DEMO_DATA) --config configs/demo.json --gaze uniform --lambda 0.1 --output $(DEMO_RUNS)/uniform --overwrite
+	for source in saliency center; do HF_HUB_OFFLINE=1 $(BIN)/gaze-prep annotate $(DEMO_DATA) --source $$source \
+	  --patch-grid $(DEMO_GRID) --workers $(WORKERS) || exit 1; done
+	$(GT) fit $(DEMO_DATA) $(DEMO_FIT) --gaze $(DEMO_GAZE) --lambda 0 --output $(DEMO_RUNS)/baseline --overwrite
+	$(GT) fit $(DEMO_DATA) $(DEMO_FIT) --gaze $(DEMO_GAZE) --lambda 0.1 --output $(DEMO_RUNS)/gaze --overwrite
+	$(GT) fit $(DEMO_DATA) $(DEMO_FIT) --gaze uniform --lambda 0.1 --output $(DEMO_RUNS)/uniform --overwrite
 	for run in baseline uniform; do \
-	  $(GT) overlap $(DEMO_RUNS)/$$run --dataset $(DEMO_DATA) --gaze $(DEMO_GAZE) || exit 1; done
-	$(GT) overlap $(DEMO_RUNS)/gaze --dataset $(DEMO_DATA) --gaze $(DEMO_GAZE) \
+	  $(GT) overlap $(DEMO_RUNS)/$$run --dataset $(DEMO_DATA) --gaze $(DEMO_GAZE) $(DEMO_INDEPENDENT) || exit 1; done
+	$(GT) overlap $(DEMO_RUNS)/gaze --dataset $(DEMO_DATA) --gaze $(DEMO_GAZE) $(DEMO_INDEPENDENT) \
 	  --figures $(DEMO_RUNS)/figures --baseline $(DEMO_RUNS)/baseline
 	for run in baseline gaze uniform; do \
 	  $(GT) eval $(DEMO_RUNS)/$$run --suite $(DEMO_SUITE) --episodes-per-task $(DEMO_EVAL) --max-steps 150 \
 	    --workers $(WORKERS) --video-dir $(DEMO_RUNS)/$$run/videos || exit 1; done
 	$(GT) report $(DEMO_RUNS)/baseline $(DEMO_RUNS)/gaze $(DEMO_RUNS)/uniform --out $(DEMO_RUNS)/report
+
+demo-both: install $(DEMO_DATA)  ## make demo with the readout attention (runs/demo), then with self attention (runs/demo-self)
+	$(MAKE) demo DEMO_ATTENTION=readout
+	$(MAKE) demo DEMO_ATTENTION=self

@@ -158,9 +158,18 @@ def overlap(
         Path | None, typer.Option(help="A baseline run (e.g. lambda 0) shown next to this one in --figures.")
     ] = None,
     frames: Annotated[int, typer.Option(help="Frames drawn in --figures.")] = 4,
+    independent: Annotated[
+        list[Path] | None,
+        typer.Option(
+            help="Also measure against this sidecar (repeatable), e.g. a saliency and a center sidecar: "
+            "gaze the run was not trained on, reported alongside."
+        ),
+    ] = None,
 ) -> None:
     """Gaze mass inside the policy's k most attended patches, per camera; the last line is the mean.
 
+    The overlap against the sidecar the run was trained on says how well the KL was fitted; against an
+    independent source (--independent) it says whether the attention found what that source sees.
     Run directories also get RUN_DIR/overlap-kK.json, which `gaze-train report` reads."""
     import json
 
@@ -169,6 +178,12 @@ def overlap(
 
     result = measure_overlap(run, dataset, gaze, k, episodes, batch_size)
     summary = overlap_summary(result, run, episodes)
+    summary["gaze"] = str(gaze)
+    summary["independent"] = {}
+    for other in independent or []:
+        o = measure_overlap(run, dataset, other, k, episodes, batch_size)
+        summary["independent"][other.name] = {"sidecar": str(other), "mean": o.mean}
+        typer.echo(f"against {other} (independent): {o.mean:.4f}")
     if (run / "config.json").is_file():
         (run / f"overlap-k{k}.json").write_text(json.dumps(summary, indent=2) + "\n")
     if figures is not None:

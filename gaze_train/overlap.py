@@ -38,12 +38,19 @@ class OverlapResult:
         }
 
 
-def select_episodes(which: str, all_episodes: list[int], cfg: FitConfig | None) -> list[int]:
+def select_episodes(
+    which: str, all_episodes: list[int], cfg: FitConfig | None, dataset: Path | None = None
+) -> list[int]:
     if which == "all":
         return all_episodes
     if which in ("train", "val"):
         if cfg is None:
             raise ConfigError(f"--episodes {which} needs a run directory (a bare checkpoint has no split)")
+        if dataset is not None and not same_dataset(Path(dataset), Path(cfg.dataset)):
+            raise ConfigError(
+                f"--episodes {which} is the run's split of {cfg.dataset}, not of {dataset}; "
+                "on another dataset pass --episodes all or episode indices"
+            )
         chosen = cfg.val_episodes_list if which == "val" else cfg.train_episodes_list
         if not chosen:
             raise ConfigError("the run holds out no episodes; use --episodes train or all")
@@ -52,6 +59,17 @@ def select_episodes(which: str, all_episodes: list[int], cfg: FitConfig | None) 
         return [int(e) for e in which.split(",")]
     except ValueError:
         raise ConfigError(f"--episodes {which!r}: expected val, train, all or comma-separated indices")
+
+
+def same_dataset(a: Path, b: Path) -> bool:
+    """The same dataset: one directory, or a copy of it (the run's dataset still there, same layout)."""
+    if a.resolve() == b.resolve():
+        return True
+    if not (b / "meta" / "info.json").is_file():
+        return False
+    from gaze_prep.lerobot_io import LeRobotReader
+
+    return LeRobotReader.open(a).fingerprint()["digest"] == LeRobotReader.open(b).fingerprint()["digest"]
 
 
 @torch.no_grad()
@@ -68,7 +86,7 @@ def measure_overlap(
     info = read_dataset(dataset)
     open_sidecar(gaze, info, policy.cfg)  # refuses a sidecar of another dataset or token grid
     cfg = policy.cfg
-    chosen = select_episodes(episodes, info.episodes, run_config_of(Path(run)))
+    chosen = select_episodes(episodes, info.episodes, run_config_of(Path(run)), Path(dataset))
     spec = ItemSpec(
         str(dataset),
         tuple(chosen),

@@ -183,6 +183,8 @@ def write_report(runs: list[Path], out: Path) -> Path:
         val = [m for m in r["metrics"] if m["split"] == "val"]
         ov = r["overlap"][0] if r["overlap"] else None
         ov_text = f"{ov['mean']:.3f} (k={ov['k']}, chance {ov['chance']:.3f})" if ov else "-"
+        if ov and ov.get("independent"):
+            ov_text += "; vs " + ", ".join(f"{n} {v['mean']:.3f}" for n, v in ov["independent"].items())
         lines.append(
             f"| {r['name']} | {_variant(r['config'])} | {train[-1]['step'] if train else 0} | "
             f"{train[-1]['action_loss']:.4f} | {val[-1]['action_loss']:.4f} | {ov_text} |"
@@ -194,7 +196,8 @@ def write_report(runs: list[Path], out: Path) -> Path:
         "![learning curves](curves.png)",
         "",
         "Training-time KL and overlap are measured against each run's own gaze (flat for a uniform-gaze "
-        "run); the overlap column is against the sidecar given to `gaze-train overlap`.",
+        'run); the overlap column is against the sidecar given to `gaze-train overlap` ("vs": against '
+        "independent sidecars given with `--independent`, gaze the runs were not trained on).",
         "",
     ]
 

@@ -8,7 +8,7 @@ import shutil
 import numpy as np
 import pytest
 import torch
-from helpers import annotate_fixations, edit_info
+from helpers import annotate_fixations, cli, edit_info
 from safetensors.torch import load_file
 from train_helpers import TINY_GRID, tiny_fit, tiny_policy
 from typer.testing import CliRunner
@@ -22,7 +22,7 @@ from gaze_train.errors import ConfigError, GazeMismatchError
 from gaze_train.foveate import foveate
 from gaze_train.losses import gaze_kl
 from gaze_train.model import GazePolicy
-from gaze_train.overlap import measure_overlap
+from gaze_train.overlap import measure_overlap, select_episodes
 from gaze_train.trainer import fit, item_spec
 
 
@@ -379,8 +379,37 @@ def test_fit_cli_config_file_resume_and_overlap(tiny_dataset, sidecar, tmp_path)
     )
     # the CLI prints the overlap measure_overlap computes on the run's held-out episodes
     assert float(last) == pytest.approx(measure_overlap(out, tiny_dataset, sidecar, k=3).mean, abs=1e-6)
+    # an independent source next to the training gaze, stored for the report
+    cli(
+        "annotate",
+        tiny_dataset,
+        "--source",
+        "center",
+        "--patch-grid",
+        TINY_GRID,
+        "--window",
+        "0",
+        "--no-progress",
+    )
+    center = tiny_dataset / "gaze" / "center"
+    ov = "overlap", out, "--dataset", tiny_dataset, "--gaze", sidecar, "--k", 3, "--independent", center
+    assert "(independent)" in train_cli(*ov).stdout
+    stored = json.loads((out / "overlap-k3.json").read_text())
+    assert stored["gaze"] == str(sidecar)
+    assert stored["independent"]["center"]["mean"] == pytest.approx(
+        measure_overlap(out, tiny_dataset, center, k=3).mean
+    )
     config.write_text(json.dumps({"batch_sise": 8}))
     assert "unknown field(s) batch_sise" in train_cli(*args, expect=2).stderr
+
+
+def test_overlap_split_of_the_run_is_refused_on_another_dataset(tiny_dataset, tmp_path):
+    cfg = tiny_fit(tmp_path / "recorded-elsewhere", tmp_path / "run", val_episodes_list=[1])
+    with pytest.raises(ConfigError, match="the run's split of"):
+        select_episodes("val", [0, 1, 2, 3], cfg, tiny_dataset)
+    assert select_episodes("all", [0, 1, 2, 3], cfg, tiny_dataset) == [0, 1, 2, 3]
+    same = tiny_fit(tiny_dataset, tmp_path / "run", val_episodes_list=[1])
+    assert select_episodes("val", [0, 1, 2, 3], same, tiny_dataset) == [1]
 
 
 def test_uniform_gaze_and_foveate_variants_train(tiny_dataset, sidecar, tmp_path):
