@@ -432,7 +432,7 @@ def test_uniform_gaze_and_foveate_variants_train(tiny_dataset, sidecar, tmp_path
 def test_minilm_language_is_frozen_and_not_saved():
     model = tiny_model(language="minilm")
     _, attn = model.encode(torch.rand(2, 2, 3, 16, 16), torch.randn(2, 3), ["pick up the cube", "grab it"])
-    assert attn.shape == (2, 2, TINY_GRID * TINY_GRID)
+    assert attn.shape == (2, 2, 2, TINY_GRID * TINY_GRID)  # per head
     assert not any(k.startswith("language._encoder") for k in model.state_dict())
     assert {k for k in model.state_dict() if k.startswith("language.")} == {
         "language.proj.weight",
@@ -447,7 +447,7 @@ def test_resnet_trunk_loads_local_weights_and_keeps_the_grid(tmp_path):
     torch.save(torchvision.models.resnet18(weights=None).state_dict(), weights)
     model = tiny_model(vision="resnet18", vision_weights=str(weights), patch_px=16)  # 64 px -> layer3 is 4x4
     _, attn = model.encode(torch.rand(2, 2, 3, 64, 64), torch.randn(2, 3), ["pick", "cube"])
-    assert attn.shape == (2, 2, TINY_GRID * TINY_GRID)
+    assert attn.shape == (2, 2, 2, TINY_GRID * TINY_GRID)  # per head
     with pytest.raises(ConfigError, match="no such ResNet-18 weights file"):
         tiny_model(vision="resnet18", vision_weights=str(tmp_path / "missing.pt"))
 
