@@ -77,7 +77,7 @@ def fit(
         str | None,
         typer.Option(
             help="readout | self: S is a language-query readout the head reads views through (readout), "
-            "or the final block's own attention rows from the language tokens to each view (self)."
+            "or the final block's own attention rows from the language tokens to each view (self) (readout)."
         ),
     ] = None,
     kl_heads: Annotated[
