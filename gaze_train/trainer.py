@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from gaze_train.attention import head_mean
 from gaze_train.backbones.base import backbone_module, check_kl_reaches, gaze_loss, gaze_overlap
 from gaze_train.checkpoint import (
     CONFIG,
@@ -64,6 +65,7 @@ def resolve(cfg: FitConfig) -> Run:
         cfg.schedule_steps = cfg.steps
     info = read_dataset(cfg.dataset)
     p = cfg.policy
+    p.per_head = cfg.kl_heads == "each"  # lerobot backbones return per-head S only when asked
     if p.backbone != "lean":  # a lerobot VLA fixes its own token grid and geometry
         backbone_module(p.backbone).prepare_config(p)
     sidecar = open_sidecar(cfg.gaze, info, p) if cfg.uses_sidecar else None
@@ -162,14 +164,16 @@ def step_losses(policy, batch: dict, cfg: FitConfig, lam: float, autocast) -> di
     if cfg.foveate:
         images = foveate(images, batch["gaze"], batch["gaze_valid"], cfg.policy.grid, cfg.foveate_sigma)
     with autocast():
-        action_loss, attn = policy(
+        action_loss, heads = policy(
             images, batch["state"], batch["task"], batch["action"], batch["action_is_pad"]
         )
+    attn = head_mean(heads)  # [B, V, H, N] per head -> [B, V, N]
     out = {"action_loss": action_loss, "loss": action_loss}
     if "gaze" in batch:
         valid = batch["gaze_valid"]
-        # gaze_loss is losses.gaze_kl, also for per-head attention [B, V, H, N] (lerobot backbones)
-        kl = gaze_loss(batch["gaze"], attn if lam > 0 else attn.detach(), valid)
+        # gaze_loss is losses.gaze_kl; per-head attention [B, V, H, N] counts every head as its own view
+        regularised = heads if cfg.kl_heads == "each" else attn
+        kl = gaze_loss(batch["gaze"], regularised if lam > 0 else regularised.detach(), valid)
         out["kl"] = kl
         out["overlap"] = gaze_overlap(batch["gaze"], attn, valid, cfg.overlap_k)
         if lam > 0:

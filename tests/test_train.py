@@ -8,7 +8,7 @@ import shutil
 import numpy as np
 import pytest
 import torch
-from helpers import annotate_fixations, edit_info
+from helpers import annotate_fixations, cli, edit_info
 from safetensors.torch import load_file
 from train_helpers import TINY_GRID, tiny_fit, tiny_policy
 from typer.testing import CliRunner
@@ -22,7 +22,7 @@ from gaze_train.errors import ConfigError, GazeMismatchError
 from gaze_train.foveate import foveate
 from gaze_train.losses import gaze_kl
 from gaze_train.model import GazePolicy
-from gaze_train.overlap import measure_overlap
+from gaze_train.overlap import measure_overlap, select_episodes
 from gaze_train.trainer import fit, item_spec
 
 
@@ -124,14 +124,15 @@ def tiny_model(**changes) -> GazePolicy:
 
 
 @pytest.mark.parametrize("layers", ["last", "mean"])
-def test_kl_gradient_reaches_language_query_and_keys(layers):
+@pytest.mark.parametrize("heads", ["mean", "each"])
+def test_kl_gradient_reaches_language_query_and_keys(layers, heads):
     model = tiny_model(attention_layers=layers)
     images, state = torch.rand(3, 2, 3, 16, 16), torch.randn(3, 3)
     _, attn = model.encode(images, state, ["pick cube", "pick", "cube cube"])
-    assert attn.shape == (3, 2, TINY_GRID * TINY_GRID)
-    assert torch.allclose(attn.sum(-1), torch.ones(3, 2), atol=1e-5)
+    assert attn.shape == (3, 2, 2, TINY_GRID * TINY_GRID)  # per head
+    assert torch.allclose(attn.sum(-1), torch.ones(3, 2, 2), atol=1e-5)
     gaze = torch.softmax(torch.randn(3, 2, TINY_GRID * TINY_GRID), -1)
-    gaze_kl(gaze, attn, torch.ones(3, 2, dtype=torch.bool)).backward()
+    gaze_kl(gaze, attn if heads == "each" else attn.mean(2), torch.ones(3, 2, dtype=torch.bool)).backward()
     d = model.cfg.dim
     for q in model.q_lang:
         assert q.weight.grad is not None and q.weight.grad.abs().sum() > 0
@@ -142,13 +143,53 @@ def test_kl_gradient_reaches_language_query_and_keys(layers):
     assert model.value.weight.grad is None
 
 
-def test_attention_drives_the_action_pathway():
-    """Changing S alone (through Q_lang) changes the actions: S is not a side branch."""
-    model = tiny_model().eval()
+@pytest.mark.parametrize("layers", ["last", "mean"])
+def test_self_attention_kl_reaches_the_blocks_own_queries_and_keys(layers):
+    model = tiny_model(attention="self", attention_layers=layers)
+    assert not hasattr(model, "q_lang") and not hasattr(model, "value")  # no readout in this form
+    images, state = torch.rand(3, 2, 3, 16, 16), torch.randn(3, 3)
+    tasks = ["pick cube", "pick", "cube cube"]
+    _, attn = model.encode(images, state, tasks)
+    assert attn.shape == (3, 2, 2, TINY_GRID * TINY_GRID)
+    assert torch.allclose(attn.sum(-1), torch.ones(3, 2, 2), atol=1e-5)
+    gaze = torch.softmax(torch.randn(3, 2, TINY_GRID * TINY_GRID), -1)
+    gaze_kl(gaze, attn, torch.ones(3, 2, dtype=torch.bool)).backward()
+    d, last = model.cfg.dim, model.blocks[-1]
+    g = last.qkv.weight.grad
+    assert g[:d].abs().sum() > 0 and g[d : 2 * d].abs().sum() > 0  # the final block's queries and keys
+    assert g[2 * d :].abs().sum() == 0  # not its values: S is its attention pattern, not what it mixes
+    assert all(p.grad is None for p in [*last.proj.parameters(), *last.mlp.parameters()])
+    assert all(p.grad is None for p in model.head.parameters())
+    # S is the block's real attention: its softmax over all tokens, restricted to a view, renormalised
+    model.zero_grad()
+    with torch.no_grad():
+        captured = {}
+        last.register_forward_hook(lambda m, inp, out: captured.update(q=out[2], k=out[3]))
+        _, attn = model.encode(images, state, tasks)
+        lang, keep = model.language(tasks)
+        n_lang = lang.shape[1]
+        q, k = captured["q"], captured["k"]
+        full = torch.softmax(q @ k.transpose(-2, -1) / q.shape[-1] ** 0.5, -1)  # [B, H, T, T]
+        n = TINY_GRID * TINY_GRID
+        view1 = full[:, :, :n_lang, n_lang + 1 + n : n_lang + 1 + 2 * n]  # language rows -> view 1
+        view1 = view1 / view1.sum(-1, keepdim=True)
+        w = keep.float()[:, None, :, None]
+        expected = (view1 * w).sum(2) / w.sum(2)
+    if layers == "last":
+        assert torch.allclose(attn[:, 1], expected, atol=1e-5)
+
+
+@pytest.mark.parametrize("attention", ["readout", "self"])
+def test_attention_drives_the_action_pathway(attention):
+    """Changing S alone changes the actions: S is not a side branch."""
+    model = tiny_model(attention=attention).eval()
     images, state = torch.rand(2, 2, 3, 16, 16), torch.randn(2, 3)
     before, attn_before = model.predict_chunk(images, state, ["pick cube"] * 2)
     with torch.no_grad():
-        model.q_lang[0].weight.mul_(-5.0)
+        if attention == "readout":
+            model.q_lang[0].weight.mul_(-5.0)
+        else:  # the final block's query rows
+            model.blocks[-1].qkv.weight[: model.cfg.dim].mul_(-5.0)
     after, attn_after = model.predict_chunk(images, state, ["pick cube"] * 2)
     assert not torch.allclose(attn_before, attn_after)
     assert not torch.allclose(before, after)
@@ -252,13 +293,20 @@ def test_tiny_policy_overfits_tiny_dataset(tiny_dataset, tmp_path):
     assert list((run / "logs").rglob("events.out.tfevents.*"))  # TensorBoard
 
 
-def test_gaze_kl_raises_topk_overlap(tiny_dataset, sidecar, tmp_path):
+@pytest.mark.parametrize(("attention", "kl_heads"), [("readout", "mean"), ("self", "each")])
+def test_gaze_kl_raises_topk_overlap(tiny_dataset, sidecar, tmp_path, attention, kl_heads):
     overlaps = {}
     for lam in (0.0, 1.0):
-        run = fit(
-            tiny_fit(tiny_dataset, tmp_path / f"run-{lam}", str(sidecar), lambda_=lam, steps=60),
-            progress=False,
+        cfg = tiny_fit(
+            tiny_dataset,
+            tmp_path / f"run-{lam}",
+            str(sidecar),
+            lambda_=lam,
+            steps=60,
+            kl_heads=kl_heads,
+            policy={"attention": attention},
         )
+        run = fit(cfg, progress=False)
         overlaps[lam] = measure_overlap(run, tiny_dataset, sidecar, k=2, episodes="val").mean
         logged = metrics(run)
         assert {"kl", "overlap", "action_loss"} <= set(logged[-1])
@@ -331,8 +379,37 @@ def test_fit_cli_config_file_resume_and_overlap(tiny_dataset, sidecar, tmp_path)
     )
     # the CLI prints the overlap measure_overlap computes on the run's held-out episodes
     assert float(last) == pytest.approx(measure_overlap(out, tiny_dataset, sidecar, k=3).mean, abs=1e-6)
+    # an independent source next to the training gaze, stored for the report
+    cli(
+        "annotate",
+        tiny_dataset,
+        "--source",
+        "center",
+        "--patch-grid",
+        TINY_GRID,
+        "--window",
+        "0",
+        "--no-progress",
+    )
+    center = tiny_dataset / "gaze" / "center"
+    ov = "overlap", out, "--dataset", tiny_dataset, "--gaze", sidecar, "--k", 3, "--independent", center
+    assert "(independent)" in train_cli(*ov).stdout
+    stored = json.loads((out / "overlap-k3.json").read_text())
+    assert stored["gaze"] == str(sidecar)
+    assert stored["independent"]["center"]["mean"] == pytest.approx(
+        measure_overlap(out, tiny_dataset, center, k=3).mean
+    )
     config.write_text(json.dumps({"batch_sise": 8}))
     assert "unknown field(s) batch_sise" in train_cli(*args, expect=2).stderr
+
+
+def test_overlap_split_of_the_run_is_refused_on_another_dataset(tiny_dataset, tmp_path):
+    cfg = tiny_fit(tmp_path / "recorded-elsewhere", tmp_path / "run", val_episodes_list=[1])
+    with pytest.raises(ConfigError, match="the run's split of"):
+        select_episodes("val", [0, 1, 2, 3], cfg, tiny_dataset)
+    assert select_episodes("all", [0, 1, 2, 3], cfg, tiny_dataset) == [0, 1, 2, 3]
+    same = tiny_fit(tiny_dataset, tmp_path / "run", val_episodes_list=[1])
+    assert select_episodes("val", [0, 1, 2, 3], same, tiny_dataset) == [1]
 
 
 def test_uniform_gaze_and_foveate_variants_train(tiny_dataset, sidecar, tmp_path):
@@ -355,7 +432,7 @@ def test_uniform_gaze_and_foveate_variants_train(tiny_dataset, sidecar, tmp_path
 def test_minilm_language_is_frozen_and_not_saved():
     model = tiny_model(language="minilm")
     _, attn = model.encode(torch.rand(2, 2, 3, 16, 16), torch.randn(2, 3), ["pick up the cube", "grab it"])
-    assert attn.shape == (2, 2, TINY_GRID * TINY_GRID)
+    assert attn.shape == (2, 2, 2, TINY_GRID * TINY_GRID)  # per head
     assert not any(k.startswith("language._encoder") for k in model.state_dict())
     assert {k for k in model.state_dict() if k.startswith("language.")} == {
         "language.proj.weight",
@@ -370,7 +447,7 @@ def test_resnet_trunk_loads_local_weights_and_keeps_the_grid(tmp_path):
     torch.save(torchvision.models.resnet18(weights=None).state_dict(), weights)
     model = tiny_model(vision="resnet18", vision_weights=str(weights), patch_px=16)  # 64 px -> layer3 is 4x4
     _, attn = model.encode(torch.rand(2, 2, 3, 64, 64), torch.randn(2, 3), ["pick", "cube"])
-    assert attn.shape == (2, 2, TINY_GRID * TINY_GRID)
+    assert attn.shape == (2, 2, 2, TINY_GRID * TINY_GRID)  # per head
     with pytest.raises(ConfigError, match="no such ResNet-18 weights file"):
         tiny_model(vision="resnet18", vision_weights=str(tmp_path / "missing.pt"))
 
