@@ -15,15 +15,19 @@ import sys
 
 PARENT_ENV = "GAZE_PREP_MAIN_PID"
 PR_SET_PDEATHSIG = 1
+_hooked = False
 
 
 def mark_main_process() -> None:
     """Called by the main process before it starts workers: children learn its pid from the environment
     (spawned workers) or from the after-fork hook (forked helpers such as datatrove's manager)."""
+    global _hooked
     os.environ[PARENT_ENV] = str(os.getpid())
-    import multiprocess.util
+    if not _hooked:
+        import multiprocess.util
 
-    multiprocess.util.register_after_fork(mark_main_process, lambda _: die_with_parent())
+        multiprocess.util.register_after_fork(mark_main_process, lambda _: die_with_parent())
+        _hooked = True
 
 
 def die_with_parent() -> None:

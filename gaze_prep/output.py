@@ -57,12 +57,21 @@ HINTS = {
 }
 
 
+FULL_OR_READ_ONLY = (errno.ENOSPC, errno.EDQUOT, errno.EROFS)
+
+
 @contextlib.contextmanager
 def output_errors(out: Path) -> Iterator[None]:
+    """OSErrors about the output (its path, or a full / read-only file system) -> one line; any other
+    OSError (reading an input, a bug) passes through unchanged."""
     try:
         yield
     except OSError as exc:
-        raise OutputError(describe_os_error(out, exc)) from exc
+        name = exc.filename
+        inside = name is not None and Path(os.path.abspath(name)).is_relative_to(os.path.abspath(out))
+        if inside or exc.errno in FULL_OR_READ_ONLY:
+            raise OutputError(describe_os_error(out, exc)) from exc
+        raise
 
 
 def describe_os_error(out: Path, exc: OSError) -> str:

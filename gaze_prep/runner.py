@@ -269,6 +269,17 @@ class AnnotateShard(_JobStep):
 
     def run(self, data=None, rank: int = 0, world_size: int = 1):
         die_with_parent()  # a pool worker must not outlive the annotate process (kill -9 of it alone)
+        try:
+            self._run(rank, world_size)
+        except OSError:
+            # The output cannot be written (full disk, read-only...): run_job reports it in one line.
+            # datatrove's task logger would print the traceback on the console first; drop its sinks.
+            from loguru import logger
+
+            logger.remove()
+            raise
+
+    def _run(self, rank: int, world_size: int) -> None:
         job = self.load_job()
         out = Path(job["out"])
         if self.job_file not in _WORKER_STATE:  # once per process: pool workers serve many tasks
@@ -372,7 +383,13 @@ def _quiet_datatrove() -> None:
     from loguru import logger
 
     logger.remove()
-    logger.add(sys.stderr, level="WARNING")
+    # A task's exception is re-raised to run_job, which reports it (one line for OSError, a traceback
+    # for a bug): datatrove's own ERROR record of it would print the traceback a second time.
+    logger.add(
+        sys.stderr,
+        level="WARNING",
+        filter=lambda record: not (record["name"] == "datatrove.executor.base" and record["exception"]),
+    )
 
 
 def _executor(

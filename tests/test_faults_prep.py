@@ -222,25 +222,27 @@ def alive(pid: int) -> bool:
 
 def test_workers_die_when_only_the_main_process_is_killed(lingzu):
     command = [sys.executable, "-m", "gaze_prep.cli", "annotate", str(lingzu), "--source", "saliency"]
-    command += ["--workers", "2", "--no-progress"]
+    command += ["--episodes", "0:2", "--no-progress"]
     out = lingzu / "gaze" / "saliency"
     env = {**os.environ, "HF_HUB_OFFLINE": "1"}
-    proc = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
-    deadline = time.time() + 240
-    while time.time() < deadline and not list((out / ".work" / "episodes").glob("*.npz")):
+    proc = subprocess.Popen(
+        [*command, "--workers", "2"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env
+    )
+    deadline, workers = time.time() + 240, set()
+    while time.time() < deadline and len(workers) < 2:  # wait for the two pool workers
         assert proc.poll() is None, proc.stderr.read().decode()
-        time.sleep(0.02)
-    workers = descendants(proc.pid)
-    assert len(workers) >= 2  # the pool (and datatrove's manager)
+        workers = {p for p in descendants(proc.pid) if "spawn_main" in Path(f"/proc/{p}/cmdline").read_text()}
+        time.sleep(0.05)
+    time.sleep(1.0)  # let them start on their episodes
+    everything = descendants(proc.pid)  # the workers, datatrove's manager, the resource tracker
     os.kill(proc.pid, signal.SIGKILL)  # the main process only, not its group
     proc.wait()
     deadline = time.time() + 20
-    while time.time() < deadline and any(alive(p) for p in workers):
+    while time.time() < deadline and any(alive(p) for p in everything):
         time.sleep(0.1)
-    assert not [p for p in workers if alive(p)], "orphaned workers outlived the main process"
-    assert len(list((out / ".work" / "episodes").glob("*.npz"))) < 5
-    cli(*command[3:])  # the same command resumes
-    cli(*command[3:], "--name", "reference", "--workers", "1")
+    assert not [p for p in everything if alive(p)], "processes outlived the killed main process"
+    cli(*command[3:])  # the same command resumes (the dead process's lock went with it)
+    cli(*command[3:], "--name", "reference")
     resumed, reference = arrays(out), arrays(lingzu / "gaze" / "reference")
     assert all(np.array_equal(resumed[k], reference[k]) for k in ("patches", "valid"))
 

@@ -18,7 +18,7 @@ from typer.testing import CliRunner
 
 from gaze_prep.errors import SidecarError
 from gaze_prep.sidecar import GazeSidecar, validate
-from gaze_train.checkpoint import resolve_checkpoint
+from gaze_train.checkpoint import load_policy, resolve_checkpoint
 from gaze_train.cli import app
 from gaze_train.errors import RunError
 from gaze_train.trainer import fit
@@ -167,3 +167,38 @@ def test_extending_a_run_is_exact_and_logs_each_step_once(tiny_dataset, tmp_path
     steps = metric_steps(parted)
     assert len(steps) == len(set(steps)), steps  # no row twice
     assert [s for s in steps if s[1] == "train"] == [s for s in metric_steps(whole) if s[1] == "train"]
+
+
+# --- item 7: damaged checkpoints -----------------------------------------------------------------------
+
+
+def test_damaged_checkpoints_are_refused_in_one_line(tiny_dataset, sidecar, tmp_path):
+    from safetensors.torch import save_file
+
+    run = fit(tiny_fit(tiny_dataset, tmp_path / "run", steps=2, val_episodes=0), progress=False)
+    ckpt = resolve_checkpoint(run)
+    weights_file = ckpt / "model.safetensors"
+    good = weights_file.read_bytes()
+    load_policy(run)  # intact: loads
+    # a few bytes flipped inside the tensor data: still a valid safetensors file, NaN-free or not
+    damaged = bytearray(good)
+    damaged[-64:-56] = b"\xff" * 8
+    weights_file.write_bytes(bytes(damaged))
+    with pytest.raises(RunError, match="checksum mismatch"):
+        load_policy(run)
+    args = ["overlap", run, "--dataset", tiny_dataset, "--gaze", sidecar]
+    assert "checksum mismatch" in one_line(train_cli(*args, expect=2))
+    with pytest.raises(RunError, match="checksum mismatch"):
+        fit(tiny_fit(tiny_dataset, run, steps=4, val_episodes=0), resume=True, progress=False)
+    # checkpoints from before checksums: a truncated file and NaN weights are still refused
+    (ckpt / "checksums.json").unlink()
+    weights_file.write_bytes(good[: len(good) // 2])
+    with pytest.raises(RunError, match="not a readable safetensors file"):
+        load_policy(run)
+    weights_file.write_bytes(good)
+    tensors = load_file(weights_file)
+    name = next(k for k, v in tensors.items() if v.is_floating_point())
+    tensors[name] = torch.full_like(tensors[name], float("nan"))
+    save_file(tensors, weights_file)
+    with pytest.raises(RunError, match=f"weight {name} holds NaN"):
+        load_policy(run)
