@@ -98,16 +98,15 @@ def fit(
     from gaze_train.checkpoint import load_run_config
     from gaze_train.config import FitConfig
     from gaze_train.errors import ConfigError
+    from gaze_train.resume import with_config_file
     from gaze_train.trainer import fit as run_fit
 
     if resume:  # the run's own settings; only the flags given below change them
         if output is None:
             raise ConfigError("--resume needs --output RUN_DIR: the run directory to continue")
-        if config is not None:
-            raise ConfigError(
-                "--resume uses the run's own config.json; change settings with flags, not --config"
-            )
         cfg = load_run_config(output)
+        if config is not None:  # the fields the file sets count as changes, like flags
+            cfg = with_config_file(cfg, config)
     else:
         cfg = FitConfig.load(config) if config else FitConfig()
     if not (resume and _same_path(cfg.dataset, dataset)):

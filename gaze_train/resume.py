@@ -63,6 +63,19 @@ def resumed_config(saved: FitConfig, wanted: FitConfig, run_dir: Path) -> tuple[
     return merged, changes
 
 
+def with_config_file(saved: FitConfig, path: Path) -> FitConfig:
+    """`saved` with the fields a `--config` file sets (and only those) replaced."""
+    fields = FitConfig.load(path).to_dict()  # validates the file: unknown fields, JSON errors
+    given = json.loads(Path(path).read_text())
+    merged = saved.to_dict()
+    for key, value in given.items():
+        if key == "policy":
+            merged["policy"] = {**merged["policy"], **{k: fields["policy"][k] for k in value}}
+        else:
+            merged[key] = fields[key if key != "lambda_" else "lambda"]
+    return FitConfig.from_dict(merged, str(path))
+
+
 def trim_metrics(path: Path, step: int) -> None:
     """Drop the rows logged after `step` (the checkpoint a run resumes from): the resumed run logs
     those steps again, and report/TensorBoard readers must not see them twice."""
