@@ -8,7 +8,7 @@ BIN     := $(VENV)/bin
 PYTHON312 ?= $(shell for p in python3.12 "$$(pyenv root 2>/dev/null)/versions/3.12.1/bin/python3.12" \
 	$$(ls -d "$$(pyenv root 2>/dev/null)"/versions/3.12*/bin/python3.12 2>/dev/null); do \
 	"$$p" -c 'import sys; assert sys.version_info[:2] == (3, 12)' 2>/dev/null && { command -v "$$p" || echo "$$p"; } && break; done)
-EXTRAS  ?= dev,libero,minilm
+EXTRAS  ?= dev,libero,minilm,ray
 export UV_PYTHON_DOWNLOADS := never
 
 # make prep knobs

@@ -162,7 +162,12 @@ def annotate(
     if summary.already_complete:
         typer.echo(f"already complete: {summary.out} (same settings; --overwrite recomputes it)")
     elif summary.submitted:
-        typer.echo(f"submitted to SLURM; the sidecar appears at {summary.out} when the consolidate job ends")
+        annotate_job, consolidate_job = summary.job_ids
+        typer.echo(
+            f"submitted to SLURM: array job {annotate_job}, then consolidation job {consolidate_job}; the "
+            f"sidecar appears at {summary.out} when that ends (logs: {summary.out}/.work/datatrove); "
+            "if a job fails, rerun the same command: finished episodes are kept"
+        )
     else:
         rate = summary.frames / summary.seconds if summary.seconds else 0.0
         typer.echo(

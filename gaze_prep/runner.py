@@ -14,7 +14,9 @@ produces the same arrays as an uninterrupted one.
 from __future__ import annotations
 
 import json
+import os
 import shutil
+import sys
 import threading
 import time
 from dataclasses import asdict, dataclass, field
@@ -309,7 +311,22 @@ class ConsolidateStep(_JobStep):
     name = "gaze consolidate"
 
     def run(self, data=None, rank: int = 0, world_size: int = 1):
-        _consolidate_from_job(self.load_job())
+        job = self.load_job()
+        out = Path(job["out"])
+        # The same rule as a local run: without --skip-errors a failed or unfinished episode means no
+        # sidecar. Raising fails this job, and the message lands in its Slurm log.
+        errors = sorted(out.glob(f"{WORK}/episodes/*.error.txt"))
+        if errors and not job["settings"]["skip_errors"]:
+            raise EpisodeErrorSummary(
+                f"{errors[0].read_text().strip()} (and {len(errors) - 1} more); no sidecar was written; "
+                "fix it or pass --skip-errors, then rerun the same command"
+            )
+        missing = [
+            i for i in job["todo"] if not staged_path(out, i).exists() and not error_path(out, i).exists()
+        ]
+        if missing:
+            raise GazePrepError(f"{out}: episodes {missing[:5]} were not annotated; rerun the same command")
+        _consolidate_from_job(job)
 
 
 def _consolidate_from_job(job: dict[str, Any]) -> dict[str, Any]:
@@ -357,13 +374,12 @@ class RunSummary:
     already_complete: bool = False
     errors: list[str] = field(default_factory=list)
     submitted: bool = False
+    job_ids: list[str] = field(default_factory=list)  # SLURM: the array job, then consolidation
 
 
 def _quiet_datatrove() -> None:
     """datatrove logs every task at INFO on stderr; keep warnings and errors only (all of it stays in the
     task logs under .work/datatrove while the job runs)."""
-    import sys
-
     from loguru import logger
 
     logger.remove()
@@ -404,15 +420,11 @@ def _executor(
     if kind == "slurm":
         from datatrove.executor import SlurmPipelineExecutor
 
-        if "partition" not in options:
-            raise GazePrepError(
-                "--executor slurm needs --executor-option partition=NAME (and optionally "
-                "time=HH:MM:SS, cpus_per_task=N, mem_per_cpu_gb=N, qos=..., venv_path=...)"
-            )
-        kwargs: dict[str, Any] = {"time": "04:00:00", **options}
-        for key in ("cpus_per_task", "mem_per_cpu_gb", "max_array_launch_parallel"):
-            if key in kwargs:
-                kwargs[key] = int(kwargs[key])
+        kwargs: dict[str, Any] = {"time": "04:00:00", **options, **check_executor_options(kind, options)}
+        if not {"venv_path", "condaenv", "env_command"} & set(kwargs) and sys.prefix != sys.base_prefix:
+            # The job script runs datatrove's `launch_pickled_pipeline`, which lives in this environment's
+            # bin/; sbatch exports our PATH only if the user had activated it. Activate it explicitly.
+            kwargs["venv_path"] = str(Path(sys.prefix) / "bin" / "activate")
         return SlurmPipelineExecutor(
             pipeline=steps,
             tasks=tasks,
@@ -424,19 +436,137 @@ def _executor(
             **kwargs,
         )
     if kind == "ray":
+        return _ray_executor(steps, tasks, workers, logging_dir, depends, options)
+    raise GazePrepError(f"--executor {kind!r}: use local, slurm or ray")
+
+
+RAY_OPTIONS = ("address", "cpus_per_task", "mem_per_cpu_gb")
+SLURM_OPTIONS = (
+    "partition",
+    "time",
+    "cpus_per_task",
+    "mem_per_cpu_gb",
+    "qos",
+    "venv_path",
+    "condaenv",
+    "env_command",
+    "max_array_launch_parallel",
+)
+
+
+def check_executor_options(kind: str, options: dict[str, str]) -> dict[str, Any]:
+    """Refuse unknown or malformed `--executor-option`s before anything is written; the numeric ones
+    come back converted."""
+    if kind == "local":
+        if options:
+            raise GazePrepError("--executor-option: the local executor takes none (use --workers)")
+        return {}
+    if kind not in ("ray", "slurm"):
+        raise GazePrepError(f"--executor {kind!r}: use local, slurm or ray")
+    allowed = RAY_OPTIONS if kind == "ray" else SLURM_OPTIONS
+    unknown = sorted(set(options) - set(allowed))
+    if unknown:
+        raise GazePrepError(f"--executor-option {unknown[0]}: {kind} takes {', '.join(allowed)}")
+    if kind == "slurm" and "partition" not in options:
+        raise GazePrepError(
+            "--executor slurm needs --executor-option partition=NAME (and optionally "
+            "time=HH:MM:SS, cpus_per_task=N, mem_per_cpu_gb=N, qos=..., venv_path=...)"
+        )
+    numbers: dict[str, Any] = {}
+    for key, number in (("cpus_per_task", int), ("mem_per_cpu_gb", float if kind == "ray" else int)):
+        if key in options:
+            try:
+                numbers[key] = number(options[key])
+            except ValueError:
+                raise GazePrepError(f"--executor-option {key}={options[key]!r}: not a {number.__name__}")
+            if numbers[key] <= 0:
+                raise GazePrepError(f"--executor-option {key}={options[key]!r}: must be > 0")
+    if "max_array_launch_parallel" in options:
+        numbers["max_array_launch_parallel"] = options["max_array_launch_parallel"].lower() in (
+            "1",
+            "true",
+            "yes",
+        )
+    return numbers
+
+
+def _ray_executor(steps: list, tasks: int, workers: int, logging_dir: Path, depends, options: dict[str, str]):
+    """datatrove's Ray executor on a cluster this process is connected to.
+
+    datatrove expects `ray.init()` to have been called. We connect to `address=` (or `$RAY_ADDRESS`), or
+    else start a local instance with `workers` CPUs; a local instance is ours, so it is shut down when the
+    job ends instead of leaving Ray's daemons behind. Workers reach the dataset and the output through
+    the paths in `.work/job.json`, so on a multi-node cluster both must be on a shared filesystem.
+    """
+    try:
+        import ray
+        from datatrove.executor.ray import RayPipelineExecutor
+    except ImportError as exc:
+        raise GazePrepError(f"--executor ray needs Ray: install gaze-vla[ray] (`make install` does): {exc}")
+    resources = check_executor_options("ray", options)
+
+    class OwnedRayExecutor(RayPipelineExecutor):
+        # Defined here because ray is optional; cloudpickle sends the class to the workers by value.
+        owns_cluster = False
+
+        def run(self):
+            try:
+                super().run()
+            finally:
+                if self.owns_cluster and ray.is_initialized():
+                    ray.shutdown()
+
+    owns_cluster = False
+    if not ray.is_initialized():
+        address = options.get("address") or os.environ.get("RAY_ADDRESS")
         try:
-            from datatrove.executor.ray import RayPipelineExecutor
-        except ImportError as exc:
-            raise GazePrepError(f"--executor ray needs ray installed (pip install 'ray[default]'): {exc}")
-        return RayPipelineExecutor(
+            if address:
+                ray.init(address=address, log_to_driver=False, logging_level="warning")
+            else:
+                _start_local_ray(ray, workers)
+                owns_cluster = True
+        except Exception as exc:  # ray raises bare Exception for a node that did not come up
+            where = f"at {address}" if address else "locally"
+            raise GazePrepError(
+                f"--executor ray: could not start or reach a Ray cluster {where}: {exc}; start one with "
+                "`ray start --head` and pass --executor-option address=HOST:PORT"
+            )
+    from loguru import logger
+
+    if owns_cluster:  # datatrove warns that the logs need a shared filesystem: one machine shares it
+        logger.disable("datatrove.executor.ray")
+    try:
+        executor = OwnedRayExecutor(
             pipeline=steps,
             tasks=tasks,
             workers=workers,
             logging_dir=str(logging_dir),
             skip_completed=False,
             depends=depends,
+            **resources,
         )
-    raise GazePrepError(f"--executor {kind!r}: use local, slurm or ray")
+    finally:
+        logger.enable("datatrove.executor.ray")
+    executor.owns_cluster = owns_cluster
+    return executor
+
+
+def _start_local_ray(ray, cpus: int, attempts: int = 2) -> None:
+    """A local Ray instance with `cpus` CPUs.
+
+    Ray's raylet gives its Python agents 15 s to report their ports and aborts the node when they are
+    slower, which happens on a loaded machine (seen here: 16 s at load 14 on 2 cores). Its
+    `agent_register_timeout_ms` setting lengthens that wait; a second attempt covers the rest.
+    """
+    os.environ.setdefault("RAY_agent_register_timeout_ms", "120000")  # read by the raylet we start
+    for attempt in range(attempts):
+        try:
+            ray.init(num_cpus=cpus, include_dashboard=False, log_to_driver=False, logging_level="warning")
+            return
+        except Exception:
+            ray.shutdown()
+            if attempt == attempts - 1:
+                raise
 
 
 def _identity(manifest: dict[str, Any]) -> str:
@@ -508,10 +638,13 @@ def run_job(
     """Run a planned job to a complete sidecar (or submit it, for SLURM)."""
     start = time.perf_counter()
     out = job.out
+    check_executor_options(executor, executor_options or {})
     if not prepare_output(job, overwrite):
         return RunSummary(out, len(job.selected), 0, job.frames_selected(), 0.0, already_complete=True)
     todo = [i for i in job.selected if i not in job.preflight_errors]
     tasks = max(1, min(len(todo), max(workers, 1) * 4))  # several tasks per worker balance uneven episodes
+    if executor == "ray":  # each Ray task is a fresh actor process (5-15 s to start here): one per worker
+        tasks = max(1, min(len(todo), max(workers, 1)))
     logging_dir = out / WORK / "datatrove"
     shard = AnnotateShard(str(job.job_file))
     if executor == "slurm":
@@ -529,7 +662,8 @@ def run_job(
         )
         _quiet_datatrove()
         final.run()
-        return RunSummary(out, 0, 0, 0, time.perf_counter() - start, submitted=True)
+        jobs = [str(annotate.job_id), str(final.job_id)]
+        return RunSummary(out, 0, 0, 0, time.perf_counter() - start, submitted=True, job_ids=jobs)
 
     runner = _executor(executor, [shard], tasks, workers, logging_dir, options=executor_options)
     _quiet_datatrove()
