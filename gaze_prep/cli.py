@@ -165,7 +165,7 @@ def annotate(
         annotate_job, consolidate_job = summary.job_ids
         typer.echo(
             f"submitted to SLURM: array job {annotate_job}, then consolidation job {consolidate_job}; the "
-            f"sidecar appears at {summary.out} when that ends (logs: {summary.out}/.work/datatrove); "
+            f"sidecar appears at {summary.out} when that ends (logs: {summary.out}/.slurm); "
             "if a job fails, rerun the same command: finished episodes are kept"
         )
     else:

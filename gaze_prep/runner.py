@@ -441,6 +441,7 @@ def _executor(
 
 
 RAY_OPTIONS = ("address", "cpus_per_task", "mem_per_cpu_gb")
+SLURM_LOGS = ".slurm"  # job scripts, Slurm logs and datatrove stats of `--executor slurm`, kept
 SLURM_OPTIONS = (
     "partition",
     "time",
@@ -648,15 +649,18 @@ def run_job(
     logging_dir = out / WORK / "datatrove"
     shard = AnnotateShard(str(job.job_file))
     if executor == "slurm":
+        # Not under .work/: consolidation removes .work/ while Slurm still writes the jobs' logs and
+        # datatrove's stats, and these logs are the only record of a batch job.
+        slurm_logs = out / SLURM_LOGS
         annotate = _executor(
-            "slurm", [shard], tasks, workers, logging_dir / "annotate", options=executor_options
+            "slurm", [shard], tasks, workers, slurm_logs / "annotate", options=executor_options
         )
         final = _executor(
             "slurm",
             [ConsolidateStep(str(job.job_file))],
             1,
             1,
-            logging_dir / "consolidate",
+            slurm_logs / "consolidate",
             depends=annotate,
             options=executor_options,
         )

@@ -15,12 +15,12 @@ import subprocess
 import time
 from pathlib import Path
 
-DAEMONS = ("munged", "slurmctld", "slurmd", "slurmstepd", "sbatch", "squeue", "sacct")
+DAEMONS = ("munged", "slurmctld", "slurmd", "slurmstepd", "sbatch", "squeue", "scontrol")
 
 
 def missing() -> str | None:
     """Why a cluster cannot start here, or None."""
-    absent = [d for d in DAEMONS[:-1] if shutil.which(d) is None and not Path(f"/usr/sbin/{d}").exists()]
+    absent = [d for d in DAEMONS if shutil.which(d) is None and not Path(f"/usr/sbin/{d}").exists()]
     if absent:
         return f"Slurm/munge not installed ({', '.join(absent)} missing): run `make system-deps` as root on Debian"
     if os.geteuid() != 0:
@@ -153,17 +153,17 @@ PartitionName={self.partition} Nodes={self.host} Default=YES MaxTime=INFINITE St
             seconds,
         )
 
-    def jobs(self) -> dict[str, str]:
-        """Finished and running jobs as {job id: state}, from slurmctld (no accounting database)."""
+    def jobs(self) -> list[dict[str, str]]:
+        """Every job slurmctld still knows (finished ones for MinJobAge seconds), as scontrol's fields:
+        JobId, ArrayJobId, ArrayTaskId, JobState, Dependency, ExitCode, ..."""
         out = subprocess.run(
             ["scontrol", "show", "job", "-o"], capture_output=True, text=True, env=self.env()
         ).stdout
-        jobs = {}
-        for line in out.splitlines():
-            fields = dict(f.split("=", 1) for f in line.split() if "=" in f)
-            if "JobId" in fields:
-                jobs[fields["JobId"]] = fields.get("JobState", "?")
-        return jobs
+        return [
+            dict(f.split("=", 1) for f in line.split() if "=" in f)
+            for line in out.splitlines()
+            if "JobId=" in line
+        ]
 
     def __exit__(self, *exc) -> None:
         for p in reversed(self.procs):

@@ -6,6 +6,7 @@ connects to it with `--executor-option address=...`.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import signal
@@ -88,14 +89,10 @@ def _start_head(temp_dir: Path, log: Path) -> RayCluster:
 def _stop_head(head: subprocess.Popen) -> None:
     if head.poll() is None:
         head.send_signal(signal.SIGINT)  # `ray start --block` shuts its processes down on Ctrl-C
-        try:
+        with contextlib.suppress(subprocess.TimeoutExpired):
             head.wait(timeout=60)
-        except subprocess.TimeoutExpired:
-            pass
-    try:  # whatever is left of the process group this fixture created
+    with contextlib.suppress(ProcessLookupError):  # what is left of the process group we created
         os.killpg(head.pid, signal.SIGKILL)
-    except ProcessLookupError:
-        pass
     head.wait()
 
 
