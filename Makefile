@@ -38,17 +38,20 @@ DEMO_RUNS     ?= runs/demo
 DEMO_SUITE    ?= robosuite:pick:red,pick:green
 GT            := HF_HUB_OFFLINE=1 $(BIN)/gaze-train
 
-.PHONY: help install system-deps test lint bench prep fit eval demo-data demo
+.PHONY: help install system-deps test test-cluster lint bench prep fit eval demo-data demo
 
 help:  ## list targets
 	@grep -E '^[a-z-]+:.*##' $(MAKEFILE_LIST) | sed 's/:.*## /\t/' | column -t -s $$'\t'
 
-system-deps:  ## FFmpeg shared libraries for torchcodec (Debian, root only; skipped otherwise)
+system-deps:  ## FFmpeg shared libraries for torchcodec; Slurm + munge for the Slurm test (Debian, root only)
 	@if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
 	  dpkg -s libavformat59 >/dev/null 2>&1 || { apt-get update -qq && apt-get install -y -qq --no-install-recommends \
 	    libavcodec59 libavformat59 libavutil57 libswscale6 libswresample4 libavdevice59 libavfilter8 \
 	    libegl1 libegl-mesa0 libgl1-mesa-dri >/dev/null; }; \
-	else echo "system-deps: not root on Debian; install FFmpeg shared libraries yourself for torchcodec"; fi
+	  dpkg -s slurm-wlm munge >/dev/null 2>&1 || { apt-get update -qq && DEBIAN_FRONTEND=noninteractive \
+	    apt-get install -y -qq --no-install-recommends slurm-wlm munge >/dev/null; }; \
+	else echo "system-deps: not root on Debian; install FFmpeg shared libraries yourself for torchcodec" \
+	  "(and slurm-wlm + munge for the Slurm test, which skips without them)"; fi
 
 install: system-deps  ## .venv with Python 3.12 and an editable install (EXTRAS=dev for no simulation)
 	@test -n "$(PYTHON312)" || { echo "error: no Python 3.12 found; set PYTHON312=/path/to/python3.12"; exit 1; }
@@ -56,8 +59,12 @@ install: system-deps  ## .venv with Python 3.12 and an editable install (EXTRAS=
 	@test -x $(BIN)/python || uv venv -q --python "$(PYTHON312)" $(VENV)
 	uv pip install -q --python $(BIN)/python -e ".[$(EXTRAS)]"
 
-test: install  ## run the test suite (about 5 minutes on 2 cores)
-	HF_HUB_OFFLINE=1 $(BIN)/python -m pytest -n 2 -q tests
+test: install  ## run the test suite (about 5 minutes on 2 cores), then the Ray and Slurm cluster tests
+	HF_HUB_OFFLINE=1 $(BIN)/python -m pytest -n 2 -q -m "not cluster" tests
+	$(MAKE) --no-print-directory test-cluster
+
+test-cluster: install  ## only the tests that start a real local Ray cluster and a single-node Slurm
+	HF_HUB_OFFLINE=1 $(BIN)/python -m pytest -n 2 -q -m cluster tests
 
 lint: install  ## ruff check + format check
 	$(BIN)/ruff check gaze_prep gaze_train tests bench

@@ -29,7 +29,7 @@ import numpy as np  # noqa: E402
 import zarr  # noqa: E402
 from prep_throughput import build_dataset  # noqa: E402
 
-from gaze_prep.runner import AnnotateSettings, plan, run_job  # noqa: E402
+from gaze_prep.runner import AnnotateSettings, _start_local_ray, plan, run_job  # noqa: E402
 
 
 def patches(sidecar: Path) -> np.ndarray:
@@ -51,7 +51,7 @@ def main() -> None:
         workdir = Path(tmp)
         root = build_dataset(args.copies, workdir)
         start = time.perf_counter()
-        ray.init(num_cpus=args.workers, include_dashboard=False, log_to_driver=False, logging_level="warning")
+        _start_local_ray(ray, args.workers)  # the instance `annotate --executor ray` would start
         cluster_s = time.perf_counter() - start
         seconds: dict[str, float] = {"local": 0.0, "ray": 0.0}
         reference = None

@@ -317,8 +317,9 @@ class ConsolidateStep(_JobStep):
         # sidecar. Raising fails this job, and the message lands in its Slurm log.
         errors = sorted(out.glob(f"{WORK}/episodes/*.error.txt"))
         if errors and not job["settings"]["skip_errors"]:
+            more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
             raise EpisodeErrorSummary(
-                f"{errors[0].read_text().strip()} (and {len(errors) - 1} more); no sidecar was written; "
+                f"{errors[0].read_text().strip()}{more}; no sidecar was written; "
                 "fix it or pass --skip-errors, then rerun the same command"
             )
         missing = [
