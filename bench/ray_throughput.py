@@ -51,7 +51,7 @@ def main() -> None:
         workdir = Path(tmp)
         root = build_dataset(args.copies, workdir)
         start = time.perf_counter()
-        _start_local_ray(ray, args.workers)  # the instance `annotate --executor ray` would start
+        _start_local_ray(ray, args.workers, attempts=4)  # as `annotate --executor ray` starts one
         cluster_s = time.perf_counter() - start
         seconds: dict[str, float] = {"local": 0.0, "ray": 0.0}
         reference = None

@@ -109,10 +109,18 @@ def annotate(
     ] = None,
     heatmap_size: Annotated[int, typer.Option(help="Also store aggregated heatmaps at SxS (0 = no).")] = 0,
     workers: Annotated[int, typer.Option(help="Parallel worker processes.")] = 1,
-    executor: Annotated[ExecutorChoice, typer.Option(help="datatrove executor.")] = ExecutorChoice.local,
+    executor: Annotated[
+        ExecutorChoice,
+        typer.Option(help="datatrove executor: local (process pool), ray (a Ray cluster) or slurm (sbatch)."),
+    ] = ExecutorChoice.local,
     executor_option: Annotated[
         list[str] | None,
-        typer.Option(help="Executor setting KEY=VALUE (repeatable), e.g. partition=gpu for slurm."),
+        typer.Option(
+            help="Executor setting KEY=VALUE (repeatable). ray: address (a running cluster; default "
+            "$RAY_ADDRESS, else a local instance with --workers CPUs), cpus_per_task, mem_per_cpu_gb. "
+            "slurm: partition (required), time, cpus_per_task, mem_per_cpu_gb, qos, venv_path, condaenv, "
+            "env_command."
+        ),
     ] = None,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing sidecar or interrupted job.")] = False,
     skip_errors: Annotated[bool, typer.Option(help="Record failing episodes and annotate the rest.")] = False,

@@ -556,11 +556,9 @@ def _ray_executor(steps: list, tasks: int, workers: int, logging_dir: Path, depe
 def _start_local_ray(ray, cpus: int, attempts: int = 2) -> None:
     """A local Ray instance with `cpus` CPUs.
 
-    Ray's raylet gives its Python agents 15 s to report their ports and aborts the node when they are
-    slower, which happens on a loaded machine (seen here: 16 s at load 14 on 2 cores). Its
-    `agent_register_timeout_ms` setting lengthens that wait; a second attempt covers the rest.
+    Ray 2.61's raylet gives its Python agents 15 s to write their port files and aborts the node when
+    they are slower, which happens on a loaded machine (seen here at load 11-18 on 2 cores): try again.
     """
-    os.environ.setdefault("RAY_agent_register_timeout_ms", "120000")  # read by the raylet we start
     for attempt in range(attempts):
         try:
             ray.init(num_cpus=cpus, include_dashboard=False, log_to_driver=False, logging_level="warning")

@@ -69,11 +69,8 @@ def _start_head(temp_dir: Path, log: Path) -> RayCluster:
         "--disable-usage-stats",
         f"--temp-dir={temp_dir}",
     ]
-    # The raylet gives its agents 15 s to start unless told otherwise; under load here they need more
-    # (the runner sets the same for the local instances it starts).
-    env = {**os.environ, "RAY_agent_register_timeout_ms": "120000"}
     with open(log, "ab") as out:
-        head = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env, start_new_session=True)
+        head = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
     deadline = time.monotonic() + 240
     while time.monotonic() < deadline:
         if head.poll() is not None:
@@ -102,10 +99,13 @@ def ray_cluster():
     temp_dir = Path(tempfile.mkdtemp(prefix="gz-ray-", dir="/tmp"))
     log = temp_dir / "ray-start.log"
     try:
-        try:
-            cluster = _start_head(temp_dir, log)
-        except RuntimeError:  # one retry: the first start also warms the page cache for the next
-            cluster = _start_head(temp_dir, log)
+        for attempt in range(3):  # the raylet aborts if its agents take > 15 s to start (under load)
+            try:
+                cluster = _start_head(temp_dir, log)
+                break
+            except RuntimeError:
+                if attempt == 2:
+                    raise
         yield cluster
     finally:
         if ray.is_initialized():
