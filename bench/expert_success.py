@@ -1,9 +1,11 @@
 """Scripted-expert success rate per task (physics only, no rendering: images do not change the physics).
 
-    python bench/expert_success.py [--episodes 20] [--tasks lift,stack,pickplace]
+    python bench/expert_success.py [--episodes 20] [--tasks lift,stack,libero_spatial,libero_object]
 
 Seeds 0 .. episodes-1, the same seeds `gaze-train sim record --seed 0` tries first. For pickplace the
-seed also picks the object (milk, bread, cereal, can in turn); for LIBERO it is the init state index.
+seed also picks the object (milk, bread, cereal, can in turn). LIBERO scenes are sampled from the
+task's placement regions, as recording does (`--scenes benchmark`: the benchmark's init states instead).
+`libero_spatial` / `libero_object` alone mean the suite's ten tasks.
 """
 
 from __future__ import annotations
@@ -24,25 +26,29 @@ def main() -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--episodes", type=int, default=20)
-    parser.add_argument("--tasks", default="lift,stack,pick,pickplace,libero_spatial")
+    parser.add_argument("--tasks", default="lift,stack,pick,pickplace,libero_spatial,libero_object")
+    parser.add_argument("--scenes", choices=["sampled", "benchmark"], default="sampled")
     args = parser.parse_args()
-    # `libero_spatial` alone means all ten LIBERO-Spatial tasks (seeds index the benchmark's init states)
     tasks = [
         t
         for name in args.tasks.split(",")
-        for t in ([f"libero_spatial:{i}" for i in range(10)] if name == "libero_spatial" else [name])
+        for t in ([f"{name}:{i}" for i in range(10)] if name in ("libero_spatial", "libero_object") else [name])
     ]
     print(f"{'task':18s} {'success':>9s} {'mean steps (successes)':>24s} {'seconds':>8s}")
+    total = wins_all = 0
     for task in tasks:
-        env = make_env(task, render=False)
+        env = make_env(task, render=False, scenes=args.scenes)
         start = time.perf_counter()
         results = [run_expert(env, seed) for seed in range(args.episodes)]
         wins = [steps for ok, steps in results if ok]
         mean = sum(wins) / len(wins) if wins else float("nan")
         print(
-            f"{task:10s} {len(wins):4d}/{args.episodes:<4d} {mean:24.1f} {time.perf_counter() - start:8.1f}"
+            f"{task:18s} {len(wins):4d}/{args.episodes:<4d} {mean:24.1f} {time.perf_counter() - start:8.1f}",
+            flush=True,
         )
+        total, wins_all = total + args.episodes, wins_all + len(wins)
         env.close()
+    print(f"{'all':18s} {wins_all:4d}/{total:<4d}")
 
 
 if __name__ == "__main__":

@@ -202,11 +202,25 @@ def eval_(
     output: Annotated[Path | None, typer.Option(help="Result folder (RUN_DIR/eval, else eval/).")] = None,
     video_dir: Annotated[Path | None, typer.Option(help="Write videos (attention overlaid) here.")] = None,
     videos_per_task: Annotated[int, typer.Option(help="Episodes per task with a video.")] = 1,
+    resume: Annotated[
+        bool,
+        typer.Option(help="Keep the finished episodes of an interrupted run of the same settings."),
+    ] = False,
+    allow_overlap: Annotated[
+        bool,
+        typer.Option(
+            help="Evaluate even scenes the policy was trained on (refused otherwise; the result is marked)."
+        ),
+    ] = False,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
+    stop_after: Annotated[int | None, typer.Option(hidden=True)] = None,
 ) -> None:
-    """Closed-loop success per task with 95 % intervals; writes eval-SUITE-PROTOCOL.json and .md."""
+    """Closed-loop success per task with 95 % intervals; writes eval-SUITE-PROTOCOL.json and .md.
+
+    LIBERO runs the benchmark's init states; scenes that the policy's training episodes started from
+    (the training dataset's meta/sim.json) are refused unless --allow-overlap."""
     from gaze_train.errors import ConfigError
-    from gaze_train.evaluate import EvalSettings, evaluate, parse_suite, write_result
+    from gaze_train.evaluate import EvalSettings, evaluate, journal_path, parse_suite, write_result
 
     if policy == "checkpoint" and target is None:
         raise ConfigError("give a run directory or checkpoint, or --policy scripted / replay")
@@ -230,14 +244,17 @@ def eval_(
         perturb=perturb,
         video_dir=None if video_dir is None else str(video_dir),
         videos_per_task=videos_per_task,
+        allow_overlap=allow_overlap,
     )
-    result = evaluate(settings, progress=progress)
     if output is None:
         output = (
             Path(target) / "eval" if target and (Path(target) / "config.json").is_file() else Path("eval")
         )
+    journal = journal_path(output, settings)
+    result = evaluate(settings, progress, journal, resume, stop_after)
     name = Path(target).name if target else policy
     json_path, md_path = write_result(result, output, name)
+    journal.unlink(missing_ok=True)
     typer.echo(md_path.read_text())
     typer.echo(f"wrote {json_path} and {md_path}")
     overall = result["overall"]
@@ -264,10 +281,11 @@ def sim_record(
     task: Annotated[
         str,
         typer.Option(
-            help="lift, stack, pick, pick:<red|green>, pickplace, pickplace:<milk|bread|cereal|can> or <libero suite>:<id>."
+            help="lift, stack, pick, pick:<red|green>, pickplace, pickplace:<milk|bread|cereal|can>, "
+            "<libero suite>:<id>, a LIBERO suite (libero_spatial: its 10 tasks) or a comma-separated list."
         ),
     ],
-    episodes: Annotated[int, typer.Option(help="Successful episodes to keep.")],
+    episodes: Annotated[int, typer.Option(help="Successful episodes to keep per task.")],
     out: Annotated[Path, typer.Option(help="New dataset directory.")],
     cameras: Annotated[
         str | None,
@@ -280,16 +298,31 @@ def sim_record(
     seed: Annotated[int, typer.Option(help="First seed; attempt k uses seed + k.")] = 0,
     max_steps: Annotated[int, typer.Option(help="Step limit per attempt.")] = 300,
     control_freq: Annotated[int, typer.Option(help="Policy steps per second (the dataset's fps).")] = 20,
+    workers: Annotated[
+        int, typer.Option(help="Processes running the expert, each with its own renderer (1).")
+    ] = 1,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
 ) -> None:
-    """Record scripted-expert demonstrations (successful ones only) as a LeRobot v3.0 dataset."""
+    """Record scripted-expert demonstrations (successful ones only) as a LeRobot v3.0 dataset.
+
+    LIBERO scenes are sampled from each task's placement regions, never the benchmark's init states
+    (which `eval` uses); meta/sim.json keeps every episode's initial simulator state."""
     from gaze_train.sim.record import record
 
     cams = None
     if cameras:
         cams = dict(item.split("=", 1) for item in cameras.split(","))
     summary = record(
-        task, episodes, out, cams, size, seed, max_steps, control_freq=control_freq, progress=progress
+        task,
+        episodes,
+        out,
+        cams,
+        size,
+        seed,
+        max_steps,
+        control_freq=control_freq,
+        progress=progress,
+        workers=workers,
     )
     rate = summary.kept / summary.attempts
     typer.echo(

@@ -1,9 +1,15 @@
 """`gaze-train eval`: closed-loop rollouts in robosuite and LIBERO scenes, success per task.
 
 Episodes are (task, seed) jobs. `--workers K` runs them in K spawned processes, each with its own
-renderer, policy copy and one scene per task. LIBERO seeds are the benchmark's init states (seed k ->
-init state k % 50, so seeds 0..49 are LIBERO's own evaluation episodes); robosuite seeds start at 100000
-unless given, so they never coincide with recorded demonstrations (whose seeds start at 0).
+renderer, the policy loaded once, and a scene per task built on first use; a worker is handed the next
+episode of the task it already has built, and moves to another task only when its own has none left.
+LIBERO seeds are the benchmark's init states (seed k -> init state k % 50, so seeds 0..49 are LIBERO's
+own evaluation episodes); robosuite seeds start at 100000 unless given, so they never coincide with
+recorded demonstrations (whose seeds start at 0). Scenes that a training episode started from
+(`gaze_train.splits`) are refused unless `allow_overlap`; the result then says so.
+
+Finished episodes are appended to a journal next to the result file (`eval-KEY.partial.jsonl`), so a
+killed evaluation continues with `resume` and writes the same result file as an uninterrupted run.
 
 Policies: a trained checkpoint; `scripted` (the experts of `gaze_train.sim.experts`) and `replay` (a
 recorded dataset's actions from its seeds) check the harness itself: they must reach their known success.
@@ -20,15 +26,14 @@ import json
 import math
 import os
 import re
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from gaze_train.errors import ConfigError
-from gaze_train.sim.record import SIM_META, read_sim_meta, recorded_actions
+from gaze_train.errors import ConfigError, RunError
+from gaze_train.sim.record import SIM_META, episode_task, read_sim_meta, recorded_actions
 
 PARAPHRASES = Path(__file__).with_name("paraphrases.json")
 ROBOSUITE_SEED = 100_000
@@ -57,6 +62,7 @@ class EvalSettings:
     video_dir: str | None = None
     videos_per_task: int = 1
     device: str = "cpu"
+    allow_overlap: bool = False  # evaluate scenes a training episode started from (the result is marked)
 
     @property
     def protocol(self) -> str:
@@ -103,15 +109,13 @@ def episode_jobs(s: EvalSettings) -> list[dict[str, Any]]:
     if s.policy == "replay":
         meta = read_sim_meta(s.dataset)
         episodes = meta["episodes"][: s.episodes_per_task] if s.episodes_per_task > 0 else meta["episodes"]
-        return [
-            {
-                "task": meta["task"],
-                "seed": e["seed"],
-                "episode_index": e["episode_index"],
-                "video": i < s.videos_per_task,
-            }
-            for i, e in enumerate(episodes)
-        ]
+        jobs = []
+        for i, e in enumerate(episodes):
+            job = {"task": episode_task(meta, e), "seed": e["seed"], "episode_index": e["episode_index"]}
+            if "init_state" in e:  # LIBERO: the recorded scene itself
+                job["init_state"] = e["init_state"]
+            jobs.append(job | {"video": i < s.videos_per_task})
+        return jobs
     return [
         {"task": task, "seed": first_seed(task, s.seed) + k, "video": k < s.videos_per_task}
         for task in s.tasks
@@ -119,14 +123,19 @@ def episode_jobs(s: EvalSettings) -> list[dict[str, Any]]:
     ]
 
 
-def scene_defaults(s: EvalSettings) -> EvalSettings:
-    """Image size, cameras and control rate of the dataset the policy learned from (when it was recorded here)."""
-    dataset = s.dataset
-    if s.policy == "checkpoint" and dataset is None:
+def training_dataset(s: EvalSettings) -> str | None:
+    """The dataset the policy learned from (replay: the replayed one)."""
+    if s.policy == "checkpoint" and s.dataset is None:
         from gaze_train.checkpoint import run_config_of
 
         cfg = run_config_of(Path(s.checkpoint))
-        dataset = cfg.dataset if cfg else None
+        return cfg.dataset if cfg else None
+    return s.dataset
+
+
+def scene_defaults(s: EvalSettings) -> EvalSettings:
+    """Image size, cameras and control rate of the dataset the policy learned from (when it was recorded here)."""
+    dataset = training_dataset(s)
     recorded_here = dataset and (Path(dataset) / "meta" / SIM_META).is_file()
     meta = read_sim_meta(dataset) if recorded_here else {}
     if s.size is None:
@@ -227,7 +236,7 @@ class Worker:
     def run(self, job: dict[str, Any]) -> dict[str, Any]:
         s, env = self.s, self.env(job["task"])
         rng = np.random.default_rng(job["seed"])
-        obs = env.reset(job["seed"])
+        obs = env.reset(job["seed"], job.get("init_state"))
         if s.perturb == "lighting":
             obs = env.scale_lights(LIGHT_SCALE)
         instruction = paraphrase(env.instruction, job["seed"]) if s.paraphrase else env.instruction
@@ -243,7 +252,8 @@ class Worker:
             if env.success():
                 success = True
                 break
-        result = {**job, "instruction": instruction, "success": success, "steps": env.steps}
+        result = {k: v for k, v in job.items() if k != "init_state"}
+        result |= {"instruction": instruction, "success": success, "steps": env.steps}
         if frames:
             result["video_path"] = str(self._write_video(job, frames, env.control_freq))
         return result
@@ -294,19 +304,96 @@ class Worker:
         return path
 
 
-_WORKER: Worker | None = None
+def _serve(settings: dict[str, Any], wid: int, inbox, outbox) -> None:
+    """A worker process: build the policy once, then run the jobs the scheduler sends until None."""
+    from gaze_train.sim.quiet import silence_library_bars
+
+    silence_library_bars()
+    try:
+        worker = Worker(EvalSettings(**settings))
+    except BaseException as e:  # e.g. a checkpoint that does not load: one line back to the parent
+        outbox.put(("error", wid, f"worker start: {e}"))
+        return
+    outbox.put(("ready", wid, None))
+    try:
+        while (job := inbox.get()) is not None:
+            try:
+                outbox.put(("done", wid, worker.run(job)))
+            except BaseException as e:
+                outbox.put(("error", wid, f"{job['task']} seed {job['seed']}: {e}"))
+                return
+    finally:
+        worker.close()
 
 
-def _init_worker(settings: dict[str, Any]) -> None:
-    import atexit
+class TaskScheduler:
+    """Hands out jobs so that scenes are built as few times as possible: a worker gets the next job of
+    the task it holds; a free worker takes the task with the most jobs left per worker already on it."""
 
-    global _WORKER
-    _WORKER = Worker(EvalSettings(**settings))
-    atexit.register(_WORKER.close)
+    def __init__(self, jobs: list[dict[str, Any]]):
+        self.left: dict[str, list[dict[str, Any]]] = {}
+        for job in jobs:
+            self.left.setdefault(job["task"], []).append(job)
+        self.holding: dict[int, str | None] = {}
+
+    def next(self, wid: int) -> dict[str, Any] | None:
+        task = self.holding.get(wid)
+        if not (task and self.left.get(task)):
+            candidates = [t for t, j in self.left.items() if j]
+            if not candidates:
+                return None
+
+            def share(t: str) -> float:
+                on_it = sum(1 for w, h in self.holding.items() if h == t and w != wid)
+                return len(self.left[t]) / (1 + on_it)
+
+            task = max(candidates, key=share)  # ties: the first task in job order
+            self.holding[wid] = task
+        return self.left[task].pop(0)
 
 
-def _run_job(job: dict[str, Any]) -> dict[str, Any]:
-    return _WORKER.run(job)
+def _run_pool(s: EvalSettings, jobs: list[dict[str, Any]], done) -> None:
+    import multiprocessing as mp
+    import queue
+
+    ctx = mp.get_context("spawn")
+    outbox = ctx.Queue()
+    n = min(s.workers, len(jobs))
+    inboxes = [ctx.Queue() for _ in range(n)]
+    procs = [
+        ctx.Process(target=_serve, args=(asdict(s), i, inboxes[i], outbox), daemon=True) for i in range(n)
+    ]
+    for proc in procs:
+        proc.start()
+    scheduler, running, finished = TaskScheduler(jobs), n, False
+    try:
+        while running:
+            try:
+                kind, wid, payload = outbox.get(timeout=5)
+            except queue.Empty:
+                dead = [i for i, p in enumerate(procs) if not p.is_alive() and p.exitcode not in (0, None)]
+                if dead:
+                    raise RunError(
+                        f"evaluation worker {dead[0]} died (exit code {procs[dead[0]].exitcode}); "
+                        "rerun with --resume to keep the finished episodes"
+                    ) from None
+                continue
+            if kind == "error":
+                raise RunError(f"evaluation worker {wid}: {payload}")
+            if kind == "done":
+                done(payload)
+            job = scheduler.next(wid)
+            inboxes[wid].put(job)
+            running -= job is None
+        finished = True
+    finally:
+        for inbox in inboxes:  # idle workers stop at once; busy ones are not waited for on errors
+            inbox.put(None)
+        for proc in procs:
+            proc.join(timeout=60 if finished else 1)
+            if proc.is_alive():
+                proc.terminate()
+                proc.join()
 
 
 # --- the whole evaluation --------------------------------------------------------------------------------
@@ -340,8 +427,69 @@ def summarise(results: list[dict[str, Any]]) -> dict[str, Any]:
     return {"tasks": tasks, "overall": overall}
 
 
-def evaluate(s: EvalSettings, progress: bool = True) -> dict[str, Any]:
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+def journal_path(out: Path, s: EvalSettings) -> Path:
+    """Where finished episodes of an evaluation are appended while it runs (removed once it is written)."""
+    return out / f"eval-{s.key}.partial.jsonl"
+
+
+def _fingerprint(s: EvalSettings) -> dict[str, Any]:
+    """The settings that decide the episodes' outcomes (a resumed run may use other worker counts)."""
+    return {k: v for k, v in asdict(s).items() if k != "workers"}
+
+
+def _read_journal(path: Path, s: EvalSettings) -> list[dict[str, Any]]:
+    lines = []
+    for line in path.read_text().splitlines():
+        try:
+            lines.append(json.loads(line))
+        except json.JSONDecodeError:  # the line being written when the process was killed
+            break
+    if not lines or lines[0].get("settings") != json.loads(json.dumps(_fingerprint(s))):
+        raise ConfigError(
+            f"{path} holds episodes of an evaluation with other settings; rerun those settings with "
+            "--resume, or drop --resume to start again"
+        )
+    return lines[1:]
+
+
+def check_split(s: EvalSettings, jobs: list[dict[str, Any]]) -> dict[str, Any]:
+    """Refuse evaluation scenes that training episodes started from (unless `allow_overlap`)."""
+    from gaze_train.splits import describe, overlapping_jobs, training_meta
+
+    if s.policy != "checkpoint":
+        return {"checked": False, "reason": f"{s.policy} policy (no training scenes)"}
+    dataset = training_dataset(s)
+    meta = training_meta(dataset)
+    if meta is None:
+        return {"checked": False, "reason": "training dataset has no meta/sim.json"}
+    overlap = overlapping_jobs(jobs, meta)
+    if overlap and not s.allow_overlap:
+        raise ConfigError(
+            f"{len(overlap)} of {len(jobs)} evaluation scenes are scenes the policy was trained on "
+            f"({describe(overlap)}; training scenes from {dataset}/meta/sim.json): evaluate other "
+            "seeds (--seed), or pass --allow-overlap to run anyway (the result is then marked)"
+        )
+    return {
+        "checked": True,
+        "dataset": str(dataset),
+        "overlapping_episodes": len(overlap),
+        "overlapping": [[j["task"], j["seed"]] for j in overlap],
+    }
+
+
+def evaluate(
+    s: EvalSettings,
+    progress: bool = True,
+    journal: Path | None = None,
+    resume: bool = False,
+    stop_after: int | None = None,
+) -> dict[str, Any]:
+    """Run every (task, seed) episode; with `journal`, finished episodes are appended there as they come,
+    and `resume` keeps those already in it. `stop_after` interrupts after that many new episodes
+    (KeyboardInterrupt, as a Ctrl-C would; for tests of resuming)."""
+    import time
+
+    from gaze_train.sim.quiet import episode_bar, rate_text, silence_library_bars
 
     if s.policy not in ("checkpoint", "scripted", "replay"):
         raise ConfigError(f"--policy {s.policy}: expected a checkpoint, scripted or replay")
@@ -359,34 +507,56 @@ def evaluate(s: EvalSettings, progress: bool = True) -> dict[str, Any]:
         from gaze_train.sim.env import DEFAULT_CAMERAS
 
         s.missing_view = resolve_view(s.missing_view, s.cameras or DEFAULT_CAMERAS)
+    split = check_split(s, jobs)
+    order = {(j["task"], j["seed"]): i for i, j in enumerate(jobs)}
     results: list[dict[str, Any]] = []
-    columns = [
-        TextColumn("[bold]eval[/]"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TextColumn("{task.fields[wins]} successes"),
-        TimeRemainingColumn(),
-    ]
-    with Progress(*columns, disable=not progress) as bar:
-        task = bar.add_task("", total=len(jobs), wins=0)
+    if journal is not None and resume and journal.is_file():
+        results = [r for r in _read_journal(journal, s) if (r["task"], r["seed"]) in order]
+    finished = {(r["task"], r["seed"]) for r in results}
+    todo = [j for j in jobs if (j["task"], j["seed"]) not in finished]
+    sink = None
+    if journal is not None:
+        journal.parent.mkdir(parents=True, exist_ok=True)
+        sink = journal.open("a" if results else "w")
+        if not results:
+            sink.write(json.dumps({"settings": _fingerprint(s)}) + "\n")
+            sink.flush()
+    silence_library_bars()
+    label = "eval" + (f" ({s.workers} workers)" if s.workers > 1 else "")
+    started = time.perf_counter()
+    try:
+        with episode_bar(label, progress, "{task.fields[wins]} successes") as bar:
+            wins = sum(r["success"] for r in results)
+            task = bar.add_task("", total=len(jobs), completed=len(results), wins=wins, rate=rate_text(0, 0))
+            new = 0
 
-        def done(result: dict[str, Any]) -> None:
-            results.append(result)
-            bar.update(task, advance=1, wins=sum(r["success"] for r in results))
+            def done(result: dict[str, Any]) -> None:
+                nonlocal new
+                results.append(result)
+                new += 1
+                if sink is not None:
+                    sink.write(json.dumps(result) + "\n")
+                    sink.flush()
+                rate = rate_text(new, time.perf_counter() - started)
+                bar.update(task, advance=1, wins=sum(r["success"] for r in results), rate=rate)
+                if stop_after is not None and new >= stop_after:
+                    raise KeyboardInterrupt
 
-        if s.workers <= 1:
-            worker = Worker(s)
-            try:
-                for job in jobs:
-                    done(worker.run(job))
-            finally:
-                worker.close()
-        else:
-            import multiprocessing as mp
-
-            with ProcessPoolExecutor(s.workers, mp.get_context("spawn"), _init_worker, (asdict(s),)) as pool:
-                for result in pool.map(_run_job, jobs):
-                    done(result)
+            if not todo:
+                pass
+            elif s.workers <= 1:
+                worker = Worker(s)
+                try:
+                    for job in todo:
+                        done(worker.run(job))
+                finally:
+                    worker.close()
+            else:
+                _run_pool(s, todo, done)
+    finally:
+        if sink is not None:
+            sink.close()
+    results.sort(key=lambda r: order[(r["task"], r["seed"])])
     summary = summarise(results)
     return {
         "policy": s.policy,
@@ -395,6 +565,7 @@ def evaluate(s: EvalSettings, progress: bool = True) -> dict[str, Any]:
         "protocol": s.protocol,
         "key": s.key,
         "settings": asdict(s),
+        "split": split,
         **summary,
         "episodes": results,
     }
@@ -425,6 +596,25 @@ def write_result(result: dict[str, Any], out: Path, name: str) -> tuple[Path, Pa
     json_path, md_path = out / f"eval-{result['key']}.json", out / f"eval-{result['key']}.md"
     json_path.write_text(json.dumps(result, indent=2) + "\n")
     md_path.write_text(
-        f"# {name}: {result['suite']}, {result['protocol']}\n\n" + markdown_table({name: result})
+        f"# {name}: {result['suite']}, {result['protocol']}\n\n"
+        + markdown_table({name: result})
+        + split_note({name: result})
     )
     return json_path, md_path
+
+
+def split_note(columns: dict[str, dict[str, Any]]) -> str:
+    """A line under a success table: whether evaluation scenes were disjoint from training scenes."""
+    lines = []
+    for name, r in columns.items():
+        split = r.get("split") or {}
+        if split.get("overlapping_episodes"):
+            lines.append(
+                f"**{name}: {split['overlapping_episodes']} of {r['overall']['episodes']} episodes ran in "
+                "scenes the policy was trained on (--allow-overlap); they do not measure generalisation.**"
+            )
+        elif split.get("checked"):
+            lines.append(f"{name}: no evaluation scene is a training scene ({split['dataset']}/meta/sim.json).")
+        elif split:
+            lines.append(f"{name}: split not checked ({split.get('reason', 'unknown')}).")
+    return ("\n" + "\n\n".join(lines) + "\n") if lines else ""

@@ -190,6 +190,18 @@ def test_trained_runs_through_eval_overlap_figures_and_report(picked, tmp_path):
         "pick-green-seed100000.mp4",
         "pick-red-seed100000.mp4",
     ]
+    assert saved["split"]["checked"] and saved["split"]["overlapping_episodes"] == 0
+    # seed 1 is a training scene (the recorded green-cube episode): refused, then run and marked
+    overlap_args = ["eval", runs["gaze"], "--suite", "pick:red", "--seed", 1, "--episodes-per-task", 1]
+    overlap_args += ["--max-steps", 2, "--output", tmp_path / "overlap", "--no-progress"]
+    refused = train_cli(*overlap_args, expect=1)
+    assert "1 of 1 evaluation scenes are scenes the policy was trained on (pick:red seed 1" in (
+        refused.stdout + refused.stderr
+    )
+    assert not (tmp_path / "overlap").exists()
+    train_cli(*overlap_args, "--allow-overlap")
+    marked = (tmp_path / "overlap" / "eval-pick-red-standard.md").read_text()
+    assert "1 of 1 episodes ran in scenes the policy was trained on" in marked
     train_cli(
         "eval",
         runs["baseline"],
@@ -238,3 +250,41 @@ def test_trained_runs_through_eval_overlap_figures_and_report(picked, tmp_path):
         "overlap.png",
         "success-robosuite-pick-red-pick-green-missing-wrist_image.png",
     }
+
+
+def test_interrupted_eval_resumes_to_the_same_result_file(tmp_path):
+    """Episodes finished before an interruption are kept from the journal; the others run; the result
+    file is byte-identical to an uninterrupted run's, and the journal is gone."""
+    args = ["eval", "--policy", "scripted", "--suite", "robosuite:lift,stack", "--episodes-per-task", 2]
+    args += ["--max-steps", 40, "--no-progress"]
+    name = "eval-robosuite-lift-stack-standard.json"
+    first = train_cli(*args, "--output", tmp_path / "whole")
+    whole = (tmp_path / "whole" / name).read_text()
+    out = tmp_path / "cut"
+    train_cli(*args, "--output", out, "--stop-after", 3, expect=130)
+    journal = out / "eval-robosuite-lift-stack-standard.partial.jsonl"
+    kept = [json.loads(line) for line in journal.read_text().splitlines()[1:]]
+    assert [(r["task"], r["seed"]) for r in kept] == [("lift", 100000), ("lift", 100001), ("stack", 100000)]
+    assert not (out / name).exists()
+    # other settings refuse the journal instead of mixing episodes
+    other = train_cli(*args[:-3], "--max-steps", 30, "--no-progress", "--output", out, "--resume", expect=1)
+    assert "other settings" in other.stdout + other.stderr
+    resumed = train_cli(*args, "--output", out, "--resume")
+    assert last_rate(resumed) == last_rate(first)
+    assert (out / name).read_text().replace(str(out), "") == whole.replace(str(tmp_path / "whole"), "")
+    assert not journal.exists()
+
+
+def test_scheduler_keeps_workers_on_their_tasks():
+    from gaze_train.evaluate import TaskScheduler
+
+    jobs = [{"task": t, "seed": k} for t in ("a", "b", "c") for k in range(3)]
+    sched = TaskScheduler(jobs)
+    got = {0: [sched.next(0)], 1: [sched.next(1)]}
+    assert got[0][0]["task"] == "a" and got[1][0]["task"] == "b"  # a free worker takes an untouched task
+    for _ in range(2):
+        got[0].append(sched.next(0))
+    assert [j["task"] for j in got[0]] == ["a", "a", "a"]
+    assert sched.next(0)["task"] == "c"  # its task is done: the task with most jobs left per worker
+    rest = [sched.next(1) for _ in range(2)] + [sched.next(0) for _ in range(3)]
+    assert [j["task"] if j else None for j in rest] == ["b", "b", "c", "c", None]

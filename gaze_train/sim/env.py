@@ -143,8 +143,9 @@ class SimEnv:
         return self.spec.instruction
 
     # ----------------------------------------------------------------------------------------- loop
-    def reset(self, seed: int) -> dict:
-        """Deterministic for a seed: robosuite 1.4 places objects with numpy's global RNG."""
+    def reset(self, seed: int, init_state: np.ndarray | None = None) -> dict:
+        """Deterministic for a seed: robosuite 1.4 places objects with numpy's global RNG (`init_state`
+        is for LIBERO scenes; robosuite ones are their seed)."""
         self.spec = resolve_task(self.task, seed)  # pickplace: the seed picks the object to move
         np.random.seed(seed)
         self.obs = self.env.reset()
@@ -291,10 +292,40 @@ def setup_libero() -> None:
     libero_pkg._assets_path_cache = assets  # hf-libero's own lookup would try the hub
 
 
-class LiberoEnv(SimEnv):
-    """A LIBERO task (`libero_spatial:<id>`...) with the benchmark's bddl file and init states.
+SCENE_TOLERANCE = 1e-3  # two flattened states closer than this (max |difference|) are the same scene
 
-    `reset(seed)` uses init state `seed % 50`, so seeds 0..49 are the benchmark's own episodes.
+
+def same_scene(state: np.ndarray, others: np.ndarray, tol: float = SCENE_TOLERANCE) -> np.ndarray:
+    """Which of `others` [N, D] is the scene of `state` [D]: flattened MuJoCo states (time, qpos, qvel)
+    compared without their time entry. Sampled placements differ by centimetres, so 1 mm is unambiguous."""
+    others = np.atleast_2d(np.asarray(others, np.float64))
+    state = np.asarray(state, np.float64)
+    if others.shape[1] != state.shape[0]:
+        return np.zeros(len(others), bool)
+    return np.abs(others[:, 1:] - state[None, 1:]).max(axis=1) < tol
+
+
+def benchmark_init_states(task: str) -> np.ndarray:
+    """The benchmark's fixed init states [50, D] of `<suite>:<id>`, without building its scene."""
+    suite_name, _, index = task.partition(":")
+    setup_libero()
+    from libero.libero import benchmark
+
+    return np.asarray(benchmark.get_benchmark_dict()[suite_name]().get_task_init_states(int(index)))
+
+
+class LiberoEnv(SimEnv):
+    """A LIBERO task (`libero_spatial:<id>`...) with the benchmark's bddl file.
+
+    Scenes (`scenes`):
+    - `benchmark`: `reset(seed)` uses the benchmark's init state `seed % 50`, so seeds 0..49 are the
+      benchmark's own evaluation episodes (what `eval` runs).
+    - `sampled`: `reset(seed)` draws fresh object placements from the task's own placement regions (the
+      bddl file's regions, through hf-libero's samplers, as LIBERO does when no init state is set), seeded
+      and reproducible; `overlaps_benchmark` says whether the draw happens to be a benchmark init state
+      (recording skips those). What `sim record` uses.
+    Either way `initial_state` is the episode's flattened MuJoCo state before the settling steps, in the
+    layout of LIBERO's init files.
     """
 
     mirror_columns = True
@@ -308,7 +339,10 @@ class LiberoEnv(SimEnv):
         max_steps: int | None = None,
         render: bool = True,
         seed: int = 0,
+        scenes: str = "benchmark",
     ):
+        if scenes not in ("benchmark", "sampled"):
+            raise GazePrepError(f"scenes={scenes!r}: expected benchmark or sampled")
         suite_name, _, index = task.partition(":")
         if suite_name not in LIBERO_SUITES or not index.isdigit():
             raise GazePrepError(
@@ -326,7 +360,7 @@ class LiberoEnv(SimEnv):
         self.init_states = suite.get_task_init_states(self.task_index)
         self.spec = TaskSpec(task, "LIBERO", self.lib_task.language)
         self.cameras = dict(cameras or DEFAULT_CAMERAS)
-        self.size, self.control_freq, self.render = size, control_freq, render
+        self.size, self.control_freq, self.render, self.scenes = size, control_freq, render, scenes
         self.max_steps = max_steps or LIBERO_SUITES[suite_name]
         bddl = os.path.join(
             get_libero_path("bddl_files"), self.lib_task.problem_folder, self.lib_task.bddl_file
@@ -338,6 +372,7 @@ class LiberoEnv(SimEnv):
                 camera_widths=size,
                 camera_names=list(self.cameras.values()),
                 control_freq=control_freq,
+                hard_reset=False,  # a hard reset rebuilds the model (~1 s); see _restore_fixtures
             )
         else:  # physics only (replay, experts' success rates): about 10x faster than rendering two cameras
             from libero.libero.envs.env_wrapper import ControlEnv
@@ -348,18 +383,43 @@ class LiberoEnv(SimEnv):
                 has_offscreen_renderer=False,
                 camera_names=list(self.cameras.values()),
                 control_freq=control_freq,
+                hard_reset=False,
             )
+        # Fixtures (cabinet, stove...) are placed by editing the compiled model's body poses, and objects
+        # on a fixture's region are placed from its site positions: a soft reset would place them relative
+        # to the previous episode's fixtures. Resets start from the model file's poses, so a seed alone
+        # decides the scene.
+        import mujoco
+
+        xml_model = mujoco.MjModel.from_xml_string(self.robosuite_env.model.get_xml())
+        self._fixture_poses = (xml_model.body_pos.copy(), xml_model.body_quat.copy())
         self.steps = 0
         self.obs = {}
+        self.initial_state = np.zeros(0)
+        self.overlaps_benchmark = False
 
     @property
     def robosuite_env(self):
         return self.env.env
 
-    def reset(self, seed: int) -> dict:
+    def _restore_fixtures(self) -> None:
+        model = self.sim.model._model
+        model.body_pos[:], model.body_quat[:] = self._fixture_poses
+
+    def reset(self, seed: int, init_state: np.ndarray | None = None) -> dict:
+        """A benchmark or sampled scene (see the class), or `init_state` (a recorded episode's) when given;
+        the fixtures follow the seed either way, as in LIBERO's own evaluation."""
+        self._restore_fixtures()
         self.env.seed(seed)
         self.env.reset()
-        self.env.set_init_state(self.init_states[seed % len(self.init_states)])
+        for robot in self.robosuite_env.robots:  # soft resets keep the gripper's accumulated command
+            robot.gripper.current_action = np.zeros(robot.gripper.dof)
+        if init_state is not None:
+            self.env.set_init_state(np.asarray(init_state, np.float64))
+        elif self.scenes == "benchmark":
+            self.env.set_init_state(self.init_states[seed % len(self.init_states)])
+        self.initial_state = self.env.get_sim_state().copy()
+        self.overlaps_benchmark = bool(same_scene(self.initial_state, self.init_states).any())
         # Objects are placed slightly above their supports; let them settle, as LIBERO's own evaluation
         # does, before the episode's first observation (these steps are not part of the episode).
         for _ in range(10):
@@ -383,8 +443,10 @@ def make_env(
     max_steps: int | None = None,
     render: bool = True,
     seed: int = 0,
+    scenes: str = "benchmark",
 ) -> SimEnv:
-    """The scene for a task name: robosuite tasks, or `<libero suite>:<id>`."""
+    """The scene for a task name: robosuite tasks, or `<libero suite>:<id>` (`scenes`: see LiberoEnv;
+    robosuite scenes follow the seed alone)."""
     if task.startswith("libero"):
-        return LiberoEnv(task, cameras, size, control_freq, max_steps, render, seed)
+        return LiberoEnv(task, cameras, size, control_freq, max_steps, render, seed, scenes)
     return SimEnv(task, cameras, size, control_freq, max_steps or 300, render, seed)

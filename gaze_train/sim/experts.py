@@ -27,16 +27,23 @@ class Phase:
     timeout: int = 60  # give up on precision after this many steps (the hand may be blocked by contact)
 
 
+EXPERT_TASKS = ("lift", "stack", "pick", "pickplace", "libero_spatial:", "libero_object:")
+
+
+def check_expert(task: str) -> None:
+    """Refuse a task name without a scripted expert (before any scene is built)."""
+    if not task.startswith(EXPERT_TASKS):
+        raise GazePrepError(
+            f"no scripted expert for {task!r} yet (lift, stack, pick, pickplace, libero_spatial:<id>, "
+            "libero_object:<id>)"
+        )
+
+
 class ScriptedExpert:
     """Plans its waypoints from the scene's object poses at the first step of an episode."""
 
     def __init__(self, env: SimEnv):
-        if env.spec.env_name not in ("Lift", "Stack", "PickPlace") and not env.task.startswith(
-            "libero_spatial:"
-        ):
-            raise GazePrepError(
-                f"no scripted expert for {env.task!r} yet (lift, stack, pick, pickplace, libero_spatial:<id>)"
-            )
+        check_expert(env.task)
         self.env = env
         self.phase = 0
         self.held = 0
@@ -71,6 +78,8 @@ class ScriptedExpert:
                 Phase(b + [0, 0, 0.055], OPEN, 1.0, hold=6),
                 Phase(b + [0, 0, 0.15], OPEN, 0.02),
             ]
+        if name == "LIBERO" and self.env.task.startswith("libero_object:"):
+            return self._object_phases(obs)
         if name == "LIBERO":  # LIBERO-Spatial: the black bowl (grasped by its rim) onto the plate
             bowl, plate = o[0], o[1]
             rim = np.array([0, -0.045, 0.02])  # the fingers close across the rim: one inside, one outside
@@ -100,6 +109,25 @@ class ScriptedExpert:
             Phase(drop, CLOSE, 0.02),
             Phase(drop, OPEN, 1.0, hold=8),
             Phase(np.r_[drop[:2], 1.1], OPEN, 0.03),
+        ]
+
+    def _object_phases(self, obs: dict) -> list[Phase]:
+        """LIBERO-Object: a grocery item (grasped from above at its middle) into the basket."""
+        item, basket = obs["objects"][0], obs["objects"][1]
+        grasp = item + [0, 0, 0.01]
+        # the item's offset under the hand, re-measured once it is lifted (as for the bowl)
+        carry = (obs["eef_pos"] - item)[:2] if self.phase >= self.replan_at else np.zeros(2)
+        travel = max(item[2], basket[2]) + 0.25
+        drop = np.r_[basket[:2] + carry, basket[2] + 0.16]
+        return [
+            Phase(grasp + [0, 0, 0.10], OPEN, 0.02),
+            Phase(grasp, OPEN, 0.01, timeout=40),
+            Phase(grasp, CLOSE, 1.0, hold=12),
+            Phase(np.r_[grasp[:2], travel], CLOSE, 0.03),
+            Phase(np.r_[drop[:2], travel], CLOSE, 0.02),
+            Phase(drop, CLOSE, 0.02, timeout=40),
+            Phase(drop, OPEN, 1.0, hold=10),
+            Phase(drop + [0, 0, 0.1], OPEN, 0.03),
         ]
 
     def act(self, obs: dict) -> np.ndarray:

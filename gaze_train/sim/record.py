@@ -31,14 +31,10 @@ class RecordSummary:
     frames: int
 
 
-def _features(env, n_objects: int) -> dict:
+def _features(frame: dict, cameras: dict[str, str], size: int, n_objects: int) -> dict:
     f: dict = {}
-    for key in env.cameras:
-        f[key] = {
-            "dtype": "video",
-            "shape": (env.size, env.size, 3),
-            "names": ["height", "width", "channels"],
-        }
+    for key in cameras:
+        f[key] = {"dtype": "video", "shape": (size, size, 3), "names": ["height", "width", "channels"]}
     f["observation.state"] = {
         "dtype": "float32",
         "shape": (8,),
@@ -52,7 +48,7 @@ def _features(env, n_objects: int) -> dict:
     f["observation.eef_pos"] = {"dtype": "float32", "shape": (3,), "names": ["x", "y", "z"]}
     f["observation.gripper"] = {"dtype": "float32", "shape": (1,), "names": ["command"]}
     f["observation.object_pos"] = {"dtype": "float32", "shape": (3 * n_objects,), "names": None}
-    for i, _ in enumerate(env.cameras):  # names without "image": lerobot's stats would take them for images
+    for i, _ in enumerate(cameras):  # names without "image": lerobot's stats would take them for images
         f[f"observation.cam{i}.intrinsics"] = {"dtype": "float32", "shape": (9,), "names": None}
         f[f"observation.cam{i}.extrinsics"] = {"dtype": "float32", "shape": (16,), "names": None}
     return f
@@ -66,6 +62,108 @@ def _calibration_index(env) -> dict:
     }
 
 
+@dataclass
+class RecordSettings:
+    """What every recording process needs to build its scenes (picklable, for spawned workers)."""
+
+    cameras: dict[str, str] | None
+    size: int
+    max_steps: int
+    control_freq: int
+
+
+class _Recorder:
+    """One process's scenes (one per task, built on first use) and the scripted expert that runs them."""
+
+    def __init__(self, s: RecordSettings):
+        self.s = s
+        self.envs: dict = {}
+
+    def env(self, task: str):
+        if task not in self.envs:
+            from gaze_train.sim.env import make_env
+
+            s = self.s
+            # LIBERO: fresh placements from the task's regions, never the benchmark's init states
+            self.envs[task] = make_env(
+                task, s.cameras, s.size, s.control_freq, s.max_steps, scenes="sampled"
+            )
+        return self.envs[task]
+
+    def attempt(self, job: tuple[str, int]) -> dict:
+        """One expert episode; its frames only when it succeeded in a scene no benchmark episode uses."""
+        from gaze_train.sim.experts import run_expert
+
+        task, seed = job
+        env = self.env(task)
+        frames: list[dict] = []
+
+        def keep(obs: dict, action: np.ndarray) -> None:
+            frame = {key: obs[key] for key in env.cameras}
+            frame.update(
+                {
+                    "observation.state": obs["state"],
+                    "action": action.astype(np.float32),
+                    "observation.eef_pos": obs["eef_pos"].astype(np.float32),
+                    "observation.gripper": action[-1:].astype(np.float32),
+                    "observation.object_pos": obs["objects"].ravel().astype(np.float32),
+                }
+            )
+            for i, key in enumerate(env.cameras):
+                k, e = env.calibration(key)
+                frame[f"observation.cam{i}.intrinsics"] = k.ravel().astype(np.float32)
+                frame[f"observation.cam{i}.extrinsics"] = e.ravel().astype(np.float32)
+            frames.append(frame)
+
+        success, steps = run_expert(env, seed, on_step=keep)
+        overlaps = bool(getattr(env, "overlaps_benchmark", False))
+        out = {
+            "task": task,
+            "seed": seed,
+            "success": success and not overlaps,
+            "overlaps_benchmark": overlaps,
+            "steps": steps,
+            "instruction": env.spec.instruction,
+            "frames": frames if success and not overlaps else None,
+            "cameras": env.cameras,
+            "calibration_index": _calibration_index(env),
+        }
+        initial = getattr(env, "initial_state", None)
+        if initial is not None:
+            out["init_state"] = [float(x) for x in initial]
+        return out
+
+    def close(self) -> None:
+        for env in self.envs.values():
+            env.close()
+        self.envs.clear()
+
+
+_RECORDER: _Recorder | None = None
+
+
+def _init_recorder(settings: dict) -> None:
+    import atexit
+
+    from gaze_train.sim.quiet import silence_library_bars
+
+    global _RECORDER
+    silence_library_bars()
+    _RECORDER = _Recorder(RecordSettings(**settings))
+    atexit.register(_RECORDER.close)
+
+
+def _attempt(job: tuple[str, int]) -> dict:
+    return _RECORDER.attempt(job)
+
+
+def record_tasks(task: str) -> list[str]:
+    """`libero_spatial` (a suite: its ten tasks), `pick,lift` (a list) or one task."""
+    from gaze_train.evaluate import parse_suite
+
+    return parse_suite(task)
+
+
 def record(
     task: str,
     episodes: int,
@@ -77,98 +175,141 @@ def record(
     max_attempts: int | None = None,
     control_freq: int = 20,
     progress: bool = True,
+    workers: int = 1,
 ) -> RecordSummary:
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+    """`episodes` successful demonstrations per task (`task` may name a LIBERO suite or a list).
 
-    from gaze_train.sim.env import make_env
-    from gaze_train.sim.experts import ScriptedExpert, run_expert
+    Attempts of a task use seeds seed, seed + 1, ...; each task keeps its first `episodes` successful
+    seeds, so the dataset is the same for any number of `workers` (spawned processes, each with its own
+    renderer and one scene per task). Episodes are written in rounds, task by task.
+    """
+    import time
+
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from gaze_train.sim.quiet import episode_bar, native_output_to, rate_text, silence_library_bars
 
     out = Path(out)
     if out.exists():
         raise GazePrepError(
             f"{out} exists; LeRobotDataset.create needs a new directory (remove it or pick another)"
         )
-    env = make_env(task, cameras, size=size, control_freq=control_freq, max_steps=max_steps, seed=seed)
-    ScriptedExpert(env)  # refuses tasks without an expert before anything is written
-    n_objects = len(env.reset(seed)["objects"])
+    tasks = record_tasks(task)
+    if not tasks:
+        raise GazePrepError("--task names no task")
+    from gaze_train.sim.experts import check_expert
+
+    for t in tasks:  # refuse tasks without an expert before a scene is built or anything written
+        check_expert(t)
+    settings = RecordSettings(cameras, size, max_steps, control_freq)
     tmp = out.with_name(out.name + ".partial")
     if tmp.exists():
         shutil.rmtree(tmp)
-    ds = LeRobotDataset.create(
-        f"local/{out.name}",
-        fps=env.control_freq,
-        features=_features(env, n_objects),
-        root=tmp,
-        use_videos=True,
-        robot_type="panda",
-    )
-    kept: list[dict] = []
-    attempts = 0
+    log = out.with_name(out.name + ".record.log")  # moved into meta/ once the dataset is complete
+    silence_library_bars()
     max_attempts = max_attempts or 4 * episodes
-    columns = [
-        TextColumn(f"[bold]record[/] {task}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TextColumn("{task.fields[attempts]} attempts"),
-        TimeRemainingColumn(),
-    ]
-    with Progress(*columns, disable=not progress) as bar:
-        job = bar.add_task("", total=episodes, attempts=0)
-        while len(kept) < episodes and attempts < max_attempts:
-            episode_seed = seed + attempts
-            attempts += 1
-            frames: list[dict] = []
+    kept: list[dict] = []
+    count = {t: 0 for t in tasks}
+    tried = {t: 0 for t in tasks}
+    skipped = 0
+    ds = None
+    first: dict = {}
+    pool = None
+    if workers > 1:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+        from dataclasses import asdict
 
-            def keep(obs: dict, action: np.ndarray, frames: list[dict] = frames) -> None:
-                frame = {key: obs[key] for key in env.cameras}
-                frame.update(
-                    {
-                        "observation.state": obs["state"],
-                        "action": action.astype(np.float32),
-                        "observation.eef_pos": obs["eef_pos"].astype(np.float32),
-                        "observation.gripper": action[-1:].astype(np.float32),
-                        "observation.object_pos": obs["objects"].ravel().astype(np.float32),
-                    }
-                )
-                for i, key in enumerate(env.cameras):
-                    k, e = env.calibration(key)
-                    frame[f"observation.cam{i}.intrinsics"] = k.ravel().astype(np.float32)
-                    frame[f"observation.cam{i}.extrinsics"] = e.ravel().astype(np.float32)
-                frames.append(frame)
-
-            success, steps = run_expert(env, episode_seed, on_step=keep)
-            bar.update(job, attempts=attempts)
-            if not success:
-                continue
-            for frame in frames:
-                ds.add_frame({**frame, "task": env.spec.instruction})
-            ds.save_episode()
-            kept.append(
-                {
-                    "episode_index": len(kept),
-                    "seed": episode_seed,
-                    "steps": steps,
-                    "instruction": env.spec.instruction,
-                }
-            )
-            bar.update(job, completed=len(kept))
-    ds.finalize()
-    env.close()
+        pool = ProcessPoolExecutor(workers, mp.get_context("spawn"), _init_recorder, (asdict(settings),))
+        run = pool.map
+    else:
+        local = _Recorder(settings)
+        run = map
+    label = f"record {task}" + (f" ({workers} workers)" if workers > 1 else "")
+    started = time.perf_counter()
+    try:
+        with episode_bar(label, progress, "{task.fields[attempts]} attempts") as bar:
+            job = bar.add_task("", total=episodes * len(tasks), attempts=0, rate=rate_text(0, 0))
+            while True:
+                jobs = []
+                for t in tasks:
+                    n = min(episodes - count[t], max_attempts - tried[t])
+                    jobs += [(t, seed + tried[t] + k) for k in range(max(n, 0))]
+                    tried[t] += max(n, 0)
+                if not jobs:
+                    break
+                attempt = local.attempt if pool is None else _attempt
+                for result in run(attempt, jobs):
+                    skipped += int(result["overlaps_benchmark"])
+                    t = result["task"]
+                    bar.update(job, attempts=sum(tried.values()))
+                    if not result["success"] or count[t] >= episodes:
+                        continue
+                    frames = result.pop("frames")
+                    if ds is None:
+                        first = result
+                        n_objects = len(frames[0]["observation.object_pos"]) // 3
+                        ds = LeRobotDataset.create(
+                            f"local/{out.name}",
+                            fps=control_freq,
+                            features=_features(frames[0], result["cameras"], size, n_objects),
+                            root=tmp,
+                            use_videos=True,
+                            robot_type="panda",
+                        )
+                    elif len(frames[0]["observation.object_pos"]) != 3 * n_objects:
+                        raise GazePrepError(
+                            f"{t}: {len(frames[0]['observation.object_pos']) // 3} objects of interest, "
+                            f"{first['task']} has {n_objects}; record these tasks into separate datasets"
+                        )
+                    with native_output_to(log):  # the encoder's banners go to the log
+                        for frame in frames:
+                            ds.add_frame({**frame, "task": result["instruction"]})
+                        ds.save_episode()
+                    count[t] += 1
+                    info = {"episode_index": len(kept), "task": t, "seed": result["seed"]}
+                    info |= {"steps": result["steps"], "instruction": result["instruction"]}
+                    if "init_state" in result:
+                        info["init_state"] = result["init_state"]
+                    kept.append(info)
+                    elapsed = time.perf_counter() - started
+                    bar.update(job, completed=len(kept), rate=rate_text(len(kept), elapsed))
+        if ds is not None:
+            with native_output_to(log):
+                ds.finalize()
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        log.unlink(missing_ok=True)
+        raise
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
+        else:
+            local.close()
+    attempts = sum(tried.values())
     if not kept:
-        shutil.rmtree(tmp)
+        shutil.rmtree(tmp, ignore_errors=True)
+        log.unlink(missing_ok=True)
         raise GazePrepError(f"the scripted expert succeeded in none of {attempts} attempts at {task!r}")
+    libero = tasks[0].startswith("libero")
     meta = {
         "task": task,
-        "cameras": env.cameras,
+        "tasks": tasks,
+        "cameras": first["cameras"],
         "size": size,
-        "control_freq": env.control_freq,
+        "control_freq": control_freq,
         "max_steps": max_steps,
+        # LIBERO: every episode's scene was sampled from its task's regions (init_state per episode);
+        # robosuite: the seed is the scene.
+        "scenes": "sampled" if libero else "seed",
         "episodes": kept,
         "attempts": attempts,
+        "skipped_benchmark_scenes": skipped,
     }
     (tmp / "meta" / SIM_META).write_text(json.dumps(meta, indent=2) + "\n")
-    (tmp / "meta" / "cameras.json").write_text(json.dumps(_calibration_index(env), indent=2) + "\n")
+    (tmp / "meta" / "cameras.json").write_text(json.dumps(first["calibration_index"], indent=2) + "\n")
+    if log.exists():
+        log.replace(tmp / "meta" / "record.log")
     tmp.rename(out)  # the dataset appears complete or not at all
     return RecordSummary(out, len(kept), attempts, sum(e["steps"] for e in kept))
 
@@ -189,29 +330,40 @@ def recorded_actions(reader, episode_index: int) -> np.ndarray:
     return np.asarray(table["action"].to_pylist(), np.float32)
 
 
+def episode_task(meta: dict, info: dict) -> str:
+    """The task of one recorded episode (datasets of one task keep it only at the top)."""
+    return info.get("task", meta["task"])
+
+
 def replay(dataset: Path, episodes: list[int] | None = None) -> list[tuple[int, bool]]:
-    """Re-run each episode's recorded actions from its seed; success per episode."""
+    """Re-run each episode's recorded actions from its scene (LIBERO: its recorded initial state;
+    robosuite: its seed); success per episode."""
     from gaze_prep.lerobot_io import LeRobotReader
     from gaze_train.sim.env import make_env
 
     meta = read_sim_meta(dataset)
     reader = LeRobotReader.open(dataset)
-    env = make_env(
-        meta["task"],
-        meta["cameras"],
-        size=meta["size"],
-        control_freq=meta["control_freq"],
-        max_steps=meta["max_steps"],
-        render=False,
-    )
+    envs: dict = {}
     results = []
     for info in meta["episodes"]:
         if episodes is not None and info["episode_index"] not in episodes:
             continue
+        task = episode_task(meta, info)
+        if task not in envs:
+            envs[task] = make_env(
+                task,
+                meta["cameras"],
+                size=meta["size"],
+                control_freq=meta["control_freq"],
+                max_steps=meta["max_steps"],
+                render=False,
+            )
+        env = envs[task]
         actions = recorded_actions(reader, info["episode_index"])
-        env.reset(info["seed"])
+        env.reset(info["seed"], info.get("init_state"))
         for action in actions:
             env.step(action)
         results.append((info["episode_index"], env.success()))
-    env.close()
+    for env in envs.values():
+        env.close()
     return results
