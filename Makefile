@@ -38,7 +38,25 @@ DEMO_RUNS     ?= runs/demo
 DEMO_SUITE    ?= robosuite:pick:red,pick:green
 GT            := HF_HUB_OFFLINE=1 $(BIN)/gaze-train
 
-.PHONY: help install system-deps test lint bench prep fit eval demo-data demo
+# make libero: the whole loop on LIBERO-Spatial's 10 tasks. Demonstrations come from scenes sampled from
+# each task's placement regions; evaluation runs the benchmark's own init states (disjoint, checked).
+# Full size on a GPU machine: make libero LIBERO_K=50 LIBERO_N=50 LIBERO_SIZE=128 LIBERO_GRID=16 \
+#   LIBERO_CONFIG=configs/libero-gpu.json LIBERO_STEPS=30000 WORKERS=16
+LIBERO_K      ?= 2
+LIBERO_N      ?= 1
+LIBERO_SIZE   ?= 64
+LIBERO_GRID   ?= 8
+LIBERO_STEPS  ?= 300
+LIBERO_CONFIG ?= configs/libero.json
+LIBERO_MAX_STEPS ?= 280
+LIBERO_FIT_ARGS  ?=
+LIBERO_DATA   ?= demo_data/libero_spatial-k$(LIBERO_K)-$(LIBERO_SIZE)px
+LIBERO_GAZE   := $(LIBERO_DATA)/gaze/kinematic
+LIBERO_RUNS   ?= runs/libero
+LIBERO_FIT    = $(GT) fit $(LIBERO_DATA) --config $(LIBERO_CONFIG) --steps $(LIBERO_STEPS) --grid $(LIBERO_GRID) \
+	--seed 0 --overwrite $(LIBERO_FIT_ARGS)
+
+.PHONY: help install system-deps test lint bench prep fit eval demo-data demo libero
 
 help:  ## list targets
 	@grep -E '^[a-z-]+:.*##' $(MAKEFILE_LIST) | sed 's/:.*## /\t/' | column -t -s $$'\t'
@@ -106,3 +124,20 @@ demo: install $(DEMO_DATA)  ## record, annotate, train (lambda 0 / 0.1 / uniform
 	  $(GT) eval $(DEMO_RUNS)/$$run --suite $(DEMO_SUITE) --episodes-per-task $(DEMO_EVAL) --max-steps 150 \
 	    --workers $(WORKERS) --video-dir $(DEMO_RUNS)/$$run/videos || exit 1; done
 	$(GT) report $(DEMO_RUNS)/baseline $(DEMO_RUNS)/gaze $(DEMO_RUNS)/uniform --out $(DEMO_RUNS)/report
+
+$(LIBERO_DATA):
+	$(GT) sim record --task libero_spatial --episodes $(LIBERO_K) --size $(LIBERO_SIZE) \
+	  --max-steps $(LIBERO_MAX_STEPS) --workers $(WORKERS) --out $@
+
+libero: install $(LIBERO_DATA)  ## LIBERO-Spatial end to end: record, gaze, 3 trainings, overlap, benchmark eval, report (LIBERO_K LIBERO_N LIBERO_STEPS LIBERO_SIZE)
+	@test -d $(LIBERO_GAZE) || HF_HUB_OFFLINE=1 $(BIN)/gaze-prep annotate $(LIBERO_DATA) --source kinematic \
+	  -o objects=observation.object_pos --patch-grid $(LIBERO_GRID) --workers $(WORKERS)
+	$(LIBERO_FIT) --gaze $(LIBERO_GAZE) --lambda 0 --output $(LIBERO_RUNS)/baseline
+	$(LIBERO_FIT) --gaze $(LIBERO_GAZE) --lambda 0.1 --output $(LIBERO_RUNS)/gaze
+	$(LIBERO_FIT) --gaze uniform --lambda 0.1 --output $(LIBERO_RUNS)/uniform
+	for run in baseline gaze uniform; do \
+	  $(GT) overlap $(LIBERO_RUNS)/$$run --dataset $(LIBERO_DATA) --gaze $(LIBERO_GAZE) || exit 1; done
+	for run in baseline gaze uniform; do \
+	  $(GT) eval $(LIBERO_RUNS)/$$run --suite libero_spatial --episodes-per-task $(LIBERO_N) \
+	    --max-steps $(LIBERO_MAX_STEPS) --workers $(WORKERS) --resume || exit 1; done
+	$(GT) report $(LIBERO_RUNS)/baseline $(LIBERO_RUNS)/gaze $(LIBERO_RUNS)/uniform --out $(LIBERO_RUNS)/report

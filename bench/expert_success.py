@@ -32,7 +32,9 @@ def main() -> None:
     tasks = [
         t
         for name in args.tasks.split(",")
-        for t in ([f"{name}:{i}" for i in range(10)] if name in ("libero_spatial", "libero_object") else [name])
+        for t in (
+            [f"{name}:{i}" for i in range(10)] if name in ("libero_spatial", "libero_object") else [name]
+        )
     ]
     print(f"{'task':18s} {'success':>9s} {'mean steps (successes)':>24s} {'seconds':>8s}")
     total = wins_all = 0

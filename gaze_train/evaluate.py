@@ -614,7 +614,9 @@ def split_note(columns: dict[str, dict[str, Any]]) -> str:
                 "scenes the policy was trained on (--allow-overlap); they do not measure generalisation.**"
             )
         elif split.get("checked"):
-            lines.append(f"{name}: no evaluation scene is a training scene ({split['dataset']}/meta/sim.json).")
+            lines.append(
+                f"{name}: no evaluation scene is a training scene ({split['dataset']}/meta/sim.json)."
+            )
         elif split:
             lines.append(f"{name}: split not checked ({split.get('reason', 'unknown')}).")
     return ("\n" + "\n\n".join(lines) + "\n") if lines else ""

@@ -17,7 +17,7 @@ import numpy as np
 
 from gaze_prep.render import patches_to_frame
 from gaze_train.errors import RunError
-from gaze_train.evaluate import markdown_table
+from gaze_train.evaluate import markdown_table, split_note
 
 
 def _pyplot():
@@ -140,6 +140,35 @@ def _variant(cfg: dict) -> str:
     return f"{Path(cfg['gaze']).name}, lambda {cfg['lambda']}"
 
 
+# The paper's Table 8 (LIBERO-Spatial, mean success over its 10 tasks). Its policy, data and budget are
+# not ours: printed next to our runs as a reference point, never as a comparison run for run.
+PAPER_LIBERO_SPATIAL = {"no gaze": 85.9, "gaze": 95.5, "uniform": 57.1}
+
+
+def _paper_variant(cfg: dict) -> str | None:
+    if cfg["foveate"]:
+        return None
+    if cfg["gaze"] == "none" or not cfg["lambda"]:
+        return "no gaze"
+    return "uniform" if cfg["gaze"] == "uniform" else "gaze"
+
+
+def paper_reference(runs: dict[str, dict[str, Any]]) -> str:
+    """A row under a LIBERO-Spatial table: the paper's number for each run's variant."""
+    cells = []
+    for r in runs.values():
+        variant = _paper_variant(r["config"])
+        cells.append(f"{PAPER_LIBERO_SPATIAL[variant]:.1f} % ({variant})" if variant else "-")
+    return (
+        "| reference | " + " | ".join(runs) + " |\n"
+        "|---|" + "---|" * len(cells) + "\n"
+        "| the paper's Table 8 (other policy, data and budget) | " + " | ".join(cells) + " |\n\n"
+        "The paper's numbers are its own VLA trained on 50 demonstrations per task and evaluated on 50 "
+        "init states per task; they show what the comparison looked like there, not what these runs "
+        "should reach.\n"
+    )
+
+
 def write_report(runs: list[Path], out: Path) -> Path:
     plt = _pyplot()
     out.mkdir(parents=True, exist_ok=True)
@@ -217,6 +246,9 @@ def write_report(runs: list[Path], out: Path) -> Path:
         columns = {r["name"]: r["evals"][key] for r in loaded if key in r["evals"]}
         first = next(iter(columns.values()))
         lines += [f"## Success per task: {first['suite']}, {first['protocol']}", "", markdown_table(columns)]
+        lines += [split_note(columns)]
+        if first["suite"] == "libero_spatial" and first["protocol"] == "standard":
+            lines += [paper_reference({n: r for n, r in zip(names, loaded, strict=True) if n in columns})]
         tasks = sorted({t for c in columns.values() for t in c["tasks"]})
         fig, ax = plt.subplots(figsize=(2 + 1.2 * len(tasks) * len(columns) / 2, 3))
         width = 0.8 / len(columns)

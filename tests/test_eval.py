@@ -194,7 +194,7 @@ def test_trained_runs_through_eval_overlap_figures_and_report(picked, tmp_path):
     # seed 1 is a training scene (the recorded green-cube episode): refused, then run and marked
     overlap_args = ["eval", runs["gaze"], "--suite", "pick:red", "--seed", 1, "--episodes-per-task", 1]
     overlap_args += ["--max-steps", 2, "--output", tmp_path / "overlap", "--no-progress"]
-    refused = train_cli(*overlap_args, expect=1)
+    refused = train_cli(*overlap_args, expect=2)
     assert "1 of 1 evaluation scenes are scenes the policy was trained on (pick:red seed 1" in (
         refused.stdout + refused.stderr
     )
@@ -267,7 +267,7 @@ def test_interrupted_eval_resumes_to_the_same_result_file(tmp_path):
     assert [(r["task"], r["seed"]) for r in kept] == [("lift", 100000), ("lift", 100001), ("stack", 100000)]
     assert not (out / name).exists()
     # other settings refuse the journal instead of mixing episodes
-    other = train_cli(*args[:-3], "--max-steps", 30, "--no-progress", "--output", out, "--resume", expect=1)
+    other = train_cli(*args[:-3], "--max-steps", 30, "--no-progress", "--output", out, "--resume", expect=2)
     assert "other settings" in other.stdout + other.stderr
     resumed = train_cli(*args, "--output", out, "--resume")
     assert last_rate(resumed) == last_rate(first)

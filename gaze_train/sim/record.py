@@ -85,9 +85,7 @@ class _Recorder:
 
             s = self.s
             # LIBERO: fresh placements from the task's regions, never the benchmark's init states
-            self.envs[task] = make_env(
-                task, s.cameras, s.size, s.control_freq, s.max_steps, scenes="sampled"
-            )
+            self.envs[task] = make_env(task, s.cameras, s.size, s.control_freq, s.max_steps, scenes="sampled")
         return self.envs[task]
 
     def attempt(self, job: tuple[str, int]) -> dict:
