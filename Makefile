@@ -37,6 +37,7 @@ DEMO_GAZE     := $(DEMO_DATA)/gaze/kinematic
 DEMO_RUNS     ?= runs/demo
 DEMO_SUITE    ?= robosuite:pick:red,pick:green
 GT            := HF_HUB_OFFLINE=1 $(BIN)/gaze-train
+comma         := ,
 
 # make libero: the whole loop on LIBERO-Spatial's 10 tasks. Demonstrations come from scenes sampled from
 # each task's placement regions; evaluation runs the benchmark's own init states (disjoint, checked).
@@ -49,8 +50,10 @@ LIBERO_GRID   ?= 8
 LIBERO_STEPS  ?= 300
 LIBERO_CONFIG ?= configs/libero.json
 LIBERO_MAX_STEPS ?= 280
+LIBERO_EVAL_STEPS ?= $(LIBERO_MAX_STEPS)
+LIBERO_TASKS  ?= libero_spatial
 LIBERO_FIT_ARGS  ?=
-LIBERO_DATA   ?= demo_data/libero_spatial-k$(LIBERO_K)-$(LIBERO_SIZE)px
+LIBERO_DATA   ?= demo_data/$(subst :,-,$(subst $(comma),_,$(LIBERO_TASKS)))-k$(LIBERO_K)-$(LIBERO_SIZE)px
 LIBERO_GAZE   := $(LIBERO_DATA)/gaze/kinematic
 LIBERO_RUNS   ?= runs/libero
 LIBERO_FIT    = $(GT) fit $(LIBERO_DATA) --config $(LIBERO_CONFIG) --steps $(LIBERO_STEPS) --grid $(LIBERO_GRID) \
@@ -126,10 +129,10 @@ demo: install $(DEMO_DATA)  ## record, annotate, train (lambda 0 / 0.1 / uniform
 	$(GT) report $(DEMO_RUNS)/baseline $(DEMO_RUNS)/gaze $(DEMO_RUNS)/uniform --out $(DEMO_RUNS)/report
 
 $(LIBERO_DATA):
-	$(GT) sim record --task libero_spatial --episodes $(LIBERO_K) --size $(LIBERO_SIZE) \
+	$(GT) sim record --task $(LIBERO_TASKS) --episodes $(LIBERO_K) --size $(LIBERO_SIZE) \
 	  --max-steps $(LIBERO_MAX_STEPS) --workers $(WORKERS) --out $@
 
-libero: install $(LIBERO_DATA)  ## LIBERO-Spatial end to end: record, gaze, 3 trainings, overlap, benchmark eval, report (LIBERO_K LIBERO_N LIBERO_STEPS LIBERO_SIZE)
+libero: install $(LIBERO_DATA)  ## LIBERO-Spatial end to end: record, gaze, 3 trainings, overlap, benchmark eval, report (LIBERO_K LIBERO_N LIBERO_STEPS LIBERO_SIZE LIBERO_TASKS)
 	@test -d $(LIBERO_GAZE) || HF_HUB_OFFLINE=1 $(BIN)/gaze-prep annotate $(LIBERO_DATA) --source kinematic \
 	  -o objects=observation.object_pos --patch-grid $(LIBERO_GRID) --workers $(WORKERS)
 	$(LIBERO_FIT) --gaze $(LIBERO_GAZE) --lambda 0 --output $(LIBERO_RUNS)/baseline
@@ -138,6 +141,6 @@ libero: install $(LIBERO_DATA)  ## LIBERO-Spatial end to end: record, gaze, 3 tr
 	for run in baseline gaze uniform; do \
 	  $(GT) overlap $(LIBERO_RUNS)/$$run --dataset $(LIBERO_DATA) --gaze $(LIBERO_GAZE) || exit 1; done
 	for run in baseline gaze uniform; do \
-	  $(GT) eval $(LIBERO_RUNS)/$$run --suite libero_spatial --episodes-per-task $(LIBERO_N) \
-	    --max-steps $(LIBERO_MAX_STEPS) --workers $(WORKERS) --resume || exit 1; done
+	  $(GT) eval $(LIBERO_RUNS)/$$run --suite $(LIBERO_TASKS) --episodes-per-task $(LIBERO_N) \
+	    --max-steps $(LIBERO_EVAL_STEPS) --workers $(WORKERS) --resume || exit 1; done
 	$(GT) report $(LIBERO_RUNS)/baseline $(LIBERO_RUNS)/gaze $(LIBERO_RUNS)/uniform --out $(LIBERO_RUNS)/report

@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from gaze_train.errors import ConfigError, RunError
+from gaze_train.errors import ConfigError
 from gaze_train.sim.record import SIM_META, episode_task, read_sim_meta, recorded_actions
 
 PARAPHRASES = Path(__file__).with_name("paraphrases.json")
@@ -304,96 +304,8 @@ class Worker:
         return path
 
 
-def _serve(settings: dict[str, Any], wid: int, inbox, outbox) -> None:
-    """A worker process: build the policy once, then run the jobs the scheduler sends until None."""
-    from gaze_train.sim.quiet import silence_library_bars
-
-    silence_library_bars()
-    try:
-        worker = Worker(EvalSettings(**settings))
-    except BaseException as e:  # e.g. a checkpoint that does not load: one line back to the parent
-        outbox.put(("error", wid, f"worker start: {e}"))
-        return
-    outbox.put(("ready", wid, None))
-    try:
-        while (job := inbox.get()) is not None:
-            try:
-                outbox.put(("done", wid, worker.run(job)))
-            except BaseException as e:
-                outbox.put(("error", wid, f"{job['task']} seed {job['seed']}: {e}"))
-                return
-    finally:
-        worker.close()
-
-
-class TaskScheduler:
-    """Hands out jobs so that scenes are built as few times as possible: a worker gets the next job of
-    the task it holds; a free worker takes the task with the most jobs left per worker already on it."""
-
-    def __init__(self, jobs: list[dict[str, Any]]):
-        self.left: dict[str, list[dict[str, Any]]] = {}
-        for job in jobs:
-            self.left.setdefault(job["task"], []).append(job)
-        self.holding: dict[int, str | None] = {}
-
-    def next(self, wid: int) -> dict[str, Any] | None:
-        task = self.holding.get(wid)
-        if not (task and self.left.get(task)):
-            candidates = [t for t, j in self.left.items() if j]
-            if not candidates:
-                return None
-
-            def share(t: str) -> float:
-                on_it = sum(1 for w, h in self.holding.items() if h == t and w != wid)
-                return len(self.left[t]) / (1 + on_it)
-
-            task = max(candidates, key=share)  # ties: the first task in job order
-            self.holding[wid] = task
-        return self.left[task].pop(0)
-
-
-def _run_pool(s: EvalSettings, jobs: list[dict[str, Any]], done) -> None:
-    import multiprocessing as mp
-    import queue
-
-    ctx = mp.get_context("spawn")
-    outbox = ctx.Queue()
-    n = min(s.workers, len(jobs))
-    inboxes = [ctx.Queue() for _ in range(n)]
-    procs = [
-        ctx.Process(target=_serve, args=(asdict(s), i, inboxes[i], outbox), daemon=True) for i in range(n)
-    ]
-    for proc in procs:
-        proc.start()
-    scheduler, running, finished = TaskScheduler(jobs), n, False
-    try:
-        while running:
-            try:
-                kind, wid, payload = outbox.get(timeout=5)
-            except queue.Empty:
-                dead = [i for i, p in enumerate(procs) if not p.is_alive() and p.exitcode not in (0, None)]
-                if dead:
-                    raise RunError(
-                        f"evaluation worker {dead[0]} died (exit code {procs[dead[0]].exitcode}); "
-                        "rerun with --resume to keep the finished episodes"
-                    ) from None
-                continue
-            if kind == "error":
-                raise RunError(f"evaluation worker {wid}: {payload}")
-            if kind == "done":
-                done(payload)
-            job = scheduler.next(wid)
-            inboxes[wid].put(job)
-            running -= job is None
-        finished = True
-    finally:
-        for inbox in inboxes:  # idle workers stop at once; busy ones are not waited for on errors
-            inbox.put(None)
-        for proc in procs:
-            proc.join(timeout=60 if finished else 1)
-            if proc.is_alive():
-                proc.terminate()
-                proc.join()
+def _pool_worker(settings: dict[str, Any]) -> Worker:
+    return Worker(EvalSettings(**settings))
 
 
 # --- the whole evaluation --------------------------------------------------------------------------------
@@ -552,7 +464,10 @@ def evaluate(
                 finally:
                     worker.close()
             else:
-                _run_pool(s, todo, done)
+                from gaze_train.sim.pool import ScenePool
+
+                with ScenePool(_pool_worker, (asdict(s),), min(s.workers, len(todo))) as pool:
+                    pool.run(todo, done)
     finally:
         if sink is not None:
             sink.close()

@@ -276,7 +276,7 @@ def test_interrupted_eval_resumes_to_the_same_result_file(tmp_path):
 
 
 def test_scheduler_keeps_workers_on_their_tasks():
-    from gaze_train.evaluate import TaskScheduler
+    from gaze_train.sim.pool import TaskScheduler
 
     jobs = [{"task": t, "seed": k} for t in ("a", "b", "c") for k in range(3)]
     sched = TaskScheduler(jobs)

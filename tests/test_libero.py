@@ -17,8 +17,12 @@ AGENT, WRIST = "observation.images.image", "observation.images.wrist_image"
 
 
 @pytest.fixture(scope="module")
-def libero_env(tmp_path_factory):
+def libero_config(tmp_path_factory):
     os.environ["LIBERO_CONFIG_PATH"] = str(tmp_path_factory.mktemp("libero-config"))
+
+
+@pytest.fixture(scope="module")
+def libero_env(libero_config):
     from gaze_train.sim.env import LiberoEnv
 
     env = LiberoEnv("libero_spatial:0", size=96)
@@ -120,7 +124,7 @@ def test_split_check_finds_benchmark_scenes_in_training_data():
 
 
 @pytest.fixture(scope="module")
-def spatial_demo(libero_env, tmp_path_factory):
+def spatial_demo(libero_config, tmp_path_factory):
     """A scripted LIBERO-Spatial task-1 demonstration at 64 px, in a sampled scene."""
     from typer.testing import CliRunner
 

@@ -88,11 +88,11 @@ class _Recorder:
             self.envs[task] = make_env(task, s.cameras, s.size, s.control_freq, s.max_steps, scenes="sampled")
         return self.envs[task]
 
-    def attempt(self, job: tuple[str, int]) -> dict:
+    def run(self, job: dict) -> dict:
         """One expert episode; its frames only when it succeeded in a scene no benchmark episode uses."""
         from gaze_train.sim.experts import run_expert
 
-        task, seed = job
+        task, seed = job["task"], job["seed"]
         env = self.env(task)
         frames: list[dict] = []
 
@@ -137,22 +137,21 @@ class _Recorder:
         self.envs.clear()
 
 
-_RECORDER: _Recorder | None = None
+def _pool_recorder(settings: dict) -> _Recorder:
+    return _Recorder(RecordSettings(**settings))
 
 
-def _init_recorder(settings: dict) -> None:
-    import atexit
+class _LocalRunner:
+    """The pool's interface in this process (one worker)."""
 
-    from gaze_train.sim.quiet import silence_library_bars
+    def __init__(self, worker: _Recorder):
+        self.worker = worker
 
-    global _RECORDER
-    silence_library_bars()
-    _RECORDER = _Recorder(RecordSettings(**settings))
-    atexit.register(_RECORDER.close)
+    def in_order(self, jobs: list[dict]):
+        return map(self.worker.run, jobs)
 
-
-def _attempt(job: tuple[str, int]) -> dict:
-    return _RECORDER.attempt(job)
+    def __exit__(self, *_) -> None:
+        self.worker.close()
 
 
 def record_tasks(task: str) -> list[str]:
@@ -212,17 +211,15 @@ def record(
     skipped = 0
     ds = None
     first: dict = {}
-    pool = None
     if workers > 1:
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor
         from dataclasses import asdict
 
-        pool = ProcessPoolExecutor(workers, mp.get_context("spawn"), _init_recorder, (asdict(settings),))
-        run = pool.map
+        from gaze_train.sim.pool import ScenePool
+
+        runner = ScenePool(_pool_recorder, (asdict(settings),), workers)
     else:
-        local = _Recorder(settings)
-        run = map
+        runner = _LocalRunner(_Recorder(settings))
+    failed = None
     label = f"record {task}" + (f" ({workers} workers)" if workers > 1 else "")
     started = time.perf_counter()
     try:
@@ -232,12 +229,11 @@ def record(
                 jobs = []
                 for t in tasks:
                     n = min(episodes - count[t], max_attempts - tried[t])
-                    jobs += [(t, seed + tried[t] + k) for k in range(max(n, 0))]
+                    jobs += [{"task": t, "seed": seed + tried[t] + k} for k in range(max(n, 0))]
                     tried[t] += max(n, 0)
                 if not jobs:
                     break
-                attempt = local.attempt if pool is None else _attempt
-                for result in run(attempt, jobs):
+                for result in runner.in_order(jobs):
                     skipped += int(result["overlaps_benchmark"])
                     t = result["task"]
                     bar.update(job, attempts=sum(tried.values()))
@@ -275,15 +271,13 @@ def record(
         if ds is not None:
             with native_output_to(log):
                 ds.finalize()
-    except BaseException:
+    except BaseException as e:
+        failed = type(e)
         shutil.rmtree(tmp, ignore_errors=True)
         log.unlink(missing_ok=True)
         raise
     finally:
-        if pool is not None:
-            pool.shutdown(cancel_futures=True)
-        else:
-            local.close()
+        runner.__exit__(failed)
     attempts = sum(tried.values())
     if not kept:
         shutil.rmtree(tmp, ignore_errors=True)
