@@ -434,17 +434,6 @@ class LiberoEnv(SimEnv):
         names = self.robosuite_env.obj_of_interest
         return np.stack([self.obs[f"{name}_pos"] for name in names]).astype(np.float64)
 
-    def obstacle_positions(self) -> np.ndarray:
-        """World positions [N, 3] of every object and fixture except the first object of interest (the
-        one to grasp): what a scripted approach must keep clear of."""
-        inner = self.robosuite_env
-        target = inner.obj_of_interest[0]
-        bodies = [
-            o.root_body for n, o in {**inner.objects_dict, **inner.fixtures_dict}.items() if n != target
-        ]
-        ids = [self.sim.model.body_name2id(b) for b in bodies]
-        return np.asarray(self.sim.data.body_xpos[ids], np.float64).reshape(-1, 3)
-
 
 def make_env(
     task: str,

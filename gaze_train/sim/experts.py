@@ -52,7 +52,6 @@ class ScriptedExpert:
         # LIBERO's bowl: the place targets are planned again once the bowl is in the air (phase 4)
         self.replan_at = 4 if env.spec.env_name == "LIBERO" else -1
         self.replanned = False
-        self.rim_side: float | None = None  # LIBERO-Spatial: which side of the bowl's rim is grasped
 
     def phases(self, obs: dict) -> list[Phase]:
         o = obs["objects"]
@@ -83,10 +82,7 @@ class ScriptedExpert:
             return self._object_phases(obs)
         if name == "LIBERO":  # LIBERO-Spatial: the black bowl (grasped by its rim) onto the plate
             bowl, plate = o[0], o[1]
-            if self.rim_side is None:
-                self.rim_side = self._free_rim_side(bowl)
-            # the fingers close across the rim (one inside, one outside), on its freer side along y
-            rim = np.array([0, 0.045 * self.rim_side, 0.02])
+            rim = np.array([0, -0.045, 0.02])  # the fingers close across the rim: one inside, one outside
             # Where the bowl hangs under the hand: re-measured once it is lifted (REPLAN_AT), since the
             # bowl shifts in the fingers while they close.
             carry = (obs["eef_pos"] - bowl)[:2] if self.phase >= self.replan_at else rim[:2]
@@ -114,20 +110,6 @@ class ScriptedExpert:
             Phase(drop, OPEN, 1.0, hold=8),
             Phase(np.r_[drop[:2], 1.1], OPEN, 0.03),
         ]
-
-    def _free_rim_side(self, bowl: np.ndarray) -> float:
-        """-1 (the rim's -y side, the default) or +1: where the outer finger has more room. A bowl in a
-        drawer or next to a box has its cabinet or box on one side, and the hand coming down there is
-        blocked before it reaches the rim."""
-        others = self.env.obstacle_positions()
-        if not len(others):
-            return -1.0
-
-        def clearance(side: float) -> float:
-            grasp = bowl[:2] + [0.0, 0.045 * side]
-            return float(np.linalg.norm(others[:, :2] - grasp, axis=1).min())
-
-        return 1.0 if clearance(1.0) > clearance(-1.0) + 0.02 else -1.0
 
     def _object_phases(self, obs: dict) -> list[Phase]:
         """LIBERO-Object: a grocery item (grasped from above at its middle) into the basket."""
