@@ -40,8 +40,29 @@ DEMO_FIT      := --config configs/demo.json --attention $(DEMO_ATTENTION)
 DEMO_INDEPENDENT := --independent $(DEMO_DATA)/gaze/saliency --independent $(DEMO_DATA)/gaze/center
 DEMO_SUITE    ?= robosuite:pick:red,pick:green
 GT            := HF_HUB_OFFLINE=1 $(BIN)/gaze-train
+comma         := ,
 
-.PHONY: help install system-deps test test-cluster lint bench prep fit eval demo-data demo demo-both
+# make libero: the whole loop on LIBERO-Spatial's 10 tasks. Demonstrations come from scenes sampled from
+# each task's placement regions; evaluation runs the benchmark's own init states (disjoint, checked).
+# Full size on a GPU machine: make libero LIBERO_K=50 LIBERO_N=50 LIBERO_SIZE=128 LIBERO_GRID=16 \
+#   LIBERO_CONFIG=configs/libero-gpu.json LIBERO_STEPS=30000 WORKERS=16
+LIBERO_K      ?= 2
+LIBERO_N      ?= 1
+LIBERO_SIZE   ?= 64
+LIBERO_GRID   ?= 8
+LIBERO_STEPS  ?= 300
+LIBERO_CONFIG ?= configs/libero.json
+LIBERO_MAX_STEPS ?= 280
+LIBERO_EVAL_STEPS ?= $(LIBERO_MAX_STEPS)
+LIBERO_TASKS  ?= libero_spatial
+LIBERO_FIT_ARGS  ?=
+LIBERO_DATA   ?= demo_data/$(subst :,-,$(subst $(comma),_,$(LIBERO_TASKS)))-k$(LIBERO_K)-$(LIBERO_SIZE)px
+LIBERO_GAZE   := $(LIBERO_DATA)/gaze/kinematic
+LIBERO_RUNS   ?= runs/libero
+LIBERO_FIT    = $(GT) fit $(LIBERO_DATA) --config $(LIBERO_CONFIG) --steps $(LIBERO_STEPS) --grid $(LIBERO_GRID) \
+	--seed 0 --overwrite $(LIBERO_FIT_ARGS)
+
+.PHONY: help install system-deps test test-cluster lint bench prep fit eval demo-data demo demo-both libero
 
 help:  ## list targets
 	@grep -E '^[a-z-]+:.*##' $(MAKEFILE_LIST) | sed 's/:.*## /\t/' | column -t -s $$'\t'
@@ -128,3 +149,20 @@ demo: install $(DEMO_DATA)  ## record, annotate, train (lambda 0 / 0.1 / uniform
 demo-both: install $(DEMO_DATA)  ## make demo with the readout attention (runs/demo), then with self attention (runs/demo-self)
 	$(MAKE) demo DEMO_ATTENTION=readout
 	$(MAKE) demo DEMO_ATTENTION=self
+
+$(LIBERO_DATA):
+	$(GT) sim record --task $(LIBERO_TASKS) --episodes $(LIBERO_K) --size $(LIBERO_SIZE) \
+	  --max-steps $(LIBERO_MAX_STEPS) --workers $(WORKERS) --out $@
+
+libero: install $(LIBERO_DATA)  ## LIBERO-Spatial end to end: record, gaze, 3 trainings, overlap, benchmark eval, report (LIBERO_K LIBERO_N LIBERO_STEPS LIBERO_SIZE LIBERO_TASKS)
+	@test -d $(LIBERO_GAZE) || HF_HUB_OFFLINE=1 $(BIN)/gaze-prep annotate $(LIBERO_DATA) --source kinematic \
+	  -o objects=observation.object_pos --patch-grid $(LIBERO_GRID) --workers $(WORKERS)
+	$(LIBERO_FIT) --gaze $(LIBERO_GAZE) --lambda 0 --output $(LIBERO_RUNS)/baseline
+	$(LIBERO_FIT) --gaze $(LIBERO_GAZE) --lambda 0.1 --output $(LIBERO_RUNS)/gaze
+	$(LIBERO_FIT) --gaze uniform --lambda 0.1 --output $(LIBERO_RUNS)/uniform
+	for run in baseline gaze uniform; do \
+	  $(GT) overlap $(LIBERO_RUNS)/$$run --dataset $(LIBERO_DATA) --gaze $(LIBERO_GAZE) || exit 1; done
+	for run in baseline gaze uniform; do \
+	  $(GT) eval $(LIBERO_RUNS)/$$run --suite $(LIBERO_TASKS) --episodes-per-task $(LIBERO_N) \
+	    --max-steps $(LIBERO_EVAL_STEPS) --workers $(WORKERS) --resume || exit 1; done
+	$(GT) report $(LIBERO_RUNS)/baseline $(LIBERO_RUNS)/gaze $(LIBERO_RUNS)/uniform --out $(LIBERO_RUNS)/report
