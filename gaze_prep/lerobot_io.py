@@ -24,6 +24,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from gaze_common.hub import stay_offline
 from gaze_prep.errors import DatasetError, EpisodeError
 
 CONVERTER_HINT = (
@@ -104,7 +105,7 @@ class LeRobotReader:
             )
         _check_metadata_files(root)
         # Local datasets only: never let lerobot fall back to the hub for a missing file.
-        os.environ.setdefault("HF_HUB_OFFLINE", "1")
+        stay_offline()
         from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
 
         try:

@@ -21,7 +21,6 @@ fork. `TrainSet` therefore pickles as plain data and opens the dataset and sidec
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -30,6 +29,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
 
+from gaze_common.hub import stay_offline
 from gaze_prep.lerobot_io import LeRobotReader
 from gaze_prep.patches import Geometry, uniform_patches
 from gaze_prep.sidecar import GazeSidecar
@@ -59,7 +59,6 @@ def task_table(meta) -> dict[int, str]:
 
 
 def read_dataset(root: str | Path) -> DatasetInfo:
-    os.environ.setdefault("HF_HUB_OFFLINE", "1")
     reader = LeRobotReader.open(root)
     meta = reader.meta
     for key in ("observation.state", "action"):
@@ -194,7 +193,7 @@ class TrainSet(Dataset):
     @property
     def lerobot(self):
         if self._lerobot is None:
-            os.environ.setdefault("HF_HUB_OFFLINE", "1")
+            stay_offline()
             from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
             root = Path(self.spec.root)
