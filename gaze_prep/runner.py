@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from gaze_common.io import write_text_atomic
 from gaze_prep import __version__
 from gaze_prep.aggregate import WindowWeights, aggregate
 from gaze_prep.bounds import check_grid_fits, check_settings, check_workers
@@ -42,7 +43,6 @@ from gaze_prep.sidecar import (
     error_path,
     staged_path,
     validate,
-    write_text_atomic,
 )
 from gaze_prep.sources import build_source
 from gaze_prep.sources.base import CameraGaze, EpisodeContext, GazeSource, check_gaze

@@ -22,6 +22,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from gaze_common.io import atomic_path, write_text_atomic
 from gaze_prep.errors import SidecarError
 from gaze_prep.lerobot_io import fingerprint_digest
 
@@ -50,16 +51,10 @@ class EpisodeResult:
         arrays = {"patches": self.patches, "valid": self.valid, "peaks": self.peaks, "entropy": self.entropy}
         if self.heatmaps is not None:
             arrays["heatmaps"] = self.heatmaps
-        tmp = path.with_name(path.name + f".tmp-{os.getpid()}")
-        try:
-            with open(tmp, "wb") as f:
-                np.savez(f, **arrays)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        except BaseException:  # disk full, killed by an exception...: no half-written file stays
-            tmp.unlink(missing_ok=True)
-            raise
+        with atomic_path(path) as tmp, open(tmp, "wb") as f:
+            np.savez(f, **arrays)
+            f.flush()
+            os.fsync(f.fileno())
 
     @classmethod
     def load(cls, path: Path) -> EpisodeResult:
@@ -79,16 +74,6 @@ def staged_path(out: Path, episode_index: int) -> Path:
 
 def error_path(out: Path, episode_index: int) -> Path:
     return out / WORK / "episodes" / f"episode-{episode_index:06d}.error.txt"
-
-
-def write_text_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + f".tmp-{os.getpid()}")
-    try:
-        tmp.write_text(text)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
 
 
 # ----------------------------------------------------------------------------------------- consolidate

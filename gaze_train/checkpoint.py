@@ -22,6 +22,7 @@ from pathlib import Path
 import torch
 from safetensors.torch import load_file, save_file
 
+from gaze_common.io import write_text_atomic
 from gaze_prep.sources.base import sha256_file
 from gaze_train.config import FitConfig, PolicyConfig
 from gaze_train.errors import RunError
@@ -53,9 +54,7 @@ def save_checkpoint(run: Path, step: int, policy: GazePolicy, state: dict, keep:
     (tmp / CHECKSUMS).write_text(json.dumps(sums, indent=2) + "\n")
     shutil.rmtree(final, ignore_errors=True)
     tmp.replace(final)
-    pointer = root / f".{LAST}.tmp"
-    pointer.write_text(final.name + "\n")
-    pointer.replace(root / LAST)
+    write_text_atomic(root / LAST, final.name + "\n")
     for old in sorted(root.glob("step-*"))[:-keep] if keep > 0 else []:
         shutil.rmtree(old, ignore_errors=True)
     return final

@@ -16,10 +16,10 @@ from __future__ import annotations
 
 import copy
 import json
-import os
 from pathlib import Path
 from typing import Any
 
+from gaze_common.io import write_text_atomic
 from gaze_train.config import FitConfig
 from gaze_train.errors import RunError
 
@@ -85,9 +85,7 @@ def trim_metrics(path: Path, step: int) -> None:
     kept = [line for line in lines if line.strip() and json.loads(line).get("step", 0) <= step]
     if len(kept) == len(lines):
         return
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text("".join(line + "\n" for line in kept))
-    tmp.replace(path)
+    write_text_atomic(path, "".join(line + "\n" for line in kept))
 
 
 def _flat(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:

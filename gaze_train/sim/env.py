@@ -24,6 +24,7 @@ from dataclasses import dataclass, field  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+from gaze_common.io import write_text_atomic  # noqa: E402
 from gaze_prep.errors import GazePrepError  # noqa: E402
 
 # dataset key -> robosuite camera, following lerobot's LIBERO datasets (agentview + wrist)
@@ -286,9 +287,7 @@ def setup_libero() -> None:
     }
     path = config_dir / "config.yaml"
     if not path.is_file() or yaml.safe_load(path.read_text()) != config:
-        tmp = path.with_name(f"config.yaml.tmp-{os.getpid()}")
-        tmp.write_text(yaml.safe_dump(config))
-        tmp.replace(path)
+        write_text_atomic(path, yaml.safe_dump(config))
     import libero.libero as libero_pkg
 
     libero_pkg._assets_path_cache = assets  # hf-libero's own lookup would try the hub

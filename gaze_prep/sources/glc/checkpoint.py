@@ -12,6 +12,7 @@ from pathlib import Path
 
 import torch
 
+from gaze_common.io import atomic_path
 from gaze_prep.errors import SourceConfigError
 from gaze_prep.sources.glc.model import GLC, GLCConfig
 
@@ -127,10 +128,9 @@ def save_glc(model: GLC, path: str | Path) -> None:
     from safetensors.torch import save_file
 
     path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
     state = {k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}
-    save_file(state, str(tmp), metadata={CONFIG_KEY: json.dumps(model.config.to_dict())})
-    tmp.replace(path)
+    with atomic_path(path) as tmp:
+        save_file(state, str(tmp), metadata={CONFIG_KEY: json.dumps(model.config.to_dict())})
 
 
 def save_official_format(model: GLC, path: str | Path, epoch: int = 0) -> None:

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from gaze_common.io import atomic_path
 from gaze_prep.errors import GazePrepError, SidecarError
 from gaze_prep.lerobot_io import LeRobotReader
 from gaze_prep.patches import axis_overlap
@@ -203,15 +204,12 @@ def finetune(s: FinetuneSettings, progress: bool = True) -> list[float]:
 def save_checkpoint(model, optimizer, scheduler, generator: torch.Generator, step: int, out: Path) -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     save_glc(model, out)
-    tmp = state_path(out).with_name(state_path(out).name + ".tmp")
-    torch.save(
-        {
-            "step": step,
-            "optimizer": optimizer.state_dict(),
-            "scheduler": scheduler.state_dict(),
-            "generator": generator.get_state(),
-            "torch_rng": torch.get_rng_state(),
-        },
-        tmp,
-    )
-    tmp.replace(state_path(out))
+    state = {
+        "step": step,
+        "optimizer": optimizer.state_dict(),
+        "scheduler": scheduler.state_dict(),
+        "generator": generator.get_state(),
+        "torch_rng": torch.get_rng_state(),
+    }
+    with atomic_path(state_path(out)) as tmp:
+        torch.save(state, tmp)
