@@ -220,6 +220,7 @@ def alive(pid: int) -> bool:
     return state not in ("Z", "X")
 
 
+@pytest.mark.slow
 def test_workers_die_when_only_the_main_process_is_killed(lingzu):
     command = [sys.executable, "-m", "gaze_prep.cli", "annotate", str(lingzu), "--source", "saliency"]
     command += ["--episodes", "0:2", "--no-progress"]
