@@ -398,7 +398,9 @@ def _build_trainable_class():
             self.adapter = PiAttention(self.policy, cfg.cameras, cfg.gaze_layer, cfg.per_head)
             for name, dim in (("state", cfg.state_dim), ("action", cfg.action_dim)):
                 s = (stats or {}).get("observation.state" if name == "state" else "action", {})
-                s = {"q01": s.get("min", -1.0), "q99": s.get("max", 1.0), **s}  # quantiles, else the range
+                # Pi0.5 normalises by the 1st/99th percentiles; a dataset without them falls back to its range.
+                fallback = {q: s[m] for q, m in (("q01", "min"), ("q99", "max")) if m in s and q not in s}
+                s = {**s, **fallback}
                 for key, default in zip(STAT_KEYS, (0.0, 1.0, -1.0, 1.0), strict=True):
                     self.register_buffer(f"{name}_{key}", _stat(s, key, dim, default))
             self._pre = self._post = None
