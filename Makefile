@@ -71,6 +71,7 @@ bench: install $(DEMO_DATA)  ## benchmarks that print ratios measured in one run
 	$(BIN)/python bench/sim_throughput.py
 	$(BIN)/python bench/expert_success.py
 	HF_HUB_OFFLINE=1 $(BIN)/python bench/smolvla_overhead.py
+	HF_HUB_OFFLINE=1 $(BIN)/python bench/backbone_overhead_pi0.py
 	HF_HUB_OFFLINE=1 $(BIN)/gaze-prep annotate $(DEMO_DATA) --source kinematic \
 	  -o objects=observation.object_pos --patch-grid $(DEMO_GRID) --workers $(WORKERS)
 	HF_HUB_OFFLINE=1 $(BIN)/python bench/train_overhead.py --dataset $(DEMO_DATA)
