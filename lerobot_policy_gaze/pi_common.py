@@ -55,17 +55,14 @@ def gaze_forward(policy, parent_forward, batch, reduction: str):
     if not policy.config.gaze_sidecar:
         return parent_forward(batch, reduction=reduction)
     if policy._gaze is None:
-        kind = policy.config.type.removeprefix("gaze_")
-        adapter = PiAttention(
-            policy,
-            list(policy.config.image_features),
-            policy.config.gaze_layer,
-            policy.config.gaze_per_head,
-            policy.config.gaze_rows,
+        cfg = policy.config
+        kind = cfg.type.removeprefix("gaze_")
+        policy._gaze = GazeTerm(
+            cfg,
+            lambda cameras: PiAttention(policy, cameras, cfg.gaze_layer, cfg.gaze_per_head, cfg.gaze_rows),
+            kl_fix(kind, cfg.gaze_layer),
         )
-        policy._gaze = GazeTerm(policy.config, adapter, kl_fix(kind, policy.config.gaze_layer))
     term = policy._gaze
-    term.adapter.cameras = [k for k in policy.config.image_features if k in term.sidecar.cameras]
     with term.adapter.capturing(batch):
         loss, out = parent_forward(batch, reduction=reduction)
     loss, stats = term.add_to(loss, batch, policy.named_parameters)

@@ -76,7 +76,7 @@ def test_lerobot_train_gaze_pi0_logs_the_kl_and_writes_a_checkpoint(
     from gaze_train.cli import app
 
     exported = tmp_path / "exported"
-    result = CliRunner().invoke(app, ["export", str(out), "--out", str(exported)])
+    result = CliRunner().invoke(app, ["export", str(model), "--out", str(exported)])
     assert result.exit_code == 0, result.output
     assert '"type": "pi0"' in (exported / "config.json").read_text()
     assert "gaze_" not in (exported / "config.json").read_text()
