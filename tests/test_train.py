@@ -274,12 +274,14 @@ def test_select_action_needs_no_gaze(tiny_dataset, sidecar, tmp_path, head):
 
 
 def test_tiny_policy_overfits_tiny_dataset(tiny_dataset, tmp_path):
-    run = fit(
-        tiny_fit(tiny_dataset, tmp_path / "run", steps=150, val_episodes=0, warmup_steps=10), progress=False
-    )
+    # Two episodes (19 frames) to memorise. The fixture's state is constant, so the actions can only be
+    # read from the images: a policy blind to them cannot go below ~0.85 (the per-task median's L1).
+    cfg = tiny_fit(tiny_dataset, tmp_path / "run", steps=150, warmup_steps=10)
+    cfg.train_episodes_list, cfg.val_episodes_list = [0, 1], []
+    run = fit(cfg, progress=False)
     losses = [m["action_loss"] for m in metrics(run)]
-    assert losses[-1] < 0.25 * losses[0], losses
-    # the state is constant: the fit must come from the images, so another frame's images must hurt
+    assert losses[-1] < 0.5 * losses[0], losses
+    # the fit comes from the images: another frame's images make the same policy's loss much worse
     policy = load_policy(run)
     cfg = load_run_config(run)
     items = TrainSet(item_spec(cfg, cfg.train_episodes_list), read_dataset(tiny_dataset).reader, True)
@@ -288,7 +290,7 @@ def test_tiny_policy_overfits_tiny_dataset(tiny_dataset, tmp_path):
         args = (batch["state"], batch["task"], batch["action"], batch["action_is_pad"])
         own = policy(batch["images"], *args)[0].item()
         other = policy(batch["images"].roll(7, dims=0), *args)[0].item()
-    assert own < 0.5 * other, (own, other)
+    assert own < 0.5 * other and own < 0.4, (own, other)
     assert (run / "checkpoints" / "last").read_text().strip() == "step-000150"
     assert list((run / "logs").rglob("events.out.tfevents.*"))  # TensorBoard
 
