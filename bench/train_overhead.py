@@ -114,7 +114,10 @@ def main() -> None:
         return x.view(n, t, c, size, size).permute(0, 2, 1, 3, 4).contiguous()
 
     online_clips = [clip_frames(b) for b in batches[:2]]
-    distinct = torch.stack([(c[:, :, 1:] != c[:, :, :-1]).flatten(2).any(-1) for c in online_clips])
+    # [clips, 7]: does each frame of a clip differ from the one before it?
+    distinct = torch.cat(
+        [(c[:, :, 1:] != c[:, :, :-1]).transpose(1, 2).flatten(2).any(-1) for c in online_clips]
+    )
     print(f"online-GLC clips: {float(distinct.float().mean()):.0%} of consecutive clip frames differ")
 
     def update(batch: dict, lam: float) -> None:
