@@ -288,3 +288,20 @@ def test_scheduler_keeps_workers_on_their_tasks():
     assert sched.next(0)["task"] == "c"  # its task is done: the task with most jobs left per worker
     rest = [sched.next(1) for _ in range(2)] + [sched.next(0) for _ in range(3)]
     assert [j["task"] if j else None for j in rest] == ["b", "b", "c", "c", None]
+
+
+def test_libero_spatial_report_row_labels_the_papers_numbers():
+    from gaze_train.report import paper_reference
+
+    base = {"foveate": False, "lambda": 0.1}
+    runs = {
+        "baseline": {"config": base | {"gaze": "kin", "lambda": 0.0}},
+        "gaze": {"config": base | {"gaze": "data/gaze/kinematic"}},
+        "uniform": {"config": base | {"gaze": "uniform"}},
+    }
+    text = paper_reference(runs)
+    assert "| reference | baseline | gaze | uniform |" in text
+    assert (
+        "| the paper's Table 8 (other policy, data and budget) | 85.9 % (no gaze) | 95.5 % (gaze) | " in text
+    )
+    assert "57.1 % (uniform) |" in text
