@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gaze_prep.errors import GazePrepError
+from gaze_train.errors import SimError
 from gaze_train.sim.env import SimEnv
 
 OPEN, CLOSE = -1.0, 1.0
@@ -33,7 +33,7 @@ EXPERT_TASKS = ("lift", "stack", "pick", "pickplace", "libero_spatial:", "libero
 def check_expert(task: str) -> None:
     """Refuse a task name without a scripted expert (before any scene is built)."""
     if not task.startswith(EXPERT_TASKS):
-        raise GazePrepError(
+        raise SimError(
             f"no scripted expert for {task!r} yet (lift, stack, pick, pickplace, libero_spatial:<id>, "
             "libero_object:<id>)"
         )

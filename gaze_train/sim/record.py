@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gaze_prep.errors import GazePrepError
+from gaze_train.errors import SimError
 
 SIM_META = "sim.json"
 
@@ -188,12 +188,12 @@ def record(
 
     out = Path(out)
     if out.exists():
-        raise GazePrepError(
+        raise SimError(
             f"{out} exists; LeRobotDataset.create needs a new directory (remove it or pick another)"
         )
     tasks = record_tasks(task)
     if not tasks:
-        raise GazePrepError("--task names no task")
+        raise SimError("--task names no task")
     from gaze_train.sim.experts import check_expert
 
     for t in tasks:  # refuse tasks without an expert before a scene is built or anything written
@@ -252,7 +252,7 @@ def record(
                             robot_type="panda",
                         )
                     elif len(frames[0]["observation.object_pos"]) != 3 * n_objects:
-                        raise GazePrepError(
+                        raise SimError(
                             f"{t}: {len(frames[0]['observation.object_pos']) // 3} objects of interest, "
                             f"{first['task']} has {n_objects}; record these tasks into separate datasets"
                         )
@@ -282,7 +282,7 @@ def record(
     if not kept:
         shutil.rmtree(tmp, ignore_errors=True)
         log.unlink(missing_ok=True)
-        raise GazePrepError(f"the scripted expert succeeded in none of {attempts} attempts at {task!r}")
+        raise SimError(f"the scripted expert succeeded in none of {attempts} attempts at {task!r}")
     libero = tasks[0].startswith("libero")
     meta = {
         "task": task,
@@ -310,7 +310,7 @@ def read_sim_meta(dataset: str | Path) -> dict:
     """`meta/sim.json` of a dataset written by `record` (task, cameras, seeds...)."""
     path = Path(dataset) / "meta" / SIM_META
     if not path.is_file():
-        raise GazePrepError(
+        raise SimError(
             f"{dataset}: no meta/{SIM_META}; only datasets from `gaze-train sim record` can be replayed"
         )
     return json.loads(path.read_text())
