@@ -25,7 +25,7 @@ class OutputError(GazePrepError):
 
 @contextlib.contextmanager
 def output_lock(out: Path) -> Iterator[None]:
-    created = not out.exists()
+    created = [d for d in (out, *out.parents) if not d.exists()]  # what mkdir makes, deepest first
     with output_errors(out):
         out.mkdir(parents=True, exist_ok=True)
         fd = os.open(out, os.O_RDONLY | os.O_DIRECTORY)
@@ -40,8 +40,10 @@ def output_lock(out: Path) -> Iterator[None]:
         try:
             yield
         finally:
-            if created and out.is_dir() and not any(out.iterdir()):
-                out.rmdir()  # refused or failed before anything was written: leave no trace
+            for d in created:  # refused or failed before anything was written: leave no trace
+                if not d.is_dir() or any(d.iterdir()):
+                    break
+                d.rmdir()
     finally:
         os.close(fd)
 

@@ -673,6 +673,7 @@ def run_job(
 ) -> RunSummary:
     """Run a planned job to a complete sidecar (or submit it, for SLURM), holding the output's lock."""
     check_workers(workers)
+    check_executor_options(executor, executor_options or {})
     mark_main_process()  # workers started from here die with this process
     with output_lock(job.out), output_errors(job.out):
         summary = _run_job(job, executor, workers, overwrite, executor_options, progress)
@@ -691,7 +692,6 @@ def _run_job(
 ) -> RunSummary:
     start = time.perf_counter()
     out = job.out
-    check_executor_options(executor, executor_options or {})
     if not prepare_output(job, overwrite):
         return RunSummary(out, len(job.selected), 0, job.frames_selected(), 0.0, already_complete=True)
     todo = [i for i in job.selected if i not in job.preflight_errors]

@@ -7,6 +7,7 @@ accelerate owns the devices: one CPU process by default, every GPU under `accele
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import os
@@ -55,6 +56,13 @@ class Run:
     changes: list[str] = field(default_factory=list)  # resume: the settings the flags changed
 
 
+def settle_policy(cfg: FitConfig) -> None:
+    """The policy fields that other settings decide, so a resumed run compares like with like."""
+    cfg.policy.per_head = cfg.kl_heads == "each"  # lerobot backbones return per-head S only when asked
+    if cfg.policy.backbone != "lean":  # a lerobot VLA fixes its own token grid and geometry
+        backbone_module(cfg.policy.backbone).prepare_config(cfg.policy)
+
+
 def resolve(cfg: FitConfig) -> Run:
     """Fill in what depends on the dataset (cameras, sizes, vocabulary, split) and check everything."""
     if not cfg.dataset:
@@ -64,10 +72,8 @@ def resolve(cfg: FitConfig) -> Run:
     if cfg.schedule_steps <= 0:  # fixed now, so that extending the run later keeps the same schedule
         cfg.schedule_steps = cfg.steps
     info = read_dataset(cfg.dataset)
+    settle_policy(cfg)
     p = cfg.policy
-    p.per_head = cfg.kl_heads == "each"  # lerobot backbones return per-head S only when asked
-    if p.backbone != "lean":  # a lerobot VLA fixes its own token grid and geometry
-        backbone_module(p.backbone).prepare_config(p)
     sidecar = open_sidecar(cfg.gaze, info, p) if cfg.uses_sidecar else None
     known = [c.key for c in info.reader.cameras]
     if not p.cameras:
@@ -98,7 +104,9 @@ def open_run(cfg: FitConfig, resume: bool, overwrite: bool = False) -> Run:
             raise RunError("--resume needs --output RUN_DIR: the run directory to continue")
         if not (out / CONFIG).is_file():
             raise RunError(f"--resume: no run at {out} (no {CONFIG}); start it without --resume")
-        merged, changes = resumed_config(load_run_config(out), cfg, out)
+        wanted = copy.deepcopy(cfg)
+        settle_policy(wanted)
+        merged, changes = resumed_config(load_run_config(out), wanted, out)
         run = resolve(merged)
         run.changes = changes
         return run

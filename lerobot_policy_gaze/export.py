@@ -35,9 +35,19 @@ def pretrained_dir(path: Path) -> Path:
     raise ConfigError(f"{path}: no lerobot checkpoint here (config.json + model.safetensors)")
 
 
+def _is_gaze_train_run(path: Path) -> bool:
+    """gaze-train checkpoints hold policy.json, its runs checkpoints/ with a `last` pointer file;
+    lerobot-train's output also has checkpoints/, but with checkpoints/last/pretrained_model inside."""
+    if (path / "policy.json").is_file():
+        return True
+    return (path / "checkpoints").is_dir() and not (
+        path / "checkpoints" / "last" / "pretrained_model"
+    ).is_dir()
+
+
 def export_base(checkpoint: Path, out: Path, overwrite: bool = False) -> Path:
     """Export a lerobot-train gaze_* checkpoint, or a `gaze-train fit --policy smolvla` run/checkpoint."""
-    if (Path(checkpoint) / "policy.json").is_file() or (Path(checkpoint) / "checkpoints").is_dir():
+    if _is_gaze_train_run(Path(checkpoint)):
         return export_gaze_train_run(Path(checkpoint), Path(out), overwrite)
     src = pretrained_dir(Path(checkpoint))
     config = json.loads((src / "config.json").read_text())
