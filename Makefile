@@ -86,11 +86,11 @@ install: system-deps  ## .venv with Python 3.12 and an editable install (EXTRAS=
 	uv pip install -q --python $(BIN)/python -e ".[$(EXTRAS)]"
 
 test: install  ## run the test suite (about 5 minutes on 2 cores), then the Ray and Slurm cluster tests
-	HF_HUB_OFFLINE=1 $(BIN)/python -m pytest -n 2 -q -m "not cluster" tests
+	HF_HUB_OFFLINE=1 $(BIN)/python -m pytest -n 2 -q --durations=15 -m "not cluster" tests
 	$(MAKE) --no-print-directory test-cluster
 
 test-cluster: install  ## only the tests that start a real local Ray cluster and a single-node Slurm
-	HF_HUB_OFFLINE=1 $(BIN)/python -m pytest -n 2 -q -m cluster tests
+	HF_HUB_OFFLINE=1 $(BIN)/python -m pytest -n 2 -q --durations=5 -m cluster tests
 
 lint: install  ## ruff check + format check
 	$(BIN)/ruff check gaze_common gaze_prep gaze_train lerobot_policy_gaze tests bench
