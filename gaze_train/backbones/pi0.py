@@ -412,21 +412,10 @@ def _build_trainable_class():
                 for name, feature in (("state", "observation.state"), ("action", "action"))
             }
 
-        def _preprocess(self, images, state, tasks, action=None) -> dict:
-            if self._pre is None:  # built on first use, after a checkpoint's buffers are loaded
-                self._pre, self._post = make_pi_processors(
-                    self.policy.config, self._stats(), self.cfg.vlm or PALIGEMMA_TOKENIZER
-                )
-            raw: dict = {key: images[:, i].float() for i, key in enumerate(self.cfg.cameras)}
-            raw["observation.state"] = state.float()
-            raw["action"] = (
-                action.float()
-                if action is not None
-                else torch.zeros(state.shape[0], self.cfg.chunk, self.cfg.action_dim, device=state.device)
+        def _build_processors(self) -> None:
+            self._pre, self._post = make_pi_processors(
+                self.policy.config, self._stats(), self.cfg.vlm or PALIGEMMA_TOKENIZER
             )
-            raw["task"] = list(tasks)
-            batch = self._pre(raw)
-            return {k: v.to(state.device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
 
         @torch.no_grad()
         def predict_chunk(self, images, state, tasks):

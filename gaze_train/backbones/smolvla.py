@@ -261,15 +261,19 @@ class SmolVLATrainable(torch.nn.Module):
         self._pre = None
         self._queue: list[torch.Tensor] = []
 
+    def _build_processors(self) -> None:
+        """lerobot's own pre/post-processors with the stats kept in this module's buffers."""
+        from lerobot.policies.smolvla.processor_smolvla import make_smolvla_pre_post_processors
+
+        stats = {
+            "observation.state": {"mean": self.state_mean.cpu(), "std": self.state_std.cpu()},
+            "action": {"mean": self.action_mean.cpu(), "std": self.action_std.cpu()},
+        }
+        self._pre, _ = make_smolvla_pre_post_processors(self.policy.config, dataset_stats=stats)
+
     def _preprocess(self, images, state, tasks, action=None) -> dict:
         if self._pre is None:  # built on first use, after a checkpoint's buffers are loaded
-            from lerobot.policies.smolvla.processor_smolvla import make_smolvla_pre_post_processors
-
-            stats = {
-                "observation.state": {"mean": self.state_mean.cpu(), "std": self.state_std.cpu()},
-                "action": {"mean": self.action_mean.cpu(), "std": self.action_std.cpu()},
-            }
-            self._pre, _ = make_smolvla_pre_post_processors(self.policy.config, dataset_stats=stats)
+            self._build_processors()
         raw: dict = {key: images[:, i].float() for i, key in enumerate(self.cfg.cameras)}
         raw["observation.state"] = state.float()
         raw["action"] = (
