@@ -47,7 +47,7 @@ def export(
     checkpoint: Annotated[
         Path,
         typer.Argument(
-            help="A lerobot-train output, checkpoint or pretrained_model directory of a gaze_* policy."
+            help="A lerobot-train output, checkpoint or pretrained_model directory of a gaze_* policy, or a gaze-train run or checkpoint of a lerobot backbone."
         ),
     ],
     out: Annotated[Path, typer.Option("--out", "-o", help="Directory to write the base-type checkpoint to.")],

@@ -18,6 +18,7 @@ import torch
 
 from gaze_train.backbones.base import (
     GazeLayer,
+    NoKLGradient,
     check_kl_reaches,
     gaze_loss,
     gaze_overlap,
@@ -131,3 +132,27 @@ class GazeTerm:
         if self.lam > 0:
             loss = loss + self.lam * kl  # with reduction="none" the (batch-mean) KL is added to every sample
         return loss, stats
+
+
+def refuse_frozen(config, kind: str, fix: str) -> None:
+    """Refuse before building: with the VLM frozen, nothing upstream of its attention can learn."""
+    if (
+        config.gaze_sidecar
+        and config.gaze_lambda > 0
+        and config.train_expert_only
+        and GazeLayer(config.gaze_layer) is not GazeLayer.expert
+    ):
+        raise NoKLGradient(
+            f"gaze_{kind}: train_expert_only=true freezes every parameter the gaze KL at "
+            f"gaze_layer={config.gaze_layer} reaches: {fix}"
+        )
+
+
+def forward_with_gaze(policy, term: GazeTerm, batch: dict, run: Callable[[], tuple]) -> tuple:
+    """`run()` (the base policy's forward) inside the capture, plus lambda * KL and the gaze statistics."""
+    with term.adapter.capturing(batch):
+        loss, out = run()
+    loss, stats = term.add_to(loss, batch, policy.named_parameters)
+    out.update(stats)
+    out["loss"] = float(loss.detach().mean())
+    return loss, out

@@ -10,10 +10,10 @@ import json
 from dataclasses import dataclass, fields
 from pathlib import Path
 
-from gaze_train.backbones.base import GazeLayer, GazeRows, NoKLGradient
+from gaze_train.backbones.base import GazeRows
 from gaze_train.backbones.pi0 import GAZE_TOKENIZER_STEP, PiAttention, kl_fix
 from gaze_train.errors import ConfigError
-from lerobot_policy_gaze.common import GazeTerm
+from lerobot_policy_gaze.common import GazeTerm, forward_with_gaze
 
 # lerobot's Pi0 / Pi0.5 processors load this tokenizer by name; a local directory works the same way.
 PALIGEMMA_TOKENIZER = "google/paligemma-3b-pt-224"
@@ -36,20 +36,6 @@ class PiGazeFields:
             )
 
 
-def refuse_frozen(config, kind: str) -> None:
-    """Refuse before building: with the VLM frozen, nothing upstream of its attention can learn."""
-    if (
-        config.gaze_sidecar
-        and config.gaze_lambda > 0
-        and config.train_expert_only
-        and GazeLayer(config.gaze_layer) is not GazeLayer.expert
-    ):
-        raise NoKLGradient(
-            f"gaze_{kind}: train_expert_only=true freezes every parameter the gaze KL at "
-            f"gaze_layer={config.gaze_layer} reaches: {kl_fix(kind, config.gaze_layer)}"
-        )
-
-
 def gaze_forward(policy, parent_forward, batch, reduction: str):
     """The base policy's forward inside the capture, plus lambda * KL and the logged gaze statistics."""
     if not policy.config.gaze_sidecar:
@@ -62,13 +48,7 @@ def gaze_forward(policy, parent_forward, batch, reduction: str):
             lambda cameras: PiAttention(policy, cameras, cfg.gaze_layer, cfg.gaze_per_head, cfg.gaze_rows),
             kl_fix(kind, cfg.gaze_layer),
         )
-    term = policy._gaze
-    with term.adapter.capturing(batch):
-        loss, out = parent_forward(batch, reduction=reduction)
-    loss, stats = term.add_to(loss, batch, policy.named_parameters)
-    out.update(stats)
-    out["loss"] = float(loss.detach().mean())
-    return loss, out
+    return forward_with_gaze(policy, policy._gaze, batch, lambda: parent_forward(batch, reduction=reduction))
 
 
 # What `gaze-train export` (lerobot_policy_gaze.export) changes beyond the shared gaze fields.

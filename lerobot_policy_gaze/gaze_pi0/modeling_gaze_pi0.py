@@ -8,8 +8,10 @@ from __future__ import annotations
 
 from lerobot.policies.pi0.modeling_pi0 import PI0Policy
 
+from gaze_train.backbones.pi0 import kl_fix
+from lerobot_policy_gaze.common import refuse_frozen
 from lerobot_policy_gaze.gaze_pi0.configuration_gaze_pi0 import GazePI0Config
-from lerobot_policy_gaze.pi_common import gaze_forward, refuse_frozen
+from lerobot_policy_gaze.pi_common import gaze_forward
 
 
 class GazePI0Policy(PI0Policy):
@@ -17,7 +19,7 @@ class GazePI0Policy(PI0Policy):
     name = "gaze_pi0"
 
     def __init__(self, config: GazePI0Config, **kwargs):
-        refuse_frozen(config, "pi0")
+        refuse_frozen(config, "pi0", kl_fix("pi0", config.gaze_layer))
         super().__init__(config, **kwargs)
         self._gaze = None
 

@@ -8,8 +8,10 @@ from __future__ import annotations
 
 from lerobot.policies.pi05.modeling_pi05 import PI05Policy
 
+from gaze_train.backbones.pi0 import kl_fix
+from lerobot_policy_gaze.common import refuse_frozen
 from lerobot_policy_gaze.gaze_pi05.configuration_gaze_pi05 import GazePI05Config
-from lerobot_policy_gaze.pi_common import gaze_forward, refuse_frozen
+from lerobot_policy_gaze.pi_common import gaze_forward
 
 
 class GazePI05Policy(PI05Policy):
@@ -17,7 +19,7 @@ class GazePI05Policy(PI05Policy):
     name = "gaze_pi05"
 
     def __init__(self, config: GazePI05Config, **kwargs):
-        refuse_frozen(config, "pi05")
+        refuse_frozen(config, "pi05", kl_fix("pi05", config.gaze_layer))
         super().__init__(config, **kwargs)
         self._gaze = None
 

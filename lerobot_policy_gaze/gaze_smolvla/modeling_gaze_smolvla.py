@@ -8,9 +8,8 @@ from __future__ import annotations
 
 from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
 
-from gaze_train.backbones.base import GazeLayer, NoKLGradient
 from gaze_train.backbones.smolvla import SmolVLAAttention
-from lerobot_policy_gaze.common import GazeTerm
+from lerobot_policy_gaze.common import GazeTerm, forward_with_gaze, refuse_frozen
 from lerobot_policy_gaze.gaze_smolvla.configuration_gaze_smolvla import GazeSmolVLAConfig
 
 FIX = (
@@ -23,17 +22,7 @@ class GazeSmolVLAPolicy(SmolVLAPolicy):
     name = "gaze_smolvla"
 
     def __init__(self, config: GazeSmolVLAConfig, **kwargs):
-        # Refuse before building: with the VLM frozen, nothing upstream of its attention can learn.
-        if (
-            config.gaze_sidecar
-            and config.gaze_lambda > 0
-            and config.train_expert_only
-            and GazeLayer(config.gaze_layer) is not GazeLayer.expert
-        ):
-            raise NoKLGradient(
-                f"gaze_smolvla: train_expert_only=true freezes every parameter the gaze KL at "
-                f"gaze_layer={config.gaze_layer} reaches: {FIX}"
-            )
+        refuse_frozen(config, "smolvla", FIX)
         super().__init__(config, **kwargs)
         self._gaze: GazeTerm | None = None
 
@@ -48,10 +37,5 @@ class GazeSmolVLAPolicy(SmolVLAPolicy):
     def forward(self, batch, noise=None, time=None, reduction: str = "mean"):
         if not self.config.gaze_sidecar:
             return super().forward(batch, noise, time, reduction)
-        term = self._gaze_term()
-        with term.adapter.capturing(batch):
-            loss, out = super().forward(batch, noise, time, reduction)
-        loss, stats = term.add_to(loss, batch, self.named_parameters)
-        out.update(stats)
-        out["loss"] = float(loss.detach().mean())
-        return loss, out
+        run = super().forward
+        return forward_with_gaze(self, self._gaze_term(), batch, lambda: run(batch, noise, time, reduction))
