@@ -526,7 +526,9 @@ def _ray_executor(steps: list, tasks: int, workers: int, logging_dir: Path, depe
         import ray
         from datatrove.executor.ray import RayPipelineExecutor
     except ImportError as exc:
-        raise GazePrepError(f"--executor ray needs Ray: install the ray extra (`make install` does, or pip install -e '.[ray]'): {exc}")
+        raise GazePrepError(
+            f"--executor ray needs Ray: install the ray extra (`make install` does, or pip install -e '.[ray]'): {exc}"
+        )
     resources = check_executor_options("ray", options)
 
     class OwnedRayExecutor(RayPipelineExecutor):
