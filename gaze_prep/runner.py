@@ -778,30 +778,19 @@ class EpisodeErrorSummary(GazePrepError):
 
 def _watch(job: Job, thread: threading.Thread, progress: bool) -> None:
     """Progress from the staged files: works the same for in-process and pool workers."""
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        TextColumn,
-        TimeElapsedColumn,
-        TimeRemainingColumn,
-    )
+    from gaze_common.progress import progress_bar
 
     lengths = {i: job.reader.episode(i).length for i in job.selected}
     total = sum(lengths.values())
-    columns = [
-        TextColumn("[bold]annotate[/] {task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TextColumn("episodes {task.fields[episodes]}"),
-        TextColumn("{task.fields[rate]} frames/s"),
-        TimeElapsedColumn(),
-        TextColumn("ETA"),
-        TimeRemainingColumn(),
-    ]
     start = time.perf_counter()
-    with Progress(*columns, disable=not progress, transient=False) as bar:
-        task = bar.add_task(job.settings.source, total=total, episodes=f"0/{len(lengths)}", rate="-")
+    bar = progress_bar(
+        f"annotate {job.settings.source}",
+        progress,
+        "episodes {task.fields[episodes]}",
+        "{task.fields[rate]} frames/s",
+    )
+    with bar:
+        task = bar.add_task("", total=total, episodes=f"0/{len(lengths)}", rate="-")
         while True:
             alive = thread.is_alive()
             staged = [i for i in lengths if staged_path(job.out, i).exists()]

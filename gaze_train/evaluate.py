@@ -402,7 +402,8 @@ def evaluate(
     (KeyboardInterrupt, as a Ctrl-C would; for tests of resuming)."""
     import time
 
-    from gaze_train.sim.quiet import episode_bar, rate_text, silence_library_bars
+    from gaze_common.progress import progress_bar
+    from gaze_train.sim.quiet import rate_text, silence_library_bars
 
     if s.policy not in ("checkpoint", "scripted", "replay"):
         raise ConfigError(f"--policy {s.policy}: expected a checkpoint, scripted or replay")
@@ -438,7 +439,7 @@ def evaluate(
     label = "eval" + (f" ({s.workers} workers)" if s.workers > 1 else "")
     started = time.perf_counter()
     try:
-        with episode_bar(label, progress, "{task.fields[wins]} successes") as bar:
+        with progress_bar(label, progress, "{task.fields[wins]} successes", "{task.fields[rate]}") as bar:
             wins = sum(r["success"] for r in results)
             task = bar.add_task("", total=len(jobs), completed=len(results), wins=wins, rate=rate_text(0, 0))
             new = 0

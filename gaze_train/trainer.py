@@ -379,14 +379,6 @@ def _flat(d: dict, prefix: str = "") -> dict[str, float | int | str | bool]:
 
 
 def _progress(enabled: bool):
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+    from gaze_common.progress import progress_bar
 
-    return Progress(
-        TextColumn("[bold]fit[/]"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TextColumn("loss {task.fields[loss]}"),
-        TextColumn("{task.fields[rate]} steps/s"),
-        TimeRemainingColumn(),
-        disable=not enabled,
-    )
+    return progress_bar("fit", enabled, "loss {task.fields[loss]}", "{task.fields[rate]} steps/s")

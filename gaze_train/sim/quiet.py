@@ -51,30 +51,6 @@ def native_output_to(log: Path | None) -> Iterator[None]:
             os.close(saved)
 
 
-def episode_bar(label: str, progress: bool, extra: str = ""):
-    """A rich progress bar for episodes: done/total, rate in episodes per minute, elapsed and ETA.
-    `extra` is a format string over the task's fields (e.g. "{task.fields[wins]} successes")."""
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        TextColumn,
-        TimeElapsedColumn,
-        TimeRemainingColumn,
-    )
-
-    columns = [TextColumn(f"[bold]{label}[/]"), BarColumn(), MofNCompleteColumn()]
-    if extra:
-        columns.append(TextColumn(extra))
-    columns += [
-        TextColumn("{task.fields[rate]}"),
-        TimeElapsedColumn(),
-        TextColumn("ETA"),
-        TimeRemainingColumn(),
-    ]
-    return Progress(*columns, disable=not progress)
-
-
 def rate_text(done: int, seconds: float) -> str:
     """Episodes per minute so far (the bar's own speed estimate is per second and jumpy at this scale)."""
     return f"{60 * done / seconds:.1f} ep/min" if done and seconds > 0 else "- ep/min"

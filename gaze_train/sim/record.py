@@ -184,7 +184,8 @@ def record(
 
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from gaze_train.sim.quiet import episode_bar, native_output_to, rate_text, silence_library_bars
+    from gaze_common.progress import progress_bar
+    from gaze_train.sim.quiet import native_output_to, rate_text, silence_library_bars
 
     out = Path(out)
     if out.exists():
@@ -223,7 +224,7 @@ def record(
     label = f"record {task}" + (f" ({workers} workers)" if workers > 1 else "")
     started = time.perf_counter()
     try:
-        with episode_bar(label, progress, "{task.fields[attempts]} attempts") as bar:
+        with progress_bar(label, progress, "{task.fields[attempts]} attempts", "{task.fields[rate]}") as bar:
             job = bar.add_task("", total=episodes * len(tasks), attempts=0, rate=rate_text(0, 0))
             while True:
                 jobs = []

@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 from gaze_common.io import atomic_path
+from gaze_common.progress import progress_bar
 from gaze_prep.errors import GazePrepError, SidecarError
 from gaze_prep.lerobot_io import LeRobotReader
 from gaze_prep.patches import axis_overlap
@@ -142,8 +143,6 @@ def state_path(out: Path) -> Path:
 
 def finetune(s: FinetuneSettings, progress: bool = True) -> list[float]:
     """Train; returns the loss of every step run by this call."""
-    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
-
     torch.manual_seed(s.seed)
     reader = LeRobotReader.open(s.dataset)
     sidecar = GazeSidecar(s.labels)
@@ -176,14 +175,7 @@ def finetune(s: FinetuneSettings, progress: bool = True) -> list[float]:
         start_step = int(state["step"])
     sampler = ClipSampler(reader, sidecar, model.config, s.span)
     losses: list[float] = []
-    columns = [
-        TextColumn("[bold]finetune-glc[/]"),
-        BarColumn(),
-        TextColumn("step {task.completed}/{task.total}"),
-        TextColumn("loss {task.fields[loss]}"),
-        TimeRemainingColumn(),
-    ]
-    with Progress(*columns, disable=not progress) as bar:
+    with progress_bar("finetune-glc", progress, "loss {task.fields[loss]}") as bar:
         task = bar.add_task("", total=s.steps, completed=start_step, loss="-")
         end = min(s.steps, s.stop_after) if s.stop_after is not None else s.steps
         for step in range(start_step, end):
