@@ -92,9 +92,10 @@ test: install  ## run the test suite (about 8 minutes on 2 cores), then the Ray 
 test-cluster: install  ## only the tests that start a real local Ray cluster and a single-node Slurm
 	HF_HUB_OFFLINE=1 $(BIN)/python -m pytest -n 2 -q --durations=5 -m cluster tests
 
-lint: install  ## ruff check + format check
+lint: install  ## ruff check + format check + mypy over the four packages (settings in pyproject.toml)
 	$(BIN)/ruff check gaze_common gaze_prep gaze_train lerobot_policy_gaze tests bench
 	$(BIN)/ruff format --check gaze_common gaze_prep gaze_train lerobot_policy_gaze tests bench
+	$(BIN)/python -m mypy
 
 bench: install $(DEMO_DATA)  ## benchmarks that print ratios measured in one run (train_overhead uses the demo data)
 	HF_HUB_OFFLINE=1 $(BIN)/python bench/prep_throughput.py
