@@ -8,7 +8,7 @@
    allocator statistics, the bytes autograd saves for backward (the activations, which is what the KL
    adds; parameters, gradients and optimizer state are the same in both).
 
-The policy is the tiny offline Pi0 of tests/pi_fixtures.py (Gemma width 64, 3 layers, 1-layer SigLIP at
+The policy is the tiny offline Pi0 of tests/support/pi.py (Gemma width 64, 3 layers, 1-layer SigLIP at
 224 px: 2 cameras x 256 image tokens, like the full model), random weights, float32; the gaze rows are
 uniform (the cost does not depend on their values). Blocks of the two settings alternate, so drifting CPU
 clocks affect both alike.
@@ -26,13 +26,12 @@ import numpy as np
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
+sys.path.insert(0, str(ROOT))
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
-
-from pi_fixtures import raw_batch, tiny_pi, tiny_processors  # noqa: E402
 
 from gaze_train.backbones.base import gaze_loss  # noqa: E402
 from gaze_train.backbones.pi0 import PiAttention  # noqa: E402
+from tests.support.pi import raw_batch, tiny_pi, tiny_processors  # noqa: E402
 
 CAMERAS = {"observation.images.front": (48, 64), "observation.images.wrist": (32, 32)}
 

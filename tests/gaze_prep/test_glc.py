@@ -9,8 +9,6 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
-from conftest import TINY_LENGTHS
-from helpers import annotate_fixations, arrays, cli
 
 from gaze_prep.errors import SourceConfigError
 from gaze_prep.lerobot_io import LeRobotReader
@@ -20,6 +18,8 @@ from gaze_prep.sources.glc.checkpoint import config_from_state_dict, save_offici
 from gaze_prep.sources.glc.dense import clip_plan, crop_geometry, crop_to_frame, dense_gaze, sample_step
 from gaze_prep.sources.glc.finetune import glc_kl_loss, labels_to_crop
 from gaze_prep.sources.glc.model import glc_attention
+from tests.support.datasets import TINY_LENGTHS
+from tests.support.prep import annotate_fixations, arrays, cli
 
 
 @pytest.fixture(scope="module")
@@ -209,6 +209,7 @@ def test_glc_loss_is_the_normalised_kl():
     assert float(glc_kl_loss(logits, torch.full_like(target, 1 / 16), valid)) == pytest.approx(0, abs=1e-6)
 
 
+@pytest.mark.slow
 def test_finetune_learns_and_resumes_exactly(tiny_dataset, tmp_path):
     labels = annotate_fixations(tiny_dataset, tmp_path, "--heatmap-size", "32")
     common = [

@@ -7,8 +7,6 @@ import json
 
 import numpy as np
 import pytest
-from helpers import cli
-from train_helpers import tiny_fit
 from typer.testing import CliRunner
 
 from gaze_train.cli import app as train_app
@@ -24,6 +22,8 @@ from gaze_train.evaluate import (
 )
 from gaze_train.sim.env import DEFAULT_CAMERAS
 from gaze_train.trainer import fit
+from tests.support.prep import cli
+from tests.support.train import tiny_fit
 
 AGENT, WRIST = "observation.images.image", "observation.images.wrist_image"
 
@@ -59,6 +59,7 @@ def picked(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 def test_pick_language_decides_the_cube(picked):
     meta = json.loads((picked / "meta" / "sim.json").read_text())
     assert [e["instruction"] for e in meta["episodes"]] == ["pick up the red cube", "pick up the green cube"]
@@ -165,6 +166,7 @@ def test_wilson_interval_and_markdown_table():
     assert f"| **all** | **{cell[:4]}**{cell[4:]} |" in table
 
 
+@pytest.mark.slow
 def test_trained_runs_through_eval_overlap_figures_and_report(picked, tmp_path):
     gaze = picked / "gaze" / "kinematic"
     runs = {}

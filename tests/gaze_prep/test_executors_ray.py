@@ -22,9 +22,9 @@ from pathlib import Path
 import numpy as np
 import psutil
 import pytest
-from helpers import arrays, cli
 
 from gaze_prep.sidecar import WORK
+from tests.support.prep import arrays, cli
 
 ray = pytest.importorskip("ray", reason="Ray is not installed: `make install` installs the ray extra")
 RAY = Path(sys.executable).parent / "ray"

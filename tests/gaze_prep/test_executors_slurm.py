@@ -11,11 +11,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import arrays, cli
-from slurm_cluster import SlurmCluster, missing
 
 from gaze_prep.lerobot_io import LeRobotReader
 from gaze_prep.sidecar import WORK, validate
+from tests.support.prep import arrays, cli
+from tests.support.slurm import SlurmCluster, missing
 
 
 @pytest.fixture(scope="module")

@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from smolvla_helpers import CAMERAS, preprocessed_batch, smolvla_policy, tiny_vlm_dir
 
 from gaze_prep.patches import Geometry, project
 from gaze_train.backbones.base import NoKLGradient, check_kl_reaches, gaze_loss
+from tests.support.smolvla import CAMERAS, preprocessed_batch, smolvla_policy, tiny_vlm_dir
 
 pytest.importorskip("num2words", reason="lerobot[smolvla] (num2words) is not installed: run make install")
 

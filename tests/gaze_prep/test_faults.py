@@ -16,13 +16,13 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
-from conftest import TINY_CAMERAS, TINY_LENGTHS
-from helpers import arrays, cli
 
 from gaze_prep.errors import SidecarError, SourceConfigError
 from gaze_prep.lerobot_io import LeRobotReader, fingerprint_digest
 from gaze_prep.sidecar import GazeSidecar, validate
 from gaze_prep.sources import build_source
+from tests.support.datasets import TINY_CAMERAS, TINY_LENGTHS
+from tests.support.prep import arrays, cli
 
 FRONT, WRIST = list(TINY_CAMERAS)
 

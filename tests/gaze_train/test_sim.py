@@ -7,12 +7,12 @@ import json
 
 import numpy as np
 import pytest
-from helpers import arrays, cli
 
 from gaze_prep.lerobot_io import LeRobotReader
 from gaze_prep.sidecar import validate
 from gaze_prep.sources.kinematic import project
 from gaze_train.cli import app as train_app
+from tests.support.prep import arrays, cli
 
 AGENT, WRIST = "observation.images.image", "observation.images.wrist_image"
 

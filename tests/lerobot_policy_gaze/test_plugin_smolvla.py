@@ -12,7 +12,8 @@ from pathlib import Path
 
 import pytest
 import torch
-from helpers import cli
+
+from tests.support.prep import cli
 
 pytest.importorskip("num2words", reason="lerobot[smolvla] (num2words) is not installed: run make install")
 
@@ -42,6 +43,7 @@ def sim_gaze(tmp_path_factory):
     return ds, ds / "gaze" / "kinematic", write_tiny_smolvlm(root / "vlm", tasks)
 
 
+@pytest.mark.slow
 def test_lerobot_train_runs_gaze_smolvla_and_the_export_loads_as_smolvla(sim_gaze, tmp_path):
     ds, sidecar, vlm = sim_gaze
     out = tmp_path / "out"

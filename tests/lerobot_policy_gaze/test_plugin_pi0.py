@@ -11,11 +11,11 @@ import sys
 
 import pytest
 import torch
-from conftest import TINY_CAMERAS
-from helpers import annotate_fixations
-from pi_fixtures import tiny_pi_patches, tiny_tokenizer
 
 from gaze_train.backbones.base import NoKLGradient
+from tests.support.datasets import TINY_CAMERAS
+from tests.support.pi import tiny_pi_patches, tiny_tokenizer
+from tests.support.prep import annotate_fixations
 
 
 def lerobot_train(monkeypatch, *args: str) -> None:

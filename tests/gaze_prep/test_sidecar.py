@@ -6,10 +6,10 @@ import json
 
 import cv2
 import zarr
-from conftest import TINY_LENGTHS
-from helpers import cli
 
 from gaze_prep.sidecar import GazeSidecar, manifest_schema, validate
+from tests.support.datasets import TINY_LENGTHS
+from tests.support.prep import cli
 
 N_TINY = sum(TINY_LENGTHS)
 
@@ -22,7 +22,7 @@ def annotated(dataset, *extra: str):
 def test_schema_file_is_the_spec_one():
     from pathlib import Path
 
-    spec = Path(__file__).resolve().parents[1] / "data_specs" / "manifest.schema.json"
+    spec = Path(__file__).resolve().parents[2] / "data_specs" / "manifest.schema.json"
     assert manifest_schema() == json.loads(spec.read_text())
 
 

@@ -12,12 +12,12 @@ import time
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-from conftest import TINY_CAMERAS, TINY_LENGTHS, square_center
-from helpers import annotate_fixations, arrays, cli, edit_info
 
 from gaze_prep.errors import SidecarError
 from gaze_prep.lerobot_io import LeRobotReader
 from gaze_prep.sidecar import GazeSidecar, validate
+from tests.support.datasets import TINY_CAMERAS, TINY_LENGTHS, square_center
+from tests.support.prep import annotate_fixations, arrays, cli, edit_info
 
 FRONT, WRIST = list(TINY_CAMERAS)
 N_TINY = sum(TINY_LENGTHS)
@@ -187,6 +187,7 @@ def test_empty_episode_is_named(lingzu):
     assert "episode 3: has no frames" in line
 
 
+@pytest.mark.slow
 def test_killed_job_resumes_to_identical_arrays(lingzu, tmp_path):
     """kill -9 in the middle of a run; the same command finishes it; arrays equal an uninterrupted run."""
     gaze_prep = [

@@ -8,9 +8,7 @@ import shutil
 import numpy as np
 import pytest
 import torch
-from helpers import annotate_fixations, cli, edit_info
 from safetensors.torch import load_file
-from train_helpers import TINY_GRID, tiny_fit, tiny_policy
 from typer.testing import CliRunner
 
 from gaze_prep.sidecar import GazeSidecar
@@ -24,6 +22,8 @@ from gaze_train.losses import gaze_kl
 from gaze_train.model import GazePolicy
 from gaze_train.overlap import measure_overlap, select_episodes
 from gaze_train.trainer import fit, item_spec
+from tests.support.prep import annotate_fixations, cli, edit_info
+from tests.support.train import TINY_GRID, tiny_fit, tiny_policy
 
 
 def train_cli(*args, expect: int = 0):
@@ -454,6 +454,7 @@ def test_resnet_trunk_loads_local_weights_and_keeps_the_grid(tmp_path):
         tiny_model(vision="resnet18", vision_weights=str(tmp_path / "missing.pt"))
 
 
+@pytest.mark.slow
 def test_spawned_loader_workers_train_like_the_main_process(tiny_dataset, tmp_path):
     """Streaming items through 2 spawned DataLoader workers gives the same run as reading in-process."""
     runs = [
@@ -499,6 +500,7 @@ def test_minilm_run_reloads_and_reads_new_instructions(tiny_dataset, tmp_path):
     assert np.isfinite(policy.select_action({**obs, "task": "slide the block away"})).all()
 
 
+@pytest.mark.slow
 def test_torchrun_two_cpu_processes_share_one_run(tiny_dataset, tmp_path):
     """DDP over gloo: both processes train, one writes config, metrics and checkpoints."""
     import os

@@ -7,11 +7,11 @@ import json
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-from conftest import TINY_CAMERAS, TINY_LENGTHS, square_center
-from helpers import edit_info
 
 from gaze_prep.errors import DatasetError, EpisodeError
 from gaze_prep.lerobot_io import LeRobotReader
+from tests.support.datasets import TINY_CAMERAS, TINY_LENGTHS, square_center
+from tests.support.prep import edit_info
 
 
 def lerobot_frame(ds, index: int, key: str) -> np.ndarray:

@@ -6,7 +6,8 @@ import subprocess
 import sys
 
 import pytest
-from helpers import cli
+
+from tests.support.prep import cli
 
 
 @pytest.mark.parametrize("command", ["annotate", "validate", "inspect", "render"])

@@ -11,9 +11,7 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 import zarr
-from helpers import annotate_fixations
 from safetensors.torch import load_file
-from train_helpers import TINY_GRID, tiny_fit
 from typer.testing import CliRunner
 
 from gaze_prep.errors import SidecarError
@@ -22,6 +20,8 @@ from gaze_train.checkpoint import load_policy, resolve_checkpoint
 from gaze_train.cli import app
 from gaze_train.errors import RunError
 from gaze_train.trainer import fit
+from tests.support.prep import annotate_fixations
+from tests.support.train import TINY_GRID, tiny_fit
 
 
 def train_cli(*args, expect: int = 0):

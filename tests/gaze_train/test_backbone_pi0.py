@@ -7,11 +7,11 @@ import re
 import numpy as np
 import pytest
 import torch
-from pi_fixtures import raw_batch, tiny_pi, tiny_processors, tiny_tokenizer
 
 from gaze_prep.patches import Geometry, project
 from gaze_train.backbones.base import NoKLGradient, check_kl_reaches, gaze_loss
 from gaze_train.backbones.pi0 import TASK_ROWS, PiAttention, kl_fix
+from tests.support.pi import raw_batch, tiny_pi, tiny_processors, tiny_tokenizer
 
 CAMERAS = {"observation.images.front": (48, 64), "observation.images.wrist": (32, 32)}
 TASKS = ["pick up the red cube", "move the square"]

@@ -6,7 +6,6 @@ import json
 
 import numpy as np
 import pytest
-from helpers import arrays, cli
 
 from gaze_prep.errors import EpisodeError
 from gaze_prep.lerobot_io import LeRobotReader
@@ -14,6 +13,7 @@ from gaze_prep.sidecar import validate
 from gaze_prep.sources import build_source
 from gaze_prep.sources.base import EpisodeContext
 from gaze_prep.sources.kinematic import gaze_targets, gripper_events, project
+from tests.support.prep import arrays, cli
 
 FRONT, WRIST = "observation.images.front", "observation.images.wrist"
 K_FRONT = np.array([[40.0, 0, 32], [0, 40.0, 24], [0, 0, 1]])  # 64 x 48 frames, camera at the origin

@@ -9,10 +9,10 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import zarr
-from conftest import TINY_CAMERAS, TINY_LENGTHS, square_center
 from typer.testing import CliRunner
 
 from gaze_prep.cli import app
+from tests.support.datasets import TINY_CAMERAS, TINY_LENGTHS, square_center
 
 
 def cli(*args: str | Path, expect: int | None = 0):

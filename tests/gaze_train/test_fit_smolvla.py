@@ -7,8 +7,9 @@ import json
 import numpy as np
 import pytest
 import torch
-from helpers import annotate_fixations
-from train_helpers import tiny_fit
+
+from tests.support.prep import annotate_fixations
+from tests.support.train import tiny_fit
 
 pytest.importorskip("num2words", reason="lerobot[smolvla] (num2words) is not installed: run make install")
 

@@ -138,6 +138,7 @@ def spatial_demo(libero_config, tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 def test_libero_spatial_demonstration_records_and_replays(spatial_demo):
     from typer.testing import CliRunner
 

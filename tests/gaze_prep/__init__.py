@@ -1,0 +1,1 @@
+"""Tests of `gaze_prep`: the offline gaze stage."""

@@ -1,0 +1,1 @@
+"""Tests of `gaze_train`: trainer, policies, backbones, simulation and evaluation."""

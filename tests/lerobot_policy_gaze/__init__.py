@@ -1,0 +1,1 @@
+"""Tests of the lerobot policy plugin (`lerobot-train --policy.type=gaze_*`)."""
