@@ -46,10 +46,15 @@ comma         := ,
 # each task's placement regions; evaluation runs the benchmark's own init states (disjoint, checked).
 # Full size on a GPU machine: make libero LIBERO_K=50 LIBERO_N=50 LIBERO_SIZE=128 LIBERO_GRID=16 \
 #   LIBERO_CONFIG=configs/libero-gpu.json LIBERO_STEPS=30000 WORKERS=16
+# POLICY=smolvla VLM=DIR (a local SmolVLM directory) or POLICY=pi0 / pi05 trains a lerobot VLA instead of
+# the lean one; the sidecar is then made on that policy's own token grid and geometry.
+POLICY        ?= lean
+VLM           ?=
 LIBERO_K      ?= 2
 LIBERO_N      ?= 1
 LIBERO_SIZE   ?= 64
-LIBERO_GRID   ?= 8
+LIBERO_GRID   ?= $(if $(filter pi0 pi05,$(POLICY)),16,8)
+LIBERO_GEOMETRY := $(or $(if $(filter smolvla,$(POLICY)),pad-bottomright),$(if $(filter pi0 pi05,$(POLICY)),pad-center),stretch)
 LIBERO_STEPS  ?= 300
 LIBERO_CONFIG ?= configs/libero.json
 LIBERO_MAX_STEPS ?= 280
@@ -57,10 +62,10 @@ LIBERO_EVAL_STEPS ?= $(LIBERO_MAX_STEPS)
 LIBERO_TASKS  ?= libero_spatial
 LIBERO_FIT_ARGS  ?=
 LIBERO_DATA   ?= demo_data/$(subst :,-,$(subst $(comma),_,$(LIBERO_TASKS)))-k$(LIBERO_K)-$(LIBERO_SIZE)px
-LIBERO_GAZE   := $(LIBERO_DATA)/gaze/kinematic
-LIBERO_RUNS   ?= runs/libero
+LIBERO_GAZE   := $(LIBERO_DATA)/gaze/kinematic-$(LIBERO_GEOMETRY)-$(LIBERO_GRID)
+LIBERO_RUNS   ?= runs/libero$(if $(filter-out lean,$(POLICY)),-$(POLICY))
 LIBERO_FIT    = $(GT) fit $(LIBERO_DATA) --config $(LIBERO_CONFIG) --steps $(LIBERO_STEPS) --grid $(LIBERO_GRID) \
-	--seed 0 --overwrite $(LIBERO_FIT_ARGS)
+	--seed 0 --overwrite $(if $(filter-out lean,$(POLICY)),--policy $(POLICY)) $(if $(VLM),--vlm $(VLM)) $(LIBERO_FIT_ARGS)
 
 .PHONY: help install system-deps test test-quick test-cluster lint bench prep fit eval demo-data demo demo-both libero
 
@@ -159,9 +164,10 @@ $(LIBERO_DATA):
 	$(GT) sim record --task $(LIBERO_TASKS) --episodes $(LIBERO_K) --size $(LIBERO_SIZE) \
 	  --max-steps $(LIBERO_MAX_STEPS) --workers $(WORKERS) --out $@
 
-libero: install $(LIBERO_DATA)  ## LIBERO-Spatial end to end: record, gaze, 3 trainings, overlap, benchmark eval, report (LIBERO_K LIBERO_N LIBERO_STEPS LIBERO_SIZE LIBERO_TASKS)
+libero: install $(LIBERO_DATA)  ## LIBERO-Spatial end to end: record, gaze, 3 trainings, overlap, benchmark eval, report (LIBERO_K LIBERO_N LIBERO_STEPS LIBERO_SIZE LIBERO_TASKS POLICY)
 	@test -d $(LIBERO_GAZE) || HF_HUB_OFFLINE=1 $(BIN)/gaze-prep annotate $(LIBERO_DATA) --source kinematic \
-	  -o objects=observation.object_pos --patch-grid $(LIBERO_GRID) --workers $(WORKERS)
+	  -o objects=observation.object_pos --patch-grid $(LIBERO_GRID) --geometry $(LIBERO_GEOMETRY) \
+	  --workers $(WORKERS) --output $(LIBERO_GAZE)
 	$(LIBERO_FIT) --gaze $(LIBERO_GAZE) --lambda 0 --output $(LIBERO_RUNS)/baseline
 	$(LIBERO_FIT) --gaze $(LIBERO_GAZE) --lambda 0.1 --output $(LIBERO_RUNS)/gaze
 	$(LIBERO_FIT) --gaze uniform --lambda 0.1 --output $(LIBERO_RUNS)/uniform
