@@ -28,8 +28,12 @@ sys.path.insert(0, str(ROOT))
 
 from datatrove.pipeline.base import PipelineStep  # noqa: E402
 
+from gaze_prep.executors import make_executor, quiet_datatrove  # noqa: E402
 from gaze_prep.lerobot_io import LeRobotReader  # noqa: E402
-from gaze_prep.runner import AnnotateSettings, _executor, _quiet_datatrove, plan, run_job, shard_episodes  # noqa: E402
+from gaze_prep.plan import plan  # noqa: E402
+from gaze_prep.runner import run_job  # noqa: E402
+from gaze_prep.settings import AnnotateSettings  # noqa: E402
+from gaze_prep.steps import shard_episodes  # noqa: E402
 
 SHARED = ROOT.parent / "shared" / "datasets" / "lingzu-teleop-5ep"
 
@@ -70,8 +74,8 @@ def decode_only(
 ) -> float:
     episodes = [e.index for e in reader.episodes]
     tasks = max(1, min(len(episodes), workers * 4))
-    executor = _executor("local", [DecodeOnly(reader.to_dict(), episodes, size)], tasks, workers, logdir)
-    _quiet_datatrove()
+    executor = make_executor("local", [DecodeOnly(reader.to_dict(), episodes, size)], tasks, workers, logdir)
+    quiet_datatrove()
     start = time.perf_counter()
     executor.run()
     return reader.total_frames / (time.perf_counter() - start)

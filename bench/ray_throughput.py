@@ -29,7 +29,10 @@ import numpy as np  # noqa: E402
 import zarr  # noqa: E402
 from prep_throughput import build_dataset  # noqa: E402
 
-from gaze_prep.runner import AnnotateSettings, _start_local_ray, plan, run_job  # noqa: E402
+from gaze_prep.executors import start_local_ray  # noqa: E402
+from gaze_prep.plan import plan  # noqa: E402
+from gaze_prep.runner import run_job  # noqa: E402
+from gaze_prep.settings import AnnotateSettings  # noqa: E402
 
 
 def patches(sidecar: Path) -> np.ndarray:
@@ -51,7 +54,7 @@ def main() -> None:
         workdir = Path(tmp)
         root = build_dataset(args.copies, workdir)
         start = time.perf_counter()
-        _start_local_ray(ray, args.workers, attempts=4)  # as `annotate --executor ray` starts one
+        start_local_ray(ray, args.workers, attempts=4)  # as `annotate --executor ray` starts one
         cluster_s = time.perf_counter() - start
         seconds: dict[str, float] = {"local": 0.0, "ray": 0.0}
         reference = None

@@ -6,8 +6,6 @@ imported inside the commands so that `--help` answers at once.
 
 from __future__ import annotations
 
-import sys
-from enum import StrEnum
 from pathlib import Path
 from typing import Annotated
 
@@ -15,6 +13,7 @@ import typer
 
 from gaze_common.cli import friendly, key_values
 from gaze_prep.aggregate import WindowWeights
+from gaze_prep.executors import ExecutorKind
 from gaze_prep.patches import Coverage, Geometry
 
 app = typer.Typer(
@@ -25,12 +24,6 @@ app = typer.Typer(
     add_completion=False,
     pretty_exceptions_enable=False,
 )
-
-
-class ExecutorChoice(StrEnum):
-    local = "local"
-    slurm = "slurm"
-    ray = "ray"
 
 
 @app.command()
@@ -82,9 +75,9 @@ def annotate(
     heatmap_size: Annotated[int, typer.Option(help="Also store aggregated heatmaps at SxS (0 = no).")] = 0,
     workers: Annotated[int, typer.Option(help="Parallel worker processes.")] = 1,
     executor: Annotated[
-        ExecutorChoice,
+        ExecutorKind,
         typer.Option(help="datatrove executor: local (process pool), ray (a Ray cluster) or slurm (sbatch)."),
-    ] = ExecutorChoice.local,
+    ] = ExecutorKind.local,
     executor_option: Annotated[
         list[str] | None,
         typer.Option(
@@ -101,7 +94,9 @@ def annotate(
 ) -> None:
     """Run a gaze source over every episode and write the sidecar. Rerun the same command to resume."""
     from gaze_prep.bounds import check_workers
-    from gaze_prep.runner import AnnotateSettings, describe_plan, plan, run_job
+    from gaze_prep.plan import describe_plan, plan
+    from gaze_prep.runner import run_job
+    from gaze_prep.settings import AnnotateSettings
 
     check_workers(workers)
 
@@ -271,4 +266,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    main()

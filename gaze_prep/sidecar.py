@@ -16,7 +16,7 @@ import shutil
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pyarrow as pa
@@ -25,6 +25,9 @@ import pyarrow.parquet as pq
 from gaze_common.io import atomic_path, write_text_atomic
 from gaze_prep.errors import SidecarError
 from gaze_prep.lerobot_io import fingerprint_digest
+
+if TYPE_CHECKING:
+    import zarr
 
 SPEC_VERSION = "1.1"
 MANIFEST = "manifest.json"
@@ -48,7 +51,13 @@ class EpisodeResult:
 
     def save(self, path: Path) -> None:
         """Atomic: the file appears complete under its final name or not at all."""
-        arrays = {"patches": self.patches, "valid": self.valid, "peaks": self.peaks, "entropy": self.entropy}
+        # Any: numpy's stub would read the ** as possibly filling savez's allow_pickle flag.
+        arrays: dict[str, Any] = {
+            "patches": self.patches,
+            "valid": self.valid,
+            "peaks": self.peaks,
+            "entropy": self.entropy,
+        }
         if self.heatmaps is not None:
             arrays["heatmaps"] = self.heatmaps
         with atomic_path(path) as tmp, open(tmp, "wb") as f:
@@ -83,8 +92,8 @@ def consolidate(
     """Turn the staged episodes of `out/.work` into a complete sidecar in `out`.
 
     Args:
-        manifest: the manifest without `created`; its `cameras`, `patches`, `heatmaps` and `dataset`
-            describe the arrays.
+        manifest: the manifest to publish (`sidecar_layout.published_manifest`); its `cameras`,
+            `patches`, `heatmaps` and `dataset` describe the arrays.
         uniform_rows: `[C, P*P]` fallback rows for frames without gaze (per-camera uniform over the
             tokens that see the frame).
         episodes: every dataset episode as `{index, length, from_index, to_index, selected}`.
@@ -169,9 +178,6 @@ def consolidate(
     episode_table = pa.Table.from_pylist(sorted(episode_rows, key=lambda r: r["episode_index"]))
     pq.write_table(episode_table, work / EPISODES)
 
-    from datetime import UTC, datetime
-
-    manifest = {**manifest, "created": datetime.now(UTC).isoformat(timespec="seconds")}
     # Publish: the old manifest goes first, the new one last, so a reader never sees a mixed state.
     (out / MANIFEST).unlink(missing_ok=True)
     if (out / ZARR).exists():
@@ -186,9 +192,17 @@ def consolidate(
 class _ChunkBuffer:
     """Collects episode rows and writes the Zarr arrays one whole chunk at a time (no read-modify-write)."""
 
-    def __init__(self, patches, valid, heat, uniform_rows: np.ndarray, heat_size: int | None):
+    def __init__(
+        self,
+        patches: zarr.Array,
+        valid: zarr.Array,
+        heat: zarr.Array | None,
+        uniform_rows: np.ndarray,
+        heat_size: int | None,
+    ):
         self.patches, self.valid, self.heat = patches, valid, heat
-        self.uniform_rows, self.heat_size = uniform_rows, heat_size
+        self.uniform_rows = uniform_rows
+        self.heat_fill = 1.0 / heat_size**2 if heat_size else 0.0  # a uniform stored heatmap
         self.rows = patches.chunks[0]
         self.start = 0
         self._reset()
@@ -198,7 +212,7 @@ class _ChunkBuffer:
         self.p = np.empty((n, *self.patches.shape[1:]), np.float32)
         self.v = np.zeros((n, self.valid.shape[1]), bool)
         if self.heat is not None:
-            self.h = np.full((n, *self.heat.shape[1:]), 1.0 / self.heat_size**2, np.float16)
+            self.h = np.full((n, *self.heat.shape[1:]), self.heat_fill, np.float16)
 
     def put(self, from_index: int, result: EpisodeResult) -> None:
         offset = 0
@@ -276,8 +290,8 @@ class GazeSidecar:
 
         try:
             self._group = zarr.open_group(str(self.path / ZARR), mode="r")
-            self._patches = self._group["patches"]
-            self._valid = self._group["valid"]
+            self._patches = _open_array(self._group, "patches")
+            self._valid = _open_array(self._group, "valid")
         except Exception as exc:  # zarr raises several types for a missing or broken store
             raise SidecarError(f"{self.path / ZARR}: cannot open the gaze arrays ({exc})")
         self.cameras: list[str] = [c["key"] for c in self.manifest["cameras"]]
@@ -333,14 +347,15 @@ class GazeSidecar:
         Rows that are not distributions (NaN, negative, not summing to 1) are refused, never returned:
         a trainer fed one would learn NaN weights."""
         if self._cache is None and self._cache_wanted:
-            self._cache = (self._patches[:], self._valid[:])
+            self._cache = (_read(self._patches, slice(None)), _read(self._valid, slice(None)))
         if self._cache is not None:
             patches, valid = self._cache[0][indices], self._cache[1][indices]
         elif isinstance(indices, slice):
-            patches, valid = self._patches[indices], self._valid[indices]
+            patches, valid = _read(self._patches, indices), _read(self._valid, indices)
         else:
             idx = np.asarray(indices, dtype=np.int64)
-            patches, valid = self._patches.oindex[idx], self._valid.oindex[idx]
+            patches = np.asarray(self._patches.oindex[idx])
+            valid = np.asarray(self._valid.oindex[idx])
         bad = not_distributions(patches)
         if bad.any():
             row, cam = np.argwhere(bad)[0]
@@ -353,7 +368,7 @@ class GazeSidecar:
         naming the first one. Reads chunk by chunk, so it works on sidecars larger than memory."""
         for lo, hi in index_ranges or [(0, len(self))]:
             for start in range(lo, hi, ROWS_PER_CHUNK):
-                block = self._patches[start : min(hi, start + ROWS_PER_CHUNK)]
+                block = _read(self._patches, slice(start, min(hi, start + ROWS_PER_CHUNK)))
                 bad = not_distributions(block)
                 if bad.any():
                     row, cam = np.argwhere(bad)[0]
@@ -379,13 +394,29 @@ class GazeSidecar:
         )
 
     def heatmaps(self, indices: slice) -> np.ndarray | None:
-        return self._group["heatmaps"][indices] if "heatmaps" in self._group else None
+        if "heatmaps" not in self._group:
+            return None
+        return _read(_open_array(self._group, "heatmaps"), indices)
 
     def frames(self) -> pa.Table:
         return pq.read_table(self.path / FRAMES)
 
     def episodes(self) -> pa.Table:
         return pq.read_table(self.path / EPISODES)
+
+
+def _open_array(group: zarr.Group, name: str) -> zarr.Array:
+    import zarr
+
+    node = group[name]
+    if not isinstance(node, zarr.Array):
+        raise SidecarError(f"{name} is a group, not an array")
+    return node
+
+
+def _read(array: zarr.Array, selection: Any) -> np.ndarray:
+    """A basic selection of a zarr array as numpy (zarr's types also allow scalars and buffers)."""
+    return np.asarray(array[selection])
 
 
 def not_distributions(patches: np.ndarray) -> np.ndarray:
@@ -442,7 +473,7 @@ def validate(path: str | Path, fingerprint: dict[str, Any] | None = None) -> lis
         return problems
     bad_rows, first = 0, None
     for start in range(0, total, ROWS_PER_CHUNK):
-        block = sidecar._patches[start : start + ROWS_PER_CHUNK]
+        block = _read(sidecar._patches, slice(start, start + ROWS_PER_CHUNK))
         bad = not_distributions(block)
         bad_rows += int(bad.sum())
         if first is None and bad.any():

@@ -1,0 +1,128 @@
+"""Plan an annotation job: resolve and check the settings, dataset, cameras and episodes; write nothing."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from gaze_prep.bounds import check_grid_fits, check_settings
+from gaze_prep.errors import DatasetError, EpisodeError, GazePrepError
+from gaze_prep.lerobot_io import LeRobotReader
+from gaze_prep.patches import Coverage, Geometry
+from gaze_prep.settings import AnnotateSettings
+from gaze_prep.sidecar_layout import JobFile, job_file, job_manifest
+from gaze_prep.sources import build_source
+from gaze_prep.sources.base import GazeSource
+
+
+@dataclass
+class Job:
+    """A planned job: resolved settings, the parsed dataset, and the manifest it will produce."""
+
+    settings: AnnotateSettings
+    reader: LeRobotReader
+    source: GazeSource
+    out: Path
+    cameras: list[str]
+    selected: list[int]
+    manifest: dict[str, Any]
+    preflight_errors: dict[int, str]
+
+    @property
+    def job_file(self) -> Path:
+        return job_file(self.out)
+
+    @property
+    def todo(self) -> list[int]:
+        """The selected episodes that passed the preflight checks."""
+        return [i for i in self.selected if i not in self.preflight_errors]
+
+    def frames_selected(self) -> int:
+        return sum(self.reader.episode(i).length for i in self.selected)
+
+    def for_workers(self) -> JobFile:
+        return JobFile(self.out, self.settings, self.reader, self.cameras, self.todo, self.manifest)
+
+
+def parse_episodes(spec: str | None, available: list[int]) -> list[int]:
+    """'0:10,15,20:' -> sorted episode indices, each checked against the dataset."""
+    if spec is None or spec.strip() in ("", ":"):
+        return list(available)
+    have = set(available)
+    chosen: set[int] = set()
+    for part in spec.split(","):
+        part = part.strip()
+        try:
+            if ":" in part:
+                lo, hi = part.split(":")
+                chosen.update(range(int(lo) if lo else 0, int(hi) if hi else max(available) + 1))
+            else:
+                chosen.add(int(part))
+        except ValueError:
+            raise DatasetError(f"--episodes {spec!r}: use indices and ranges like 0:10,15")
+    missing = sorted(chosen - have)
+    if missing and not (":" in spec and all(m > max(available) for m in missing)):
+        raise DatasetError(
+            f"--episodes {spec!r}: episode(s) {missing[:5]} not in the dataset (episodes 0..{max(available)})"
+        )
+    return sorted(chosen & have)
+
+
+def plan(settings: AnnotateSettings) -> Job:
+    """Resolve and check a job without writing anything."""
+    check_settings(settings)
+    # Built before the dataset is read: a bad source option is reported at once.
+    source = build_source(settings.source, settings.source_options)
+    if settings.coverage is Coverage.floor and settings.geometry is not Geometry.stretch:
+        raise GazePrepError(
+            "--coverage floor reproduces the paper's Algorithm 1 and needs --geometry stretch"
+        )
+    reader = LeRobotReader.open(settings.dataset)
+    if not reader.cameras:
+        raise DatasetError(f"{reader.root}: the dataset has no video or image features to annotate")
+    cameras = settings.cameras or [c.key for c in reader.cameras]
+    for key in cameras:
+        reader.camera(key)  # raises with the list of cameras
+    check_grid_fits(settings.grid, reader, cameras)
+    selected = parse_episodes(settings.episodes, [e.index for e in reader.episodes])
+    if not selected:
+        raise DatasetError(f"{reader.root}: no episodes selected")
+    source.prepare(reader, cameras)
+    preflight: dict[int, str] = {}
+    for index in selected:
+        try:
+            reader.check_episode(reader.episode(index), cameras)
+        except EpisodeError as exc:
+            preflight[index] = str(exc)
+    if preflight and not settings.skip_errors:
+        first = next(iter(preflight.values()))
+        more = f" (and {len(preflight) - 1} more episodes)" if len(preflight) > 1 else ""
+        raise DatasetError(
+            f"{reader.root}: {first}{more}; nothing was written; fix the dataset or pass "
+            "--skip-errors to annotate the other episodes"
+        )
+    name = settings.name or settings.source
+    out = Path(settings.output) if settings.output else reader.root / "gaze" / name
+    manifest = job_manifest(settings, reader, source.describe(), cameras, selected)
+    return Job(settings, reader, source, out, cameras, selected, manifest, preflight)
+
+
+def describe_plan(job: Job, workers: int, executor: str) -> str:
+    """The plan as the lines `annotate` prints before it starts (and all `--dry-run` prints)."""
+    cams = ", ".join(f"{k} ({job.reader.camera(k).width}x{job.reader.camera(k).height})" for k in job.cameras)
+    lines = [
+        f"dataset   {job.reader.root} (LeRobot {job.reader.codebase_version}, {job.reader.fps} fps, "
+        f"{len(job.reader.episodes)} episodes, {job.reader.total_frames} frames)",
+        f"cameras   {cams}",
+        f"episodes  {len(job.selected)} selected, {job.frames_selected()} frames"
+        + (f", {len(job.preflight_errors)} unreadable (skipped)" if job.preflight_errors else ""),
+        f"source    {job.settings.source} {json.dumps(job.manifest['source']['config'])}",
+        f"window    T={job.settings.window} {job.settings.weights} (sigma {job.settings.sigma})",
+        f"patches   {job.settings.grid}x{job.settings.grid}, {job.settings.geometry}, {job.settings.coverage}",
+        f"output    {job.out}",
+        f"executor  {executor}, {workers} worker(s)",
+    ]
+    lines += [f"note      {line}" for line in job.source.notes()]
+    return "\n".join(lines)

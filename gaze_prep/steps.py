@@ -1,0 +1,163 @@
+"""The datatrove pipeline steps of annotate: shards of episodes, then one consolidation into the sidecar.
+
+Each step carries only the path of `.work/job.json`, so it pickles to any executor (local pool, Slurm,
+Ray). A shard stages every finished episode atomically; that file is the episode's completion marker, so
+a relaunch skips it.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from datatrove.pipeline.base import PipelineStep
+
+from gaze_common.io import write_text_atomic
+from gaze_prep.annotate_episode import annotate_episodes
+from gaze_prep.errors import GazePrepError
+from gaze_prep.lerobot_io import LeRobotReader
+from gaze_prep.lifetime import die_with_parent
+from gaze_prep.patches import uniform_patches
+from gaze_prep.sidecar import WORK, consolidate, error_path, staged_path
+from gaze_prep.sidecar_layout import JobFile, published_manifest
+from gaze_prep.sources import build_source
+from gaze_prep.sources.base import GazeSource
+
+
+class EpisodeErrorSummary(GazePrepError):
+    """At least one episode failed and --skip-errors was not given."""
+
+
+def shard_episodes(selected: list[int], rank: int, world_size: int) -> list[int]:
+    """Contiguous, balanced episode ranges: task `rank` of `world_size`."""
+    return [int(i) for i in np.array_split(np.asarray(selected, dtype=np.int64), world_size)[rank]]
+
+
+def failed_episodes(out: Path) -> list[Path]:
+    """The error files of the episodes that failed so far, in episode order."""
+    return sorted(out.glob(f"{WORK}/episodes/*.error.txt"))
+
+
+_WORKER_STATE: dict[str, tuple[LeRobotReader, GazeSource]] = {}
+
+
+class _JobStep(PipelineStep):
+    """A datatrove step that carries only the job file's path, so it pickles to any executor."""
+
+    type = "gaze-prep"
+
+    def __init__(self, job_file: str):
+        super().__init__()
+        self.job_file = job_file
+
+    def load_job(self) -> JobFile:
+        return JobFile.load(Path(self.job_file))
+
+
+class AnnotateShard(_JobStep):
+    """Annotate one contiguous episode range per task."""
+
+    name = "gaze annotate"
+
+    def run(self, data: Any = None, rank: int = 0, world_size: int = 1) -> None:
+        die_with_parent()  # a pool worker must not outlive the annotate process (kill -9 of it alone)
+        try:
+            self._run(rank, world_size)
+        except OSError:
+            # The output cannot be written (full disk, read-only...): run_job reports it in one line.
+            # datatrove's task logger would print the traceback on the console first; drop its sinks.
+            from loguru import logger
+
+            logger.remove()
+            raise
+
+    def _run(self, rank: int, world_size: int) -> None:
+        job = self.load_job()
+        if self.job_file not in _WORKER_STATE:  # once per process: pool workers serve many tasks
+            source = build_source(job.settings.source, job.settings.source_options)
+            source.prepare(job.reader, job.cameras)
+            _WORKER_STATE[self.job_file] = (job.reader, source)
+        reader, source = _WORKER_STATE[self.job_file]
+        todo = [i for i in shard_episodes(job.todo, rank, world_size) if not staged_path(job.out, i).exists()]
+        group = max(1, source.episodes_per_call)
+        for g in range(0, len(todo), group):
+            if not job.settings.skip_errors and failed_episodes(job.out):
+                return  # another task failed and the user asked to stop: leave the rest for a relaunch
+            self._annotate_group(job, reader, source, todo[g : g + group])
+
+    def _annotate_group(
+        self, job: JobFile, reader: LeRobotReader, source: GazeSource, indices: list[int]
+    ) -> None:
+        out = job.out
+        eps = [reader.episode(i) for i in indices]
+        for index in indices:
+            error_path(out, index).unlink(missing_ok=True)
+        with self.track_time():
+            try:
+                results = annotate_episodes(job.settings, reader, source, eps, job.cameras)
+            except GazePrepError as exc:
+                if len(indices) > 1:  # find the episode at fault; the others still get annotated
+                    for index in indices:
+                        self._annotate_group(job, reader, source, [index])
+                    return
+                # Recorded, not raised: the main process reports it as one line, and a relaunch
+                # retries it. Bugs (other exceptions) propagate with their traceback.
+                write_text_atomic(error_path(out, indices[0]), str(exc) + "\n")
+                return
+        for ep, result in zip(eps, results, strict=True):
+            result.save(staged_path(out, ep.index))
+            self.stat_update("episodes")
+            self.stat_update("frames", value=ep.length)
+
+
+class ConsolidateStep(_JobStep):
+    """The final single task: staged episodes -> sidecar (a dependent job on SLURM)."""
+
+    name = "gaze consolidate"
+
+    def run(self, data: Any = None, rank: int = 0, world_size: int = 1) -> None:
+        job = self.load_job()
+        out = job.out
+        # The same rule as a local run: without --skip-errors a failed or unfinished episode means no
+        # sidecar. Raising fails this job, and the message lands in its Slurm log.
+        errors = failed_episodes(out)
+        if errors and not job.settings.skip_errors:
+            more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
+            raise EpisodeErrorSummary(
+                f"{errors[0].read_text().strip()}{more}; no sidecar was written; "
+                "fix it or pass --skip-errors, then rerun the same command"
+            )
+        missing = [
+            i for i in job.todo if not staged_path(out, i).exists() and not error_path(out, i).exists()
+        ]
+        if missing:
+            raise GazePrepError(f"{out}: episodes {missing[:5]} were not annotated; rerun the same command")
+        consolidate_job(job)
+
+
+def consolidate_job(job: JobFile) -> dict[str, Any]:
+    """Consolidate a job's staged episodes into its sidecar; returns the published manifest."""
+    reader, out = job.reader, job.out
+    uniform = np.stack(
+        [
+            uniform_patches(
+                (reader.camera(k).height, reader.camera(k).width), job.settings.grid, job.settings.geometry
+            )
+            for k in job.cameras
+        ]
+    )
+    selected = set(job.manifest["episodes"]["selected"])
+    manifest = published_manifest(job.manifest, sum(staged_path(out, i).exists() for i in selected))
+    episodes = [
+        {
+            "index": e.index,
+            "length": e.length,
+            "from_index": e.from_index,
+            "to_index": e.to_index,
+            "selected": e.index in selected,
+        }
+        for e in reader.episodes
+    ]
+    consolidate(out, manifest, uniform, episodes)
+    return manifest
