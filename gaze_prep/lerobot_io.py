@@ -369,13 +369,14 @@ def decode_sequential(
         with av.open(str(path)) as container:
             stream = container.streams.video[0]
             stream.thread_type = "AUTO"
-            container.seek(
-                round(targets[0] / stream.time_base) - 1, backward=True, any_frame=False, stream=stream
-            )
+            time_base = stream.time_base
+            if time_base is None:
+                raise EpisodeError(episode_index, f"{path.name}: the video stream has no time base")
+            container.seek(round(targets[0] / time_base) - 1, backward=True, any_frame=False, stream=stream)
             for frame in container.decode(stream):
                 if frame.pts is None:
                     continue
-                t = float(frame.pts * stream.time_base)
+                t = float(frame.pts * time_base)
                 # Assign every target that lies before this frame to the nearer of (prev, this frame).
                 while j < n and targets[j] <= t:
                     pick = frame

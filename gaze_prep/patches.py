@@ -67,7 +67,7 @@ class Coverage(StrEnum):
     floor = "floor"  # the paper's floor(H/P) patches; edge pixels dropped (stretch geometry only)
 
 
-def axis_overlap(n_pixels: int, frame_len: int, canvas_len: int, offset: float, grid: int) -> np.ndarray:
+def axis_overlap(n_pixels: int, frame_len: float, canvas_len: float, offset: float, grid: int) -> np.ndarray:
     """A[i, r]: fraction of heatmap pixel r that lies in patch i, along one axis.
 
     Pixel r spans [r, r+1) * frame_len / n_pixels + offset in canvas coordinates; patch i spans
@@ -139,7 +139,7 @@ def project(
     )
     total = g.sum(axis=1, keepdims=True)
     out = np.divide(g, total, out=np.zeros_like(g), where=total > 0)
-    out[total[:, 0] <= 0] = uniform_patches(tuple(frame_hw), grid, Geometry(geometry))
+    out[total[:, 0] <= 0] = uniform_patches((frame_hw[0], frame_hw[1]), grid, Geometry(geometry))
     return out.astype(np.float32)
 
 

@@ -17,7 +17,7 @@ def camera_stats(sidecar: GazeSidecar) -> list[dict[str, float | str]]:
     frames = sidecar.frames()
     _, valid = sidecar.rows(slice(None))
     max_entropy = math.log(sidecar.grid**2)
-    stats = []
+    stats: list[dict[str, float | str]] = []
     for c, key in enumerate(sidecar.cameras):
         ok = valid[:, c]
         ent = frames[f"{key}.entropy"].to_numpy()

@@ -39,7 +39,7 @@ class CenterSource(GazeSource):
     limits = {"sigma": POSITIVE, "resolution": AT_LEAST_ONE}
 
     @dataclass
-    class Config:
+    class Config(GazeSource.Config):
         """Args:
         sigma: standard deviation as a fraction of the frame's shorter side.
         resolution: heatmap size on the frame's longer side, in pixels.
@@ -47,6 +47,8 @@ class CenterSource(GazeSource):
 
         sigma: float = 0.25
         resolution: int = 64
+
+    config: Config
 
     def predict(self, ctx: EpisodeContext, camera: CameraInfo) -> CameraGaze:
         h, w = aspect_shape(camera, self.config.resolution)

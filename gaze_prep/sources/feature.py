@@ -26,7 +26,7 @@ class FeatureSource(GazeSource):
     name = "feature"
 
     @dataclass
-    class Config:
+    class Config(GazeSource.Config):
         """Args:
         key: the dataset feature holding normalised (x, y) per camera, e.g. observation.gaze.
         cameras: comma-separated camera keys in the feature's (x, y) order (default: all, dataset order).
@@ -40,6 +40,8 @@ class FeatureSource(GazeSource):
         resolution: int = 64
         kernel: int = 19
         sigma: float = 0.0
+
+    config: Config
 
     def __init__(self, config: Config):
         super().__init__(config)

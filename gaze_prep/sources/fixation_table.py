@@ -14,6 +14,7 @@ from __future__ import annotations
 import contextlib
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 import pyarrow as pa
@@ -71,6 +72,7 @@ def load_fixations(path: Path, reader: LeRobotReader, units: str) -> FixationTab
             f"{path}: camera(s) {', '.join(sorted(map(str, unknown)))} are not in the "
             f"dataset (cameras: {', '.join(c.key for c in reader.cameras)})"
         )
+    cameras = cast(list[str], cams)  # None would be in `unknown`: every row names a known camera
     x, y = _numbers(table["x"]), _numbers(table["y"])
     episode, when = _numbers(table["episode_index"]), _numbers(table[time_column])
     dropped: dict[str, int] = {}
@@ -101,8 +103,8 @@ def load_fixations(path: Path, reader: LeRobotReader, units: str) -> FixationTab
     normalized = units == "normalized" or (units == "auto" and unit_square.sum() >= 0.5 * keep.sum())
     if not normalized:  # pixels -> [0, 1] with each camera's own frame size
         sizes = {c.key: (c.width, c.height) for c in reader.cameras}
-        x = x / np.array([sizes[c][0] for c in cams])
-        y = y / np.array([sizes[c][1] for c in cams])
+        x = x / np.array([sizes[c][0] for c in cameras])
+        y = y / np.array([sizes[c][1] for c in cameras])
     with np.errstate(invalid="ignore"):
         drop(~((x >= 0) & (x <= 1) & (y >= 0) & (y <= 1)), "outside the frame")
     if not keep.any():

@@ -38,7 +38,7 @@ class FixationsSource(GazeSource):
     limits = {"resolution": AT_LEAST_ONE, "kernel": AT_LEAST_ONE, "sigma": NON_NEGATIVE}
 
     @dataclass
-    class Config:
+    class Config(GazeSource.Config):
         """Args:
         file: the fixation table (.csv or .parquet).
         units: `pixels`, `normalized`, or `auto` (normalised when every x and y lies in [0, 1]).
@@ -53,19 +53,22 @@ class FixationsSource(GazeSource):
         kernel: int = 19
         sigma: float = 0.0
 
+    config: Config
+
     def __init__(self, config: Config):
         super().__init__(config)
         if config.file is None:
             raise SourceConfigError("source 'fixations' needs the fixation table: --fixations FILE")
+        self.file: Path = Path(config.file)
         if config.units not in ("auto", "pixels", "normalized"):
             raise SourceConfigError(f"--option units={config.units}: use pixels, normalized or auto")
         self._by_episode: dict[tuple[int, str], pa.Table] = {}
 
     def input_digests(self) -> dict[str, str]:
-        return {"file": sha256_file(Path(self.config.file))}
+        return {"file": sha256_file(self.file)}
 
     def prepare(self, reader: LeRobotReader, cameras: list[str]) -> None:
-        fixations = load_fixations(Path(self.config.file), reader, self.config.units)
+        fixations = load_fixations(self.file, reader, self.config.units)
         self.normalized_input = fixations.normalized_input
         self._notes = fixations.notes()
         for (ep, cam), group in group_samples(fixations.samples):

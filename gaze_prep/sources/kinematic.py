@@ -117,7 +117,7 @@ class KinematicSource(GazeSource):
     }
 
     @dataclass
-    class Config:
+    class Config(GazeSource.Config):
         """Args:
         eef: feature with the end-effector position (3 values, world frame, metres).
         gripper: feature with the gripper signal (its first value; any monotonic open/close signal).
@@ -138,6 +138,8 @@ class KinematicSource(GazeSource):
         sigma_px: float = 0.0
         resolution: int = 64
         calibration: Path | None = None
+
+    config: Config
 
     def input_digests(self) -> dict[str, str]:
         return {"calibration": sha256_file(Path(self.config.calibration))} if self.config.calibration else {}

@@ -24,7 +24,7 @@ class SaliencySource(GazeSource):
     limits = {"resolution": Bound(4), "blur": POSITIVE}  # the spectral residual needs a few pixels
 
     @dataclass
-    class Config:
+    class Config(GazeSource.Config):
         """Args:
         resolution: the frame is shrunk to this many pixels on its longer side first (Hou & Zhang use
             64: the residual describes coarse structure, and the FFT stays cheap).
@@ -33,6 +33,8 @@ class SaliencySource(GazeSource):
 
         resolution: int = 64
         blur: float = 2.5
+
+    config: Config
 
     def predict(self, ctx: EpisodeContext, camera: CameraInfo) -> CameraGaze:
         h, w = aspect_shape(camera, self.config.resolution)

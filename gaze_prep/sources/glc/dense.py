@@ -157,7 +157,7 @@ def dense_gaze_streams(
     sources = [prefetch(batches) for batches, _ in streams]
     have = [0] * len(streams)
     # the first frame each stream still needs, given the clips not yet run
-    last_use = [{} for _ in streams]
+    last_use: list[dict[int, int]] = [{} for _ in streams]
     for k, (s, row) in enumerate(clips):
         for i in np.unique(row.clip(0, streams[s][1] - 1)):
             last_use[s][int(i)] = k

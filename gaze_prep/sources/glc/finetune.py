@@ -109,6 +109,8 @@ class ClipSampler:
             rows = slice(ep.from_index, ep.to_index)
             _, valid = sidecar.rows(rows)
             heat = sidecar.heatmaps(rows)
+            if heat is None:  # the manifest lists heatmaps the arrays lack
+                raise SidecarError(f"{sidecar.path}: the manifest lists heatmaps but gaze.zarr has none")
             for c, key in enumerate(sidecar.cameras):
                 if not valid[:, c].any():
                     continue

@@ -16,6 +16,7 @@ Shapes for the released config (input `(B, 3, 8, 256, 256)`):
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -48,7 +49,7 @@ class GLCConfig:
     depth: int = 16
     stage_starts: tuple[int, ...] = (1, 3, 14)
     kv_stride: Triple = (1, 8, 8)
-    decoder_heads: tuple[int, int, int, int] = (8, 4, 4, 2)
+    decoder_heads: tuple[int, ...] = (8, 4, 4, 2)  # one per stage start, plus the last block
     mlp_ratio: float = 4.0
     patch_kernel: Triple = (3, 7, 7)
     patch_stride: Triple = (2, 4, 4)
@@ -66,7 +67,8 @@ class GLCConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> GLCConfig:
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+        values: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+        return cls(**values)
 
     def block_dims(self) -> list[tuple[int, int, int]]:
         """(dim_in, dim_out, heads) per encoder block: channels double at the block *before* a stage start
@@ -129,7 +131,7 @@ class PooledAttention(nn.Module):
         self.q_stride = q_stride
         if q_stride is not None:
             if upsample_q:
-                out_pad = tuple(s - 1 for s in q_stride)
+                out_pad = (q_stride[0] - 1, q_stride[1] - 1, q_stride[2] - 1)
                 self.upsample_q = nn.ConvTranspose3d(
                     head_dim,
                     head_dim,
@@ -299,7 +301,9 @@ class GLC(nn.Module):
             q_stride = (1, 2, 2) if i in c.stage_starts else None
             if q_stride:
                 kv = [max(s // q, 1) for s, q in zip(kv, q_stride, strict=True)]
-            self.blocks.append(EncoderBlock(dim_in, dim_out, heads, q_stride, tuple(kv), c.mlp_ratio))
+            self.blocks.append(
+                EncoderBlock(dim_in, dim_out, heads, q_stride, (kv[0], kv[1], kv[2]), c.mlp_ratio)
+            )
         final_dim, final_heads = c.block_dims()[-1][1], c.block_dims()[-1][2]
         self.global_fuse = EncoderBlock(
             final_dim, final_dim, final_heads, (1, 1, 1), (1, 1, 1), c.mlp_ratio, mask="glc"

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar, cast
 
 import numpy as np
 
@@ -18,6 +18,9 @@ from gaze_prep.sources.base import (
     GazeSource,
     sha256_file,
 )
+
+if TYPE_CHECKING:
+    from gaze_prep.sources.glc.model import GLC
 
 
 class GLCSource(GazeSource):
@@ -35,7 +38,7 @@ class GLCSource(GazeSource):
     runtime_options: ClassVar[tuple[str, ...]] = ("device", "batch_size", "compile", "episode_batch")
 
     @dataclass
-    class Config:
+    class Config(GazeSource.Config):
         """Args:
         checkpoint: GLC weights (official .pyth / .pt, or safetensors from finetune-glc).
         span: seconds one 8-frame clip covers (official: 64 frames at 30 fps).
@@ -58,17 +61,20 @@ class GLCSource(GazeSource):
         compile: bool = False
         episode_batch: int = 4
 
+    config: Config
+
     def __init__(self, config: Config):
         super().__init__(config)
         if config.checkpoint is None:
             raise SourceConfigError("source 'glc' needs weights: --checkpoint PATH (an official GLC .pyth)")
-        self.model = None
+        self.checkpoint: Path = Path(config.checkpoint)
+        self.model: GLC | None = None  # loaded by prepare(), in each worker process
         self.episodes_per_call = max(1, config.episode_batch)
 
     def input_digests(self) -> dict[str, str]:
-        return {"checkpoint": sha256_file(Path(self.config.checkpoint))}
+        return {"checkpoint": sha256_file(self.checkpoint)}
 
-    def describe(self) -> dict:
+    def describe(self) -> dict[str, Any]:
         d = super().describe()
         d["config"] = {k: v for k, v in d["config"].items() if k not in self.runtime_options}
         return d
@@ -82,9 +88,9 @@ class GLCSource(GazeSource):
             raise SourceConfigError(
                 f"glc: device {self.config.device!r} asked for, but torch sees no CUDA GPU"
             )
-        self.model = load_glc(self.config.checkpoint, self.config.device)
-        if self.config.compile:
-            self.model = torch.compile(self.model)
+        model = load_glc(self.checkpoint, self.config.device)
+        # torch.compile wraps the module and keeps its interface (stubs type the result as a callable).
+        self.model = cast("GLC", torch.compile(model)) if self.config.compile else model
 
     def predict(self, ctx: EpisodeContext, camera: CameraInfo) -> CameraGaze:
         return self.predict_many([(ctx, camera)])[0]
@@ -94,6 +100,8 @@ class GLCSource(GazeSource):
         from gaze_prep.sources.glc.dense import crop_to_frame, dense_gaze_streams, sample_step
 
         model = self.model
+        if model is None:
+            raise RuntimeError("GLCSource.predict_many before prepare()")  # a bug, not a user error
         cfg = getattr(model, "_orig_mod", model).config
         step = sample_step(items[0][0].reader.fps, self.config.span, cfg.frames)
         streams = [(ctx.frames(camera.key), ctx.episode.length) for ctx, camera in items]
