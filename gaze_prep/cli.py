@@ -1,7 +1,8 @@
 """`gaze-prep`: annotate a LeRobot v3.0 dataset with gaze, then validate, inspect and render the sidecar.
 
-The CLI is a thin layer over runner.py / sidecar.py / render.py. Heavy modules (lerobot, torch, zarr) are
-imported inside the commands so that `--help` answers at once.
+The CLI is a thin layer over plan.py / runner.py / sidecar.py / render.py. Heavy modules (lerobot, torch,
+zarr, datatrove) are imported inside the commands so that `--help` answers at once. Defaults come from the
+settings dataclasses (`AnnotateSettings`, `FinetuneSettings`), so `--help` shows what a run really uses.
 """
 
 from __future__ import annotations
@@ -14,7 +15,10 @@ import typer
 from gaze_common.cli import friendly, key_values
 from gaze_prep.aggregate import WindowWeights
 from gaze_prep.executors import ExecutorKind
+from gaze_prep.finetune_settings import FinetuneSettings, GLCArchitecture
 from gaze_prep.patches import Coverage, Geometry
+from gaze_prep.settings import AnnotateSettings
+from gaze_prep.sources import SourceName
 
 app = typer.Typer(
     name="gaze-prep",
@@ -25,38 +29,44 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 
+# The defaults of every option that has a setting: one place to change them.
+ANNOTATE = AnnotateSettings(dataset=Path())
+FINETUNE = FinetuneSettings(dataset=Path(), labels=Path(), out=Path())
+
 
 @app.command()
 @friendly
 def annotate(
     dataset: Annotated[Path, typer.Argument(help="LeRobot v3.0 dataset directory (holds meta/info.json).")],
     source: Annotated[
-        str, typer.Option(help="Gaze source: uniform, center, saliency, fixations, feature, kinematic, glc.")
-    ] = "saliency",
+        SourceName, typer.Option(help="Gaze source (the README's Gaze sources section explains each).")
+    ] = SourceName(ANNOTATE.source),
     output: Annotated[
         Path | None, typer.Option(help="Sidecar directory (default: DATASET/gaze/NAME).")
     ] = None,
     name: Annotated[
         str | None, typer.Option(help="Sidecar name under DATASET/gaze/ (default: the source).")
     ] = None,
-    patch_grid: Annotated[int, typer.Option(help="P: the policy sees P x P tokens per camera.")] = 16,
+    patch_grid: Annotated[
+        int, typer.Option(help="P: the policy sees P x P tokens per camera.")
+    ] = ANNOTATE.grid,
     window: Annotated[
         int, typer.Option(help="T: aggregate heatmaps over T frames on each side (0 = off).")
-    ] = 2,
+    ] = ANNOTATE.window,
     weights: Annotated[
         WindowWeights, typer.Option(help="Window weights (causal = past frames only).")
-    ] = WindowWeights.gaussian,
-    sigma: Annotated[float, typer.Option(help="Sigma of the gaussian window, in frames.")] = 1.0,
+    ] = ANNOTATE.weights,
+    sigma: Annotated[float, typer.Option(help="Sigma of the gaussian window, in frames.")] = ANNOTATE.sigma,
     geometry: Annotated[
         Geometry,
         typer.Option(
             help="How frames map onto the policy's square input: resized, letterboxed, or padded right/bottom."
         ),
-    ] = Geometry.stretch,
+    ] = ANNOTATE.geometry,
     coverage: Annotated[
         Coverage,
         typer.Option(help="exact: every pixel counts; floor: the paper's Algorithm 1 (drops edge pixels)."),
-    ] = Coverage.exact,
+    ] = ANNOTATE.coverage,
     cameras: Annotated[str | None, typer.Option(help="Comma-separated camera keys (default: all).")] = None,
     episodes: Annotated[str | None, typer.Option(help="Episodes, e.g. 0:10 or 1,4,7 (default: all).")] = None,
     fixations: Annotated[
@@ -72,7 +82,9 @@ def annotate(
             "--option", "-o", help="Source option KEY=VALUE (repeatable), e.g. -o sigma=0.2 for center."
         ),
     ] = None,
-    heatmap_size: Annotated[int, typer.Option(help="Also store aggregated heatmaps at SxS (0 = no).")] = 0,
+    heatmap_size: Annotated[
+        int, typer.Option(help="Also store aggregated heatmaps at SxS (0 = no).")
+    ] = ANNOTATE.heatmap_size,
     workers: Annotated[int, typer.Option(help="Parallel worker processes.")] = 1,
     executor: Annotated[
         ExecutorKind,
@@ -88,7 +100,9 @@ def annotate(
         ),
     ] = None,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing sidecar or interrupted job.")] = False,
-    skip_errors: Annotated[bool, typer.Option(help="Record failing episodes and annotate the rest.")] = False,
+    skip_errors: Annotated[
+        bool, typer.Option(help="Record failing episodes and annotate the rest.")
+    ] = ANNOTATE.skip_errors,
     dry_run: Annotated[bool, typer.Option(help="Check inputs and print the plan; write nothing.")] = False,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
 ) -> None:
@@ -96,7 +110,6 @@ def annotate(
     from gaze_prep.bounds import check_workers
     from gaze_prep.plan import describe_plan, plan
     from gaze_prep.runner import run_job
-    from gaze_prep.settings import AnnotateSettings
 
     check_workers(workers)
 
@@ -109,7 +122,7 @@ def annotate(
         options["device"] = device
     settings = AnnotateSettings(
         dataset=dataset,
-        source=source,
+        source=source.value,
         source_options=options,
         output=output,
         name=name,
@@ -223,21 +236,23 @@ def finetune_glc(
         Path, typer.Option(help="Fine-tuned weights (.safetensors); STATE beside it for --resume.")
     ],
     checkpoint: Annotated[Path | None, typer.Option(help="Initial GLC weights (official .pyth).")] = None,
-    config: Annotated[str, typer.Option(help="Architecture without --checkpoint: full or small.")] = "full",
-    steps: Annotated[int, typer.Option(help="Optimiser steps.")] = 100,
-    batch_size: Annotated[int, typer.Option(help="Clips per step.")] = 2,
-    lr: Annotated[float, typer.Option(help="AdamW learning rate (cosine decay).")] = 1e-4,
-    seed: Annotated[int, typer.Option(help="Seed for sampling and initialisation.")] = 0,
-    save_every: Annotated[int, typer.Option(help="Checkpoint every N steps.")] = 50,
-    device: Annotated[str, typer.Option(help="cpu, cuda, ...")] = "cpu",
+    config: Annotated[
+        GLCArchitecture, typer.Option(help="Architecture without --checkpoint (small: tests, smoke runs).")
+    ] = FINETUNE.config,
+    steps: Annotated[int, typer.Option(help="Optimiser steps.")] = FINETUNE.steps,
+    batch_size: Annotated[int, typer.Option(help="Clips per step.")] = FINETUNE.batch_size,
+    lr: Annotated[float, typer.Option(help="AdamW learning rate (cosine decay).")] = FINETUNE.lr,
+    seed: Annotated[int, typer.Option(help="Seed for sampling and initialisation.")] = FINETUNE.seed,
+    save_every: Annotated[int, typer.Option(help="Checkpoint every N steps.")] = FINETUNE.save_every,
+    device: Annotated[str, typer.Option(help="cpu, cuda, ...")] = FINETUNE.device,
     stop_after: Annotated[
         int | None, typer.Option(help="Stop at this step (resume later); schedule unchanged.")
-    ] = None,
-    resume: Annotated[bool, typer.Option(help="Continue from --out and its state file.")] = False,
+    ] = FINETUNE.stop_after,
+    resume: Annotated[bool, typer.Option(help="Continue from --out and its state file.")] = FINETUNE.resume,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
 ) -> None:
     """Fine-tune GLC on a dataset with gaze labels from a fixations or kinematic sidecar (GLC's KL loss)."""
-    from gaze_prep.sources.glc.finetune import FinetuneSettings, finetune
+    from gaze_prep.sources.glc.finetune import finetune
 
     settings = FinetuneSettings(
         dataset=dataset,

@@ -24,7 +24,7 @@ class AnnotateSettings:
         window: T, frames on each side of the temporal window (0 = no aggregation).
         weights: window weights: uniform, gaussian or causal.
         sigma: gaussian window sigma, in frames.
-        geometry: where the frame sits in the policy's square input: stretch, pad-center, pad-topleft.
+        geometry: where the frame sits in the policy's square input (`patches.Geometry`).
         coverage: exact (every pixel) or floor (the paper's Algorithm 1, edge pixels dropped).
         cameras: camera keys to annotate, in sidecar order; default every camera of the dataset.
         episodes: selection like "0:10", "3", "1,4,7" or "0:10,20:30"; default all.

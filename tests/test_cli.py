@@ -35,6 +35,18 @@ def test_annotate_help_names_the_knobs():
         assert flag in text, flag
 
 
+def test_annotate_choices_come_from_the_registry():
+    from gaze_prep.sources import SOURCES
+
+    # The --no-x flags parse (an unknown option would be refused before --source is checked), so a
+    # flag can undo a default; the bad source is then refused with every registered name offered.
+    undo = ("--no-skip-errors", "--no-overwrite", "--no-progress", "--no-dry-run")
+    result = cli("annotate", "missing-dataset", *undo, "--source", "nope", expect=2)
+    assert "No such option" not in result.output and "--source" in result.output
+    for name in SOURCES:  # kinematic included (the old help text left it out)
+        assert f"'{name}'" in result.output, name
+
+
 def test_help_does_not_import_torch_or_lerobot():
     code = (
         "import sys; from typer.testing import CliRunner; from gaze_prep.cli import app; "

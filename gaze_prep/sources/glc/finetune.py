@@ -12,7 +12,6 @@ Checkpoints are safetensors (weights + architecture) with the optimiser and RNG 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -21,46 +20,13 @@ import torch
 from gaze_common.io import atomic_path
 from gaze_common.progress import progress_bar
 from gaze_prep.errors import GazePrepError, SidecarError
+from gaze_prep.finetune_settings import FinetuneSettings, GLCArchitecture
 from gaze_prep.lerobot_io import LeRobotReader
 from gaze_prep.patches import axis_overlap
 from gaze_prep.sidecar import GazeSidecar
 from gaze_prep.sources.glc.checkpoint import load_glc, save_glc
 from gaze_prep.sources.glc.dense import MEAN, STD, crop_geometry, preprocess, sample_step
 from gaze_prep.sources.glc.model import GLC, GLCConfig
-
-
-@dataclass
-class FinetuneSettings:
-    """Args:
-    dataset: the LeRobot dataset whose video GLC learns from.
-    labels: a sidecar of that dataset with stored heatmaps (annotate with --heatmap-size).
-    out: where the fine-tuned weights go (.safetensors); `<out>.state.pt` holds the training state.
-    checkpoint: initial weights (an official GLC checkpoint); None starts from random weights.
-    config: architecture when starting from random weights: `full` or `small`.
-    steps: optimiser steps; batch_size: clips per step; lr: AdamW learning rate (cosine decay).
-    span: seconds covered by one clip, as in `--source glc`.
-    seed: sampling and initialisation seed.
-    save_every: checkpoint period in steps.
-    stop_after: stop (with a checkpoint) once this step is reached, e.g. to split a run across job time
-        limits; the schedule still runs to `steps`. None runs to the end.
-    resume: continue from `out` and its state file.
-    """
-
-    dataset: Path
-    labels: Path
-    out: Path
-    checkpoint: Path | None = None
-    config: str = "full"
-    steps: int = 100
-    batch_size: int = 2
-    lr: float = 1e-4
-    weight_decay: float = 0.05
-    span: float = 64 / 30
-    seed: int = 0
-    save_every: int = 50
-    device: str = "cpu"
-    stop_after: int | None = None
-    resume: bool = False
 
 
 def glc_kl_loss(
@@ -158,10 +124,9 @@ def finetune(s: FinetuneSettings, progress: bool = True) -> list[float]:
         model = load_glc(s.out, s.device)
     elif s.checkpoint is not None:
         model = load_glc(s.checkpoint, s.device)
-    elif s.config in ("full", "small"):
-        model = GLC(GLCConfig() if s.config == "full" else GLCConfig.small()).to(s.device)
     else:
-        raise GazePrepError(f"--config {s.config!r}: use full or small")
+        architecture = GLCConfig() if s.config == GLCArchitecture.full else GLCConfig.small()
+        model = GLC(architecture).to(s.device)
     model.train()
     optimizer = torch.optim.AdamW(model.parameters(), lr=s.lr, weight_decay=s.weight_decay)
     scheduler = torch.optim.lr_scheduler.LambdaLR(
