@@ -16,7 +16,7 @@ class SourceName(StrEnum):
     """The names `--source` takes; every one has an entry in `SOURCES`."""
 
     uniform = "uniform"
-    center = "center"
+    center_ = "center"  # the underscore: `center` is a method of str
     saliency = "saliency"
     fixations = "fixations"
     feature = "feature"
@@ -27,7 +27,7 @@ class SourceName(StrEnum):
 # name -> "module:Class"
 SOURCES: dict[SourceName, str] = {
     SourceName.uniform: "gaze_prep.sources.baselines:UniformSource",
-    SourceName.center: "gaze_prep.sources.baselines:CenterSource",
+    SourceName.center_: "gaze_prep.sources.baselines:CenterSource",
     SourceName.saliency: "gaze_prep.sources.saliency:SaliencySource",
     SourceName.fixations: "gaze_prep.sources.fixations:FixationsSource",
     SourceName.feature: "gaze_prep.sources.feature:FeatureSource",
