@@ -105,10 +105,10 @@ def consolidate(
     total = manifest["dataset"]["total_frames"]
     heat_size = (manifest["heatmaps"] or {}).get("size")
     work = out / WORK
-    tmp_zarr = work / ZARR
-    if tmp_zarr.exists():
-        shutil.rmtree(tmp_zarr)
-    group = zarr.open_group(str(tmp_zarr), mode="w", zarr_format=3)
+    staged_zarr = work / ZARR
+    if staged_zarr.exists():
+        shutil.rmtree(staged_zarr)
+    group = zarr.open_group(str(staged_zarr), mode="w", zarr_format=3)
     rows = min(ROWS_PER_CHUNK, max(total, 1))
     patches = group.create_array(
         "patches", shape=(total, n_cams, n_tokens), chunks=(rows, n_cams, n_tokens), dtype="float32"
@@ -124,8 +124,8 @@ def consolidate(
         )
 
     frame_schema = _frames_schema(cams)
-    frames_tmp = work / FRAMES
-    writer = pq.ParquetWriter(frames_tmp, frame_schema)
+    staged_frames = work / FRAMES
+    writer = pq.ParquetWriter(staged_frames, frame_schema)
     episode_rows = []
     buffer = _ChunkBuffer(patches, valid, heat, uniform_rows, heat_size)
     for ep in sorted(episodes, key=lambda e: e["from_index"]):
@@ -179,11 +179,13 @@ def consolidate(
     pq.write_table(episode_table, work / EPISODES)
 
     # Publish: the old manifest goes first, the new one last, so a reader never sees a mixed state.
+    # The parts were staged whole under .work/ (not as temporary siblings via atomic_path): a killed
+    # consolidation leaves them there, where the rerun replaces them, and nothing stray in the sidecar.
     (out / MANIFEST).unlink(missing_ok=True)
     if (out / ZARR).exists():
         shutil.rmtree(out / ZARR)
-    os.replace(tmp_zarr, out / ZARR)
-    os.replace(frames_tmp, out / FRAMES)
+    os.replace(staged_zarr, out / ZARR)
+    os.replace(staged_frames, out / FRAMES)
     os.replace(work / EPISODES, out / EPISODES)
     write_text_atomic(out / MANIFEST, json.dumps(manifest, indent=2) + "\n")
     shutil.rmtree(work)
