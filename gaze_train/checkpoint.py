@@ -89,7 +89,7 @@ def load_policy(path: str | Path, device: str | torch.device = "cpu") -> GazePol
         cfg = PolicyConfig(**json.loads((ckpt / POLICY).read_text()))
     except (FileNotFoundError, TypeError, json.JSONDecodeError) as exc:
         raise RunError(f"{ckpt / POLICY}: cannot read the policy config ({exc})")
-    from gaze_train.backbones.base import backbone_module
+    from gaze_train.backbones.registry import backbone_module
 
     policy = backbone_module(cfg.backbone).build_policy(cfg)
     try:

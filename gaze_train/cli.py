@@ -8,6 +8,23 @@ from typing import Annotated
 import typer
 
 from gaze_common.cli import friendly
+from gaze_prep.patches import Geometry
+from gaze_train.backbones.registry import BACKBONES, Backbone
+from gaze_train.choices import (
+    ActionHead,
+    AttentionForm,
+    AttentionLayers,
+    EvalPolicy,
+    GazeLayer,
+    KLHeads,
+    LanguageEncoder,
+    Perturbation,
+)
+from gaze_train.config import FitConfig, PolicyConfig
+
+# Help texts quote these defaults (what a flag left out falls back to), so they are never retyped.
+FIT = FitConfig()
+POLICY = PolicyConfig()
 
 app = typer.Typer(
     name="gaze-train",
@@ -31,7 +48,18 @@ def version() -> None:
     typer.echo(__version__)
 
 
-def _override(target, **values) -> None:
+def _backbones_help() -> str:
+    each = "; ".join(
+        f"{name}: {e.grid}x{e.grid} tokens per camera, geometry {e.geometry}, {e.kl_defaults}"
+        for name, e in BACKBONES.items()
+    )
+    return (
+        "This project's VLA (lean) or a lerobot VLA, unmodified, through its gaze adapter "
+        f"(smolvla, pi0, pi05). {each} ({POLICY.backbone})."
+    )
+
+
+def _override(target: object, **values: object) -> None:
     for name, value in values.items():
         if value is not None:
             setattr(target, name, value)
@@ -65,65 +93,86 @@ def fit(
     dataset: Annotated[Path, typer.Argument(help="LeRobot v3.0 dataset directory.")],
     gaze: Annotated[
         str | None,
-        typer.Option(help="none (baseline, lambda 0), uniform, or a gaze-prep sidecar directory (none)."),
+        typer.Option(
+            help=f"none (baseline, lambda 0), uniform, or a gaze-prep sidecar directory ({FIT.gaze})."
+        ),
     ] = None,
     config: Annotated[
         Path | None,
         typer.Option(help="JSON file with any FitConfig fields (policy nested); flags override it."),
     ] = None,
     output: Annotated[Path | None, typer.Option(help="Run directory (default: runs/DATASET-GAZE).")] = None,
-    steps: Annotated[int | None, typer.Option(help="Total optimiser steps (2000).")] = None,
-    batch_size: Annotated[int | None, typer.Option(help="Batch size per process (32).")] = None,
+    steps: Annotated[int | None, typer.Option(help=f"Total optimiser steps ({FIT.steps}).")] = None,
+    batch_size: Annotated[
+        int | None, typer.Option(help=f"Batch size per process ({FIT.batch_size}).")
+    ] = None,
     lambda_: Annotated[
-        float | None, typer.Option("--lambda", help="Weight of mean_views KL(G || S) (0.1).")
+        float | None, typer.Option("--lambda", help=f"Weight of mean_views KL(G || S) ({FIT.lambda_}).")
     ] = None,
-    lambda_warmup: Annotated[int | None, typer.Option(help="Steps of linear lambda warm-up (0).")] = None,
+    lambda_warmup: Annotated[
+        int | None, typer.Option(help=f"Steps of linear lambda warm-up ({FIT.lambda_warmup}).")
+    ] = None,
     foveate: Annotated[
-        bool,
+        bool | None,
         typer.Option(
+            "--foveate/--no-foveate",
             help="Blur the periphery around the gaze peak instead of the KL (lambda 0); views with "
-            "flat gaze stay sharp."
+            f"flat gaze stay sharp ({'on' if FIT.foveate else 'off'}).",
         ),
-    ] = False,
-    lr: Annotated[float | None, typer.Option(help="Peak AdamW learning rate (3e-4).")] = None,
-    seed: Annotated[
-        int | None, typer.Option(help="Seed of weights, batches and the episode split (0).")
     ] = None,
-    workers: Annotated[int | None, typer.Option(help="DataLoader worker processes, spawned (0).")] = None,
-    language: Annotated[str | None, typer.Option(help="learned | minilm (frozen all-MiniLM-L6-v2).")] = None,
-    action_head: Annotated[str | None, typer.Option(help="l1 | flow (flow matching).")] = None,
+    lr: Annotated[float | None, typer.Option(help=f"Peak AdamW learning rate ({FIT.lr}).")] = None,
+    seed: Annotated[
+        int | None, typer.Option(help=f"Seed of weights, batches and the episode split ({FIT.seed}).")
+    ] = None,
+    workers: Annotated[
+        int | None, typer.Option(help=f"DataLoader worker processes, spawned ({FIT.num_workers}).")
+    ] = None,
+    language: Annotated[
+        LanguageEncoder | None,
+        typer.Option(
+            help=f"A word vocabulary of the dataset's tasks or frozen all-MiniLM-L6-v2 ({POLICY.language})."
+        ),
+    ] = None,
+    action_head: Annotated[
+        ActionHead | None,
+        typer.Option(help=f"L1 regression or flow matching of the chunk ({POLICY.action_head})."),
+    ] = None,
     attention_layers: Annotated[
-        str | None, typer.Option(help="last | mean: S from the final layer's keys or averaged over layers.")
+        AttentionLayers | None,
+        typer.Option(
+            help=f"S from the final layer's keys or averaged over layers ({POLICY.attention_layers})."
+        ),
     ] = None,
     attention: Annotated[
-        str | None,
+        AttentionForm | None,
         typer.Option(
-            help="readout | self: S is a language-query readout the head reads views through (readout), "
-            "or the final block's own attention rows from the language tokens to each view (self) (readout)."
+            help="S is a language-query readout the head reads views through (readout), or the final "
+            f"block's own attention rows from the language tokens to each view (self) ({POLICY.attention})."
         ),
     ] = None,
     kl_heads: Annotated[
-        str | None, typer.Option(help="mean | each: KL on the head-mean attention or on every head (mean).")
+        KLHeads | None,
+        typer.Option(help=f"KL on the head-mean attention or on every head ({FIT.kl_heads})."),
     ] = None,
     grid: Annotated[
-        int | None, typer.Option(help="Tokens per side of each view; must equal the sidecar's.")
+        int | None,
+        typer.Option(help=f"Tokens per side of each view; must equal the sidecar's ({POLICY.grid})."),
     ] = None,
     geometry: Annotated[
-        str | None,
-        typer.Option(help="stretch | pad-center | pad-bottomright | pad-topleft; must equal the sidecar's."),
-    ] = None,
-    cache_frames: Annotated[
-        bool, typer.Option(help="Decode every frame once into RAM (small datasets, CPU).")
-    ] = False,
-    policy: Annotated[
-        str | None,
+        Geometry | None,
         typer.Option(
-            help="lean (this project's VLA) | smolvla (lerobot's SmolVLA, unmodified, through its gaze "
-            "adapter: 8x8 tokens per camera, geometry pad-bottomright; trains the VLM, i.e. "
-            "train_expert_only=false, unlike lerobot's default, so the KL reaches it) | pi0 | pi05 "
-            "(lerobot's Pi0 / Pi0.5: 16x16 tokens per camera, geometry pad-center; the VLM trains) (lean)."
+            help=f"Where the frame sits in the square; must equal the sidecar's ({POLICY.geometry})."
         ),
     ] = None,
+    cache_frames: Annotated[
+        bool | None,
+        typer.Option(
+            "--cache-frames/--no-cache-frames",
+            help="Decode every frame once into RAM (small datasets, CPU) "
+            f"({'on' if FIT.cache_frames else 'off'}).",
+        ),
+    ] = None,
+    policy: Annotated[Backbone | None, typer.Option(help=_backbones_help())] = None,
     vlm: Annotated[
         Path | None,
         typer.Option(
@@ -137,16 +186,16 @@ def fit(
         typer.Option(help="smolvla / pi0 / pi05: a local lerobot checkpoint of that policy to start from."),
     ] = None,
     gaze_layer: Annotated[
-        str | None,
-        typer.Option(
-            help="smolvla / pi0 / pi05: last | penultimate | expert, the attention the KL pulls (last)."
-        ),
+        GazeLayer | None,
+        typer.Option(help=f"smolvla / pi0 / pi05: the attention the KL pulls ({POLICY.gaze_layer})."),
     ] = None,
     train_expert_only: Annotated[
         bool | None,
         typer.Option(
             "--train-expert-only/--train-vlm",
-            help="smolvla / pi0 / pi05: freeze the VLM as lerobot's train_expert_only=true does (the KL then reaches only --gaze-layer expert) (--train-vlm).",
+            help="smolvla / pi0 / pi05: freeze the VLM as lerobot's train_expert_only=true does (the KL "
+            "then reaches only --gaze-layer expert) "
+            f"({'--train-expert-only' if POLICY.train_expert_only else '--train-vlm'}).",
         ),
     ] = None,
     resume: Annotated[
@@ -157,13 +206,17 @@ def fit(
         ),
     ] = False,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing run in --output.")] = False,
-    wandb: Annotated[bool, typer.Option(help="Also log to Weights & Biases.")] = False,
+    wandb: Annotated[
+        bool | None,
+        typer.Option(
+            "--wandb/--no-wandb", help=f"Also log to Weights & Biases ({'on' if FIT.wandb else 'off'})."
+        ),
+    ] = None,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
     stop_after: Annotated[int | None, typer.Option(hidden=True)] = None,
 ) -> None:
     """Train a policy with action loss + lambda * KL(gaze || attention). Multi-GPU: `accelerate launch -m gaze_train.cli fit ...`."""
     from gaze_train.checkpoint import load_run_config
-    from gaze_train.config import FitConfig
     from gaze_train.errors import ConfigError
     from gaze_train.resume import with_config_file
     from gaze_train.trainer import fit as run_fit
@@ -192,6 +245,9 @@ def fit(
         lr=lr,
         seed=seed,
         num_workers=workers,
+        foveate=foveate,
+        cache_frames=cache_frames,
+        wandb=wandb,
     )
     _override(
         cfg.policy,
@@ -207,9 +263,6 @@ def fit(
         gaze_layer=gaze_layer,
         train_expert_only=train_expert_only,
     )
-    cfg.foveate = cfg.foveate or foveate
-    cfg.cache_frames = cfg.cache_frames or cache_frames
-    cfg.wandb = cfg.wandb or wandb
     run = run_fit(cfg, resume=resume, overwrite=overwrite, progress=progress, stop_after=stop_after)
     typer.echo(f"run: {run}")
 
@@ -288,8 +341,9 @@ def eval_(
         ),
     ] = None,
     policy: Annotated[
-        str, typer.Option(help="checkpoint (TARGET), scripted (the experts) or replay (--dataset's actions).")
-    ] = "checkpoint",
+        EvalPolicy,
+        typer.Option(help="checkpoint (TARGET), scripted (the experts) or replay (--dataset's actions)."),
+    ] = EvalPolicy.checkpoint,
     dataset: Annotated[
         Path | None, typer.Option(help="replay: a dataset from `gaze-train sim record`.")
     ] = None,
@@ -305,7 +359,10 @@ def eval_(
         typer.Option(help="Blank this camera (scene name, e.g. robot0_eye_in_hand, or dataset key)."),
     ] = None,
     paraphrase: Annotated[bool, typer.Option(help="Rewrite instructions with verb substitutions.")] = False,
-    perturb: Annotated[str | None, typer.Option(help="lighting | noise.")] = None,
+    perturb: Annotated[
+        Perturbation | None,
+        typer.Option(help="Dim and tint the scene's lights, or add Gaussian sensor noise (neither)."),
+    ] = None,
     output: Annotated[Path | None, typer.Option(help="Result folder (RUN_DIR/eval, else eval/).")] = None,
     video_dir: Annotated[Path | None, typer.Option(help="Write videos (attention overlaid) here.")] = None,
     videos_per_task: Annotated[int, typer.Option(help="Episodes per task with a video.")] = 1,

@@ -11,11 +11,24 @@ from __future__ import annotations
 import dataclasses
 import json
 from dataclasses import dataclass, field
+from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
 from gaze_common.io import write_text_atomic
 from gaze_prep.patches import Geometry
+from gaze_train.backbones.registry import Backbone
+from gaze_train.choices import (
+    ActionHead,
+    AttentionForm,
+    AttentionLayers,
+    GazeLayer,
+    KLHeads,
+    LanguageEncoder,
+    MixedPrecision,
+    VisionTrunk,
+    choose,
+)
 from gaze_train.errors import ConfigError
 
 
@@ -24,13 +37,13 @@ class PolicyConfig:
     """The policy: the lean VLA (sizes default to a CPU-trainable policy; scale `dim`/`depth` up on GPUs)
     or, with `backbone`, one of lerobot's VLAs through its gaze adapter (`gaze_train.backbones`)."""
 
-    # "lean" or a lerobot VLA ("smolvla"); see gaze_train.backbones.base.BACKBONES.
-    backbone: str = "lean"
+    # "lean" or a lerobot VLA ("smolvla", "pi0", "pi05"); see gaze_train.backbones.registry.
+    backbone: Backbone = Backbone.lean
     # lerobot backbones: a local VLM directory (config + processor, SmolVLA's `vlm_model_name`), a local
-    # lerobot policy checkpoint to start from, and where the KL pulls (gaze_train.backbones.base.GazeLayer).
+    # lerobot policy checkpoint to start from, and where the KL pulls (gaze_train.choices.GazeLayer).
     vlm: str | None = None
     pretrained: str | None = None
-    gaze_layer: str = "last"
+    gaze_layer: GazeLayer = GazeLayer.last
     per_head: bool = False  # lerobot backbones return S per head (set from FitConfig.kl_heads == "each")
     # Unlike lerobot's default (True), which freezes every parameter the KL reaches.
     train_expert_only: bool = False
@@ -47,10 +60,10 @@ class PolicyConfig:
     patch_px: int = 8
     geometry: Geometry = Geometry.stretch  # stretch | pad-center | pad-bottomright | pad-topleft
     # Vision trunk: "patch" (a learned patch embedding) or "resnet18" (torchvision, weights from a local file).
-    vision: str = "patch"
+    vision: VisionTrunk = VisionTrunk.patch
     vision_weights: str | None = None
     # Language: "learned" (word vocabulary of the dataset's tasks) or "minilm" (frozen all-MiniLM-L6-v2).
-    language: str = "learned"
+    language: LanguageEncoder = LanguageEncoder.learned
     vocab: list[str] = field(default_factory=list)
     max_words: int = 24
     # Fusion transformer over [language tokens; state token; visual tokens of all views].
@@ -61,16 +74,16 @@ class PolicyConfig:
     dropout: float = 0.0
     # Spatial attention S_i used by the action pathway and regularised toward gaze: from the final
     # layer's keys ("last") or averaged over every layer's keys ("mean", the paper's all-layer variant).
-    attention_layers: str = "last"
+    attention_layers: AttentionLayers = AttentionLayers.last
     # Which attention S is: "readout" (a language query Q_lang over the blocks' keys; the policy reads
     # each view through S into the action head) or "self" (the paper's form: the block's own
     # self-attention rows from the language tokens to each view's tokens, its real queries and keys;
     # no readout, vision reaches the head only through the fused state and language tokens).
-    attention: str = "readout"
+    attention: AttentionForm = AttentionForm.readout
     # Action chunk of `chunk` steps; `n_action_steps` of them are executed before the next inference.
     chunk: int = 8
     n_action_steps: int = 4
-    action_head: str = "l1"  # l1 | flow (flow matching, Pi-0 style)
+    action_head: ActionHead = ActionHead.l1  # l1 | flow (flow matching, Pi-0 style)
     flow_steps: int = 10  # Euler steps at inference for the flow head
 
     @property
@@ -82,27 +95,10 @@ class PolicyConfig:
         return self.grid * self.grid
 
     def __post_init__(self) -> None:
-        try:  # JSON gives a string
-            self.geometry = Geometry(self.geometry)
-        except ValueError:
-            allowed = ", ".join(g.value for g in Geometry)
-            raise ConfigError(f"policy.geometry={self.geometry!r}: expected one of {allowed}")
+        _choose_all(self, _POLICY_CHOICES, "policy.")  # JSON gives strings
 
     def check(self) -> None:
-        choices = {
-            "backbone": ("lean", "smolvla", "pi0", "pi05"),
-            "gaze_layer": ("last", "penultimate", "expert"),
-            "vision": ("patch", "resnet18"),
-            "language": ("learned", "minilm"),
-            "attention_layers": ("last", "mean"),
-            "attention": ("readout", "self"),
-            "action_head": ("l1", "flow"),
-        }
-        for name, allowed in choices.items():
-            if getattr(self, name) not in allowed:
-                raise ConfigError(
-                    f"policy.{name}={getattr(self, name)!r}: expected one of {', '.join(allowed)}"
-                )
+        _choose_all(self, _POLICY_CHOICES, "policy.")  # a field set after construction
         if self.dim % self.heads:
             raise ConfigError(f"policy.dim={self.dim} must be divisible by policy.heads={self.heads}")
         if not 1 <= self.n_action_steps <= self.chunk:
@@ -121,7 +117,7 @@ class FitConfig:
     lambda_warmup: int = 0  # steps over which lambda ramps linearly from 0
     # KL on the head-mean attention ("mean": KL(G || mean_h S_h)) or on every head ("each": mean_h
     # KL(G || S_h), so each head that reads a view is pulled toward gaze).
-    kl_heads: str = "mean"
+    kl_heads: KLHeads = KLHeads.mean
     foveate: bool = False  # blur the periphery around the gaze peak instead of the KL (lambda forced to 0)
     foveate_sigma: float = 0.25  # radius of the sharp region, as a fraction of the image side
     steps: int = 2000
@@ -147,10 +143,15 @@ class FitConfig:
     keep_checkpoints: int = 2
     video_backend: str = "pyav"
     cache_frames: bool = False  # decode every frame once into RAM (small datasets on CPU)
-    mixed_precision: str = "auto"  # auto (bf16 on CUDA, fp32 on CPU) | no | bf16 | fp16
+    mixed_precision: MixedPrecision = (
+        MixedPrecision.auto
+    )  # auto (bf16 on CUDA, fp32 on CPU) | no | bf16 | fp16
     wandb: bool = False
     output: str = ""
     policy: PolicyConfig = field(default_factory=PolicyConfig)
+
+    def __post_init__(self) -> None:
+        _choose_all(self, _FIT_CHOICES, "")
 
     @property
     def uses_sidecar(self) -> bool:
@@ -168,6 +169,7 @@ class FitConfig:
         return self.lambda_ * min(1.0, (step + 1) / self.lambda_warmup)
 
     def check(self) -> None:
+        _choose_all(self, _FIT_CHOICES, "")
         if self.steps < 1 or self.batch_size < 1:
             raise ConfigError("steps and batch-size must be at least 1")
         if self.lambda_ < 0:
@@ -178,10 +180,6 @@ class FitConfig:
             raise ConfigError(
                 "--foveate with uniform gaze: a flat map has no peak to keep sharp; pass --gaze SIDECAR"
             )
-        if self.kl_heads not in ("mean", "each"):
-            raise ConfigError(f"kl_heads={self.kl_heads!r}: expected mean or each")
-        if self.mixed_precision not in ("auto", "no", "bf16", "fp16"):
-            raise ConfigError(f"mixed_precision={self.mixed_precision!r}: expected auto, no, bf16 or fp16")
         self.policy.check()
 
     # --- JSON -----------------------------------------------------------------------------------------
@@ -213,6 +211,24 @@ class FitConfig:
         except json.JSONDecodeError as exc:
             raise ConfigError(f"{path}: invalid JSON ({exc})")
         return cls.from_dict(data, str(path))
+
+
+_POLICY_CHOICES: dict[str, type[StrEnum]] = {
+    "backbone": Backbone,
+    "gaze_layer": GazeLayer,
+    "geometry": Geometry,
+    "vision": VisionTrunk,
+    "language": LanguageEncoder,
+    "attention_layers": AttentionLayers,
+    "attention": AttentionForm,
+    "action_head": ActionHead,
+}
+_FIT_CHOICES: dict[str, type[StrEnum]] = {"kl_heads": KLHeads, "mixed_precision": MixedPrecision}
+
+
+def _choose_all(cfg: object, choices: dict[str, type[StrEnum]], prefix: str) -> None:
+    for name, kind in choices.items():
+        setattr(cfg, name, choose(kind, getattr(cfg, name), prefix + name))
 
 
 def _build(kind: type, values: dict[str, Any], where: str):

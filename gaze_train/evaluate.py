@@ -32,6 +32,7 @@ from typing import Any
 
 import numpy as np
 
+from gaze_train.choices import EvalPolicy, Perturbation, choose
 from gaze_train.errors import ConfigError
 from gaze_train.sim.record import SIM_META, episode_task, read_sim_meta, recorded_actions
 
@@ -45,7 +46,7 @@ LIGHT_SCALE = (0.45, 0.4, 0.3)  # diffuse light multipliers per channel: dimmer 
 @dataclass
 class EvalSettings:
     suite: str = ""  # what --suite said (labels the result)
-    policy: str = "checkpoint"  # checkpoint | scripted | replay
+    policy: EvalPolicy = EvalPolicy.checkpoint
     checkpoint: str | None = None  # run directory or checkpoint directory
     dataset: str | None = None  # replay: the recorded dataset
     tasks: list[str] = field(default_factory=list)
@@ -58,11 +59,16 @@ class EvalSettings:
     max_steps: int | None = None
     missing_view: str | None = None
     paraphrase: bool = False
-    perturb: str | None = None  # lighting | noise
+    perturb: Perturbation | None = None
     video_dir: str | None = None
     videos_per_task: int = 1
     device: str = "cpu"
     allow_overlap: bool = False  # evaluate scenes a training episode started from (the result is marked)
+
+    def __post_init__(self) -> None:  # settings rebuilt from a dict (workers) or given as strings
+        self.policy = choose(EvalPolicy, self.policy, "--policy")
+        if self.perturb is not None:
+            self.perturb = choose(Perturbation, self.perturb, "--perturb")
 
     @property
     def protocol(self) -> str:
@@ -405,10 +411,6 @@ def evaluate(
     from gaze_common.progress import progress_bar
     from gaze_train.sim.quiet import rate_text, silence_library_bars
 
-    if s.policy not in ("checkpoint", "scripted", "replay"):
-        raise ConfigError(f"--policy {s.policy}: expected a checkpoint, scripted or replay")
-    if s.perturb not in (None, "lighting", "noise"):
-        raise ConfigError(f"--perturb {s.perturb}: expected lighting or noise")
     s = scene_defaults(s)
     if s.policy == "checkpoint":
         from gaze_train.checkpoint import resolve_checkpoint

@@ -19,7 +19,8 @@ import numpy as np
 import torch
 
 from gaze_train.attention import head_mean
-from gaze_train.backbones.base import backbone_module, check_kl_reaches, gaze_loss, gaze_overlap
+from gaze_train.backbones.base import check_kl_reaches, gaze_loss, gaze_overlap
+from gaze_train.backbones.registry import backbone_module
 from gaze_train.checkpoint import (
     CONFIG,
     last_checkpoint,

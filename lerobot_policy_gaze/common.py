@@ -17,12 +17,12 @@ import numpy as np
 import torch
 
 from gaze_train.backbones.base import (
-    GazeLayer,
     NoKLGradient,
     check_kl_reaches,
     gaze_loss,
     gaze_overlap,
 )
+from gaze_train.choices import GazeLayer
 from gaze_train.errors import ConfigError, GazeMismatchError
 
 

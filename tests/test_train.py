@@ -372,8 +372,11 @@ def test_fit_cli_config_file_resume_and_overlap(tiny_dataset, sidecar, tmp_path)
         saved["val_episodes_list"]
     )
     assert "a run exists here" in train_cli(*args, "--steps", 4, expect=2).stderr
-    train_cli(*args, "--steps", 6, "--resume")
+    assert saved["cache_frames"] is True  # an unset --cache-frames flag keeps the file's value
+    resumed = train_cli(*args, "--steps", 6, "--resume", "--no-cache-frames")
     assert resolve_checkpoint(out).name == "step-000006"
+    assert "cache_frames true -> false" in resumed.stdout + resumed.stderr
+    assert json.loads((out / "config.json").read_text())["cache_frames"] is False  # the flag switched it off
     last = (
         train_cli("overlap", out, "--dataset", tiny_dataset, "--gaze", sidecar, "--k", 3)
         .stdout.strip()
@@ -403,6 +406,8 @@ def test_fit_cli_config_file_resume_and_overlap(tiny_dataset, sidecar, tmp_path)
     )
     config.write_text(json.dumps({"batch_sise": 8}))
     assert "unknown field(s) batch_sise" in train_cli(*args, expect=2).stderr
+    config.write_text(json.dumps({"policy": {"vision": "vit"}}))
+    assert "policy.vision='vit': expected one of patch, resnet18" in train_cli(*args, expect=2).stderr
 
 
 def test_overlap_split_of_the_run_is_refused_on_another_dataset(tiny_dataset, tmp_path):

@@ -6,7 +6,7 @@ like the sidecar's patches, and is pulled toward gaze by the one KL of `gaze_tra
 differs per backbone (where its attention is computed, which rows are language, which columns belong to
 which camera, its token geometry) lives in its own module; what they share is here:
 
-- `GazeLayer`: which attention is regularised (`last`, `penultimate` VLM layer, or `expert`: the action
+- `GazeLayer` (gaze_train.choices): which attention is regularised (`last`, `penultimate` VLM layer, or `expert`: the action
   expert's queries over the image keys);
 - `attention_probs`: softmax(Q K^T * scale) recomputed in float32 from the layer's own q and k (so bf16
   training keeps S a distribution to KL precision), masked the way the backbones mask;
@@ -19,16 +19,14 @@ which camera, its token geometry) lives in its own module; what they share is he
   masking, same epsilon); per-head S `[B, V, H, N]` becomes H views per camera;
 - `check_kl_reaches`: refuses a set-up in which no trainable parameter receives KL gradient, naming the
   flag to change (lerobot's SmolVLA defaults freeze everything the KL reaches);
-- `BACKBONES`: the registry `gaze-train fit --policy NAME` looks up (modules import lazily, so `--help`
-  never imports lerobot's policies).
+- `TrainablePolicy`: what the trainer needs of a backbone's `build_policy(cfg, info)`.
 
-An adapter module provides `GRID`-independent facts through `BackboneEntry` and, for the trainer, a
-`build_policy(cfg, info)` returning a `TrainablePolicy`.
+The backbones themselves are listed in `registry.py` (`BACKBONES`, `Backbone`), which imports none of
+them, so `--help` never imports lerobot's policies.
 """
 
 from __future__ import annotations
 
-import importlib
 from collections.abc import Iterable
 from dataclasses import dataclass
 from enum import StrEnum
@@ -37,16 +35,9 @@ from typing import Any, Protocol
 import torch
 from torch import nn
 
-from gaze_prep.patches import Geometry
 from gaze_train.attention import topk_overlap
 from gaze_train.errors import ConfigError, GazeTrainError
 from gaze_train.losses import EPS, gaze_kl
-
-
-class GazeLayer(StrEnum):
-    last = "last"  # the VLM's last layer: trains the keys the expert reads, and the layers below
-    penultimate = "penultimate"  # the layer before: its output is on the action path
-    expert = "expert"  # the action expert's queries over the image keys (the last expert layer)
 
 
 class GazeRows(StrEnum):
@@ -219,53 +210,3 @@ class TrainablePolicy(Protocol):
     ) -> tuple[torch.Tensor, torch.Tensor]: ...
     def select_action(self, observation: dict) -> Any: ...
     def reset(self) -> None: ...
-
-
-@dataclass(frozen=True)
-class BackboneEntry:
-    """One `--policy` choice. `module` is imported only when the backbone is used."""
-
-    name: str
-    module: str  # provides build_policy(cfg: FitConfig, stats) -> TrainablePolicy and GRID / GEOMETRY
-    grid: int  # tokens per side of each camera at the backbone's default resolution
-    geometry: Geometry  # how its preprocessing places a frame on the square it tokenises
-    kl_defaults: str  # what `gaze-train fit` changes from the backbone's own defaults so the KL reaches
-
-
-BACKBONES: dict[str, BackboneEntry] = {
-    "lean": BackboneEntry(
-        "lean", "gaze_train.backbones.lean", 16, Geometry.stretch, "every parameter trains"
-    ),
-    "smolvla": BackboneEntry(
-        "smolvla",
-        "gaze_train.backbones.smolvla",
-        8,
-        Geometry.pad_bottomright,
-        "train_expert_only=false (lerobot's default freezes the whole VLM)",
-    ),
-    "pi0": BackboneEntry(
-        "pi0",
-        "gaze_train.backbones.pi0",
-        16,
-        Geometry.pad_center,
-        "train_expert_only=false (lerobot's default for Pi0; PEFT's default targets miss the VLM)",
-    ),
-    "pi05": BackboneEntry(
-        "pi05",
-        "gaze_train.backbones.pi05",
-        16,
-        Geometry.pad_center,
-        "train_expert_only=false (lerobot's default for Pi0.5; PEFT's default targets miss the VLM)",
-    ),
-}
-
-
-def backbone(name: str) -> BackboneEntry:
-    try:
-        return BACKBONES[name]
-    except KeyError:
-        raise ConfigError(f"--policy {name!r}: expected one of {', '.join(BACKBONES)}")
-
-
-def backbone_module(name: str):
-    return importlib.import_module(backbone(name).module)

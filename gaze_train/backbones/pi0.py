@@ -46,12 +46,12 @@ import torch
 from gaze_prep.patches import Geometry
 from gaze_train.backbones.base import (
     AttentionCapture,
-    GazeLayer,
     GazeRows,
     TokenLayout,
     attention_probs,
     camera_attention,
 )
+from gaze_train.choices import GazeLayer
 from gaze_train.errors import ConfigError
 
 GEOMETRY = Geometry.pad_center
