@@ -22,10 +22,10 @@ from pathlib import Path
 import torch
 from safetensors.torch import load_file, save_file
 
-from gaze_common.io import write_text_atomic
+from gaze_common.io import atomic_path, write_text_atomic
 from gaze_prep.sources.base import sha256_file
 from gaze_train.config import FitConfig, PolicyConfig
-from gaze_train.errors import RunError
+from gaze_train.errors import ConfigError, RunError
 from gaze_train.model import GazePolicy
 
 CONFIG = "config.json"
@@ -44,16 +44,17 @@ def checkpoint_name(step: int) -> str:
 def save_checkpoint(run: Path, step: int, policy: GazePolicy, state: dict, keep: int) -> Path:
     root = run / CHECKPOINTS
     final = root / checkpoint_name(step)
-    tmp = root / f".{final.name}.tmp"
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    save_file({k: v.detach().cpu().contiguous() for k, v in policy.state_dict().items()}, tmp / WEIGHTS)
-    (tmp / POLICY).write_text(json.dumps(vars(policy.cfg), indent=2) + "\n")
-    torch.save(state, tmp / STATE)
-    sums = {name: sha256_file(tmp / name) for name in (WEIGHTS, POLICY, STATE)}
-    (tmp / CHECKSUMS).write_text(json.dumps(sums, indent=2) + "\n")
-    shutil.rmtree(final, ignore_errors=True)
-    tmp.replace(final)
+    for stale in root.glob(".step-*.tmp-*"):  # staged by a process killed mid-write (one writer per run)
+        shutil.rmtree(stale, ignore_errors=True)
+    with atomic_path(final) as tmp:
+        tmp.mkdir(parents=True)
+        weights = {k: v.detach().cpu().contiguous() for k, v in policy.state_dict().items()}
+        save_file(weights, tmp / WEIGHTS)
+        (tmp / POLICY).write_text(json.dumps(policy.cfg.to_dict(), indent=2) + "\n")
+        torch.save(state, tmp / STATE)
+        sums = {name: sha256_file(tmp / name) for name in (WEIGHTS, POLICY, STATE)}
+        (tmp / CHECKSUMS).write_text(json.dumps(sums, indent=2) + "\n")
+        shutil.rmtree(final, ignore_errors=True)  # a directory is replaced only once it is gone
     write_text_atomic(root / LAST, final.name + "\n")
     for old in sorted(root.glob("step-*"))[:-keep] if keep > 0 else []:
         shutil.rmtree(old, ignore_errors=True)
@@ -86,8 +87,8 @@ def resolve_checkpoint(path: str | Path) -> Path:
 def load_policy(path: str | Path, device: str | torch.device = "cpu") -> GazePolicy:
     ckpt = resolve_checkpoint(path)
     try:
-        cfg = PolicyConfig(**json.loads((ckpt / POLICY).read_text()))
-    except (FileNotFoundError, TypeError, json.JSONDecodeError) as exc:
+        cfg = PolicyConfig.from_dict(json.loads((ckpt / POLICY).read_text()), str(ckpt / POLICY))
+    except (FileNotFoundError, json.JSONDecodeError, ConfigError) as exc:
         raise RunError(f"{ckpt / POLICY}: cannot read the policy config ({exc})")
     from gaze_train.backbones.registry import backbone_module
 

@@ -8,6 +8,7 @@ from typing import Annotated
 import typer
 
 from gaze_common.cli import friendly
+from gaze_common.io import write_text_atomic
 from gaze_prep.patches import Geometry
 from gaze_train.backbones.registry import BACKBONES, Backbone
 from gaze_train.choices import (
@@ -314,7 +315,7 @@ def overlap(
         summary["independent"][other.name] = {"sidecar": str(other), "mean": o.mean}
         typer.echo(f"against {other} (independent): {o.mean:.4f}")
     if (run / "config.json").is_file():
-        (run / f"overlap-k{k}.json").write_text(json.dumps(summary, indent=2) + "\n")
+        write_text_atomic(run / f"overlap-k{k}.json", json.dumps(summary, indent=2) + "\n")
     if figures is not None:
         base = None
         if baseline is not None:
@@ -530,7 +531,7 @@ def sim_calibrate(
     from gaze_train.sim.calibrate import calibrate
 
     result = calibrate(suite, size, task_index=task)
-    out.write_text(json.dumps(result, indent=2) + "\n")
+    write_text_atomic(out, json.dumps(result, indent=2) + "\n")
     typer.echo(
         f"wrote {out}: {', '.join(result)}; use it with gaze-prep annotate --source kinematic "
         f"-o calibration={out} -o eef='observation.state[0:3]' -o gripper='observation.state[6]'"

@@ -104,6 +104,15 @@ class PolicyConfig:
         if not 1 <= self.n_action_steps <= self.chunk:
             raise ConfigError(f"policy.n_action_steps must be in 1..chunk ({self.chunk})")
 
+    # --- JSON (RUN_DIR/config.json's "policy", a checkpoint's policy.json) -----------------------------
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any], where: str = "policy") -> PolicyConfig:
+        return _build(cls, d, where)
+
 
 @dataclass
 class FitConfig:
@@ -186,6 +195,7 @@ class FitConfig:
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
+        d["policy"] = self.policy.to_dict()
         d["lambda"] = d.pop("lambda_")
         return d
 
@@ -194,7 +204,7 @@ class FitConfig:
         d = dict(d)
         if "lambda" in d:
             d["lambda_"] = d.pop("lambda")
-        policy = _build(PolicyConfig, d.pop("policy", {}), f"{where}: policy")
+        policy = PolicyConfig.from_dict(d.pop("policy", {}), f"{where}: policy")
         cfg = _build(cls, d, where)
         cfg.policy = policy
         return cfg
@@ -231,7 +241,9 @@ def _choose_all(cfg: object, choices: dict[str, type[StrEnum]], prefix: str) -> 
         setattr(cfg, name, choose(kind, getattr(cfg, name), prefix + name))
 
 
-def _build(kind: type, values: dict[str, Any], where: str):
+def _build[T](kind: type[T], values: dict[str, Any], where: str) -> T:
+    if not isinstance(values, dict):
+        raise ConfigError(f"{where}: expected a JSON object of fields, got {type(values).__name__}")
     names = {f.name for f in dataclasses.fields(kind)}
     unknown = sorted(set(values) - names)
     if unknown:

@@ -120,6 +120,28 @@ class ItemSpec:
     gaze: str = "none"  # none | uniform | sidecar path
     video_backend: str = "pyav"
 
+    @classmethod
+    def of(
+        cls,
+        policy: PolicyConfig,
+        root: str | Path,
+        episodes: list[int],
+        gaze: str | Path = "none",
+        video_backend: str = "pyav",
+    ) -> ItemSpec:
+        """The items `policy` trains on or is measured on: its cameras, chunk and token grid."""
+        return cls(
+            root=str(root),
+            episodes=tuple(episodes),
+            cameras=tuple(policy.cameras),
+            chunk=policy.chunk,
+            image_size=policy.image_size,
+            grid=policy.grid,
+            geometry=policy.geometry,
+            gaze=str(gaze),
+            video_backend=video_backend,
+        )
+
 
 class TrainSet(Dataset):
     def __init__(self, spec: ItemSpec, reader: LeRobotReader, cache_frames: bool = False):

@@ -32,6 +32,7 @@ from typing import Any
 
 import numpy as np
 
+from gaze_common.io import write_text_atomic
 from gaze_train.choices import EvalPolicy, Perturbation, choose
 from gaze_train.errors import ConfigError
 from gaze_train.sim.record import SIM_META, episode_task, read_sim_meta, recorded_actions
@@ -520,11 +521,12 @@ def _cell(r: dict[str, Any] | None, bold: bool = False) -> str:
 def write_result(result: dict[str, Any], out: Path, name: str) -> tuple[Path, Path]:
     out.mkdir(parents=True, exist_ok=True)
     json_path, md_path = out / f"eval-{result['key']}.json", out / f"eval-{result['key']}.md"
-    json_path.write_text(json.dumps(result, indent=2) + "\n")
-    md_path.write_text(
+    write_text_atomic(json_path, json.dumps(result, indent=2) + "\n")
+    write_text_atomic(
+        md_path,
         f"# {name}: {result['suite']}, {result['protocol']}\n\n"
         + markdown_table({name: result})
-        + split_note({name: result})
+        + split_note({name: result}),
     )
     return json_path, md_path
 

@@ -87,17 +87,7 @@ def measure_overlap(
     open_sidecar(gaze, info, policy.cfg)  # refuses a sidecar of another dataset or token grid
     cfg = policy.cfg
     chosen = select_episodes(episodes, info.episodes, run_config_of(Path(run)), Path(dataset))
-    spec = ItemSpec(
-        str(dataset),
-        tuple(chosen),
-        tuple(cfg.cameras),
-        cfg.chunk,
-        cfg.image_size,
-        cfg.grid,
-        cfg.geometry,
-        str(gaze),
-    )
-    items = TrainSet(spec, info.reader)
+    items = TrainSet(ItemSpec.of(cfg, dataset, chosen, gaze), info.reader)
     out = {"index": [], "overlap": [], "attention": [], "gaze": []}
     for start in range(0, len(items), batch_size):
         batch = torch.utils.data.default_collate(

@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from gaze_common.io import write_text_atomic
 from gaze_prep.render import patches_to_frame
 from gaze_train.errors import RunError
 from gaze_train.evaluate import markdown_table, split_note
@@ -268,5 +269,5 @@ def write_report(runs: list[Path], out: Path) -> Path:
         plt.close(fig)
         lines += [f"![success {first['protocol']}]({png})", ""]
     path = out / "report.md"
-    path.write_text("\n".join(lines) + "\n")
+    write_text_atomic(path, "\n".join(lines) + "\n")
     return path

@@ -130,17 +130,8 @@ def write_run(run: Run, resume: bool, overwrite: bool) -> None:
 
 
 def item_spec(cfg: FitConfig, episodes: list[int], gaze: str | None = None) -> ItemSpec:
-    p = cfg.policy
-    return ItemSpec(
-        root=cfg.dataset,
-        episodes=tuple(episodes),
-        cameras=tuple(p.cameras),
-        chunk=p.chunk,
-        image_size=p.image_size,
-        grid=p.grid,
-        geometry=p.geometry,
-        gaze=cfg.gaze if gaze is None else gaze,
-        video_backend=cfg.video_backend,
+    return ItemSpec.of(
+        cfg.policy, cfg.dataset, episodes, cfg.gaze if gaze is None else gaze, cfg.video_backend
     )
 
 

@@ -13,6 +13,7 @@ import json
 import shutil
 from pathlib import Path
 
+from gaze_common.io import atomic_path
 from gaze_train.errors import ConfigError
 
 BASE_TYPES = {"gaze_smolvla": "smolvla", "gaze_pi0": "pi0", "gaze_pi05": "pi05"}
@@ -59,26 +60,24 @@ def export_base(checkpoint: Path, out: Path, overwrite: bool = False) -> Path:
     out = Path(out)
     if out.exists() and not overwrite:
         raise ConfigError(f"{out} exists; pass --overwrite to replace it")
-    tmp = out.with_name(f".{out.name}.tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    for f in src.iterdir():
-        if f.is_file() and f.name not in SKIP and f.name != "config.json":
-            shutil.copy2(f, tmp / f.name)
-    config["type"] = BASE_TYPES[kind]
-    for name in GAZE_FIELDS:
-        config.pop(name, None)
-    if kind in ("gaze_pi0", "gaze_pi05"):
-        # Pi0 / Pi0.5 also carry gaze_rows / gaze_tokenizer and a gaze tokenizer step in their processors.
-        from lerobot_policy_gaze.pi_common import PI_GAZE_FIELDS, stock_pipeline_file
-
-        for name in PI_GAZE_FIELDS:
+    with atomic_path(out) as tmp:
+        tmp.mkdir(parents=True)
+        for f in src.iterdir():
+            if f.is_file() and f.name not in SKIP and f.name != "config.json":
+                shutil.copy2(f, tmp / f.name)
+        config["type"] = BASE_TYPES[kind]
+        for name in GAZE_FIELDS:
             config.pop(name, None)
-        for f in tmp.glob("*processor*.json"):
-            stock_pipeline_file(f)
-    (tmp / "config.json").write_text(json.dumps(config, indent=4) + "\n")
-    shutil.rmtree(out, ignore_errors=True)
-    tmp.replace(out)
+        if kind in ("gaze_pi0", "gaze_pi05"):
+            # Pi0 / Pi0.5 also carry gaze_rows / gaze_tokenizer and a gaze tokenizer step in their processors.
+            from lerobot_policy_gaze.pi_common import PI_GAZE_FIELDS, stock_pipeline_file
+
+            for name in PI_GAZE_FIELDS:
+                config.pop(name, None)
+            for f in tmp.glob("*processor*.json"):
+                stock_pipeline_file(f)
+        (tmp / "config.json").write_text(json.dumps(config, indent=4) + "\n")
+        shutil.rmtree(out, ignore_errors=True)  # a directory is replaced only once it is gone
     return out
 
 
@@ -99,11 +98,9 @@ def export_gaze_train_run(run: Path, out: Path, overwrite: bool = False) -> Path
         "action": {"mean": policy.action_mean, "std": policy.action_std},
     }
     pre, post = make_pre_post_processors(inner.config, dataset_stats=stats)
-    tmp = out.with_name(f".{out.name}.tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    inner.save_pretrained(tmp)
-    pre.save_pretrained(tmp)
-    post.save_pretrained(tmp)
-    shutil.rmtree(out, ignore_errors=True)
-    tmp.replace(out)
+    with atomic_path(out) as tmp:
+        inner.save_pretrained(tmp)
+        pre.save_pretrained(tmp)
+        post.save_pretrained(tmp)
+        shutil.rmtree(out, ignore_errors=True)  # a directory is replaced only once it is gone
     return out
