@@ -11,6 +11,8 @@ from __future__ import annotations
 
 from enum import StrEnum
 
+from gaze_train.errors import ConfigError
+
 
 class VisionTrunk(StrEnum):
     patch = "patch"  # a learned patch embedding
@@ -68,11 +70,9 @@ class Perturbation(StrEnum):
     noise = "noise"  # Gaussian sensor noise
 
 
-def choose[E: StrEnum](kind: type[E], value: object, name: str) -> E:
-    """`value` (a JSON string, or already a member) as a member of `kind`; anything else is a one-line
-    error naming `name` and the allowed values."""
-    from gaze_train.errors import ConfigError
-
+def choose[E: StrEnum](kind: type[E], value: str, name: str) -> E:
+    """`value` (a JSON string, or already a member) as a member of `kind`; anything else (another
+    string, or a number from a hand-written JSON file) is a one-line error naming `name` and the choices."""
     try:
         return kind(value)
     except ValueError:

@@ -13,7 +13,7 @@ import json
 from dataclasses import dataclass, field
 from enum import StrEnum
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from gaze_common.io import write_text_atomic
 from gaze_prep.patches import Geometry
@@ -30,6 +30,9 @@ from gaze_train.choices import (
     choose,
 )
 from gaze_train.errors import ConfigError
+
+if TYPE_CHECKING:
+    from _typeshed import DataclassInstance
 
 
 @dataclass
@@ -241,7 +244,7 @@ def _choose_all(cfg: object, choices: dict[str, type[StrEnum]], prefix: str) -> 
         setattr(cfg, name, choose(kind, getattr(cfg, name), prefix + name))
 
 
-def _build[T](kind: type[T], values: dict[str, Any], where: str) -> T:
+def _build[T: DataclassInstance](kind: type[T], values: dict[str, Any], where: str) -> T:
     if not isinstance(values, dict):
         raise ConfigError(f"{where}: expected a JSON object of fields, got {type(values).__name__}")
     names = {f.name for f in dataclasses.fields(kind)}

@@ -158,9 +158,10 @@ class TrainSet(Dataset):
                     for c in map(reader.camera, spec.cameras)
                 ]
             )
-        self._lerobot = None
-        self._sidecar = None
-        self._cache = self._decode_all(reader, eps) if cache_frames else None
+        self._lerobot: Any = None  # lerobot's LeRobotDataset, opened in the process that reads
+        self._sidecar: GazeSidecar | None = None
+        self._sidecar_order: list[int] = []
+        self._cache: dict[str, Any] | None = self._decode_all(reader, eps) if cache_frames else None
 
     def __len__(self) -> int:
         return len(self.indices)
@@ -173,7 +174,7 @@ class TrainSet(Dataset):
     # --- items ------------------------------------------------------------------------------------------
 
     def __getitem__(self, i: int) -> dict[str, Any]:
-        item = self._cached_item(i) if self._cache is not None else self._streamed_item(i)
+        item = self._cached_item(self._cache, i) if self._cache is not None else self._streamed_item(i)
         if self.spec.gaze == "uniform":
             item["gaze"] = torch.from_numpy(self._uniform)
             item["gaze_valid"] = torch.ones(len(self.spec.cameras), dtype=torch.bool)
@@ -196,8 +197,7 @@ class TrainSet(Dataset):
             "index": int(raw["index"]),
         }
 
-    def _cached_item(self, i: int) -> dict[str, Any]:
-        c = self._cache
+    def _cached_item(self, c: dict[str, Any], i: int) -> dict[str, Any]:
         # lerobot's rule for a chunk past the episode's end: repeat the last frame, mark it padded.
         steps = i + np.arange(self.spec.chunk)
         last = c["episode_end"][i] - 1
@@ -231,8 +231,11 @@ class TrainSet(Dataset):
     @property
     def sidecar(self) -> GazeSidecar:
         if self._sidecar is None:
-            self._sidecar = GazeSidecar(self.spec.gaze)
-            self._sidecar_order = [self._sidecar.cameras.index(c) for c in self.spec.cameras]
+            sidecar = GazeSidecar(self.spec.gaze)
+            self._sidecar, self._sidecar_order = (
+                sidecar,
+                [sidecar.cameras.index(c) for c in self.spec.cameras],
+            )
         return self._sidecar
 
     def _decode_all(self, reader: LeRobotReader, eps) -> dict[str, Any]:

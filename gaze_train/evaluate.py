@@ -28,7 +28,7 @@ import os
 import re
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -37,9 +37,14 @@ from gaze_train.choices import EvalPolicy, Perturbation, choose
 from gaze_train.errors import ConfigError
 from gaze_train.sim.record import SIM_META, episode_task, read_sim_meta, recorded_actions
 
+if TYPE_CHECKING:
+    from gaze_prep.lerobot_io import LeRobotReader
+    from gaze_train.model import GazePolicy
+
 PARAPHRASES = Path(__file__).with_name("paraphrases.json")
 ROBOSUITE_SEED = 100_000
 LIBERO_TASKS_PER_SUITE = 10
+DEFAULT_SIZE = 128  # image size when the policy's dataset was not recorded here
 NOISE_STD = 0.05  # sensor noise, in units of the full intensity range
 LIGHT_SCALE = (0.45, 0.4, 0.3)  # diffuse light multipliers per channel: dimmer and warmer
 
@@ -70,6 +75,18 @@ class EvalSettings:
         self.policy = choose(EvalPolicy, self.policy, "--policy")
         if self.perturb is not None:
             self.perturb = choose(Perturbation, self.perturb, "--perturb")
+
+    @property
+    def checkpoint_dir(self) -> str:
+        if self.checkpoint is None:
+            raise ConfigError("give a run directory or checkpoint, or --policy scripted / replay")
+        return self.checkpoint
+
+    @property
+    def dataset_dir(self) -> str:
+        if self.dataset is None:
+            raise ConfigError("--policy replay needs --dataset DIR")
+        return self.dataset
 
     @property
     def protocol(self) -> str:
@@ -114,7 +131,7 @@ def first_seed(task: str, seed: int | None) -> int:
 
 def episode_jobs(s: EvalSettings) -> list[dict[str, Any]]:
     if s.policy == "replay":
-        meta = read_sim_meta(s.dataset)
+        meta = read_sim_meta(s.dataset_dir)
         episodes = meta["episodes"][: s.episodes_per_task] if s.episodes_per_task > 0 else meta["episodes"]
         jobs = []
         for i, e in enumerate(episodes):
@@ -135,7 +152,7 @@ def training_dataset(s: EvalSettings) -> str | None:
     if s.policy == "checkpoint" and s.dataset is None:
         from gaze_train.checkpoint import run_config_of
 
-        cfg = run_config_of(Path(s.checkpoint))
+        cfg = run_config_of(Path(s.checkpoint_dir))
         return cfg.dataset if cfg else None
     return s.dataset
 
@@ -143,10 +160,10 @@ def training_dataset(s: EvalSettings) -> str | None:
 def scene_defaults(s: EvalSettings) -> EvalSettings:
     """Image size, cameras and control rate of the dataset the policy learned from (when it was recorded here)."""
     dataset = training_dataset(s)
-    recorded_here = dataset and (Path(dataset) / "meta" / SIM_META).is_file()
-    meta = read_sim_meta(dataset) if recorded_here else {}
+    recorded_here = dataset is not None and (Path(dataset) / "meta" / SIM_META).is_file()
+    meta = read_sim_meta(dataset) if dataset is not None and recorded_here else {}
     if s.size is None:
-        s.size = int(meta.get("size", 128))
+        s.size = int(meta.get("size", DEFAULT_SIZE))
     if s.cameras is None and meta.get("cameras"):
         s.cameras = dict(meta["cameras"])
     if "control_freq" in meta:
@@ -204,16 +221,16 @@ class Worker:
     def __init__(self, s: EvalSettings):
         self.s = s
         self.envs: dict[str, Any] = {}
-        self.policy = None
+        self.policy: GazePolicy | None = None
         if s.policy == "checkpoint":
             import torch
 
             from gaze_train.checkpoint import load_policy
 
             torch.set_num_threads(max(1, (os.cpu_count() or 1) // max(1, s.workers)))
-            self.policy = load_policy(s.checkpoint, s.device)
+            self.policy = load_policy(s.checkpoint_dir, s.device)
         self.replay_actions: dict[int, np.ndarray] = {}
-        self.reader = None  # replay: the dataset, opened once
+        self.reader: LeRobotReader | None = None  # replay: the dataset, opened once
 
     def env(self, task: str):
         if task not in self.envs:
@@ -221,7 +238,12 @@ class Worker:
 
             render = self.s.policy == "checkpoint" or bool(self.s.video_dir)
             self.envs[task] = make_env(
-                task, self.s.cameras, self.s.size, self.s.control_freq, self.s.max_steps, render
+                task,
+                self.s.cameras,
+                DEFAULT_SIZE if self.s.size is None else self.s.size,
+                self.s.control_freq,
+                self.s.max_steps,
+                render,
             )
         return self.envs[task]
 
@@ -236,7 +258,7 @@ class Worker:
             if self.reader is None:
                 from gaze_prep.lerobot_io import LeRobotReader
 
-                self.reader = LeRobotReader.open(self.s.dataset)
+                self.reader = LeRobotReader.open(self.s.dataset_dir)
             self.replay_actions[episode_index] = recorded_actions(self.reader, episode_index)
         return self.replay_actions[episode_index]
 
@@ -261,8 +283,8 @@ class Worker:
                 break
         result = {k: v for k, v in job.items() if k != "init_state"}
         result |= {"instruction": instruction, "success": success, "steps": env.steps}
-        if frames:
-            result["video_path"] = str(self._write_video(job, frames, env.control_freq))
+        if frames and s.video_dir:
+            result["video_path"] = str(self._write_video(Path(s.video_dir), job, frames, env.control_freq))
         return result
 
     def _actor(self, env, job: dict[str, Any], instruction: str):
@@ -276,6 +298,8 @@ class Worker:
             zero = np.zeros(actions.shape[1], np.float32)
             return lambda obs: actions[env.steps] if env.steps < len(actions) else zero
         policy = self.policy
+        if policy is None:
+            raise ConfigError(f"--policy {self.s.policy}: no policy to act with")
         policy.reset()
 
         def act(obs: dict) -> np.ndarray:
@@ -289,22 +313,22 @@ class Worker:
         from gaze_prep.render import overlay, patches_to_frame
 
         tiles = []
+        policy = self.policy
         for key in cameras:
             frame = obs[key]
-            attn = self.policy.last_attention if self.policy is not None else None
-            if attn is not None and key in self.policy.cfg.cameras:
-                i = self.policy.cfg.cameras.index(key)
+            attn = policy.last_attention if policy is not None else None
+            if policy is not None and attn is not None and key in policy.cfg.cameras:
+                i = policy.cfg.cameras.index(key)
                 heat = patches_to_frame(
-                    attn[i].numpy(), self.policy.cfg.grid, frame.shape[:2], self.policy.cfg.geometry
+                    attn[i].numpy(), policy.cfg.grid, frame.shape[:2], policy.cfg.geometry
                 )
                 frame = overlay(frame, heat.astype(np.float32), None)
             tiles.append(frame)
         return np.concatenate(tiles, axis=1)
 
-    def _write_video(self, job: dict[str, Any], frames: list[np.ndarray], fps: int) -> Path:
+    def _write_video(self, out: Path, job: dict[str, Any], frames: list[np.ndarray], fps: int) -> Path:
         from gaze_prep.render import write_mp4
 
-        out = Path(self.s.video_dir)
         out.mkdir(parents=True, exist_ok=True)
         path = out / f"{job['task'].replace(':', '-')}-seed{job['seed']}.mp4"
         write_mp4(path, frames, fps)
@@ -416,7 +440,7 @@ def evaluate(
     if s.policy == "checkpoint":
         from gaze_train.checkpoint import resolve_checkpoint
 
-        resolve_checkpoint(s.checkpoint)  # fail before starting workers
+        resolve_checkpoint(s.checkpoint_dir)  # fail before starting workers
     jobs = episode_jobs(s)
     if not jobs:
         raise ConfigError("nothing to evaluate: no tasks (--suite) or no episodes")

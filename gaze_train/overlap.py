@@ -88,7 +88,7 @@ def measure_overlap(
     cfg = policy.cfg
     chosen = select_episodes(episodes, info.episodes, run_config_of(Path(run)), Path(dataset))
     items = TrainSet(ItemSpec.of(cfg, dataset, chosen, gaze), info.reader)
-    out = {"index": [], "overlap": [], "attention": [], "gaze": []}
+    out: dict[str, list[np.ndarray]] = {"index": [], "overlap": [], "attention": [], "gaze": []}
     for start in range(0, len(items), batch_size):
         batch = torch.utils.data.default_collate(
             [items[i] for i in range(start, min(start + batch_size, len(items)))]

@@ -209,7 +209,7 @@ def fit(
 
     run = open_run(cfg, resume, overwrite)
     cfg = run.cfg
-    precision = cfg.mixed_precision
+    precision: str = cfg.mixed_precision
     if precision == "auto":
         precision = "bf16" if torch.cuda.is_available() else "no"
     trackers = ["tensorboard"] + (["wandb"] if cfg.wandb else [])
@@ -291,7 +291,7 @@ def fit(
                 rate = (done - tick_step) / max(now - tick, 1e-9)
                 tick, tick_step = now, done
                 values = {k: float(v.detach()) for k, v in losses.items()}
-                values |= {"lambda": lam, "lr": scheduler.get_last_lr()[0], "steps_per_s": rate}
+                values |= {"lambda": lam, "lr": float(scheduler.get_last_lr()[0]), "steps_per_s": rate}
                 _log(accelerator, metrics_file, done, "train", values)
                 bar.update(task, completed=done, loss=f"{values['loss']:.4f}", rate=f"{rate:.2f}")
             else:

@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from gaze_train.backbones.base import (
+    CameraAdapter,
     NoKLGradient,
     check_kl_reaches,
     gaze_loss,
@@ -59,9 +60,10 @@ def base_config_dict(config) -> dict[str, Any]:
 class GazeTerm:
     """lambda * KL(G || S) for one policy: the sidecar opened and checked once, rows by batch index."""
 
-    def __init__(self, config, adapter: Any | Callable[[list[str]], Any], fix: str):
-        """`adapter`: the backbone's adapter, or `make_adapter(cameras)` building it for the policy's
-        cameras that have gaze (policy order); `fix` is what the refusal says when the KL reaches nothing."""
+    def __init__(self, config: Any, make_adapter: Callable[[list[str]], CameraAdapter], fix: str):
+        """`make_adapter(cameras)` builds the backbone's adapter for the policy's cameras that have gaze
+        (policy order); `fix` is what the refusal says when the KL reaches nothing. `config` is the
+        lerobot policy's config with the `GazeFields`."""
         from gaze_prep.lerobot_io import LeRobotReader
         from gaze_prep.sidecar import GazeSidecar
 
@@ -83,13 +85,7 @@ class GazeTerm:
                 f"{path}: gaze for {self.sidecar.cameras}, none of the policy's cameras "
                 f"{list(config.image_features)}"
             )
-        if not hasattr(adapter, "capturing"):
-            adapter = adapter(cameras)
-        missing = [c for c in adapter.cameras if c not in self.sidecar.cameras]
-        if missing:
-            raise GazeMismatchError(
-                f"{path}: no gaze for camera {missing[0]} (it has {self.sidecar.cameras})"
-            )
+        adapter = make_adapter(cameras)
         self.adapter = adapter
         if self.sidecar.grid != adapter.grid or str(self.sidecar.geometry) != str(adapter.geometry):
             raise GazeMismatchError(

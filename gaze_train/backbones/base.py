@@ -19,6 +19,7 @@ which camera, its token geometry) lives in its own module; what they share is he
   masking, same epsilon); per-head S `[B, V, H, N]` becomes H views per camera;
 - `check_kl_reaches`: refuses a set-up in which no trainable parameter receives KL gradient, naming the
   flag to change (lerobot's SmolVLA defaults freeze everything the KL reaches);
+- `CameraAdapter`: what a lerobot backbone's adapter offers (capture S during the base forward);
 - `TrainablePolicy`: what the trainer needs of a backbone's `build_policy(cfg, info)`.
 
 The backbones themselves are listed in `registry.py` (`BACKBONES`, `Backbone`), which imports none of
@@ -27,7 +28,8 @@ them, so `--help` never imports lerobot's policies.
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
+from contextlib import AbstractContextManager
 from dataclasses import dataclass
 from enum import StrEnum
 from typing import Any, Protocol
@@ -192,6 +194,25 @@ def check_kl_reaches(kl: torch.Tensor, named: Iterable[tuple[str, nn.Parameter]]
 
 
 # --- what the trainer needs of a backbone ---------------------------------------------------------------
+
+
+# lerobot's processor pipelines (batch dict in, batch dict or action tensor out); lerobot is untyped.
+Processor = Callable[[Any], Any]
+
+
+class CameraAdapter(Protocol):
+    """A backbone's attention adapter (SmolVLA's, Pi0's): what its trainer and the lerobot plugin use.
+
+    `with adapter.capturing(batch):` around the base policy's forward, then `attention()` -> S of the
+    `cameras` (in that order), each a `grid x grid` token grid placed by `geometry`."""
+
+    cameras: list[str]
+    grid: int
+    geometry: Any  # a gaze_prep.patches.Geometry (lerobot's config decides which)
+    capture: AttentionCapture
+
+    def capturing(self, batch: dict[str, Any]) -> AbstractContextManager[None]: ...
+    def attention(self) -> torch.Tensor: ...
 
 
 class TrainablePolicy(Protocol):

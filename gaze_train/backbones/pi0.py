@@ -47,12 +47,13 @@ from gaze_prep.patches import Geometry
 from gaze_train.backbones.base import (
     AttentionCapture,
     GazeRows,
+    Processor,
     TokenLayout,
     attention_probs,
     camera_attention,
 )
 from gaze_train.choices import GazeLayer
-from gaze_train.errors import ConfigError
+from gaze_train.errors import ConfigError, GazeTrainError
 
 GEOMETRY = Geometry.pad_center
 GRID = 16  # 224 px / 14 px SigLIP patches, lerobot's default `image_resolution`
@@ -316,7 +317,10 @@ class PiAttention:
         k = modeling_repeat_kv(c.key, c.module.num_key_value_groups)
         keep = c.mask[:, 0, r0:r1, :] == 0  # lerobot's 4-D mask: 0 where allowed, a large negative else
         probs = attention_probs(c.query[:, :, r0:r1], k, keep, c.scaling)  # [B, H, R, L] float32
-        return camera_attention(probs, self._rows.to(probs.device), self._layout, self.per_head)
+        rows, layout = self._rows, self._layout
+        if rows is None or layout is None:
+            raise GazeTrainError(f"{self.kind}: attention() outside capturing(batch)")
+        return camera_attention(probs, rows.to(probs.device), layout, self.per_head)
 
 
 def modeling_repeat_kv(key: torch.Tensor, groups: int) -> torch.Tensor:
@@ -403,7 +407,7 @@ def _build_trainable_class():
                 s = {**s, **fallback}
                 for key, default in zip(STAT_KEYS, (0.0, 1.0, -1.0, 1.0), strict=True):
                     self.register_buffer(f"{name}_{key}", _stat(s, key, dim, default))
-            self._pre = self._post = None
+            self._processors = None
             self._queue: list[torch.Tensor] = []
 
         def _stats(self) -> dict:
@@ -412,17 +416,15 @@ def _build_trainable_class():
                 for name, feature in (("state", "observation.state"), ("action", "action"))
             }
 
-        def _build_processors(self) -> None:
-            self._pre, self._post = make_pi_processors(
-                self.policy.config, self._stats(), self.cfg.vlm or PALIGEMMA_TOKENIZER
-            )
+        def _build_processors(self) -> tuple[Processor, Processor]:
+            return make_pi_processors(self.policy.config, self._stats(), self.cfg.vlm or PALIGEMMA_TOKENIZER)
 
         @torch.no_grad()
         def predict_chunk(self, images, state, tasks):
             batch = self._preprocess(images, state, tasks)
             self.adapter.capture.close()
             actions = self.policy.predict_action_chunk(batch)  # normalised units
-            actions = self._post(actions).to(state.device).float()  # lerobot's own unnormalise
+            actions = self.processors()[1](actions).to(state.device).float()  # lerobot's own unnormalise
             return actions, self.encode(images, state, tasks)[1]
 
     return PiTrainable

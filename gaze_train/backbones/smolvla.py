@@ -29,6 +29,8 @@ import torch
 from gaze_prep.patches import Geometry
 from gaze_train.backbones.base import (
     AttentionCapture,
+    CameraAdapter,
+    Processor,
     TokenLayout,
     attention_probs,
     camera_attention,
@@ -227,6 +229,12 @@ class SmolVLATrainable(torch.nn.Module):
     buffers, so a checkpoint is self-contained.
     """
 
+    adapter: CameraAdapter  # SmolVLAAttention here, PiAttention in Pi0's subclass
+    state_mean: torch.Tensor  # buffers (registered by name below)
+    state_std: torch.Tensor
+    action_mean: torch.Tensor
+    action_std: torch.Tensor
+
     def __init__(self, cfg, stats: dict | None = None):
         super().__init__()
         from lerobot.configs.types import FeatureType, PolicyFeature
@@ -258,10 +266,16 @@ class SmolVLATrainable(torch.nn.Module):
             s = (stats or {}).get("observation.state" if name == "state" else "action", {})
             self.register_buffer(f"{name}_mean", _stat(s, "mean", dim, 0.0))
             self.register_buffer(f"{name}_std", _stat(s, "std", dim, 1.0))
-        self._pre = None
+        self._processors: tuple[Processor, Processor] | None = None
         self._queue: list[torch.Tensor] = []
 
-    def _build_processors(self) -> None:
+    def processors(self) -> tuple[Processor, Processor]:
+        """lerobot's (pre, post) processors, built on first use: after a checkpoint's buffers are loaded."""
+        if self._processors is None:
+            self._processors = self._build_processors()
+        return self._processors
+
+    def _build_processors(self) -> tuple[Processor, Processor]:
         """lerobot's own pre/post-processors with the stats kept in this module's buffers."""
         from lerobot.policies.smolvla.processor_smolvla import make_smolvla_pre_post_processors
 
@@ -269,11 +283,9 @@ class SmolVLATrainable(torch.nn.Module):
             "observation.state": {"mean": self.state_mean.cpu(), "std": self.state_std.cpu()},
             "action": {"mean": self.action_mean.cpu(), "std": self.action_std.cpu()},
         }
-        self._pre, _ = make_smolvla_pre_post_processors(self.policy.config, dataset_stats=stats)
+        return make_smolvla_pre_post_processors(self.policy.config, dataset_stats=stats)
 
     def _preprocess(self, images, state, tasks, action=None) -> dict:
-        if self._pre is None:  # built on first use, after a checkpoint's buffers are loaded
-            self._build_processors()
         raw: dict = {key: images[:, i].float() for i, key in enumerate(self.cfg.cameras)}
         raw["observation.state"] = state.float()
         raw["action"] = (
@@ -282,7 +294,7 @@ class SmolVLATrainable(torch.nn.Module):
             else torch.zeros(state.shape[0], self.cfg.chunk, self.cfg.action_dim, device=state.device)
         )
         raw["task"] = list(tasks)
-        batch = self._pre(raw)
+        batch = self.processors()[0](raw)
         return {k: v.to(state.device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
 
     def forward(self, images, state, tasks, action, action_is_pad):

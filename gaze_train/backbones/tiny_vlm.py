@@ -52,8 +52,8 @@ def write_tiny_smolvlm(
         SmolVLMConfig,
         SmolVLMImageProcessor,
         SmolVLMProcessor,
-        SmolVLMVideoProcessor,
     )
+    from transformers.models.smolvlm.video_processing_smolvlm import SmolVLMVideoProcessor
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -76,7 +76,9 @@ def write_tiny_smolvlm(
         image_seq_len=tokens,
     )
     head_dim = text_hidden // heads
-    config = SmolVLMConfig(
+    # transformers 5 generates the config's keyword-only __init__ with a decorator mypy cannot see through
+    # (it sees only PreTrainedConfig's), so the fields below look unexpected to it; they are SmolVLMConfig's.
+    config = SmolVLMConfig(  # type: ignore[call-arg]
         vision_config={
             "hidden_size": vision_hidden,
             "intermediate_size": 2 * vision_hidden,

@@ -28,6 +28,7 @@ is self-contained and `select_action` takes raw observations.
 
 from __future__ import annotations
 
+import functools
 from collections import deque
 
 import numpy as np
@@ -72,6 +73,12 @@ class Block(nn.Module):
 
 
 class GazePolicy(nn.Module):
+    head: FlowHead | L1Head
+    state_mean: torch.Tensor  # buffers (registered by name below)
+    state_std: torch.Tensor
+    action_mean: torch.Tensor
+    action_std: torch.Tensor
+
     def __init__(self, cfg: PolicyConfig, stats: dict[str, dict[str, np.ndarray]] | None = None):
         super().__init__()
         cfg.check()
@@ -93,7 +100,7 @@ class GazePolicy(nn.Module):
         self.norm = nn.LayerNorm(d)
         context = d * (2 + n_views) if cfg.attention == "readout" else 2 * d
         if cfg.action_head == "flow":
-            self.head: nn.Module = FlowHead(context, 2 * d, cfg.chunk, cfg.action_dim, cfg.flow_steps)
+            self.head = FlowHead(context, 2 * d, cfg.chunk, cfg.action_dim, cfg.flow_steps)
         else:
             self.head = L1Head(context, 2 * d, cfg.chunk, cfg.action_dim)
         for name, dim in (("state", cfg.state_dim), ("action", cfg.action_dim)):
@@ -124,7 +131,7 @@ class GazePolicy(nn.Module):
 
         first_vis = n_lang + 1
         used = range(cfg.depth) if cfg.attention_layers == "mean" else [cfg.depth - 1]
-        attn = None
+        maps: list[torch.Tensor] = []
         for i, block in enumerate(self.blocks):
             x, h, q, k = block(x, keep)
             if i in used:
@@ -135,8 +142,8 @@ class GazePolicy(nn.Module):
                     q_proj = self.q_lang[i if cfg.attention_layers == "mean" else 0]
                     ql = q_proj(language_query(h[:, :n_lang], lang_keep))
                     s = spatial_attention(ql.view(b, cfg.heads, -1), keys)
-                attn = s if attn is None else attn + s
-        attn = attn / len(used)  # [B, V, H, N]
+                maps.append(s)
+        attn = functools.reduce(torch.add, maps) / len(used)  # [B, V, H, N]
 
         x = self.norm(x)
         lang_out = language_query(x[:, :n_lang], lang_keep)

@@ -65,6 +65,9 @@ class PatchTrunk(nn.Module):
 class ResNetTrunk(nn.Module):
     """torchvision ResNet-18 up to layer3 (stride 16), pooled to the grid; weights from a local file."""
 
+    mean: torch.Tensor  # ImageNet's normalisation (buffers)
+    std: torch.Tensor
+
     def __init__(self, dim: int, grid: int, weights: str | None):
         super().__init__()
         import torchvision
