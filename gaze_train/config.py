@@ -11,12 +11,28 @@ from __future__ import annotations
 import dataclasses
 import json
 from dataclasses import dataclass, field
+from enum import StrEnum
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from gaze_common.io import write_text_atomic
 from gaze_prep.patches import Geometry
+from gaze_train.backbones.registry import Backbone
+from gaze_train.choices import (
+    ActionHead,
+    AttentionForm,
+    AttentionLayers,
+    GazeLayer,
+    KLHeads,
+    LanguageEncoder,
+    MixedPrecision,
+    VisionTrunk,
+    choose,
+)
 from gaze_train.errors import ConfigError
+
+if TYPE_CHECKING:
+    from _typeshed import DataclassInstance
 
 
 @dataclass
@@ -24,13 +40,13 @@ class PolicyConfig:
     """The policy: the lean VLA (sizes default to a CPU-trainable policy; scale `dim`/`depth` up on GPUs)
     or, with `backbone`, one of lerobot's VLAs through its gaze adapter (`gaze_train.backbones`)."""
 
-    # "lean" or a lerobot VLA ("smolvla"); see gaze_train.backbones.base.BACKBONES.
-    backbone: str = "lean"
+    # "lean" or a lerobot VLA ("smolvla", "pi0", "pi05"); see gaze_train.backbones.registry.
+    backbone: Backbone = Backbone.lean
     # lerobot backbones: a local VLM directory (config + processor, SmolVLA's `vlm_model_name`), a local
-    # lerobot policy checkpoint to start from, and where the KL pulls (gaze_train.backbones.base.GazeLayer).
+    # lerobot policy checkpoint to start from, and where the KL pulls (gaze_train.choices.GazeLayer).
     vlm: str | None = None
     pretrained: str | None = None
-    gaze_layer: str = "last"
+    gaze_layer: GazeLayer = GazeLayer.last
     per_head: bool = False  # lerobot backbones return S per head (set from FitConfig.kl_heads == "each")
     # Unlike lerobot's default (True), which freezes every parameter the KL reaches.
     train_expert_only: bool = False
@@ -47,10 +63,10 @@ class PolicyConfig:
     patch_px: int = 8
     geometry: Geometry = Geometry.stretch  # stretch | pad-center | pad-bottomright | pad-topleft
     # Vision trunk: "patch" (a learned patch embedding) or "resnet18" (torchvision, weights from a local file).
-    vision: str = "patch"
+    vision: VisionTrunk = VisionTrunk.patch
     vision_weights: str | None = None
     # Language: "learned" (word vocabulary of the dataset's tasks) or "minilm" (frozen all-MiniLM-L6-v2).
-    language: str = "learned"
+    language: LanguageEncoder = LanguageEncoder.learned
     vocab: list[str] = field(default_factory=list)
     max_words: int = 24
     # Fusion transformer over [language tokens; state token; visual tokens of all views].
@@ -61,16 +77,16 @@ class PolicyConfig:
     dropout: float = 0.0
     # Spatial attention S_i used by the action pathway and regularised toward gaze: from the final
     # layer's keys ("last") or averaged over every layer's keys ("mean", the paper's all-layer variant).
-    attention_layers: str = "last"
+    attention_layers: AttentionLayers = AttentionLayers.last
     # Which attention S is: "readout" (a language query Q_lang over the blocks' keys; the policy reads
     # each view through S into the action head) or "self" (the paper's form: the block's own
     # self-attention rows from the language tokens to each view's tokens, its real queries and keys;
     # no readout, vision reaches the head only through the fused state and language tokens).
-    attention: str = "readout"
+    attention: AttentionForm = AttentionForm.readout
     # Action chunk of `chunk` steps; `n_action_steps` of them are executed before the next inference.
     chunk: int = 8
     n_action_steps: int = 4
-    action_head: str = "l1"  # l1 | flow (flow matching, Pi-0 style)
+    action_head: ActionHead = ActionHead.l1  # l1 | flow (flow matching, Pi-0 style)
     flow_steps: int = 10  # Euler steps at inference for the flow head
 
     @property
@@ -82,31 +98,23 @@ class PolicyConfig:
         return self.grid * self.grid
 
     def __post_init__(self) -> None:
-        try:  # JSON gives a string
-            self.geometry = Geometry(self.geometry)
-        except ValueError:
-            allowed = ", ".join(g.value for g in Geometry)
-            raise ConfigError(f"policy.geometry={self.geometry!r}: expected one of {allowed}")
+        _choose_all(self, _POLICY_CHOICES, "policy.")  # JSON gives strings
 
     def check(self) -> None:
-        choices = {
-            "backbone": ("lean", "smolvla", "pi0", "pi05"),
-            "gaze_layer": ("last", "penultimate", "expert"),
-            "vision": ("patch", "resnet18"),
-            "language": ("learned", "minilm"),
-            "attention_layers": ("last", "mean"),
-            "attention": ("readout", "self"),
-            "action_head": ("l1", "flow"),
-        }
-        for name, allowed in choices.items():
-            if getattr(self, name) not in allowed:
-                raise ConfigError(
-                    f"policy.{name}={getattr(self, name)!r}: expected one of {', '.join(allowed)}"
-                )
+        _choose_all(self, _POLICY_CHOICES, "policy.")  # a field set after construction
         if self.dim % self.heads:
             raise ConfigError(f"policy.dim={self.dim} must be divisible by policy.heads={self.heads}")
         if not 1 <= self.n_action_steps <= self.chunk:
             raise ConfigError(f"policy.n_action_steps must be in 1..chunk ({self.chunk})")
+
+    # --- JSON (RUN_DIR/config.json's "policy", a checkpoint's policy.json) -----------------------------
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any], where: str = "policy") -> PolicyConfig:
+        return _build(cls, d, where)
 
 
 @dataclass
@@ -121,7 +129,7 @@ class FitConfig:
     lambda_warmup: int = 0  # steps over which lambda ramps linearly from 0
     # KL on the head-mean attention ("mean": KL(G || mean_h S_h)) or on every head ("each": mean_h
     # KL(G || S_h), so each head that reads a view is pulled toward gaze).
-    kl_heads: str = "mean"
+    kl_heads: KLHeads = KLHeads.mean
     foveate: bool = False  # blur the periphery around the gaze peak instead of the KL (lambda forced to 0)
     foveate_sigma: float = 0.25  # radius of the sharp region, as a fraction of the image side
     steps: int = 2000
@@ -147,10 +155,15 @@ class FitConfig:
     keep_checkpoints: int = 2
     video_backend: str = "pyav"
     cache_frames: bool = False  # decode every frame once into RAM (small datasets on CPU)
-    mixed_precision: str = "auto"  # auto (bf16 on CUDA, fp32 on CPU) | no | bf16 | fp16
+    mixed_precision: MixedPrecision = (
+        MixedPrecision.auto
+    )  # auto (bf16 on CUDA, fp32 on CPU) | no | bf16 | fp16
     wandb: bool = False
     output: str = ""
     policy: PolicyConfig = field(default_factory=PolicyConfig)
+
+    def __post_init__(self) -> None:
+        _choose_all(self, _FIT_CHOICES, "")
 
     @property
     def uses_sidecar(self) -> bool:
@@ -168,6 +181,7 @@ class FitConfig:
         return self.lambda_ * min(1.0, (step + 1) / self.lambda_warmup)
 
     def check(self) -> None:
+        _choose_all(self, _FIT_CHOICES, "")
         if self.steps < 1 or self.batch_size < 1:
             raise ConfigError("steps and batch-size must be at least 1")
         if self.lambda_ < 0:
@@ -178,16 +192,13 @@ class FitConfig:
             raise ConfigError(
                 "--foveate with uniform gaze: a flat map has no peak to keep sharp; pass --gaze SIDECAR"
             )
-        if self.kl_heads not in ("mean", "each"):
-            raise ConfigError(f"kl_heads={self.kl_heads!r}: expected mean or each")
-        if self.mixed_precision not in ("auto", "no", "bf16", "fp16"):
-            raise ConfigError(f"mixed_precision={self.mixed_precision!r}: expected auto, no, bf16 or fp16")
         self.policy.check()
 
     # --- JSON -----------------------------------------------------------------------------------------
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
+        d["policy"] = self.policy.to_dict()
         d["lambda"] = d.pop("lambda_")
         return d
 
@@ -196,7 +207,7 @@ class FitConfig:
         d = dict(d)
         if "lambda" in d:
             d["lambda_"] = d.pop("lambda")
-        policy = _build(PolicyConfig, d.pop("policy", {}), f"{where}: policy")
+        policy = PolicyConfig.from_dict(d.pop("policy", {}), f"{where}: policy")
         cfg = _build(cls, d, where)
         cfg.policy = policy
         return cfg
@@ -215,7 +226,27 @@ class FitConfig:
         return cls.from_dict(data, str(path))
 
 
-def _build(kind: type, values: dict[str, Any], where: str):
+_POLICY_CHOICES: dict[str, type[StrEnum]] = {
+    "backbone": Backbone,
+    "gaze_layer": GazeLayer,
+    "geometry": Geometry,
+    "vision": VisionTrunk,
+    "language": LanguageEncoder,
+    "attention_layers": AttentionLayers,
+    "attention": AttentionForm,
+    "action_head": ActionHead,
+}
+_FIT_CHOICES: dict[str, type[StrEnum]] = {"kl_heads": KLHeads, "mixed_precision": MixedPrecision}
+
+
+def _choose_all(cfg: object, choices: dict[str, type[StrEnum]], prefix: str) -> None:
+    for name, kind in choices.items():
+        setattr(cfg, name, choose(kind, getattr(cfg, name), prefix + name))
+
+
+def _build[T: DataclassInstance](kind: type[T], values: dict[str, Any], where: str) -> T:
+    if not isinstance(values, dict):
+        raise ConfigError(f"{where}: expected a JSON object of fields, got {type(values).__name__}")
     names = {f.name for f in dataclasses.fields(kind)}
     unknown = sorted(set(values) - names)
     if unknown:

@@ -19,7 +19,8 @@ import numpy as np
 import torch
 
 from gaze_train.attention import head_mean
-from gaze_train.backbones.base import backbone_module, check_kl_reaches, gaze_loss, gaze_overlap
+from gaze_train.backbones.base import check_kl_reaches, gaze_loss, gaze_overlap
+from gaze_train.backbones.registry import backbone_module
 from gaze_train.checkpoint import (
     CONFIG,
     last_checkpoint,
@@ -129,17 +130,8 @@ def write_run(run: Run, resume: bool, overwrite: bool) -> None:
 
 
 def item_spec(cfg: FitConfig, episodes: list[int], gaze: str | None = None) -> ItemSpec:
-    p = cfg.policy
-    return ItemSpec(
-        root=cfg.dataset,
-        episodes=tuple(episodes),
-        cameras=tuple(p.cameras),
-        chunk=p.chunk,
-        image_size=p.image_size,
-        grid=p.grid,
-        geometry=p.geometry,
-        gaze=cfg.gaze if gaze is None else gaze,
-        video_backend=cfg.video_backend,
+    return ItemSpec.of(
+        cfg.policy, cfg.dataset, episodes, cfg.gaze if gaze is None else gaze, cfg.video_backend
     )
 
 
@@ -217,7 +209,7 @@ def fit(
 
     run = open_run(cfg, resume, overwrite)
     cfg = run.cfg
-    precision = cfg.mixed_precision
+    precision: str = cfg.mixed_precision
     if precision == "auto":
         precision = "bf16" if torch.cuda.is_available() else "no"
     trackers = ["tensorboard"] + (["wandb"] if cfg.wandb else [])
@@ -299,7 +291,7 @@ def fit(
                 rate = (done - tick_step) / max(now - tick, 1e-9)
                 tick, tick_step = now, done
                 values = {k: float(v.detach()) for k, v in losses.items()}
-                values |= {"lambda": lam, "lr": scheduler.get_last_lr()[0], "steps_per_s": rate}
+                values |= {"lambda": lam, "lr": float(scheduler.get_last_lr()[0]), "steps_per_s": rate}
                 _log(accelerator, metrics_file, done, "train", values)
                 bar.update(task, completed=done, loss=f"{values['loss']:.4f}", rate=f"{rate:.2f}")
             else:
