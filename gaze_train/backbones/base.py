@@ -1,4 +1,4 @@
-"""The shared protocol of the gaze adapters: gaze_train/backbones/base.py.
+"""What every gaze adapter shares: the attention S it must produce, its capture, its KL and overlap.
 
 Every backbone (the lean VLA, lerobot's SmolVLA, Pi0, Pi0.5) turns one training forward pass into the
 attention S `[B, V, N]` of its language queries over each camera's N = P*P image tokens, laid out row-major
@@ -6,8 +6,8 @@ like the sidecar's patches, and is pulled toward gaze by the one KL of `gaze_tra
 differs per backbone (where its attention is computed, which rows are language, which columns belong to
 which camera, its token geometry) lives in its own module; what they share is here:
 
-- `GazeLayer` (gaze_train.choices): which attention is regularised (`last`, `penultimate` VLM layer, or `expert`: the action
-  expert's queries over the image keys);
+- `GazeLayer` (gaze_train.choices): which attention is regularised (`last`, `penultimate` VLM layer,
+  or `expert`: the action expert's queries over the image keys);
 - `attention_probs`: softmax(Q K^T * scale) recomputed in float32 from the layer's own q and k (so bf16
   training keeps S a distribution to KL precision), masked the way the backbones mask;
 - `AttentionCapture`: holds the FIRST capture of a step. Under gradient checkpointing the attention
