@@ -218,7 +218,7 @@ def gaze_feature_dataset(tmp_path_factory):
 
 
 def test_feature_source_reads_recorded_gaze(gaze_feature_dataset, tmp_path):
-    from helpers import arrays, cli
+    from tests.support.prep import arrays, cli
 
     out = tmp_path / "sidecar"
     cli(

@@ -161,8 +161,8 @@ def test_libero_spatial_demonstration_records_and_replays(spatial_demo):
 def test_libero_record_fit_eval_on_benchmark_scenes(spatial_demo, tmp_path):
     """The loop on LIBERO: kinematic gaze, a few training steps, evaluation on a benchmark init state
     that no training episode used (checked, and written in the result)."""
-    from helpers import cli
-    from train_helpers import tiny_fit
+    from tests.support.prep import cli
+    from tests.support.train import tiny_fit
     from typer.testing import CliRunner
 
     from gaze_train.cli import app
