@@ -3,11 +3,14 @@
     python bench/eval_scaling.py [--run RUN] [--tasks libero_spatial:0,libero_spatial:1] [--episodes 2]
                                  [--workers 2] [--max-steps 60] [--size 64]
 
-Both legs run the same (task, init state) episodes end to end, as `gaze-train eval` does: worker start,
-policy load, scene builds, rollouts with two rendered cameras. Without --run the scripted expert acts
-(cameras still rendered, as a policy needs them). Prints episodes per minute of each leg and the ratio
-N-worker / 1-worker (ideal: N; the target is at least 0.8 N on N free cores). Other processes on the
-machine lower the ratio: the load average is printed next to it.
+Every leg runs the same (task, init state) episodes end to end, as `gaze-train eval` does: worker
+start, policy load, scene builds, rollouts with two rendered cameras; its clock starts just before
+`evaluate` and stops when it returns (workers closed). Without --run the scripted expert acts (cameras
+still rendered, as a policy needs them). The legs run in the order 1, N, N, 1 worker(s) and each arm
+is the sum of its two legs, so what warms up over the run (file caches, imports in this process) and
+slow drifts of the machine's load favour neither arm. Prints episodes per minute of each arm and the
+ratio N-worker / 1-worker (ideal: N; the target is at least 0.8 N on N free cores). Other processes on
+the machine lower the ratio: the load average before and after is printed next to it.
 """
 
 from __future__ import annotations
@@ -53,16 +56,29 @@ def main() -> None:
     parser.add_argument("--max-steps", type=int, default=60)
     parser.add_argument("--size", type=int, default=64)
     args = parser.parse_args()
+    load_before = os.getloadavg()[0]
+    seconds = {1: 0.0, args.workers: 0.0}
+    episodes = {1: 0, args.workers: 0}
     with tempfile.TemporaryDirectory() as videos:
-        one, n = leg(args, 1, videos)
-        many, _ = leg(args, args.workers, videos)
-    load = os.getloadavg()[0]
-    print(f"{n} episodes ({args.tasks}, {args.episodes} per task, {args.max_steps} steps, {args.size} px)")
-    print(f"1 worker:  {one:7.1f} s  {60 * n / one:6.2f} episodes/min")
-    print(f"{args.workers} workers: {many:7.1f} s  {60 * n / many:6.2f} episodes/min")
+        for workers in (1, args.workers, args.workers, 1):
+            took, n = leg(args, workers, videos)
+            print(f"  leg with {workers} worker(s): {n} episodes in {took:.1f} s", flush=True)
+            seconds[workers] += took
+            episodes[workers] += n
+    load_after = os.getloadavg()[0]
+    one, many = (episodes[w] / seconds[w] * 60 for w in (1, args.workers))
+    per_leg = episodes[1] // 2
     print(
-        f"throughput ratio {args.workers} / 1 workers: {one / many:.2f} (ideal {args.workers}); "
-        f"load average {load:.1f} on {os.cpu_count()} cores"
+        f"{per_leg} episodes per leg ({args.tasks}, {args.episodes} per task, {args.max_steps} steps, {args.size} px)"
+    )
+    print(f"1 worker:  {seconds[1]:7.1f} s for {episodes[1]} episodes  {one:6.2f} episodes/min")
+    print(
+        f"{args.workers} workers: {seconds[args.workers]:7.1f} s for {episodes[args.workers]} episodes  "
+        f"{many:6.2f} episodes/min"
+    )
+    print(
+        f"throughput ratio {args.workers} / 1 workers: {many / one:.2f} (ideal {args.workers}); "
+        f"load average {load_before:.1f} before, {load_after:.1f} after, on {os.cpu_count()} cores"
     )
 
 

@@ -103,32 +103,40 @@ class SimEnv:
         render: bool = True,
         seed: int = 0,
     ):
+        self.task = task
+        self.spec = self._resolve(seed)
+        self.cameras = dict(cameras or DEFAULT_CAMERAS)
+        self.size, self.control_freq, self.max_steps, self.render = size, control_freq, max_steps, render
+        self.env = self._build()
+        self.steps = 0
+        self.obs: dict = {}
+
+    def _resolve(self, seed: int) -> TaskSpec:
+        """The task's spec (subclasses: their own task names)."""
+        return resolve_task(self.task, seed)
+
+    def _build(self):
+        """The simulator environment for `self.spec` (subclasses: their own benchmark's)."""
         import robosuite as suite
         from robosuite.controllers import load_controller_config
 
-        self.task = task
-        self.spec = resolve_task(task, seed)
-        self.cameras = dict(cameras or DEFAULT_CAMERAS)
-        self.size, self.control_freq, self.max_steps, self.render = size, control_freq, max_steps, render
-        self.env = suite.make(
+        return suite.make(
             self.spec.env_name,
             robots="Panda",
             controller_configs=load_controller_config(default_controller="OSC_POSE"),
             has_renderer=False,
-            has_offscreen_renderer=render,
-            use_camera_obs=render,
+            has_offscreen_renderer=self.render,
+            use_camera_obs=self.render,
             camera_names=list(self.cameras.values()),
-            camera_heights=size,
-            camera_widths=size,
-            control_freq=control_freq,
-            horizon=max_steps,
+            camera_heights=self.size,
+            camera_widths=self.size,
+            control_freq=self.control_freq,
+            horizon=self.max_steps,
             reward_shaping=False,
             ignore_done=True,
             hard_reset=False,
             **self.spec.env_kwargs,
         )
-        self.steps = 0
-        self.obs: dict = {}
 
     @property
     def robosuite_env(self):
@@ -147,7 +155,7 @@ class SimEnv:
     def reset(self, seed: int, init_state: np.ndarray | None = None) -> dict:
         """Deterministic for a seed: robosuite 1.4 places objects with numpy's global RNG (`init_state`
         is for LIBERO scenes; robosuite ones are their seed)."""
-        self.spec = resolve_task(self.task, seed)  # pickplace: the seed picks the object to move
+        self.spec = self._resolve(seed)  # pickplace: the seed picks the object to move
         np.random.seed(seed)
         self.obs = self.env.reset()
         # A soft reset keeps the Panda gripper's accumulated command from the previous episode; clear it
@@ -350,42 +358,17 @@ class LiberoEnv(SimEnv):
                 f"unknown task {task!r}: LIBERO tasks are <suite>:<id>, suites {', '.join(LIBERO_SUITES)}"
             )
         setup_libero()
-        from libero.libero import benchmark, get_libero_path
-        from libero.libero.envs import OffScreenRenderEnv
+        from libero.libero import benchmark
 
         suite = benchmark.get_benchmark_dict()[suite_name]()
         if int(index) >= suite.n_tasks:
             raise SimError(f"{task}: {suite_name} has tasks 0..{suite.n_tasks - 1}")
-        self.task, self.task_index = task, int(index)
+        self.task_index, self.scenes = int(index), scenes
         self.lib_task = suite.get_task(self.task_index)
         self.init_states = suite.get_task_init_states(self.task_index)
-        self.spec = TaskSpec(task, "LIBERO", self.lib_task.language)
-        self.cameras = dict(cameras or DEFAULT_CAMERAS)
-        self.size, self.control_freq, self.render, self.scenes = size, control_freq, render, scenes
-        self.max_steps = max_steps or LIBERO_SUITES[suite_name]
-        bddl = os.path.join(
-            get_libero_path("bddl_files"), self.lib_task.problem_folder, self.lib_task.bddl_file
+        super().__init__(
+            task, cameras, size, control_freq, max_steps or LIBERO_SUITES[suite_name], render, seed
         )
-        if render:
-            self.env = OffScreenRenderEnv(
-                bddl_file_name=bddl,
-                camera_heights=size,
-                camera_widths=size,
-                camera_names=list(self.cameras.values()),
-                control_freq=control_freq,
-                hard_reset=False,  # a hard reset rebuilds the model (~1 s); see _restore_fixtures
-            )
-        else:  # physics only (replay, experts' success rates): about 10x faster than rendering two cameras
-            from libero.libero.envs.env_wrapper import ControlEnv
-
-            self.env = ControlEnv(
-                bddl_file_name=bddl,
-                use_camera_obs=False,
-                has_offscreen_renderer=False,
-                camera_names=list(self.cameras.values()),
-                control_freq=control_freq,
-                hard_reset=False,
-            )
         # Fixtures (cabinet, stove...) are placed by editing the compiled model's body poses, and objects
         # on a fixture's region are placed from its site positions: a soft reset would place them relative
         # to the previous episode's fixtures. Resets start from the model file's poses, so a seed alone
@@ -394,10 +377,39 @@ class LiberoEnv(SimEnv):
 
         xml_model = mujoco.MjModel.from_xml_string(self.robosuite_env.model.get_xml())
         self._fixture_poses = (xml_model.body_pos.copy(), xml_model.body_quat.copy())
-        self.steps = 0
-        self.obs = {}
         self.initial_state = np.zeros(0)
         self.overlaps_benchmark = False
+
+    def _resolve(self, seed: int) -> TaskSpec:
+        return TaskSpec(self.task, "LIBERO", self.lib_task.language)
+
+    def _build(self):
+        from libero.libero import get_libero_path
+        from libero.libero.envs import OffScreenRenderEnv
+
+        bddl = os.path.join(
+            get_libero_path("bddl_files"), self.lib_task.problem_folder, self.lib_task.bddl_file
+        )
+        if self.render:
+            return OffScreenRenderEnv(
+                bddl_file_name=bddl,
+                camera_heights=self.size,
+                camera_widths=self.size,
+                camera_names=list(self.cameras.values()),
+                control_freq=self.control_freq,
+                hard_reset=False,  # a hard reset rebuilds the model (~1 s); see _restore_fixtures
+            )
+        # physics only (replay, experts' success rates): about 10x faster than rendering two cameras
+        from libero.libero.envs.env_wrapper import ControlEnv
+
+        return ControlEnv(
+            bddl_file_name=bddl,
+            use_camera_obs=False,
+            has_offscreen_renderer=False,
+            camera_names=list(self.cameras.values()),
+            control_freq=self.control_freq,
+            hard_reset=False,
+        )
 
     @property
     def robosuite_env(self):

@@ -16,6 +16,16 @@ from gaze_train.sim.env import SimEnv
 
 OPEN, CLOSE = -1.0, 1.0
 MAX_DELTA = 0.05  # metres per step at action 1.0 (robosuite's OSC_POSE default output range)
+MAX_TURN = 0.5  # radians per step at action 1.0 (the same controller's rotation range)
+
+# LIBERO's black bowl: the grasp point from its centre (the rim, radius ~5.3 cm) and above its base
+RIM_RADIUS, RIM_HEIGHT = 0.045, 0.02
+# The Panda hand around its grasp point, fingers open (its collision meshes): the outer finger spans
+# 3.9-6.5 cm along the closing line and +-1.1 cm across, tips 1 cm below the grasp point; the hand
+# +-10 cm along, +-3.5 cm across, its underside 3 cm above.
+FINGER_REACH, FINGER_WIDTH, FINGERTIP_BELOW = (0.035, 0.07), 0.012, 0.015  # with margins
+HAND_HALF_LENGTH, HAND_HALF_WIDTH, HAND_ABOVE = 0.10, 0.035, 0.03
+ROBOT_BODIES = ("robot0", "gripper0", "mount0")
 
 
 @dataclass
@@ -49,9 +59,13 @@ class ScriptedExpert:
         self.held = 0
         self.in_phase = 0
         self.plan: list[Phase] | None = None
-        # LIBERO's bowl: the place targets are planned again once the bowl is in the air (phase 4)
-        self.replan_at = 4 if env.spec.env_name == "LIBERO" else -1
+        # LIBERO: the place targets are planned again once the object is in the air (the lift phase)
+        if env.spec.env_name != "LIBERO":
+            self.replan_at = -1
+        else:
+            self.replan_at = 4 if env.task.startswith("libero_object:") else 5
         self.replanned = False
+        self.rim_side: np.ndarray | None = None  # LIBERO-Spatial: unit xy vector, bowl centre -> grasp
 
     def phases(self, obs: dict) -> list[Phase]:
         o = obs["objects"]
@@ -82,13 +96,20 @@ class ScriptedExpert:
             return self._object_phases(obs)
         if name == "LIBERO":  # LIBERO-Spatial: the black bowl (grasped by its rim) onto the plate
             bowl, plate = o[0], o[1]
-            rim = np.array([0, -0.045, 0.02])  # the fingers close across the rim: one inside, one outside
+            if self.rim_side is None:
+                self.rim_side = self._rim_side(bowl)
+            # the fingers close across the rim, one inside, one outside, on the side with room for them
+            rim = np.r_[RIM_RADIUS * self.rim_side, RIM_HEIGHT]
             # Where the bowl hangs under the hand: re-measured once it is lifted (REPLAN_AT), since the
             # bowl shifts in the fingers while they close.
             carry = (obs["eef_pos"] - bowl)[:2] if self.phase >= self.replan_at else rim[:2]
             grasp, over = bowl + rim, np.r_[plate[:2] + carry, bowl[2] + 0.2]
             down = np.r_[plate[:2] + carry, plate[2] + 0.07]
+            # first across at the start height (or above the bowl's approach): a hand that descends on
+            # the way would catch on a cabinet between it and the bowl
+            cruise = max(obs["eef_pos"][2], grasp[2] + 0.10)
             return [
+                Phase(np.r_[grasp[:2], cruise], OPEN, 0.03),
                 Phase(grasp + [0, 0, 0.10], OPEN, 0.02),
                 Phase(grasp, OPEN, 0.01, timeout=40),
                 Phase(grasp, CLOSE, 1.0, hold=12),
@@ -154,7 +175,79 @@ class ScriptedExpert:
         move = np.clip(error / MAX_DELTA * 1.5, -1.0, 1.0)
         if phase.tolerance >= 1.0:
             move = np.zeros(3)
-        return np.concatenate([move, np.zeros(3), [phase.gripper]]).astype(np.float32)
+        turn = np.zeros(3)
+        if self.rim_side is not None:  # turn about the vertical until the fingers close along rim_side
+            turn[2] = np.clip(_yaw_error(obs["state"][3:6], self.rim_side) / MAX_TURN * 1.5, -1.0, 1.0)
+        return np.concatenate([move, turn, [phase.gripper]]).astype(np.float32)
+
+    def _rim_side(self, bowl: np.ndarray) -> np.ndarray:
+        """The side of the bowl to grasp its rim from: where the outer finger can reach down past the
+        rim and the hand above it clears what stands around (a drawer's walls, the cabinet over a
+        drawer, its handle, a box beside the bowl). Straight toward -y (the fingers' own closing line,
+        no turn) when that is clear; else the clear side needing the least turn; else the least blocked."""
+        best, least = None, np.inf
+        for turn in (0, 30, -30, 60, -60, 90):
+            for sign in (1, -1):
+                a = np.radians(turn)
+                side = sign * np.array([np.sin(a), -np.cos(a)])  # turn 0, sign 1: -y
+                blocked = self._blocked(bowl, side)
+                if blocked <= 0:
+                    return side
+                if blocked < least:
+                    best, least = side, blocked
+        return best
+
+    def _blocked(self, bowl: np.ndarray, side: np.ndarray) -> float:
+        """How far (m) the scene rises above what the hand can pass at the rim grasp from `side`: over
+        the outer finger's footprint against the fingertips, over the hand's against its underside."""
+        grasp = bowl + np.r_[RIM_RADIUS * side, RIM_HEIGHT]
+        across = np.array([-side[1], side[0]])
+
+        def footprint(along: np.ndarray, wide: float) -> list[np.ndarray]:
+            return [grasp[:2] + side * t + across * w for t in along for w in (-wide, 0.0, wide)]
+
+        finger = footprint(np.linspace(*FINGER_REACH, 4), FINGER_WIDTH)
+        hand = footprint(np.linspace(-HAND_HALF_LENGTH, HAND_HALF_LENGTH, 9), HAND_HALF_WIDTH)
+        return max(
+            self._surface(finger, bowl[2] + 0.3) - (grasp[2] - FINGERTIP_BELOW),
+            self._surface(hand, bowl[2] + 0.3) - (grasp[2] + HAND_ABOVE),
+        )
+
+    def _surface(self, points: list[np.ndarray], top: float) -> float:
+        """The highest scene surface under xy `points` (rays cast straight down from `top`), the bowl
+        itself and the robot aside."""
+        import mujoco
+
+        sim = self.env.sim
+        model, data = sim.model._model, sim.data._data
+        libero = self.env.robosuite_env
+        bowl_body = sim.model.body_name2id(libero.objects_dict[libero.obj_of_interest[0]].root_body)
+        group = np.array([1, 0, 0, 0, 0, 0], np.uint8)  # collision geoms only (robosuite's group 0)
+        geom, down = np.zeros(1, np.int32), np.array([0, 0, -1.0])
+        highest = -np.inf
+        for xy in points:
+            start = np.r_[xy, top]
+            while (dist := mujoco.mj_ray(model, data, start, down, group, 1, bowl_body, geom)) >= 0:
+                hit = start[2] - dist
+                if not (sim.model.body_id2name(model.geom_bodyid[geom[0]]) or "").startswith(ROBOT_BODIES):
+                    highest = max(highest, hit)
+                    break
+                start = np.r_[xy, hit - 1e-4]  # the arm itself: look below it
+        return highest
+
+
+def _yaw_error(axis_angle: np.ndarray, side: np.ndarray) -> float:
+    """Turn about the vertical (radians, counter-clockwise positive) that brings the hand's finger
+    closing axis onto the line of `side`; either finger may face the rim, so within +-90 degrees."""
+    angle = float(np.linalg.norm(axis_angle))
+    rot = np.eye(3)
+    if angle > 1e-8:
+        k = np.asarray(axis_angle, np.float64) / angle
+        kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+        rot = np.eye(3) + np.sin(angle) * kx + (1 - np.cos(angle)) * kx @ kx
+    closing = rot[:2, 1]  # the hand's y axis: the direction its fingers close along
+    err = np.arctan2(closing[0] * side[1] - closing[1] * side[0], closing @ side)
+    return float((err + np.pi / 2) % np.pi - np.pi / 2)
 
 
 def run_expert(env: SimEnv, seed: int, extra_steps: int = 5, on_step=None) -> tuple[bool, int]:
