@@ -66,6 +66,7 @@ class ScriptedExpert:
             self.replan_at = 4 if env.task.startswith("libero_object:") else 5
         self.replanned = False
         self.rim_side: np.ndarray | None = None  # LIBERO-Spatial: unit xy vector, bowl centre -> grasp
+        self.lift_z = 0.0
 
     def phases(self, obs: dict) -> list[Phase]:
         o = obs["objects"]
@@ -96,14 +97,15 @@ class ScriptedExpert:
             return self._object_phases(obs)
         if name == "LIBERO":  # LIBERO-Spatial: the black bowl (grasped by its rim) onto the plate
             bowl, plate = o[0], o[1]
-            if self.rim_side is None:
+            if self.rim_side is None:  # the first plan: the bowl where it stands
                 self.rim_side = self._rim_side(bowl)
+                self.lift_z = bowl[2] + 0.2  # carried at this height (the replan sees the bowl lifted)
             # the fingers close across the rim, one inside, one outside, on the side with room for them
             rim = np.r_[RIM_RADIUS * self.rim_side, RIM_HEIGHT]
             # Where the bowl hangs under the hand: re-measured once it is lifted (REPLAN_AT), since the
             # bowl shifts in the fingers while they close.
             carry = (obs["eef_pos"] - bowl)[:2] if self.phase >= self.replan_at else rim[:2]
-            grasp, over = bowl + rim, np.r_[plate[:2] + carry, bowl[2] + 0.2]
+            grasp, over = bowl + rim, np.r_[plate[:2] + carry, self.lift_z]
             down = np.r_[plate[:2] + carry, plate[2] + 0.07]
             # first across at the start height (or above the bowl's approach): a hand that descends on
             # the way would catch on a cabinet between it and the bowl
@@ -113,9 +115,9 @@ class ScriptedExpert:
                 Phase(grasp + [0, 0, 0.10], OPEN, 0.02),
                 Phase(grasp, OPEN, 0.01, timeout=40),
                 Phase(grasp, CLOSE, 1.0, hold=12),
-                Phase(np.r_[grasp[:2], bowl[2] + 0.2], CLOSE, 0.03),
+                Phase(np.r_[grasp[:2], self.lift_z], CLOSE, 0.03),
                 Phase(over, CLOSE, 0.02),
-                Phase(down, CLOSE, 0.015, timeout=40),
+                Phase(down, CLOSE, 0.015, timeout=50),  # from a cabinet's top: 40 cm down
                 Phase(down, OPEN, 1.0, hold=10),
                 Phase(down + [0, 0, 0.1], OPEN, 0.03),
             ]
