@@ -67,6 +67,7 @@ class ScriptedExpert:
         self.replanned = False
         self.rim_side: np.ndarray | None = None  # LIBERO-Spatial: unit xy vector, bowl centre -> grasp
         self.lift_z = 0.0
+        self.grasp_shift: float | None = None  # LIBERO-Object: along x from the item's position
 
     def phases(self, obs: dict) -> list[Phase]:
         o = obs["objects"]
@@ -135,9 +136,11 @@ class ScriptedExpert:
         ]
 
     def _object_phases(self, obs: dict) -> list[Phase]:
-        """LIBERO-Object: a grocery item (grasped from above at its middle) into the basket."""
+        """LIBERO-Object: a grocery item (grasped from above, fingers closing along y) into the basket."""
         item, basket = obs["objects"][0], obs["objects"][1]
-        grasp = item + [0, 0, 0.01]
+        if self.grasp_shift is None:  # the first plan: the item where it stands
+            self.grasp_shift = self._item_grasp_shift(item)
+        grasp = item + [self.grasp_shift, 0, 0.01]
         # the item's offset under the hand, re-measured once it is lifted (as for the bowl)
         carry = (obs["eef_pos"] - item)[:2] if self.phase >= self.replan_at else np.zeros(2)
         travel = max(item[2], basket[2]) + 0.25
@@ -152,6 +155,33 @@ class ScriptedExpert:
             Phase(drop, OPEN, 1.0, hold=10),
             Phase(drop + [0, 0, 0.1], OPEN, 0.03),
         ]
+
+    def _item_grasp_shift(self, item: np.ndarray) -> float:
+        """Where along x (across the fingers' closing line) to grasp the item: at its origin unless the
+        hand or a finger would come down on a neighbour there (LIBERO-Object scenes are crowded), then
+        the nearest clear point of the item's own length (kept 1.2 cm inside its ends)."""
+        lo, hi = self._extent_x(item)
+        closing = np.array([0.0, 1.0])
+        for shift in (0.0, 0.01, -0.01, 0.02, -0.02, 0.03, -0.03, 0.04, -0.04):
+            inside = lo + FINGER_WIDTH <= shift <= hi - FINGER_WIDTH
+            if (shift == 0 or inside) and self._blocked(item + [shift, 0, 0.01], closing, True) <= 0:
+                return shift
+        return 0.0
+
+    def _extent_x(self, item: np.ndarray) -> tuple[float, float]:
+        """The item's collision geoms' extent along world x, relative to its observed position."""
+        sim = self.env.sim
+        model, data = sim.model._model, sim.data._data
+        libero = self.env.robosuite_env
+        body = sim.model.body_name2id(libero.objects_dict[libero.obj_of_interest[0]].root_body)
+        xs = []
+        for g in np.flatnonzero((model.geom_bodyid == body) & (model.geom_group == 0)):
+            rot, pos, size = data.geom_xmat[g].reshape(3, 3), data.geom_xpos[g], model.geom_size[g]
+            half = np.abs(rot[0]) @ size if model.geom_type[g] == 6 else model.geom_rbound[g]  # 6: box
+            xs += [pos[0] - half, pos[0] + half]
+        if not xs:
+            return 0.0, 0.0
+        return min(xs) - item[0], max(xs) - item[0]
 
     def act(self, obs: dict) -> np.ndarray:
         # Planned from the first observation: objects stay put until grasped, and a grasped object
@@ -192,44 +222,46 @@ class ScriptedExpert:
             for sign in (1, -1):
                 a = np.radians(turn)
                 side = sign * np.array([np.sin(a), -np.cos(a)])  # turn 0, sign 1: -y
-                blocked = self._blocked(bowl, side)
+                blocked = self._blocked(bowl + np.r_[RIM_RADIUS * side, RIM_HEIGHT], side)
                 if blocked <= 0:
                     return side
                 if blocked < least:
                     best, least = side, blocked
         return best
 
-    def _blocked(self, bowl: np.ndarray, side: np.ndarray) -> float:
-        """How far (m) the scene rises above what the hand can pass at the rim grasp from `side`: over
-        the outer finger's footprint against the fingertips, over the hand's against its underside."""
-        grasp = bowl + np.r_[RIM_RADIUS * side, RIM_HEIGHT]
+    def _blocked(self, grasp: np.ndarray, side: np.ndarray, both_fingers: bool = False) -> float:
+        """How far (m) the scene rises above what the hand can pass at `grasp`, fingers closing along
+        `side`: over the outer finger's footprint (both fingers': `both_fingers`) against the
+        fingertips, over the hand's against its underside."""
         across = np.array([-side[1], side[0]])
 
         def footprint(along: np.ndarray, wide: float) -> list[np.ndarray]:
             return [grasp[:2] + side * t + across * w for t in along for w in (-wide, 0.0, wide)]
 
-        finger = footprint(np.linspace(*FINGER_REACH, 4), FINGER_WIDTH)
+        reach = np.linspace(*FINGER_REACH, 4)
+        finger = footprint(np.r_[reach, -reach] if both_fingers else reach, FINGER_WIDTH)
         hand = footprint(np.linspace(-HAND_HALF_LENGTH, HAND_HALF_LENGTH, 9), HAND_HALF_WIDTH)
+        top = grasp[2] + 0.28  # rays start well above anything near the grasp
         return max(
-            self._surface(finger, bowl[2] + 0.3) - (grasp[2] - FINGERTIP_BELOW),
-            self._surface(hand, bowl[2] + 0.3) - (grasp[2] + HAND_ABOVE),
+            self._surface(finger, top) - (grasp[2] - FINGERTIP_BELOW),
+            self._surface(hand, top) - (grasp[2] + HAND_ABOVE),
         )
 
     def _surface(self, points: list[np.ndarray], top: float) -> float:
-        """The highest scene surface under xy `points` (rays cast straight down from `top`), the bowl
-        itself and the robot aside."""
+        """The highest scene surface under xy `points` (rays cast straight down from `top`), the object
+        to grasp and the robot aside."""
         import mujoco
 
         sim = self.env.sim
         model, data = sim.model._model, sim.data._data
         libero = self.env.robosuite_env
-        bowl_body = sim.model.body_name2id(libero.objects_dict[libero.obj_of_interest[0]].root_body)
+        target = sim.model.body_name2id(libero.objects_dict[libero.obj_of_interest[0]].root_body)
         group = np.array([1, 0, 0, 0, 0, 0], np.uint8)  # collision geoms only (robosuite's group 0)
         geom, down = np.zeros(1, np.int32), np.array([0, 0, -1.0])
         highest = -np.inf
         for xy in points:
             start = np.r_[xy, top]
-            while (dist := mujoco.mj_ray(model, data, start, down, group, 1, bowl_body, geom)) >= 0:
+            while (dist := mujoco.mj_ray(model, data, start, down, group, 1, target, geom)) >= 0:
                 hit = start[2] - dist
                 if not (sim.model.body_id2name(model.geom_bodyid[geom[0]]) or "").startswith(ROBOT_BODIES):
                     highest = max(highest, hit)
