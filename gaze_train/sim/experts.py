@@ -217,7 +217,7 @@ class ScriptedExpert:
         rim and the hand above it clears what stands around (a drawer's walls, the cabinet over a
         drawer, its handle, a box beside the bowl). Straight toward -y (the fingers' own closing line,
         no turn) when that is clear; else the clear side needing the least turn; else the least blocked."""
-        best, least = None, np.inf
+        best, least = np.array([0.0, -1.0]), np.inf
         for turn in (0, 30, -30, 60, -60, 90):
             for sign in (1, -1):
                 a = np.radians(turn)
