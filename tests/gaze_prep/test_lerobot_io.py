@@ -156,8 +156,9 @@ def test_unknown_camera_lists_the_cameras(tiny_dataset):
 
 def test_image_features_are_cameras_too(tmp_path):
     """Datasets stored with use_videos=False keep frames as images in the data parquet."""
-    from tests.support.datasets import square_frame
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from tests.support.datasets import square_frame
 
     root = tmp_path / "images"
     features = {

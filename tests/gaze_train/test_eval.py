@@ -23,6 +23,7 @@ from gaze_train.evaluate import (
 from gaze_train.sim.env import DEFAULT_CAMERAS
 from gaze_train.trainer import fit
 from tests.support.prep import cli
+from tests.support.rendering import require_gl
 from tests.support.train import tiny_fit
 
 AGENT, WRIST = "observation.images.image", "observation.images.wrist_image"
@@ -41,6 +42,7 @@ def last_rate(result) -> str:
 @pytest.fixture(scope="module")
 def picked(tmp_path_factory):
     """Two scripted `pick` episodes at 64 px (seed 0: red cube, seed 1: green cube), kinematic gaze."""
+    require_gl()
     out = tmp_path_factory.mktemp("sim") / "pick"
     train_cli(
         "sim", "record", "--task", "pick", "--episodes", "2", "--out", out, "--size", "64", "--no-progress"

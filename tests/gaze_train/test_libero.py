@@ -12,6 +12,9 @@ import numpy as np
 import pytest
 
 from gaze_prep.sources.kinematic import pose_matrix, project
+from tests.support.rendering import needs_gl
+
+pytestmark = needs_gl
 
 AGENT, WRIST = "observation.images.image", "observation.images.wrist_image"
 
@@ -161,12 +164,12 @@ def test_libero_spatial_demonstration_records_and_replays(spatial_demo):
 def test_libero_record_fit_eval_on_benchmark_scenes(spatial_demo, tmp_path):
     """The loop on LIBERO: kinematic gaze, a few training steps, evaluation on a benchmark init state
     that no training episode used (checked, and written in the result)."""
-    from tests.support.prep import cli
-    from tests.support.train import tiny_fit
     from typer.testing import CliRunner
 
     from gaze_train.cli import app
     from gaze_train.trainer import fit
+    from tests.support.prep import cli
+    from tests.support.train import tiny_fit
 
     sidecar_args = ["--source", "kinematic", "-o", "objects=observation.object_pos", "--patch-grid", "4"]
     cli("annotate", spatial_demo, *sidecar_args, "--no-progress")

@@ -13,6 +13,9 @@ from gaze_prep.sidecar import validate
 from gaze_prep.sources.kinematic import project
 from gaze_train.cli import app as train_app
 from tests.support.prep import arrays, cli
+from tests.support.rendering import needs_gl
+
+pytestmark = needs_gl
 
 AGENT, WRIST = "observation.images.image", "observation.images.wrist_image"
 

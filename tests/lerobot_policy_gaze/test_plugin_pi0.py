@@ -118,11 +118,10 @@ def test_gaze_train_fit_policy_pi0_trains_and_is_measured(tiny_dataset, tmp_path
     logged, the checkpoint reloads as the same trainable and `overlap` measures it."""
     import json
 
-    from tests.support.train import tiny_fit
-
     from gaze_train.checkpoint import load_policy
     from gaze_train.overlap import measure_overlap
     from gaze_train.trainer import fit
+    from tests.support.train import tiny_fit
 
     sidecar = annotate_fixations(tiny_dataset, tmp_path, "--patch-grid", "16", "--geometry", "pad-center")
     tokenizer = tmp_path / "tokenizer"

@@ -14,6 +14,7 @@ import pytest
 import torch
 
 from tests.support.prep import cli
+from tests.support.rendering import require_gl
 
 pytest.importorskip("num2words", reason="lerobot[smolvla] (num2words) is not installed: run make install")
 
@@ -23,6 +24,7 @@ BIN = Path(sys.executable).parent
 @pytest.fixture(scope="module")
 def sim_gaze(tmp_path_factory):
     """(dataset, sidecar, vlm): 2 scripted pick episodes, kinematic gaze on SmolVLA's 8x8 bottom-right grid."""
+    require_gl()
     from typer.testing import CliRunner
 
     from gaze_train.backbones.tiny_vlm import write_tiny_smolvlm
