@@ -41,6 +41,11 @@ def small_weights(tmp_path, small_model):
     return weights
 
 
+def annotate_glc(dataset, weights, *extra):
+    """`gaze-prep annotate DATASET --source glc --checkpoint WEIGHTS ...` without a progress bar."""
+    return cli("annotate", dataset, "--source", "glc", "--checkpoint", weights, "--no-progress", *extra)
+
+
 def test_full_model_has_the_released_keys_and_size(full_state):
     assert len(full_state) == 447
     params = sum(
@@ -171,18 +176,7 @@ def test_dense_inference_matches_single_clips(small_model):
 
 
 def test_glc_source_end_to_end(tiny_dataset, small_weights):
-    weights = small_weights
-    cli(
-        "annotate",
-        tiny_dataset,
-        "--source",
-        "glc",
-        "--checkpoint",
-        weights,
-        "--patch-grid",
-        "8",
-        "--no-progress",
-    )
+    annotate_glc(tiny_dataset, small_weights, "--patch-grid", "8")
     out = tiny_dataset / "gaze" / "glc"
     assert validate(out, LeRobotReader.open(tiny_dataset).fingerprint()) == []
     manifest = json.loads((out / "manifest.json").read_text())
@@ -244,20 +238,8 @@ def test_finetune_learns_and_resumes_exactly(tiny_dataset, tmp_path):
 
 
 def test_batching_across_episodes_and_cameras_changes_nothing(tiny_dataset, small_weights):
-    weights = small_weights
-    common = [
-        "annotate",
-        tiny_dataset,
-        "--source",
-        "glc",
-        "--checkpoint",
-        weights,
-        "--no-progress",
-        "-o",
-        "batch_size=5",
-    ]
-    cli(*common, "--name", "one", "-o", "episode_batch=1")
-    cli(*common, "--name", "all", "-o", "episode_batch=4")
+    annotate_glc(tiny_dataset, small_weights, "-o", "batch_size=5", "--name", "one", "-o", "episode_batch=1")
+    annotate_glc(tiny_dataset, small_weights, "-o", "batch_size=5", "--name", "all", "-o", "episode_batch=4")
     one, together = arrays(tiny_dataset / "gaze" / "one"), arrays(tiny_dataset / "gaze" / "all")
     assert np.allclose(one["patches"], together["patches"], atol=1e-6)
     manifests = [
@@ -270,21 +252,7 @@ def test_batching_across_episodes_and_cameras_changes_nothing(tiny_dataset, smal
 def test_a_bad_episode_in_a_batch_fails_alone(lingzu, small_weights):
     from gaze_prep.sidecar import GazeSidecar
 
-    weights = small_weights
     (lingzu / "videos/image/chunk-000/file-004.mp4").write_bytes(b"\x00garbage" * 1000)  # episode 2
-    cli(
-        "annotate",
-        lingzu,
-        "--source",
-        "glc",
-        "--checkpoint",
-        weights,
-        "-o",
-        "episode_batch=5",
-        "-o",
-        "batch_size=16",
-        "--skip-errors",
-        "--no-progress",
-    )
+    annotate_glc(lingzu, small_weights, "-o", "episode_batch=5", "-o", "batch_size=16", "--skip-errors")
     statuses = [e["status"] for e in GazeSidecar(lingzu / "gaze" / "glc").episodes().to_pylist()]
     assert statuses == ["ok", "ok", "failed", "ok", "ok"]
