@@ -17,7 +17,6 @@ clocks affect both alike.
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import time
 from pathlib import Path
@@ -27,7 +26,9 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-os.environ.setdefault("HF_HUB_OFFLINE", "1")
+from gaze_common.hub import stay_offline  # noqa: E402
+
+stay_offline()
 
 from gaze_train.backbones.base import gaze_loss  # noqa: E402
 from gaze_train.backbones.pi0 import PiAttention  # noqa: E402

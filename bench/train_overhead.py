@@ -29,7 +29,9 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-os.environ.setdefault("HF_HUB_OFFLINE", "1")
+from gaze_common.hub import stay_offline  # noqa: E402
+
+stay_offline()
 
 from gaze_prep.sources.glc import GLC, GLCConfig, heatmaps_from_logits  # noqa: E402
 from gaze_prep.sources.glc.dense import sample_step  # noqa: E402
