@@ -90,7 +90,7 @@ install: system-deps  ## .venv with Python 3.12 and an editable install (EXTRAS=
 	@uv pip uninstall -q --python $(BIN)/python gaze-vla 2>/dev/null || true
 	uv pip install -q --python $(BIN)/python -e ".[$(EXTRAS)]"
 
-test: install  ## run the test suite (about 8 minutes on 2 cores), then the Ray and Slurm cluster tests (about 2 minutes)
+test: install  ## run the test suite (about 8-12 minutes on 2 cores), then the Ray and Slurm cluster tests (about 2 minutes)
 	HF_HUB_OFFLINE=1 $(BIN)/python -m pytest -n 2 -q --durations=15 -m "not cluster" tests
 	$(MAKE) --no-print-directory test-cluster
 
