@@ -238,7 +238,9 @@ def test_workers_die_when_only_the_main_process_is_killed(lingzu):
     everything = descendants(proc.pid)  # the workers, datatrove's manager, the resource tracker
     os.kill(proc.pid, signal.SIGKILL)  # the main process only, not its group
     proc.wait()
-    deadline = time.time() + 20
+    # A worker still importing when the main process dies exits as soon as it reaches its step (it
+    # finds its parent gone); on a loaded machine that can take tens of seconds.
+    deadline = time.time() + 60
     while time.time() < deadline and any(alive(p) for p in everything):
         time.sleep(0.1)
     assert not [p for p in everything if alive(p)], "processes outlived the killed main process"
