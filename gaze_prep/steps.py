@@ -7,6 +7,7 @@ a relaunch skips it.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -34,9 +35,13 @@ def shard_episodes(selected: list[int], rank: int, world_size: int) -> list[int]
     return [int(i) for i in np.array_split(np.asarray(selected, dtype=np.int64), world_size)[rank]]
 
 
+def _error_files(out: Path) -> Iterator[Path]:
+    return out.glob(f"{WORK}/episodes/*.error.txt")
+
+
 def failed_episodes(out: Path) -> list[Path]:
     """The error files of the episodes that failed so far, in episode order."""
-    return sorted(out.glob(f"{WORK}/episodes/*.error.txt"))
+    return sorted(_error_files(out))
 
 
 _WORKER_STATE: dict[str, tuple[LeRobotReader, GazeSource]] = {}
@@ -82,7 +87,7 @@ class AnnotateShard(_JobStep):
         todo = [i for i in shard_episodes(job.todo, rank, world_size) if not staged_path(job.out, i).exists()]
         group = max(1, source.episodes_per_call)
         for g in range(0, len(todo), group):
-            if not job.settings.skip_errors and failed_episodes(job.out):
+            if not job.settings.skip_errors and any(_error_files(job.out)):  # stops at the first
                 return  # another task failed and the user asked to stop: leave the rest for a relaunch
             self._annotate_group(job, reader, source, todo[g : g + group])
 

@@ -49,14 +49,6 @@ class GazeFields:
             )
 
 
-def base_config_dict(config) -> dict[str, Any]:
-    """The config as the base policy type would save it (what `export` writes)."""
-    import dataclasses
-
-    names = {f.name for f in dataclasses.fields(GazeFields)}
-    return {k: v for k, v in dataclasses.asdict(config).items() if k not in names}
-
-
 class GazeTerm:
     """lambda * KL(G || S) for one policy: the sidecar opened and checked once, rows by batch index."""
 

@@ -60,10 +60,6 @@ def geometry_of(policy) -> Geometry:
     return GEOMETRY if policy.config.resize_imgs_with_padding is not None else Geometry.stretch
 
 
-def canvas_side(policy) -> int:
-    return policy.model.vlm_with_expert.config.vision_config.image_size
-
-
 class SmolVLAAttention:
     """Captures S `[B, V, N]` (or `[B, V, H, N]`) of one SmolVLAPolicy at `layer` during its forward.
 
