@@ -495,7 +495,8 @@ def evaluate(
             else:
                 from gaze_train.sim.pool import ScenePool
 
-                with ScenePool(_pool_worker, (asdict(s),), min(s.workers, len(todo))) as pool:
+                log = None if journal is None else journal.with_name(f"eval-{s.key}.log")
+                with ScenePool(_pool_worker, (asdict(s),), min(s.workers, len(todo)), log) as pool:
                     pool.run(todo, done)
     finally:
         if sink is not None:

@@ -5,13 +5,19 @@ A worker gets the next job of the task it already holds and moves to another tas
 has none left (to the task with the most jobs left per worker on it), so with T tasks and N workers
 scenes are built about T times rather than T x N. A worker is closed by the pool (its renderers freed
 while EGL is still up), never left to interpreter exit.
+
+Given a `log`, a worker points its stdout and stderr there before it imports anything, so the banners
+that robosuite and LIBERO print on import (once per worker) do not break the parent's progress bar.
+Workers report results and errors through the queues, never through their output.
 """
 
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 import queue
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 from gaze_train.errors import RunError
@@ -42,9 +48,15 @@ class TaskScheduler:
         return self.left[task].pop(0)
 
 
-def _serve(factory: Callable, args: tuple, wid: int, inbox, outbox) -> None:
+def _serve(factory: Callable, args: tuple, wid: int, inbox, outbox, log: str | None) -> None:
     """A worker process: `factory(*args)` once (an object with run(job) and close()), then jobs until None."""
     from gaze_train.sim.quiet import silence_library_bars
+
+    if log is not None:
+        sink = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+        os.dup2(sink, 1)  # Python's print and C's writes alike: both go through descriptors 1 and 2
+        os.dup2(sink, 2)
+        os.close(sink)
 
     silence_library_bars()
     try:
@@ -67,18 +79,26 @@ def _serve(factory: Callable, args: tuple, wid: int, inbox, outbox) -> None:
 
 class ScenePool:
     """N spawned workers built by `factory(*args)`; `run(jobs, done)` may be called several times and
-    workers keep their scenes between calls. Use as a context manager."""
+    workers keep their scenes between calls; their output goes to `log` when one is given. Use as a
+    context manager."""
 
-    def __init__(self, factory: Callable, args: tuple, workers: int):
+    def __init__(self, factory: Callable, args: tuple, workers: int, log: Path | None = None):
         ctx = mp.get_context("spawn")
+        if log is not None:
+            log.parent.mkdir(parents=True, exist_ok=True)
         self.outbox = ctx.Queue()
         self.inboxes = [ctx.Queue() for _ in range(workers)]
         self.procs = [
-            ctx.Process(target=_serve, args=(factory, args, i, self.inboxes[i], self.outbox), daemon=True)
+            ctx.Process(
+                target=_serve,
+                args=(factory, args, i, self.inboxes[i], self.outbox, None if log is None else str(log)),
+                daemon=True,
+            )
             for i in range(workers)
         ]
         for proc in self.procs:
             proc.start()
+        self.log = log
         self.idle: set[int] = set()
         self.holding: dict[int, str | None] = {}
         self.clean = False
@@ -90,8 +110,9 @@ class ScenePool:
             except queue.Empty:
                 dead = [i for i, p in enumerate(self.procs) if p.exitcode not in (0, None)]
                 if dead:
+                    where = f"; its output is in {self.log}" if self.log is not None else ""
                     raise RunError(
-                        f"worker {dead[0]} died (exit code {self.procs[dead[0]].exitcode})"
+                        f"worker {dead[0]} died (exit code {self.procs[dead[0]].exitcode}){where}"
                     ) from None
 
     def results(self, jobs: list[dict[str, Any]]):

@@ -217,7 +217,7 @@ def record(
 
         from gaze_train.sim.pool import ScenePool
 
-        runner: ScenePool | _LocalRunner = ScenePool(_pool_recorder, (asdict(settings),), workers)
+        runner: ScenePool | _LocalRunner = ScenePool(_pool_recorder, (asdict(settings),), workers, log)
     else:
         runner = _LocalRunner(_Recorder(settings))
     failed = None

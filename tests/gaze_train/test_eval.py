@@ -301,6 +301,38 @@ def test_scheduler_keeps_workers_on_their_tasks():
     assert [j["task"] if j else None for j in rest] == ["b", "b", "c", "c", None]
 
 
+class _ChattyWorker:
+    """Prints on start and per job, as robosuite and LIBERO do on import (spawned: must be top level)."""
+
+    def __init__(self, tag: str):
+        print(f"{tag}: banner on stdout", flush=True)
+        import sys
+
+        print(f"{tag}: warning on stderr", file=sys.stderr, flush=True)
+
+    def run(self, job):
+        print(f"job {job['seed']}", flush=True)
+        return {"task": job["task"], "seed": job["seed"]}
+
+    def close(self):
+        pass
+
+
+def test_pool_workers_write_their_output_to_the_log_not_the_terminal(tmp_path, capfd):
+    from gaze_train.sim.pool import ScenePool
+
+    log = tmp_path / "eval.log"
+    jobs = [{"task": "a", "seed": k} for k in range(3)]
+    with ScenePool(_ChattyWorker, ("w",), 2, log) as pool:
+        got = sorted(r["seed"] for _, r in pool.results(jobs))
+    assert got == [0, 1, 2]
+    out, err = capfd.readouterr()
+    assert "banner" not in out + err and "warning" not in out + err and "job " not in out
+    text = log.read_text()
+    assert text.count("w: banner on stdout") == 2 and text.count("w: warning on stderr") == 2
+    assert all(f"job {k}" in text for k in range(3))
+
+
 def test_libero_spatial_report_row_labels_the_papers_numbers():
     from gaze_train.report import paper_reference
 
