@@ -45,7 +45,9 @@ comma         := ,
 # make libero: the whole loop on LIBERO-Spatial's 10 tasks. Demonstrations come from scenes sampled from
 # each task's placement regions; evaluation runs the benchmark's own init states (disjoint, checked).
 # Full size on a GPU machine: make libero LIBERO_K=50 LIBERO_N=50 LIBERO_SIZE=128 LIBERO_GRID=16 \
-#   LIBERO_CONFIG=configs/libero-gpu.json LIBERO_STEPS=30000 WORKERS=16
+#   LIBERO_CONFIG=configs/libero-gpu.json LIBERO_STEPS=30000 LIBERO_EVAL_STEPS=280 WORKERS=16
+# The CPU default evaluates for 200 steps (the experts need 95-143; the benchmark's limit here is 280):
+# rendering two LIBERO cameras costs ~0.4 s a step on llvmpipe, and the evaluations dominate the hour.
 # POLICY=smolvla VLM=DIR (a local SmolVLM directory) or POLICY=pi0 / pi05 trains a lerobot VLA instead of
 # the lean one; the sidecar is then made on that policy's own token grid and geometry.
 POLICY        ?= lean
@@ -58,7 +60,7 @@ LIBERO_GEOMETRY := $(or $(if $(filter smolvla,$(POLICY)),pad-bottomright),$(if $
 LIBERO_STEPS  ?= 300
 LIBERO_CONFIG ?= configs/libero.json
 LIBERO_MAX_STEPS ?= 280
-LIBERO_EVAL_STEPS ?= $(LIBERO_MAX_STEPS)
+LIBERO_EVAL_STEPS ?= 200
 LIBERO_TASKS  ?= libero_spatial
 LIBERO_FIT_ARGS  ?=
 LIBERO_DATA   ?= demo_data/$(subst :,-,$(subst $(comma),_,$(LIBERO_TASKS)))-k$(LIBERO_K)-$(LIBERO_SIZE)px

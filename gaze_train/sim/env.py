@@ -318,10 +318,19 @@ def same_scene(state: np.ndarray, others: np.ndarray, tol: float = SCENE_TOLERAN
 def benchmark_init_states(task: str) -> np.ndarray:
     """The benchmark's fixed init states [50, D] of `<suite>:<id>`, without building its scene."""
     suite_name, _, index = task.partition(":")
+    return np.asarray(libero_suite(suite_name).get_task_init_states(int(index)))
+
+
+def libero_suite(name: str):
+    """hf-libero's benchmark object for suite `name`; it prints its task order on stdout, which we drop."""
+    import contextlib
+    import io
+
     setup_libero()
     from libero.libero import benchmark
 
-    return np.asarray(benchmark.get_benchmark_dict()[suite_name]().get_task_init_states(int(index)))
+    with contextlib.redirect_stdout(io.StringIO()):
+        return benchmark.get_benchmark_dict()[name]()
 
 
 class LiberoEnv(SimEnv):
@@ -358,10 +367,7 @@ class LiberoEnv(SimEnv):
             raise SimError(
                 f"unknown task {task!r}: LIBERO tasks are <suite>:<id>, suites {', '.join(LIBERO_SUITES)}"
             )
-        setup_libero()
-        from libero.libero import benchmark
-
-        suite = benchmark.get_benchmark_dict()[suite_name]()
+        suite = libero_suite(suite_name)
         if int(index) >= suite.n_tasks:
             raise SimError(f"{task}: {suite_name} has tasks 0..{suite.n_tasks - 1}")
         self.task_index, self.scenes = int(index), scenes

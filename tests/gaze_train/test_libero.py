@@ -138,6 +138,7 @@ def spatial_demo(libero_config, tmp_path_factory):
     result = CliRunner().invoke(app, args + ["--size", "64", "--no-progress"])
     assert result.exit_code == 0, result.stdout + result.stderr
     assert "Svt[info]" not in result.stdout + result.stderr
+    assert "using task orders" not in result.stdout  # hf-libero's print on building a suite
     return out
 
 
