@@ -48,6 +48,24 @@ class TaskScheduler:
         return self.left[task].pop(0)
 
 
+def _exit_with_parent() -> None:
+    """End this worker as soon as the parent process is gone. A parent killed by a signal runs no exit
+    handlers, so without this its workers would finish their episode and then wait on the queue for
+    ever, each holding a scene and a core (seen after `kill` of an `eval`)."""
+    import threading
+    from multiprocessing.connection import wait
+
+    parent = mp.parent_process()
+    if parent is None:  # pragma: no cover - _serve always runs in a spawned child
+        return
+
+    def watch() -> None:
+        wait([parent.sentinel])
+        os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
 def _serve(factory: Callable, args: tuple, wid: int, inbox, outbox, log: str | None) -> None:
     """A worker process: `factory(*args)` once (an object with run(job) and close()), then jobs until None."""
     from gaze_train.sim.quiet import silence_library_bars
@@ -58,6 +76,7 @@ def _serve(factory: Callable, args: tuple, wid: int, inbox, outbox, log: str | N
         os.dup2(sink, 2)
         os.close(sink)
 
+    _exit_with_parent()
     silence_library_bars()
     try:
         worker = factory(*args)

@@ -333,6 +333,38 @@ def test_pool_workers_write_their_output_to_the_log_not_the_terminal(tmp_path, c
     assert all(f"job {k}" in text for k in range(3))
 
 
+def test_pool_workers_exit_when_their_parent_is_killed():
+    """A parent killed by a signal runs no exit handlers; its workers must not live on mid-job."""
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    parent = subprocess.Popen(
+        [sys.executable, "-m", "tests.support.pool"], cwd=root, stdout=subprocess.PIPE, text=True
+    )
+    try:
+        pids = [int(p) for p in parent.stdout.readline().split()]
+        assert len(pids) == 2
+        parent.send_signal(signal.SIGKILL)
+        parent.wait(timeout=30)
+
+        def alive(pid: int) -> bool:  # a worker that exited may linger as a zombie until reaped
+            try:
+                return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+            except FileNotFoundError:
+                return False
+
+        deadline = time.monotonic() + 60  # each job would sleep 600 s
+        while any(alive(p) for p in pids) and time.monotonic() < deadline:
+            time.sleep(0.5)
+        assert not any(alive(p) for p in pids), "pool workers outlived their killed parent"
+    finally:
+        parent.kill()
+
+
 def test_libero_spatial_report_row_labels_the_papers_numbers():
     from gaze_train.report import paper_reference
 
