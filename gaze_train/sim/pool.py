@@ -68,13 +68,10 @@ def _exit_with_parent() -> None:
 
 def _serve(factory: Callable, args: tuple, wid: int, inbox, outbox, log: str | None) -> None:
     """A worker process: `factory(*args)` once (an object with run(job) and close()), then jobs until None."""
-    from gaze_train.sim.quiet import silence_library_bars
+    from gaze_train.sim.quiet import all_output_to, silence_library_bars
 
     if log is not None:
-        sink = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
-        os.dup2(sink, 1)  # Python's print and C's writes alike: both go through descriptors 1 and 2
-        os.dup2(sink, 2)
-        os.close(sink)
+        all_output_to(log)
 
     _exit_with_parent()
     silence_library_bars()

@@ -51,6 +51,15 @@ def native_output_to(log: Path | None) -> Iterator[None]:
             os.close(saved)
 
 
+def all_output_to(log: str) -> None:
+    """Point this process's stdout and stderr (Python's and C's alike: descriptors 1 and 2) at `log`
+    for good; for worker processes, whose results travel through queues."""
+    sink = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+    os.dup2(sink, 1)
+    os.dup2(sink, 2)
+    os.close(sink)
+
+
 def rate_text(done: int, seconds: float) -> str:
     """Episodes per minute so far (the bar's own speed estimate is per second and jumpy at this scale)."""
     return f"{60 * done / seconds:.1f} ep/min" if done and seconds > 0 else "- ep/min"
