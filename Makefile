@@ -45,9 +45,10 @@ comma         := ,
 # make libero: the whole loop on LIBERO-Spatial's 10 tasks. Demonstrations come from scenes sampled from
 # each task's placement regions; evaluation runs the benchmark's own init states (disjoint, checked).
 # Full size on a GPU machine: make libero LIBERO_K=50 LIBERO_N=50 LIBERO_SIZE=128 LIBERO_GRID=16 \
-#   LIBERO_CONFIG=configs/libero-gpu.json LIBERO_STEPS=30000 LIBERO_EVAL_STEPS=280 WORKERS=16
-# The CPU default evaluates for 200 steps (the experts need 95-143; the benchmark's limit here is 280):
-# rendering two LIBERO cameras costs ~0.4 s a step on llvmpipe, and the evaluations dominate the hour.
+#   LIBERO_CONFIG=configs/libero-gpu.json LIBERO_STEPS=30000 LIBERO_RENDER=full WORKERS=16
+# The CPU default records with fast rendering (no multisampling or reflections): the scene's own rendering
+# costs ~0.6 s a step for two 64 px cameras on llvmpipe, fast ~0.23 s. The quality is kept in the dataset's
+# meta/sim.json and eval renders the benchmark's scenes the same way.
 # POLICY=smolvla VLM=DIR (a local SmolVLM directory) or POLICY=pi0 / pi05 trains a lerobot VLA instead of
 # the lean one; the sidecar is then made on that policy's own token grid and geometry.
 POLICY        ?= lean
@@ -60,10 +61,11 @@ LIBERO_GEOMETRY := $(or $(if $(filter smolvla,$(POLICY)),pad-bottomright),$(if $
 LIBERO_STEPS  ?= 300
 LIBERO_CONFIG ?= configs/libero.json
 LIBERO_MAX_STEPS ?= 280
-LIBERO_EVAL_STEPS ?= 200
+LIBERO_EVAL_STEPS ?= 280
+LIBERO_RENDER ?= fast
 LIBERO_TASKS  ?= libero_spatial
 LIBERO_FIT_ARGS  ?=
-LIBERO_DATA   ?= demo_data/$(subst :,-,$(subst $(comma),_,$(LIBERO_TASKS)))-k$(LIBERO_K)-$(LIBERO_SIZE)px
+LIBERO_DATA   ?= demo_data/$(subst :,-,$(subst $(comma),_,$(LIBERO_TASKS)))-k$(LIBERO_K)-$(LIBERO_SIZE)px$(if $(filter fast,$(LIBERO_RENDER)),-fast)
 LIBERO_GAZE   := $(LIBERO_DATA)/gaze/kinematic-$(LIBERO_GEOMETRY)-$(LIBERO_GRID)
 LIBERO_RUNS   ?= runs/libero$(if $(filter-out lean,$(POLICY)),-$(POLICY))
 LIBERO_FIT    = $(GT) fit $(LIBERO_DATA) --config $(LIBERO_CONFIG) --steps $(LIBERO_STEPS) --grid $(LIBERO_GRID) \
@@ -164,7 +166,7 @@ demo-both: install $(DEMO_DATA)  ## make demo with the readout attention (runs/d
 
 $(LIBERO_DATA):
 	$(GT) sim record --task $(LIBERO_TASKS) --episodes $(LIBERO_K) --size $(LIBERO_SIZE) \
-	  --max-steps $(LIBERO_MAX_STEPS) --workers $(WORKERS) --out $@
+	  --max-steps $(LIBERO_MAX_STEPS) --render-quality $(LIBERO_RENDER) --workers $(WORKERS) --out $@
 
 libero: install $(LIBERO_DATA)  ## LIBERO-Spatial end to end: record, gaze, 3 trainings, overlap, benchmark eval, report (LIBERO_K LIBERO_N LIBERO_STEPS LIBERO_SIZE LIBERO_TASKS POLICY)
 	@test -d $(LIBERO_GAZE) || HF_HUB_OFFLINE=1 $(BIN)/gaze-prep annotate $(LIBERO_DATA) --source kinematic \

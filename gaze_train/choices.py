@@ -65,6 +65,13 @@ class EvalPolicy(StrEnum):
     replay = "replay"  # a recorded dataset's actions from its seeds (checks the harness)
 
 
+class RenderQuality(StrEnum):
+    """How simulator cameras are rendered; recorded in a dataset's meta/sim.json, which `eval` follows."""
+
+    full = "full"  # the scene's own settings (LIBERO: 4x multisampling, a reflective floor)
+    fast = "fast"  # no multisampling, no reflections: ~2.5x faster LIBERO steps on llvmpipe, other images
+
+
 class Perturbation(StrEnum):
     lighting = "lighting"  # the scene's lights dimmed and tinted
     noise = "noise"  # Gaussian sensor noise

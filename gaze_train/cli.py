@@ -20,6 +20,7 @@ from gaze_train.choices import (
     KLHeads,
     LanguageEncoder,
     Perturbation,
+    RenderQuality,
 )
 from gaze_train.config import FitConfig, PolicyConfig
 
@@ -355,6 +356,10 @@ def eval_(
     ] = None,
     max_steps: Annotated[int | None, typer.Option(help="Step limit (scene default).")] = None,
     size: Annotated[int | None, typer.Option(help="Image size (the training dataset's).")] = None,
+    render_quality: Annotated[
+        RenderQuality | None,
+        typer.Option(help="full or fast (the training dataset's; another one than it is refused)."),
+    ] = None,
     missing_view: Annotated[
         str | None,
         typer.Option(help="Blank this camera (scene name, e.g. robot0_eye_in_hand, or dataset key)."),
@@ -403,6 +408,7 @@ def eval_(
         workers=workers,
         seed=seed,
         size=size,
+        render_quality=render_quality,
         max_steps=max_steps,
         missing_view=missing_view,
         paraphrase=paraphrase,
@@ -466,6 +472,13 @@ def sim_record(
     workers: Annotated[
         int, typer.Option(help="Processes running the expert, each with its own renderer (1).")
     ] = 1,
+    render_quality: Annotated[
+        RenderQuality,
+        typer.Option(
+            help="full: the scene's own rendering; fast: no multisampling or reflections (~2.5x faster "
+            "on CPU, other images; kept in meta/sim.json, and eval renders the same way)."
+        ),
+    ] = RenderQuality.full,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
 ) -> None:
     """Record scripted-expert demonstrations (successful ones only) as a LeRobot v3.0 dataset.
@@ -488,6 +501,7 @@ def sim_record(
         control_freq=control_freq,
         progress=progress,
         workers=workers,
+        quality=render_quality,
     )
     rate = summary.kept / summary.attempts
     typer.echo(

@@ -33,7 +33,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from gaze_common.io import write_text_atomic
-from gaze_train.choices import EvalPolicy, Perturbation, choose
+from gaze_train.choices import EvalPolicy, Perturbation, RenderQuality, choose
 from gaze_train.errors import ConfigError
 from gaze_train.sim.record import SIM_META, episode_task, read_sim_meta, recorded_actions
 
@@ -60,6 +60,7 @@ class EvalSettings:
     workers: int = 1
     seed: int | None = None
     size: int | None = None  # image size [default: the training dataset's, else 128]
+    render_quality: RenderQuality | None = None  # [default: the training dataset's, else full]
     cameras: dict[str, str] | None = None  # dataset key -> scene camera
     control_freq: int = 20
     max_steps: int | None = None
@@ -75,6 +76,8 @@ class EvalSettings:
         self.policy = choose(EvalPolicy, self.policy, "--policy")
         if self.perturb is not None:
             self.perturb = choose(Perturbation, self.perturb, "--perturb")
+        if self.render_quality is not None:
+            self.render_quality = choose(RenderQuality, self.render_quality, "--render-quality")
 
     @property
     def checkpoint_dir(self) -> str:
@@ -158,10 +161,19 @@ def training_dataset(s: EvalSettings) -> str | None:
 
 
 def scene_defaults(s: EvalSettings) -> EvalSettings:
-    """Image size, cameras and control rate of the dataset the policy learned from (when it was recorded here)."""
+    """Image size, render quality, cameras and control rate of the dataset the policy learned from (when it
+    was recorded here). A trained policy is never shown images rendered another way than its dataset's."""
     dataset = training_dataset(s)
     recorded_here = dataset is not None and (Path(dataset) / "meta" / SIM_META).is_file()
     meta = read_sim_meta(dataset) if dataset is not None and recorded_here else {}
+    recorded_quality = RenderQuality(meta.get("render_quality", RenderQuality.full))  # older datasets: full
+    if s.render_quality is None:
+        s.render_quality = recorded_quality
+    elif recorded_here and s.policy == "checkpoint" and s.render_quality != recorded_quality:
+        raise ConfigError(
+            f"--render-quality {s.render_quality}: the policy's dataset {dataset} was recorded with "
+            f"{recorded_quality} rendering ({dataset}/meta/{SIM_META}); leave --render-quality out"
+        )
     if s.size is None:
         s.size = int(meta.get("size", DEFAULT_SIZE))
     if s.cameras is None and meta.get("cameras"):
@@ -244,6 +256,7 @@ class Worker:
                 self.s.control_freq,
                 self.s.max_steps,
                 render,
+                quality=self.s.render_quality or RenderQuality.full,
             )
         return self.envs[task]
 

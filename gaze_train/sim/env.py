@@ -25,6 +25,7 @@ from dataclasses import dataclass, field  # noqa: E402
 import numpy as np  # noqa: E402
 
 from gaze_common.io import write_text_atomic  # noqa: E402
+from gaze_train.choices import RenderQuality, choose  # noqa: E402
 from gaze_train.errors import SimError  # noqa: E402
 
 # dataset key -> robosuite camera, following lerobot's LIBERO datasets (agentview + wrist)
@@ -71,6 +72,24 @@ def resolve_task(name: str, seed: int = 0) -> TaskSpec:
     )
 
 
+def fast_rendering(sim) -> None:
+    """Render `sim`'s offscreen cameras without multisampling or reflections (`RenderQuality.fast`).
+
+    On a CPU rasteriser (Mesa llvmpipe) a LIBERO camera image costs about as much at 64 px as at 128 px:
+    the time goes to 4x multisampling and to drawing the scene twice for the reflective floor, not to
+    pixels. MuJoCo sizes the multisample buffers when a render context is made, and robosuite made one
+    with the scene, so that context is made again here (as robosuite does when the image size grows).
+    """
+    import mujoco
+
+    context = sim._render_context_offscreen
+    sim.model._model.vis.quality.offsamples = 0
+    context.gl_ctx.make_current()
+    context.con.free()
+    context._set_mujoco_context_and_buffers()
+    context.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+
+
 def axis_angle(quat_xyzw: np.ndarray) -> np.ndarray:
     """Axis-angle (3) of a unit quaternion in robosuite's (x, y, z, w) order."""
     q = np.asarray(quat_xyzw, np.float64)
@@ -91,6 +110,8 @@ class SimEnv:
         control_freq: policy steps per second.
         max_steps: episode limit.
         render: False skips images (replay, physics-only benchmarks).
+        quality: how the cameras render (`RenderQuality`); `fast` gives other images than `full`, so a
+            policy is evaluated with the quality its dataset was recorded with.
     """
 
     def __init__(
@@ -102,12 +123,16 @@ class SimEnv:
         max_steps: int = 300,
         render: bool = True,
         seed: int = 0,
+        quality: str = RenderQuality.full,
     ):
         self.task = task
+        self.quality = choose(RenderQuality, quality, "render quality")
         self.spec = self._resolve(seed)
         self.cameras = dict(cameras or DEFAULT_CAMERAS)
         self.size, self.control_freq, self.max_steps, self.render = size, control_freq, max_steps, render
         self.env = self._build()
+        if self.render and self.quality == RenderQuality.fast:
+            fast_rendering(self.sim)
         self.steps = 0
         self.obs: dict = {}
 
@@ -359,6 +384,7 @@ class LiberoEnv(SimEnv):
         render: bool = True,
         seed: int = 0,
         scenes: str = "benchmark",
+        quality: str = RenderQuality.full,
     ):
         if scenes not in ("benchmark", "sampled"):
             raise SimError(f"scenes={scenes!r}: expected benchmark or sampled")
@@ -374,7 +400,7 @@ class LiberoEnv(SimEnv):
         self.lib_task = suite.get_task(self.task_index)
         self.init_states = suite.get_task_init_states(self.task_index)
         super().__init__(
-            task, cameras, size, control_freq, max_steps or LIBERO_SUITES[suite_name], render, seed
+            task, cameras, size, control_freq, max_steps or LIBERO_SUITES[suite_name], render, seed, quality
         )
         # Fixtures (cabinet, stove...) are placed by editing the compiled model's body poses, and objects
         # on a fixture's region are placed from its site positions: a soft reset would place them relative
@@ -464,9 +490,10 @@ def make_env(
     render: bool = True,
     seed: int = 0,
     scenes: str = "benchmark",
+    quality: str = RenderQuality.full,
 ) -> SimEnv:
     """The scene for a task name: robosuite tasks, or `<libero suite>:<id>` (`scenes`: see LiberoEnv;
-    robosuite scenes follow the seed alone)."""
+    robosuite scenes follow the seed alone; `quality`: see SimEnv)."""
     if task.startswith("libero"):
-        return LiberoEnv(task, cameras, size, control_freq, max_steps, render, seed, scenes)
-    return SimEnv(task, cameras, size, control_freq, max_steps or 300, render, seed)
+        return LiberoEnv(task, cameras, size, control_freq, max_steps, render, seed, scenes, quality)
+    return SimEnv(task, cameras, size, control_freq, max_steps or 300, render, seed, quality)

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from gaze_train.choices import RenderQuality, choose
 from gaze_train.errors import SimError
 
 SIM_META = "sim.json"
@@ -70,6 +71,7 @@ class RecordSettings:
     size: int
     max_steps: int
     control_freq: int
+    quality: str = RenderQuality.full
 
 
 class _Recorder:
@@ -85,7 +87,9 @@ class _Recorder:
 
             s = self.s
             # LIBERO: fresh placements from the task's regions, never the benchmark's init states
-            self.envs[task] = make_env(task, s.cameras, s.size, s.control_freq, s.max_steps, scenes="sampled")
+            self.envs[task] = make_env(
+                task, s.cameras, s.size, s.control_freq, s.max_steps, scenes="sampled", quality=s.quality
+            )
         return self.envs[task]
 
     def run(self, job: dict) -> dict:
@@ -173,12 +177,14 @@ def record(
     control_freq: int = 20,
     progress: bool = True,
     workers: int = 1,
+    quality: str = RenderQuality.full,
 ) -> RecordSummary:
     """`episodes` successful demonstrations per task (`task` may name a LIBERO suite or a list).
 
     Attempts of a task use seeds seed, seed + 1, ...; each task keeps its first `episodes` successful
     seeds, so the dataset is the same for any number of `workers` (spawned processes, each with its own
-    renderer and one scene per task). Episodes are written in rounds, task by task.
+    renderer and one scene per task). Episodes are written in rounds, task by task. `quality` (how the
+    cameras render) is kept in meta/sim.json, and `eval` renders a policy's scenes the same way.
     """
     import time
 
@@ -199,7 +205,9 @@ def record(
 
     for t in tasks:  # refuse tasks without an expert before a scene is built or anything written
         check_expert(t)
-    settings = RecordSettings(cameras, size, max_steps, control_freq)
+    settings = RecordSettings(
+        cameras, size, max_steps, control_freq, choose(RenderQuality, quality, "quality")
+    )
     tmp = out.with_name(out.name + ".partial")
     if tmp.exists():
         shutil.rmtree(tmp)
@@ -290,6 +298,7 @@ def record(
         "tasks": tasks,
         "cameras": first["cameras"],
         "size": size,
+        "render_quality": settings.quality,
         "control_freq": control_freq,
         "max_steps": max_steps,
         # LIBERO: every episode's scene was sampled from its task's regions (init_state per episode);

@@ -128,14 +128,15 @@ def test_split_check_finds_benchmark_scenes_in_training_data():
 
 @pytest.fixture(scope="module")
 def spatial_demo(libero_config, tmp_path_factory):
-    """A scripted LIBERO-Spatial task-1 demonstration at 64 px, in a sampled scene."""
+    """A scripted LIBERO-Spatial task-1 demonstration at 64 px, in a sampled scene, rendered fast (what
+    `make libero` records on CPU)."""
     from typer.testing import CliRunner
 
     from gaze_train.cli import app
 
     out = tmp_path_factory.mktemp("libero") / "spatial1"
     args = ["sim", "record", "--task", "libero_spatial:1", "--episodes", "1", "--out", str(out)]
-    result = CliRunner().invoke(app, args + ["--size", "64", "--no-progress"])
+    result = CliRunner().invoke(app, args + ["--size", "64", "--render-quality", "fast", "--no-progress"])
     assert result.exit_code == 0, result.stdout + result.stderr
     assert "Svt[info]" not in result.stdout + result.stderr
     assert "using task orders" not in result.stdout  # hf-libero's print on building a suite
@@ -150,7 +151,7 @@ def test_libero_spatial_demonstration_records_and_replays(spatial_demo):
     from gaze_train.sim.env import benchmark_init_states, same_scene
 
     meta = json.loads((spatial_demo / "meta" / "sim.json").read_text())
-    assert meta["scenes"] == "sampled" and len(meta["episodes"]) == 1
+    assert meta["scenes"] == "sampled" and len(meta["episodes"]) == 1 and meta["render_quality"] == "fast"
     bench = benchmark_init_states("libero_spatial:1")
     for e in meta["episodes"]:
         assert e["instruction"] == "pick up the black bowl next to the ramekin and place it on the plate"
@@ -190,3 +191,9 @@ def test_libero_record_fit_eval_on_benchmark_scenes(spatial_demo, tmp_path):
         "overlapping": [],
     }
     assert saved["episodes"][0]["steps"] == 3 and saved["settings"]["size"] == 64
+    assert saved["settings"]["render_quality"] == "fast"  # the dataset's, without being asked
+    # images rendered another way than the training data's are refused, naming the dataset's quality
+    refused = CliRunner().invoke(app, args + ["--render-quality", "full", "--no-progress"])
+    assert refused.exit_code != 0
+    text = refused.stdout + refused.stderr
+    assert "recorded with fast rendering" in text and "Traceback" not in text

@@ -65,6 +65,28 @@ def test_wrist_camera_moves_with_the_hand(lift_env):
     assert np.allclose(a0, lift_env.calibration(AGENT)[1])  # agentview is static
 
 
+def test_fast_rendering_drops_multisampling_and_keeps_the_scene(lift_env):
+    """`fast` remakes the render context without multisampling (the context MuJoCo actually uses, not
+    only the model's setting) and turns reflections off; the scene and its layout stay the same."""
+    import mujoco
+
+    from gaze_train.sim.env import SimEnv
+
+    full_ctx = lift_env.sim._render_context_offscreen
+    assert full_ctx.con.offSamples > 0 and full_ctx.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] == 1
+    full = lift_env.reset(3)[AGENT].astype(float)
+    fast_env = SimEnv("lift", size=96, quality="fast")
+    try:
+        ctx = fast_env.sim._render_context_offscreen
+        assert ctx.con.offSamples == 0 and ctx.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] == 0
+        fast = fast_env.reset(3)[AGENT].astype(float)
+    finally:
+        fast_env.close()
+    difference = np.abs(full - fast)
+    assert difference.max() > 0  # other images: this is why eval follows the dataset's quality
+    assert difference.mean() < 8  # the same scene from the same camera, edges aside
+
+
 def test_tasks_and_language():
     from gaze_train.sim.env import resolve_task
 
