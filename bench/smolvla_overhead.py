@@ -1,9 +1,10 @@
 """Cost of the gaze term on lerobot's SmolVLA: training step with lambda > 0 / lambda = 0, and memory.
 
-One process, one model, the two arms alternated step by step (so contention hits both alike). The lambda
-> 0 arm captures S at `--layer`, computes the lean trainer's KL and backpropagates loss + 0.1 * KL; the
-lambda = 0 arm is SmolVLA's own forward and backward. Memory: peak CUDA allocation per arm on a GPU; on
-CPU the bytes autograd saves for backward per step (activation memory, the part the KL can add to).
+One process, one model, the two arms alternated step by step, which one goes first swapping every round
+(so contention and allocator state hit both alike). The lambda > 0 arm captures S at `--layer`, computes
+the lean trainer's KL and backpropagates loss + 0.1 * KL; the lambda = 0 arm is SmolVLA's own forward
+and backward. Memory: peak CUDA allocation per arm on a GPU; on CPU the bytes autograd saves for backward
+per step (activation memory, the part the KL can add to).
 
     python bench/smolvla_overhead.py                     # tiny random SmolVLM, CPU
     python bench/smolvla_overhead.py --vlm DIR --device cuda --bf16 --batch 8
@@ -103,8 +104,8 @@ def main() -> None:
         step(0.0), step(0.1)
     times: dict[float, list[float]] = {0.0: [], 0.1: []}
     memory: dict[float, int] = {0.0: 0, 0.1: 0}
-    for _ in range(args.steps):
-        for lam in (0.0, 0.1):
+    for k in range(args.steps):
+        for lam in (0.0, 0.1) if k % 2 == 0 else (0.1, 0.0):  # neither arm always runs first
             dt, mem = step(lam)
             times[lam].append(dt)
             memory[lam] = max(memory[lam], mem)

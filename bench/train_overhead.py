@@ -12,8 +12,10 @@
    a real clip needs is left out, so the real online cost is higher still.
 
 The policy is the default `PolicyConfig` (dim 128, depth 4, 8 px patches) on the sidecar's token grid
-(`make demo` annotates an 8 x 8 grid). The arms take turns in blocks whose order rotates and reverses,
-so drifting CPU clocks affect all of them alike.
+(`make demo` annotates an 8 x 8 grid). The two sidecar arms take turns in blocks whose order alternates,
+so drifting CPU clocks affect both alike. The online arm is timed after them, on its own: one of its
+steps runs the full GLC on 32 clips (minutes on CPU, several GB of activations). Interleaved with it,
+the two sidecar arms once differed by 33 % (342 vs 455 ms); timed apart, by 3 %.
 """
 
 from __future__ import annotations
@@ -58,7 +60,7 @@ def main() -> None:
     ap.add_argument("--blocks", type=int, default=6)
     ap.add_argument("--items", type=int, default=150, help="items per loader block")
     ap.add_argument("--glc", choices=["full", "small"], default="full", help="GLC network of the online arm")
-    ap.add_argument("--online-steps", type=int, default=1, help="timed online-GLC steps per block")
+    ap.add_argument("--online-steps", type=int, default=2, help="timed online-GLC steps (after 1 warm-up)")
     args = ap.parse_args()
     torch.set_num_threads(max(1, os.cpu_count() or 1))
     gaze = args.gaze or str(Path(args.dataset) / "gaze" / "kinematic")
@@ -136,15 +138,14 @@ def main() -> None:
         update(batch, 0.1)
 
     no_gaze = [{k: v for k, v in b.items() if k not in ("gaze", "gaze_valid")} for b in batches]
-    settings = [
-        ("none", lambda k: update(no_gaze[k % 4], 0.0), args.steps),
-        ("lambda", lambda k: update(batches[k % 4], 0.1), args.steps),
-        ("online", online, args.online_steps),
+    arms = [
+        ("none", lambda k: update(no_gaze[k % 4], 0.0)),
+        ("lambda", lambda k: update(batches[k % 4], 0.1)),
     ]
     for block in range(args.blocks):
-        order = settings[block % 3 :] + settings[: block % 3]  # rotate who goes first ...
-        for name, fn, steps in order if block % 2 == 0 else order[::-1]:  # ... and reverse every other block
-            step[name].append(timed(name, fn, steps))
+        for name, fn in arms if block % 2 == 0 else arms[::-1]:  # who goes first alternates
+            step[name].append(timed(name, fn, args.steps))
+    step["online"].append(timed("online", online, args.online_steps))
     t0, t1, t_online = (float(np.median(step[k])) for k in ("none", "lambda", "online"))
 
     rates = {"with": [], "without": []}
