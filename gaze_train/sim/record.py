@@ -73,6 +73,9 @@ class RecordSettings:
     control_freq: int
     quality: str = RenderQuality.full
 
+    def __post_init__(self) -> None:  # a bad quality fails here, before any scene is built in a worker
+        self.quality = choose(RenderQuality, self.quality, "quality")
+
 
 class _Recorder:
     """One process's scenes (one per task, built on first use) and the scripted expert that runs them."""
@@ -205,9 +208,7 @@ def record(
 
     for t in tasks:  # refuse tasks without an expert before a scene is built or anything written
         check_expert(t)
-    settings = RecordSettings(
-        cameras, size, max_steps, control_freq, choose(RenderQuality, quality, "quality")
-    )
+    settings = RecordSettings(cameras, size, max_steps, control_freq, quality)
     tmp = out.with_name(out.name + ".partial")
     if tmp.exists():
         shutil.rmtree(tmp)
