@@ -358,7 +358,7 @@ def eval_(
     size: Annotated[int | None, typer.Option(help="Image size (the training dataset's).")] = None,
     render_quality: Annotated[
         RenderQuality | None,
-        typer.Option(help="full or fast (the training dataset's; another one than it is refused)."),
+        typer.Option(help="full or fast (the training dataset's; a trained policy is refused any other)."),
     ] = None,
     missing_view: Annotated[
         str | None,
