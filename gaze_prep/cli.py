@@ -191,7 +191,7 @@ def validate(
     ] = None,
 ) -> None:
     """Check a sidecar against the spec (data_specs/gaze-sidecar.md) and optionally its dataset."""
-    from gaze_prep.sidecar import validate as validate_sidecar
+    from gaze_prep.sidecar_validate import validate as validate_sidecar
 
     fingerprint = None
     if dataset is not None:

@@ -33,3 +33,8 @@ class SourceConfigError(GazePrepError):
 
 class SidecarError(GazePrepError):
     """A sidecar is missing, incomplete, invalid, or does not belong to the dataset it is used with."""
+
+
+class SidecarMismatchError(SidecarError):
+    """A sound sidecar that does not fit the dataset or the policy it is used with
+    (`GazeSidecar.check_fits`); `gaze_train.errors.GazeMismatchError` is this class."""

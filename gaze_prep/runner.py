@@ -25,8 +25,10 @@ from gaze_prep.executors import ExecutorKind, check_executor_options, make_execu
 from gaze_prep.lifetime import mark_main_process
 from gaze_prep.output import output_errors, output_lock
 from gaze_prep.plan import Job
-from gaze_prep.sidecar import MANIFEST, WORK, error_path, staged_path, validate
+from gaze_prep.sidecar import MANIFEST, WORK
 from gaze_prep.sidecar_layout import SLURM_LOGS, clear_output, discard_work, open_output, start_job
+from gaze_prep.sidecar_validate import validate
+from gaze_prep.sidecar_write import error_path, staged_path
 from gaze_prep.steps import (
     AnnotateShard,
     ConsolidateStep,

@@ -1,21 +1,17 @@
-"""The gaze sidecar on disk: staging of finished episodes, consolidation, validation and the reader.
+"""The gaze sidecar on disk, read: the format's constants, the reader and its checks.
 
-`data_specs/gaze-sidecar.md` is the contract; this module implements it. While a job runs, every
-finished episode is staged as one file under `.work/episodes/` (written to a temporary name and renamed,
-so a killed process leaves whole episodes or nothing). Episodes of different lengths do not line up
-with Zarr chunks, so workers never write the Zarr arrays: a single consolidation step streams the staged
-episodes into `gaze.zarr` chunk by chunk, writes the Parquet tables and, last, `manifest.json`.
+`data_specs/gaze-sidecar.md` is the contract. This module is all a trainer needs (`gaze_train`, the
+lerobot plugin): `GazeSidecar` opens a complete sidecar, returns rows by global dataset `index`, and
+`GazeSidecar.check_fits` is the one answer to "does this sidecar fit this policy and this dataset?".
+Writing lives in `sidecar_write` (staging of finished episodes, consolidation), the full spec check of
+`gaze-prep validate` in `sidecar_validate`; neither is imported here.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-import math
-import os
-import shutil
-from dataclasses import dataclass
-from importlib import resources
+from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -23,12 +19,13 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from gaze_common.io import atomic_path, write_text_atomic
-from gaze_prep.errors import SidecarError
+from gaze_prep.errors import SidecarError, SidecarMismatchError
 from gaze_prep.lerobot_io import fingerprint_digest
 
 if TYPE_CHECKING:
     import zarr
+
+    from gaze_prep.lerobot_io import LeRobotReader
 
 SPEC_VERSION = "1.2"
 MANIFEST = "manifest.json"
@@ -39,257 +36,7 @@ WORK = ".work"
 ROWS_PER_CHUNK = 4096
 
 
-# --------------------------------------------------------------------------------------------- staging
-@dataclass
-class EpisodeResult:
-    """Everything the sidecar stores for one episode, cameras on axis 1."""
-
-    patches: np.ndarray  # [n, C, P*P] float32
-    valid: np.ndarray  # [n, C] bool
-    peaks: np.ndarray  # [n, C, 2] float32 (x, y) in [0, 1], NaN where not valid
-    entropy: np.ndarray  # [n, C] float32, nats
-    heatmaps: np.ndarray | None = None  # [n, C, S, S] float16
-
-    def save(self, path: Path) -> None:
-        """Atomic: the file appears complete under its final name or not at all."""
-        # Any: numpy's stub would read the ** as possibly filling savez's allow_pickle flag.
-        arrays: dict[str, Any] = {
-            "patches": self.patches,
-            "valid": self.valid,
-            "peaks": self.peaks,
-            "entropy": self.entropy,
-        }
-        if self.heatmaps is not None:
-            arrays["heatmaps"] = self.heatmaps
-        with atomic_path(path) as tmp, open(tmp, "wb") as f:
-            np.savez(f, **arrays)
-            f.flush()
-            os.fsync(f.fileno())
-
-    @classmethod
-    def load(cls, path: Path) -> EpisodeResult:
-        with np.load(path, allow_pickle=False) as z:
-            return cls(
-                z["patches"],
-                z["valid"],
-                z["peaks"],
-                z["entropy"],
-                z["heatmaps"] if "heatmaps" in z.files else None,
-            )
-
-
-def staged_path(out: Path, episode_index: int) -> Path:
-    return out / WORK / "episodes" / f"episode-{episode_index:06d}.npz"
-
-
-def error_path(out: Path, episode_index: int) -> Path:
-    return out / WORK / "episodes" / f"episode-{episode_index:06d}.error.txt"
-
-
-# ----------------------------------------------------------------------------------------- consolidate
-def consolidate(
-    out: Path, manifest: dict[str, Any], uniform_rows: np.ndarray, episodes: list[dict[str, Any]]
-) -> dict[str, Any]:
-    """Turn the staged episodes of `out/.work` into a complete sidecar in `out`; returns the manifest
-    written, which adds the arrays' `checksums` to the one given.
-
-    Args:
-        manifest: the manifest to publish (`sidecar_layout.published_manifest`); its `cameras`,
-            `patches`, `heatmaps` and `dataset` describe the arrays.
-        uniform_rows: `[C, P*P]` fallback rows for frames without gaze (per-camera uniform over the
-            tokens that see the frame).
-        episodes: every dataset episode as `{index, length, from_index, to_index, selected}`.
-    """
-    import zarr
-
-    cams = [c["key"] for c in manifest["cameras"]]
-    n_cams, n_tokens = uniform_rows.shape
-    total = manifest["dataset"]["total_frames"]
-    heat_size = (manifest["heatmaps"] or {}).get("size")
-    work = out / WORK
-    staged_zarr = work / ZARR
-    if staged_zarr.exists():
-        shutil.rmtree(staged_zarr)
-    group = zarr.open_group(str(staged_zarr), mode="w", zarr_format=3)
-    rows = min(ROWS_PER_CHUNK, max(total, 1))
-    patches = group.create_array(
-        "patches", shape=(total, n_cams, n_tokens), chunks=(rows, n_cams, n_tokens), dtype="float32"
-    )
-    valid = group.create_array("valid", shape=(total, n_cams), chunks=(rows, n_cams), dtype="bool")
-    heat = None
-    if heat_size:
-        heat = group.create_array(
-            "heatmaps",
-            shape=(total, n_cams, heat_size, heat_size),
-            chunks=(min(rows, 1024), n_cams, heat_size, heat_size),
-            dtype="float16",
-        )
-
-    _check_tiling(out, episodes, total)
-    frame_schema = _frames_schema(cams)
-    staged_frames = work / FRAMES
-    writer = pq.ParquetWriter(staged_frames, frame_schema)
-    episode_rows = []
-    buffer = _ChunkBuffer(patches, valid, heat, uniform_rows, heat_size)
-    for ep in sorted(episodes, key=lambda e: e["from_index"]):
-        n = ep["length"]
-        result, status, error = None, "not_selected", ""
-        if ep["selected"]:
-            if staged_path(out, ep["index"]).exists():
-                result, status = EpisodeResult.load(staged_path(out, ep["index"])), "ok"
-            elif error_path(out, ep["index"]).exists():
-                status, error = "failed", error_path(out, ep["index"]).read_text().strip()
-            else:
-                raise SidecarError(
-                    f"{out}: episode {ep['index']} was neither staged nor failed; rerun annotate"
-                )
-        if result is None:
-            result = EpisodeResult(
-                np.broadcast_to(uniform_rows, (n, n_cams, n_tokens)),
-                np.zeros((n, n_cams), bool),
-                np.full((n, n_cams, 2), np.nan, np.float32),
-                np.full((n, n_cams), math.log(n_tokens), np.float32),
-                None,
-            )
-        buffer.put(ep["from_index"], result)
-        columns: dict[str, Any] = {
-            "index": np.arange(ep["from_index"], ep["to_index"], dtype=np.int64),
-            "episode_index": np.full(n, ep["index"], np.int64),
-            "frame_index": np.arange(n, dtype=np.int64),
-        }
-        for c, key in enumerate(cams):
-            columns[f"{key}.peak_x"] = result.peaks[:, c, 0].astype(np.float32)
-            columns[f"{key}.peak_y"] = result.peaks[:, c, 1].astype(np.float32)
-            columns[f"{key}.entropy"] = result.entropy[:, c].astype(np.float32)
-        writer.write_table(pa.table(columns, schema=frame_schema))  # one row group per episode
-        episode_rows.append(
-            {
-                "episode_index": ep["index"],
-                "length": n,
-                "from_index": ep["from_index"],
-                "to_index": ep["to_index"],
-                "status": status,
-                "error": error,
-                **{
-                    f"{key}.valid_fraction": float(result.valid[:, c].mean()) if n else 0.0
-                    for c, key in enumerate(cams)
-                },
-            }
-        )
-    buffer.flush()
-    writer.close()
-    manifest = {**manifest, "checksums": buffer.digests.as_dict()}
-    episode_table = pa.Table.from_pylist(sorted(episode_rows, key=lambda r: r["episode_index"]))
-    pq.write_table(episode_table, work / EPISODES)
-
-    # Publish: the old manifest goes first, the new one last, so a reader never sees a mixed state.
-    # The parts were staged whole under .work/ (not as temporary siblings via atomic_path): a killed
-    # consolidation leaves them there, where the rerun replaces them, and nothing stray in the sidecar.
-    (out / MANIFEST).unlink(missing_ok=True)
-    if (out / ZARR).exists():
-        shutil.rmtree(out / ZARR)
-    os.replace(staged_zarr, out / ZARR)
-    os.replace(staged_frames, out / FRAMES)
-    os.replace(work / EPISODES, out / EPISODES)
-    write_text_atomic(out / MANIFEST, json.dumps(manifest, indent=2) + "\n")
-    shutil.rmtree(work)
-    return manifest
-
-
-class _ChunkBuffer:
-    """Collects episode rows and writes the Zarr arrays one whole chunk at a time (no read-modify-write)."""
-
-    def __init__(
-        self,
-        patches: zarr.Array,
-        valid: zarr.Array,
-        heat: zarr.Array | None,
-        uniform_rows: np.ndarray,
-        heat_size: int | None,
-    ):
-        self.patches, self.valid, self.heat = patches, valid, heat
-        self.digests = ArrayDigests(["patches", "valid"] + (["heatmaps"] if heat is not None else []))
-        self.uniform_rows = uniform_rows
-        self.heat_fill = 1.0 / heat_size**2 if heat_size else 0.0  # a uniform stored heatmap
-        self.rows = patches.chunks[0]
-        self.start = 0
-        self._reset()
-
-    def _reset(self) -> None:
-        n = min(self.rows, self.patches.shape[0] - self.start)
-        self.p = np.empty((n, *self.patches.shape[1:]), np.float32)
-        self.v = np.zeros((n, self.valid.shape[1]), bool)
-        if self.heat is not None:
-            self.h = np.full((n, *self.heat.shape[1:]), self.heat_fill, np.float16)
-
-    def put(self, from_index: int, result: EpisodeResult) -> None:
-        offset = 0
-        n = len(result.patches)
-        while offset < n:
-            at = from_index + offset - self.start
-            take = min(n - offset, len(self.p) - at)
-            self.p[at : at + take] = result.patches[offset : offset + take]
-            self.v[at : at + take] = result.valid[offset : offset + take]
-            if self.heat is not None and result.heatmaps is not None:
-                self.h[at : at + take] = result.heatmaps[offset : offset + take]
-            offset += take
-            if at + take == len(self.p):
-                self.flush()
-
-    def flush(self) -> None:
-        if len(self.p) == 0:
-            return
-        end = self.start + len(self.p)
-        self.patches[self.start : end] = self.p
-        self.valid[self.start : end] = self.v
-        self.digests.update("patches", self.p)
-        self.digests.update("valid", self.v)
-        if self.heat is not None:
-            self.heat[self.start : end] = self.h
-            self.digests.update("heatmaps", self.h)
-        self.start = end
-        self._reset()
-
-
-def _check_tiling(out: Path, episodes: list[dict[str, Any]], total: int) -> None:
-    """The episodes must cover the rows 0..total-1 exactly, in order: a gap or an overlap (from metadata
-    that disagrees with itself) would leave rows unwritten or overrun the arrays."""
-    at = 0
-    for ep in sorted(episodes, key=lambda e: e["from_index"]):
-        if ep["from_index"] != at or ep["to_index"] - ep["from_index"] != ep["length"]:
-            raise SidecarError(
-                f"{out}: episode {ep['index']} spans rows {ep['from_index']}..{ep['to_index']} (length "
-                f"{ep['length']}) where row {at} was expected next; the dataset's meta/episodes is "
-                "inconsistent; fix it and rerun annotate --overwrite"
-            )
-        at = ep["to_index"]
-    if at != total:
-        raise SidecarError(
-            f"{out}: the episodes hold {at} frames, the manifest says total_frames {total}; fix "
-            "total_frames in the dataset's meta/info.json and rerun annotate --overwrite"
-        )
-
-
-def _frames_schema(cams: list[str]) -> pa.Schema:
-    fields = [
-        pa.field("index", pa.int64()),
-        pa.field("episode_index", pa.int64()),
-        pa.field("frame_index", pa.int64()),
-    ]
-    for key in cams:
-        fields += [
-            pa.field(f"{key}.peak_x", pa.float32()),
-            pa.field(f"{key}.peak_y", pa.float32()),
-            pa.field(f"{key}.entropy", pa.float32()),
-        ]
-    return pa.schema(fields)
-
-
 # ---------------------------------------------------------------------------------------------- reader
-def manifest_schema() -> dict[str, Any]:
-    return json.loads(resources.files("gaze_prep").joinpath("schema/manifest.schema.json").read_text())
-
-
 class GazeSidecar:
     """A complete sidecar opened for reading.
 
@@ -442,7 +189,7 @@ class GazeSidecar:
         ]:
             if mine.get(field) != fingerprint.get(field):
                 detail = _first_difference(mine.get(field), fingerprint.get(field))
-                raise SidecarError(
+                raise SidecarMismatchError(
                     f"{self.path}: sidecar does not match the dataset: {what} differ ({detail}); it was "
                     "made for another dataset, or this one changed since annotation; annotate this "
                     "dataset (gaze-prep annotate --overwrite) or pass the sidecar of this dataset"
@@ -450,9 +197,51 @@ class GazeSidecar:
         # The digest covers the fields the writer recorded (a 1.0 digest has no ranges in it).
         body = {k: v for k, v in fingerprint.items() if k in mine and (recorded or k != "episode_ranges")}
         if mine.get("digest") != fingerprint_digest(body):
-            raise SidecarError(
+            raise SidecarMismatchError(
                 f"{self.path}: sidecar does not match the dataset (fingerprint digest differs)"
             )
+
+    def check_fits(
+        self,
+        dataset: LeRobotReader,
+        cameras: Sequence[str],
+        grid: int,
+        geometry: str,
+        frames: Sequence[tuple[int, int]] | None = None,
+        instead: str = "",
+    ) -> dict[str, float]:
+        """The one answer to "does this sidecar fit this policy and this dataset?", asked by every
+        trainer (`gaze-train fit`, `gaze-train overlap`, the lerobot plugin) before it reads a row.
+
+        Refuses, naming the sidecar and the dataset: a sidecar of another dataset (its fingerprint:
+        frames, episode ranges, cameras...), no gaze for one of the policy's `cameras` (dataset keys),
+        patches on another token grid or geometry than the policy's `grid` x `grid` `geometry` (with
+        the `gaze-prep annotate` command that makes the right ones; `instead`, when given, is the
+        trainer's own alternative, e.g. "or train with --grid 8"), a row that is not a distribution
+        (NaN, negative, not summing to 1: it would train NaN weights), and a camera without one valid
+        gaze frame in `frames` (`[from, to)` index ranges, default all: its KL would be a constant).
+        Returns each camera's valid fraction in `frames`."""
+        root = dataset.root
+        try:
+            self.check_dataset(dataset.fingerprint())
+        except SidecarMismatchError as exc:
+            raise SidecarMismatchError(f"{exc} (the dataset: {root})") from None
+        missing = [c for c in cameras if c not in self.cameras]
+        if missing:
+            raise SidecarMismatchError(
+                f"{self.path}: no gaze for camera(s) {', '.join(missing)} of the policy (the sidecar has "
+                f"{', '.join(self.cameras)}); annotate them: gaze-prep annotate {root} --cameras "
+                f"{','.join(cameras)} --overwrite"
+            )
+        if self.grid != grid or str(self.geometry) != str(geometry):
+            raise SidecarMismatchError(
+                f"{self.path}: gaze patches are {self.grid}x{self.grid} {self.geometry}, the policy "
+                f"tokenises each camera as {grid}x{grid} {geometry}; re-run gaze-prep annotate {root} "
+                f"--patch-grid {grid} --geometry {geometry} (with the same --source) --overwrite"
+                + (f", {instead}" if instead else "")
+            )
+        self.check_rows()
+        return self.check_has_valid(list(cameras), None if frames is None else list(frames))
 
     def rows(self, indices: np.ndarray | list[int] | slice) -> tuple[np.ndarray, np.ndarray]:
         """(patches `[k, C, P*P]`, valid `[k, C]`) for global dataset indices.
@@ -545,90 +334,6 @@ def _first_difference(a: Any, b: Any) -> str:
             if x != y:
                 return f"episode {i}: sidecar {x}, dataset {y}"
     return f"sidecar {a}, dataset {b}"
-
-
-def validate(path: str | Path, fingerprint: dict[str, Any] | None = None) -> list[str]:
-    """Every way the sidecar breaks the spec, as messages; empty when it is valid."""
-    import jsonschema
-
-    path = Path(path)
-    try:  # the schema first: it names a malformed field better than the reader can
-        manifest = json.loads((path / MANIFEST).read_text())
-        if str(manifest.get("spec_version", "")).split(".")[0] == SPEC_VERSION.split(".")[0]:
-            jsonschema.validate(manifest, manifest_schema())
-    except jsonschema.ValidationError as exc:
-        where = "/".join(map(str, exc.absolute_path)) or "(top level)"
-        return [f"manifest.json: {where}: {exc.message}"]
-    except (OSError, json.JSONDecodeError, AttributeError):
-        pass  # missing, not JSON or not an object: the reader below says which
-    try:
-        sidecar = GazeSidecar(path, cache_bytes=0)
-        return _validate_open(sidecar, fingerprint)
-    except SidecarError as exc:  # unreadable: nothing further can be checked
-        return [str(exc)]
-
-
-def _validate_open(sidecar: GazeSidecar, fingerprint: dict[str, Any] | None) -> list[str]:
-    problems = []
-    manifest = sidecar.manifest
-    total = len(sidecar)
-    bad_rows, first = 0, None
-    digests = ArrayDigests(["patches"])
-    for start in range(0, total, ROWS_PER_CHUNK):
-        block = sidecar.read("patches", slice(start, start + ROWS_PER_CHUNK))
-        digests.update("patches", block)
-        bad = not_distributions(block)
-        bad_rows += int(bad.sum())
-        if first is None and bad.any():
-            row, cam = np.argwhere(bad)[0]
-            first = (start + int(row), int(cam), block[row, cam])
-    if first is not None:
-        index, cam, row = first
-        episode, frame = sidecar.locate(index)
-        problems.append(
-            f"patches: row {index} (episode {episode} frame {frame}) camera "
-            f"{manifest['cameras'][cam]['key']} is not a distribution ({describe_row(row)}); "
-            f"{bad_rows} such rows"
-        )
-    frames = pq.read_table(sidecar.path / FRAMES, columns=["index", "episode_index", "frame_index"])
-    if frames.num_rows != total or not np.array_equal(frames["index"].to_numpy(), np.arange(total)):
-        problems.append(f"frames.parquet: index column is not 0..{total - 1} in order")
-    episodes = sidecar.episodes()
-    lengths = manifest["dataset"]["episode_lengths"]
-    if episodes.num_rows != len(lengths) or episodes["length"].to_pylist() != lengths:
-        problems.append("episodes.parquet: episodes or lengths disagree with the manifest")
-    statuses = set(episodes["status"].to_pylist()) - {"ok", "failed", "not_selected"}
-    if statuses:
-        problems.append(f"episodes.parquet: unknown status {sorted(statuses)}")
-    try:
-        sidecar.check_has_valid()
-    except SidecarError as exc:
-        problems.append(str(exc))
-    problems += _checksum_problems(sidecar, digests)
-    if fingerprint is not None:
-        try:
-            sidecar.check_dataset(fingerprint)
-        except SidecarError as exc:
-            problems.append(str(exc))
-    return problems
-
-
-def _checksum_problems(sidecar: GazeSidecar, digests: ArrayDigests) -> list[str]:
-    """Arrays whose content differs from the checksums the manifest recorded (rows reversed, cameras
-    swapped, values edited). A sidecar from before spec 1.2 records none and is not checked."""
-    recorded: dict[str, str] = sidecar.manifest.get("checksums") or {}
-    problems = []
-    for name, expected in recorded.items():
-        if name not in digests.hashes:
-            digests.hashes[name] = hashlib.sha256()
-            for start in range(0, len(sidecar), ROWS_PER_CHUNK):
-                digests.update(name, sidecar.read(name, slice(start, start + ROWS_PER_CHUNK)))
-        if digests.hexdigest(name) != expected:
-            problems.append(
-                f"{name}: content differs from the checksum in manifest.json (rows reordered, cameras "
-                "swapped or values changed since annotation); re-run gaze-prep annotate --overwrite"
-            )
-    return problems
 
 
 class ArrayDigests:

@@ -21,7 +21,8 @@ from gaze_prep import __version__
 from gaze_prep.errors import SidecarError
 from gaze_prep.lerobot_io import LeRobotReader
 from gaze_prep.settings import AnnotateSettings
-from gaze_prep.sidecar import EPISODES, FRAMES, MANIFEST, SPEC_VERSION, WORK, ZARR, error_path
+from gaze_prep.sidecar import EPISODES, FRAMES, MANIFEST, SPEC_VERSION, WORK, ZARR
+from gaze_prep.sidecar_write import error_path
 
 JOB_FILE = "job.json"
 SLURM_LOGS = ".slurm"  # job scripts, Slurm logs and datatrove stats of `--executor slurm`, kept

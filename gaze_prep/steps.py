@@ -20,8 +20,9 @@ from gaze_prep.errors import GazePrepError
 from gaze_prep.lerobot_io import LeRobotReader
 from gaze_prep.lifetime import die_with_parent
 from gaze_prep.patches import uniform_patches
-from gaze_prep.sidecar import WORK, consolidate, error_path, staged_path
+from gaze_prep.sidecar import WORK
 from gaze_prep.sidecar_layout import JobFile, discard_work, published_manifest
+from gaze_prep.sidecar_write import consolidate, error_path, staged_path
 from gaze_prep.sources import build_source
 from gaze_prep.sources.base import GazeSource
 

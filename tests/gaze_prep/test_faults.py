@@ -19,7 +19,8 @@ import pytest
 
 from gaze_prep.errors import SidecarError, SourceConfigError
 from gaze_prep.lerobot_io import LeRobotReader, fingerprint_digest
-from gaze_prep.sidecar import GazeSidecar, validate
+from gaze_prep.sidecar import GazeSidecar
+from gaze_prep.sidecar_validate import validate
 from gaze_prep.sources import build_source
 from tests.support.datasets import TINY_CAMERAS, TINY_LENGTHS
 from tests.support.prep import arrays, cli

@@ -13,7 +13,7 @@ import torch.nn.functional as F
 from gaze_prep.errors import SourceConfigError
 from gaze_prep.lerobot_io import LeRobotReader
 from gaze_prep.settings import GLCPrecision
-from gaze_prep.sidecar import validate
+from gaze_prep.sidecar_validate import validate
 from gaze_prep.sources.glc import GLC, GLCConfig, load_glc, save_glc
 from gaze_prep.sources.glc.checkpoint import config_from_state_dict, save_official_format
 from gaze_prep.sources.glc.dense import clip_plan, crop_geometry, crop_to_frame, dense_gaze, sample_step

@@ -9,7 +9,7 @@ import pytest
 
 from gaze_prep.errors import EpisodeError
 from gaze_prep.lerobot_io import LeRobotReader
-from gaze_prep.sidecar import validate
+from gaze_prep.sidecar_validate import validate
 from gaze_prep.sources import build_source
 from gaze_prep.sources.base import EpisodeContext
 from gaze_prep.sources.kinematic import gaze_targets, gripper_events, project

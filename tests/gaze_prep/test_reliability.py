@@ -15,7 +15,8 @@ import zarr
 
 from gaze_prep.errors import SidecarError, SourceConfigError
 from gaze_prep.lerobot_io import LeRobotReader
-from gaze_prep.sidecar import GazeSidecar, validate
+from gaze_prep.sidecar import GazeSidecar
+from gaze_prep.sidecar_validate import validate
 from gaze_prep.sources import build_source
 from gaze_prep.sources.base import EpisodeContext
 from gaze_prep.sources.kinematic import column

@@ -20,7 +20,8 @@ import zarr
 from safetensors.torch import load_file
 
 from gaze_prep.errors import SidecarError
-from gaze_prep.sidecar import GazeSidecar, validate
+from gaze_prep.sidecar import GazeSidecar
+from gaze_prep.sidecar_validate import validate
 from gaze_train.checkpoint import load_policy, resolve_checkpoint
 from gaze_train.errors import RunError
 from gaze_train.trainer import fit
