@@ -26,7 +26,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def leg(args, workers: int, videos: str) -> tuple[float, int]:
-    from gaze_train.evaluate import EvalSettings, evaluate
+    from gaze_train.evaluation.run import evaluate
+    from gaze_train.evaluation.settings import EvalSettings
 
     s = EvalSettings(
         suite=args.tasks,
@@ -42,7 +43,7 @@ def leg(args, workers: int, videos: str) -> tuple[float, int]:
     )
     start = time.perf_counter()
     result = evaluate(s, progress=False)
-    return time.perf_counter() - start, result["overall"]["episodes"]
+    return time.perf_counter() - start, result.overall.episodes
 
 
 def main() -> None:

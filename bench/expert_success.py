@@ -19,8 +19,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def main() -> None:
-    from gaze_train.sim.env import make_env
     from gaze_train.sim.experts import run_expert
+    from gaze_train.sim.scenes import make_env
 
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter

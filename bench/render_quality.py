@@ -27,7 +27,7 @@ stay_offline()
 
 def step_time(task: str, size: int, steps: int, quality: str | None) -> tuple[float, np.ndarray | None]:
     """Seconds per step (quality None: no cameras) and the last agentview frame."""
-    from gaze_train.sim.env import make_env
+    from gaze_train.sim.scenes import make_env
 
     env = make_env(task, size=size, render=quality is not None, quality=quality or "full")
     try:

@@ -87,7 +87,7 @@ def export(
     overwrite: Annotated[bool, typer.Option(help="Replace --out if it exists.")] = False,
 ) -> None:
     """Write a gaze_smolvla (gaze_pi0, gaze_pi05) checkpoint as its base lerobot type: stock lerobot loads it, no sidecar needed."""
-    from lerobot_policy_gaze.export import export_base
+    from gaze_train.export import export_base
 
     typer.echo(f"exported: {export_base(checkpoint, out, overwrite)}")
 
@@ -423,7 +423,11 @@ def eval_(
     LIBERO runs the benchmark's init states; scenes that the policy's training episodes started from
     (the training dataset's meta/sim.json) are refused unless --allow-overlap."""
     from gaze_train.errors import ConfigError
-    from gaze_train.evaluate import EvalSettings, evaluate, journal_path, parse_suite, write_result
+    from gaze_train.evaluation.journal import journal_path
+    from gaze_train.evaluation.markdown import write_result
+    from gaze_train.evaluation.run import evaluate
+    from gaze_train.evaluation.settings import EvalSettings
+    from gaze_train.sim.tasks import parse_suite
 
     if policy == "checkpoint" and target is None:
         raise ConfigError("give a run directory or checkpoint, or --policy scripted / replay")
@@ -436,7 +440,7 @@ def eval_(
         policy=policy,
         checkpoint=target,
         dataset=None if dataset is None else str(dataset),
-        tasks=parse_suite(suite) if suite else [],
+        tasks=[str(t) for t in parse_suite(suite)] if suite else [],
         episodes_per_task=episodes_per_task,
         workers=workers,
         seed=seed,
@@ -462,8 +466,8 @@ def eval_(
         journal.unlink(missing_ok=True)
     typer.echo(md_path.read_text())
     typer.echo(f"wrote {json_path} and {md_path}")
-    overall = result["overall"]
-    typer.echo(f"success rate: {overall['rate']:.1%} ({overall['successes']}/{overall['episodes']})")
+    overall = result.overall
+    typer.echo(f"success rate: {overall.rate:.1%} ({overall.successes}/{overall.episodes})")
 
 
 @app.command()

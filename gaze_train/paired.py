@@ -18,12 +18,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from itertools import combinations
-from typing import Any
 
 from gaze_train.errors import RunError
-from gaze_train.evaluate import wilson
-
-Episode = tuple[str, int]  # (task, seed)
+from gaze_train.evaluation.results import Episode, EvalResult
+from gaze_train.evaluation.stats import wilson
 
 
 @dataclass(frozen=True)
@@ -70,9 +68,9 @@ def paired_difference_ci(t: PairedTable, z: float = 1.96) -> tuple[float, float]
     return (max(-1.0, lower), min(1.0, upper))
 
 
-def outcomes(result: dict[str, Any]) -> dict[Episode, bool]:
+def outcomes(result: EvalResult) -> dict[Episode, bool]:
     """Success per (task, seed) episode of one evaluation result (`eval-KEY.json`)."""
-    return {(e["task"], int(e["seed"])): bool(e["success"]) for e in result["episodes"]}
+    return {e.episode: e.success for e in result.episodes}
 
 
 def pair(a: dict[Episode, bool], b: dict[Episode, bool], names: tuple[str, str]) -> PairedTable:
@@ -93,7 +91,7 @@ def pair(a: dict[Episode, bool], b: dict[Episode, bool], names: tuple[str, str])
     )
 
 
-def paired_markdown(columns: dict[str, dict[str, Any]]) -> str:
+def paired_markdown(columns: dict[str, EvalResult]) -> str:
     """A table of every pair of runs evaluated under one key: the 2x2 counts, the paired difference
     with its interval and the McNemar p-value. Refuses (RunError) runs with different episode lists."""
     if len(columns) < 2:

@@ -19,8 +19,10 @@ import numpy as np
 from gaze_common.io import read_jsonl, write_text_atomic
 from gaze_prep.render import patches_to_frame
 from gaze_train.errors import RunError
-from gaze_train.evaluate import markdown_table, split_note
+from gaze_train.evaluation.markdown import markdown_table, split_note
+from gaze_train.evaluation.results import EvalResult
 from gaze_train.paired import paired_markdown
+from gaze_train.sim.tasks import LiberoSuite
 
 
 def _pyplot():
@@ -152,8 +154,8 @@ def load_run(run: Path) -> dict[str, Any]:
         "config": cfg,
         "metrics": _read_jsonl(run / "metrics.jsonl"),
         "evals": {
-            result["key"]: result
-            for result in (json.loads(p.read_text()) for p in sorted((run / "eval").glob("eval-*.json")))
+            result.key: result
+            for result in (EvalResult.read(p) for p in sorted((run / "eval").glob("eval-*.json")))
         },
         "overlap": _overlaps(run, cfg),
     }
@@ -279,20 +281,21 @@ def write_report(runs: list[Path], out: Path) -> Path:
 
     keys = sorted({k for r in loaded for k in r["evals"]}, key=lambda k: (not k.endswith("-standard"), k))
     for key in keys:
-        columns = {r["name"]: r["evals"][key] for r in loaded if key in r["evals"]}
+        columns: dict[str, EvalResult] = {r["name"]: r["evals"][key] for r in loaded if key in r["evals"]}
         first = next(iter(columns.values()))
-        lines += [f"## Success per task: {first['suite']}, {first['protocol']}", "", markdown_table(columns)]
+        summaries = {name: c.summary for name, c in columns.items()}
+        lines += [f"## Success per task: {first.suite}, {first.protocol}", "", markdown_table(summaries)]
         lines += [split_note(columns)]
         paired = paired_markdown(columns)  # refuses runs evaluated on different episodes
         if paired:
-            lines += [f"### Paired comparison: {first['suite']}, {first['protocol']}", "", paired]
-        if first["suite"] == "libero_spatial" and first["protocol"] == "standard":
+            lines += [f"### Paired comparison: {first.suite}, {first.protocol}", "", paired]
+        if first.suite == LiberoSuite.spatial and first.protocol == "standard":
             lines += [paper_reference({n: r for n, r in zip(names, loaded, strict=True) if n in columns})]
-        tasks = sorted({t for c in columns.values() for t in c["tasks"]})
+        tasks = sorted({t for c in summaries.values() for t in c.tasks})
         fig, ax = plt.subplots(figsize=(2 + 1.2 * len(tasks) * len(columns) / 2, 3))
         width = 0.8 / len(columns)
-        for j, (name, res) in enumerate(columns.items()):
-            rates = [res["tasks"].get(t, {}).get("rate", 0.0) for t in tasks]
+        for j, (name, res) in enumerate(summaries.items()):
+            rates = [res.tasks[t].rate if t in res.tasks else 0.0 for t in tasks]
             ax.bar(np.arange(len(tasks)) + j * width, rates, width, label=name)
         ax.set_xticks(np.arange(len(tasks)) + 0.4 - width / 2, tasks, fontsize=7)
         ax.set_ylim(0, 1)
@@ -302,7 +305,7 @@ def write_report(runs: list[Path], out: Path) -> Path:
         png = f"success-{key}.png"
         fig.savefig(out / png, dpi=110)
         plt.close(fig)
-        lines += [f"![success {first['protocol']}]({png})", ""]
+        lines += [f"![success {first.protocol}]({png})", ""]
     path = out / "report.md"
     write_text_atomic(path, "\n".join(lines) + "\n")
     return path

@@ -1,7 +1,7 @@
 """Are evaluation scenes disjoint from the scenes a policy was trained on?
 
 A policy trained on datasets from `gaze-train sim record` has its training scenes in the dataset's
-`meta/sim.json`:
+`meta/sim.json` (`gaze_train.sim.meta.SimMeta`):
 - LIBERO: each episode's initial flattened MuJoCo state (`init_state`, sampled from the task's regions).
   Evaluation runs the benchmark's init states; a training episode whose initial state equals one of
   them (within `SCENE_TOLERANCE`) is the same scene. Recordings made before sampling (no `scenes`
@@ -12,64 +12,52 @@ A policy trained on datasets from `gaze-train sim record` has its training scene
 
 from __future__ import annotations
 
-from pathlib import Path
-from typing import Any
-
 import numpy as np
 
-from gaze_train.sim.record import SIM_META, episode_task, read_sim_meta
-
-
-def training_meta(dataset: str | Path | None) -> dict | None:
-    """The training dataset's `meta/sim.json`, or None when it was not recorded here."""
-    if dataset is None or not (Path(dataset) / "meta" / SIM_META).is_file():
-        return None
-    return read_sim_meta(dataset)
+from gaze_train.evaluation.results import EpisodeJob
+from gaze_train.sim.libero_env import benchmark_init_states, same_scene
+from gaze_train.sim.meta import RecordedEpisode, SceneSource, SimMeta
+from gaze_train.sim.robosuite_env import resolve_task
+from gaze_train.sim.tasks import TaskName
 
 
 def _scene_family(task: str) -> str:
     """Tasks whose scenes are the same for the same seed."""
-    if task.startswith("libero"):
+    if TaskName.parse(task).libero is not None:
         return task
-    from gaze_train.sim.env import resolve_task
-
     return resolve_task(task).env_name
 
 
-def overlapping_jobs(jobs: list[dict[str, Any]], meta: dict) -> list[dict[str, Any]]:
+def overlapping_jobs(jobs: list[EpisodeJob], meta: SimMeta) -> list[EpisodeJob]:
     """The evaluation jobs (task, seed; LIBERO seeds are benchmark init states) whose scene a training
     episode of `meta` started from."""
-    from gaze_train.sim.env import benchmark_init_states, same_scene
-
-    trained: dict[str, list[dict]] = {}
-    for info in meta["episodes"]:
-        trained.setdefault(_scene_family(episode_task(meta, info)), []).append(info)
-    sampled = meta.get("scenes") == "sampled"
+    trained: dict[str, list[RecordedEpisode]] = {}
+    for info in meta.episodes:
+        trained.setdefault(_scene_family(info.task), []).append(info)
     overlapping = []
     bench_cache: dict[str, np.ndarray] = {}
     for job in jobs:
-        task = job["task"]
-        episodes = trained.get(_scene_family(task), [])
+        episodes = trained.get(_scene_family(job.task), [])
         if not episodes:
             continue
-        if not task.startswith("libero"):
-            if job["seed"] in {e["seed"] for e in episodes}:
+        if TaskName.parse(job.task).libero is None:
+            if job.seed in {e.seed for e in episodes}:
                 overlapping.append(job)
             continue
-        if not sampled:  # recorded from the benchmark's own init states (seed % 50)
-            if job["seed"] % 50 in {e["seed"] % 50 for e in episodes}:
+        if meta.scenes is not SceneSource.sampled:  # recorded from the benchmark's init states (seed % 50)
+            if job.seed % 50 in {e.seed % 50 for e in episodes}:
                 overlapping.append(job)
             continue
-        if task not in bench_cache:
-            bench_cache[task] = benchmark_init_states(task)
-        bench = bench_cache[task]
-        scene = bench[job["seed"] % len(bench)]
-        states = [e["init_state"] for e in episodes if "init_state" in e]
+        if job.task not in bench_cache:
+            bench_cache[job.task] = benchmark_init_states(job.task)
+        bench = bench_cache[job.task]
+        scene = bench[job.seed % len(bench)]
+        states = [e.init_state for e in episodes if e.init_state is not None]
         if states and same_scene(scene, np.asarray(states)).any():
             overlapping.append(job)
     return overlapping
 
 
-def describe(jobs: list[dict[str, Any]], limit: int = 4) -> str:
-    shown = ", ".join(f"{j['task']} seed {j['seed']}" for j in jobs[:limit])
+def describe(jobs: list[EpisodeJob], limit: int = 4) -> str:
+    shown = ", ".join(f"{j.task} seed {j.seed}" for j in jobs[:limit])
     return shown + (f" and {len(jobs) - limit} more" if len(jobs) > limit else "")

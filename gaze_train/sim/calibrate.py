@@ -16,7 +16,7 @@ from gaze_prep.sources.kinematic import pose_matrix
 def calibrate(
     suite: str, size: int = 256, cameras: dict[str, str] | None = None, task_index: int = 0
 ) -> dict:
-    from gaze_train.sim.env import LiberoEnv
+    from gaze_train.sim.libero_env import LiberoEnv
 
     env = LiberoEnv(f"{suite}:{task_index}", cameras, size=size)
     obs = env.reset(0)

@@ -13,6 +13,7 @@ import numpy as np
 
 from gaze_train.errors import SimError
 from gaze_train.sim.env import SimEnv
+from gaze_train.sim.tasks import LiberoSuite, RobosuiteTask, TaskName
 
 OPEN, CLOSE = -1.0, 1.0
 MAX_DELTA = 0.05  # metres per step at action 1.0 (robosuite's OSC_POSE default output range)
@@ -37,12 +38,13 @@ class Phase:
     timeout: int = 60  # give up on precision after this many steps (the hand may be blocked by contact)
 
 
-EXPERT_TASKS = ("lift", "stack", "pick", "pickplace", "libero_spatial:", "libero_object:")
+EXPERT_SUITES = (LiberoSuite.spatial, LiberoSuite.object)  # every robosuite task has an expert
 
 
 def check_expert(task: str) -> None:
     """Refuse a task name without a scripted expert (before any scene is built)."""
-    if not task.startswith(EXPERT_TASKS):
+    name = TaskName.parse(task)
+    if name.libero is not None and name.libero not in EXPERT_SUITES:
         raise SimError(
             f"no scripted expert for {task!r} yet (lift, stack, pick, pickplace, libero_spatial:<id>, "
             "libero_object:<id>)"
@@ -60,10 +62,10 @@ class ScriptedExpert:
         self.in_phase = 0
         self.plan: list[Phase] | None = None
         # LIBERO: the place targets are planned again once the object is in the air (the lift phase)
-        if env.spec.env_name != "LIBERO":
+        if env.task_name.libero is None:
             self.replan_at = -1
         else:
-            self.replan_at = 4 if env.task.startswith("libero_object:") else 5
+            self.replan_at = 4 if env.task_name.libero is LiberoSuite.object else 5
         self.replanned = False
         self.rim_side: np.ndarray | None = None  # LIBERO-Spatial: unit xy vector, bowl centre -> grasp
         self.lift_z = 0.0
@@ -71,9 +73,9 @@ class ScriptedExpert:
 
     def phases(self, obs: dict) -> list[Phase]:
         o = obs["objects"]
-        name = self.env.spec.env_name
+        task = self.env.task_name
         above = np.array([0, 0, 0.10])
-        if name == "Lift" or (name == "Stack" and self.env.spec.target):  # lift / pick the named cube
+        if task.robosuite in (RobosuiteTask.lift, RobosuiteTask.pick):  # lift / pick the named cube
             cube = o[0]
             return [
                 Phase(cube + above, OPEN, 0.02),
@@ -81,7 +83,7 @@ class ScriptedExpert:
                 Phase(cube + [0, 0, -0.005], CLOSE, 1.0, hold=8),
                 Phase(cube + [0, 0, 0.25], CLOSE, 0.02),
             ]
-        if name == "Stack":
+        if task.robosuite is RobosuiteTask.stack:
             a, b = o
             carry = b + [0, 0, 0.12]
             return [
@@ -94,9 +96,9 @@ class ScriptedExpert:
                 Phase(b + [0, 0, 0.055], OPEN, 1.0, hold=6),
                 Phase(b + [0, 0, 0.15], OPEN, 0.02),
             ]
-        if name == "LIBERO" and self.env.task.startswith("libero_object:"):
+        if task.libero is LiberoSuite.object:
             return self._object_phases(obs)
-        if name == "LIBERO":  # LIBERO-Spatial: the black bowl (grasped by its rim) onto the plate
+        if task.libero is LiberoSuite.spatial:  # the black bowl (grasped by its rim) onto the plate
             bowl, plate = o[0], o[1]
             if self.rim_side is None:  # the first plan: the bowl where it stands
                 self.rim_side = self._rim_side(bowl)

@@ -2,8 +2,9 @@
 
 Besides cameras, state and actions, each frame carries what gaze needs (data_specs/calibration.md): the
 end-effector position, the gripper command, task-relevant object positions and every camera's
-calibration (features named in `meta/cameras.json`). `meta/sim.json` records the task, the scene settings and each episode's seed, so
-`sim replay` can rebuild the scene and step the recorded actions. Only successful episodes are kept.
+calibration (features named in `meta/cameras.json`). `meta/sim.json` (`gaze_train.sim.meta`) records the
+task, the scene settings and each episode's seed, so `sim replay` can rebuild the scene and step the
+recorded actions. Only successful episodes are kept.
 Actions are rounded to float32 *before* they are applied, so the stored actions are exactly the ones
 the simulator saw. Replay in a new process follows the recorded trajectory to about a millimetre (not
 bit for bit: robosuite/MuJoCo differ at the 1e-3 level between processes) and reaches the same outcome.
@@ -20,8 +21,8 @@ import numpy as np
 
 from gaze_train.choices import RenderQuality, choose
 from gaze_train.errors import SimError
-
-SIM_META = "sim.json"
+from gaze_train.sim.meta import RecordedEpisode, SceneSource, SimMeta
+from gaze_train.sim.tasks import TaskName, parse_suite
 
 
 @dataclass
@@ -71,7 +72,7 @@ class RecordSettings:
     size: int
     max_steps: int
     control_freq: int
-    quality: str = RenderQuality.full
+    quality: RenderQuality = RenderQuality.full
 
     def __post_init__(self) -> None:  # a bad quality fails here, before any scene is built in a worker
         self.quality = choose(RenderQuality, self.quality, "quality")
@@ -86,12 +87,18 @@ class _Recorder:
 
     def env(self, task: str):
         if task not in self.envs:
-            from gaze_train.sim.env import make_env
+            from gaze_train.sim.scenes import make_env
 
             s = self.s
             # LIBERO: fresh placements from the task's regions, never the benchmark's init states
             self.envs[task] = make_env(
-                task, s.cameras, s.size, s.control_freq, s.max_steps, scenes="sampled", quality=s.quality
+                task,
+                s.cameras,
+                s.size,
+                s.control_freq,
+                s.max_steps,
+                scenes=SceneSource.sampled,
+                quality=s.quality,
             )
         return self.envs[task]
 
@@ -161,13 +168,6 @@ class _LocalRunner:
         self.worker.close()
 
 
-def record_tasks(task: str) -> list[str]:
-    """`libero_spatial` (a suite: its ten tasks), `pick,lift` (a list) or one task."""
-    from gaze_train.evaluate import parse_suite
-
-    return parse_suite(task)
-
-
 def record(
     task: str,
     episodes: int,
@@ -180,7 +180,7 @@ def record(
     control_freq: int = 20,
     progress: bool = True,
     workers: int = 1,
-    quality: str = RenderQuality.full,
+    quality: RenderQuality = RenderQuality.full,
 ) -> RecordSummary:
     """`episodes` successful demonstrations per task (`task` may name a LIBERO suite or a list).
 
@@ -201,7 +201,7 @@ def record(
         raise SimError(
             f"{out} exists; LeRobotDataset.create needs a new directory (remove it or pick another)"
         )
-    tasks = record_tasks(task)
+    tasks = [str(t) for t in parse_suite(task)]  # a suite (its ten tasks), a list or one task
     if not tasks:
         raise SimError("--task names no task")
     from gaze_train.sim.experts import check_expert
@@ -215,7 +215,7 @@ def record(
     log = out.with_name(out.name + ".record.log")  # moved into meta/ once the dataset is complete
     silence_library_bars()
     max_attempts = max_attempts or 4 * episodes
-    kept: list[dict] = []
+    kept: list[RecordedEpisode] = []
     count = {t: 0 for t in tasks}
     tried = {t: 0 for t in tasks}
     skipped = 0
@@ -271,11 +271,16 @@ def record(
                             ds.add_frame({**frame, "task": result["instruction"]})
                         ds.save_episode()
                     count[t] += 1
-                    info = {"episode_index": len(kept), "task": t, "seed": result["seed"]}
-                    info |= {"steps": result["steps"], "instruction": result["instruction"]}
-                    if "init_state" in result:
-                        info["init_state"] = result["init_state"]
-                    kept.append(info)
+                    kept.append(
+                        RecordedEpisode(
+                            len(kept),
+                            t,
+                            result["seed"],
+                            result["steps"],
+                            result["instruction"],
+                            result.get("init_state"),
+                        )
+                    )
                     elapsed = time.perf_counter() - started
                     bar.update(job, completed=len(kept), rate=rate_text(len(kept), elapsed))
         if ds is not None:
@@ -293,38 +298,26 @@ def record(
         shutil.rmtree(tmp, ignore_errors=True)
         log.unlink(missing_ok=True)
         raise SimError(f"the scripted expert succeeded in none of {attempts} attempts at {task!r}")
-    libero = tasks[0].startswith("libero")
-    meta = {
-        "task": task,
-        "tasks": tasks,
-        "cameras": first["cameras"],
-        "size": size,
-        "render_quality": settings.quality,
-        "control_freq": control_freq,
-        "max_steps": max_steps,
+    SimMeta(
+        task=task,
+        tasks=tasks,
+        cameras=first["cameras"],
+        size=size,
+        render_quality=settings.quality,
+        control_freq=control_freq,
+        max_steps=max_steps,
         # LIBERO: every episode's scene was sampled from its task's regions (init_state per episode);
         # robosuite: the seed is the scene.
-        "scenes": "sampled" if libero else "seed",
-        "episodes": kept,
-        "attempts": attempts,
-        "skipped_benchmark_scenes": skipped,
-    }
-    (tmp / "meta" / SIM_META).write_text(json.dumps(meta, indent=2) + "\n")
+        scenes=SceneSource.sampled if TaskName.parse(tasks[0]).libero else SceneSource.seed,
+        episodes=kept,
+        attempts=attempts,
+        skipped_benchmark_scenes=skipped,
+    ).write(tmp)
     (tmp / "meta" / "cameras.json").write_text(json.dumps(first["calibration_index"], indent=2) + "\n")
     if log.exists():
         log.replace(tmp / "meta" / "record.log")
     tmp.rename(out)  # the dataset appears complete or not at all
-    return RecordSummary(out, len(kept), attempts, sum(e["steps"] for e in kept))
-
-
-def read_sim_meta(dataset: str | Path) -> dict:
-    """`meta/sim.json` of a dataset written by `record` (task, cameras, seeds...)."""
-    path = Path(dataset) / "meta" / SIM_META
-    if not path.is_file():
-        raise SimError(
-            f"{dataset}: no meta/{SIM_META}; only datasets from `gaze-train sim record` can be replayed"
-        )
-    return json.loads(path.read_text())
+    return RecordSummary(out, len(kept), attempts, sum(e.steps for e in kept))
 
 
 def recorded_actions(reader, episode_index: int) -> np.ndarray:
@@ -333,40 +326,34 @@ def recorded_actions(reader, episode_index: int) -> np.ndarray:
     return np.asarray(table["action"].to_pylist(), np.float32)
 
 
-def episode_task(meta: dict, info: dict) -> str:
-    """The task of one recorded episode (datasets of one task keep it only at the top)."""
-    return info.get("task", meta["task"])
-
-
 def replay(dataset: Path, episodes: list[int] | None = None) -> list[tuple[int, bool]]:
     """Re-run each episode's recorded actions from its scene (LIBERO: its recorded initial state;
     robosuite: its seed); success per episode."""
     from gaze_prep.lerobot_io import LeRobotReader
-    from gaze_train.sim.env import make_env
+    from gaze_train.sim.scenes import make_env
 
-    meta = read_sim_meta(dataset)
+    meta = SimMeta.read(dataset)
     reader = LeRobotReader.open(dataset)
     envs: dict = {}
     results = []
-    for info in meta["episodes"]:
-        if episodes is not None and info["episode_index"] not in episodes:
+    for info in meta.episodes:
+        if episodes is not None and info.episode_index not in episodes:
             continue
-        task = episode_task(meta, info)
-        if task not in envs:
-            envs[task] = make_env(
-                task,
-                meta["cameras"],
-                size=meta["size"],
-                control_freq=meta["control_freq"],
-                max_steps=meta["max_steps"],
+        if info.task not in envs:
+            envs[info.task] = make_env(
+                info.task,
+                meta.cameras,
+                size=meta.size,
+                control_freq=meta.control_freq,
+                max_steps=meta.max_steps,
                 render=False,
             )
-        env = envs[task]
-        actions = recorded_actions(reader, info["episode_index"])
-        env.reset(info["seed"], info.get("init_state"))
+        env = envs[info.task]
+        actions = recorded_actions(reader, info.episode_index)
+        env.reset(info.seed, None if info.init_state is None else np.asarray(info.init_state))
         for action in actions:
             env.step(action)
-        results.append((info["episode_index"], env.success()))
+        results.append((info.episode_index, env.success()))
     for env in envs.values():
         env.close()
     return results

@@ -4,26 +4,21 @@ replayed policies, protocols change exactly what they should, and a trained run 
 from __future__ import annotations
 
 import json
+import shutil
 
 import numpy as np
 import pytest
 from typer.testing import CliRunner
 
 from gaze_train.cli import app as train_app
-from gaze_train.evaluate import (
-    LIGHT_SCALE,
-    EvalSettings,
-    markdown_table,
-    paraphrase,
-    perturb_observation,
-    resolve_view,
-    summarise,
-    wilson,
-)
+from gaze_train.evaluation.markdown import markdown_table
+from gaze_train.evaluation.protocols import LIGHT_SCALE, paraphrase, perturb_observation, resolve_view
+from gaze_train.evaluation.results import EpisodeResult
+from gaze_train.evaluation.settings import EvalSettings
+from gaze_train.evaluation.stats import summarise, wilson
 from gaze_train.sim.env import DEFAULT_CAMERAS
 from gaze_train.trainer import fit
 from tests.support.prep import cli
-from tests.support.rendering import require_gl
 from tests.support.train import tiny_fit
 
 AGENT, WRIST = "observation.images.image", "observation.images.wrist_image"
@@ -40,13 +35,9 @@ def last_rate(result) -> str:
 
 
 @pytest.fixture(scope="module")
-def picked(tmp_path_factory):
+def picked(pick_recording, tmp_path_factory):
     """Two scripted `pick` episodes at 64 px (seed 0: red cube, seed 1: green cube), kinematic gaze."""
-    require_gl()
-    out = tmp_path_factory.mktemp("sim") / "pick"
-    train_cli(
-        "sim", "record", "--task", "pick", "--episodes", "2", "--out", out, "--size", "64", "--no-progress"
-    )
+    out = shutil.copytree(pick_recording, tmp_path_factory.mktemp("sim") / "pick")
     cli(
         "annotate",
         out,
@@ -127,13 +118,13 @@ def test_paraphrase_table_applies():
 
 
 def test_missing_view_blanks_exactly_one_camera_and_perturbations():
-    from gaze_train.sim.env import SimEnv
+    from gaze_train.sim.robosuite_env import RobosuiteEnv
 
     assert resolve_view("robot0_eye_in_hand", DEFAULT_CAMERAS) == WRIST
     assert resolve_view(AGENT, DEFAULT_CAMERAS) == AGENT
     with pytest.raises(Exception, match="cameras are"):
         resolve_view("frontview", DEFAULT_CAMERAS)
-    env = SimEnv("lift", size=64)
+    env = RobosuiteEnv("lift", size=64)
     obs = env.reset(0)
     before = {k: obs[k].copy() for k in (AGENT, WRIST)}
     cams = [AGENT, WRIST]
@@ -156,12 +147,12 @@ def test_wilson_interval_and_markdown_table():
     assert 0.55 < lo < 0.6 and hi == 1.0
     run = summarise(
         [
-            {"task": "a", "instruction": "do a", "success": True, "steps": 40},
-            {"task": "a", "instruction": "do a", "success": False, "steps": 150},
+            EpisodeResult("a", 0, False, "do a", success=True, steps=40),
+            EpisodeResult("a", 1, False, "do a", success=False, steps=150),
         ]
     )
     lo, hi = wilson(1, 2)
-    assert run["tasks"]["a"]["ci95"] == [lo, hi] and run["overall"]["mean_steps"] == 95
+    assert run.tasks["a"].ci95 == (lo, hi) and run.overall.mean_steps == 95
     table = markdown_table({"base": run, "gaze": run})
     cell = f"50 % (1/2) [{100 * lo:.0f}-{100 * hi:.0f} %], 95 steps"
     assert "| task | base | gaze |" in table and f"| a (do a) | {cell} | {cell} |" in table
@@ -301,29 +292,13 @@ def test_scheduler_keeps_workers_on_their_tasks():
     assert [j["task"] if j else None for j in rest] == ["b", "b", "c", "c", None]
 
 
-class _ChattyWorker:
-    """Prints on start and per job, as robosuite and LIBERO do on import (spawned: must be top level)."""
-
-    def __init__(self, tag: str):
-        print(f"{tag}: banner on stdout", flush=True)
-        import sys
-
-        print(f"{tag}: warning on stderr", file=sys.stderr, flush=True)
-
-    def run(self, job):
-        print(f"job {job['seed']}", flush=True)
-        return {"task": job["task"], "seed": job["seed"]}
-
-    def close(self):
-        pass
-
-
 def test_pool_workers_write_their_output_to_the_log_not_the_terminal(tmp_path, capfd):
     from gaze_train.sim.pool import ScenePool
+    from tests.support.pool import ChattyWorker
 
     log = tmp_path / "eval.log"
     jobs = [{"task": "a", "seed": k} for k in range(3)]
-    with ScenePool(_ChattyWorker, ("w",), 2, log) as pool:
+    with ScenePool(ChattyWorker, ("w",), 2, log) as pool:
         got = sorted(r["seed"] for _, r in pool.results(jobs))
     assert got == [0, 1, 2]
     out, err = capfd.readouterr()

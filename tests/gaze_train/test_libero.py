@@ -27,7 +27,7 @@ def libero_config(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def libero_env(libero_config):
-    from gaze_train.sim.env import LiberoEnv
+    from gaze_train.sim.libero_env import LiberoEnv
 
     env = LiberoEnv("libero_spatial:0", size=96)
     yield env
@@ -66,7 +66,7 @@ def test_suite_calibration_recomposes_the_wrist_camera(libero_env, tmp_path):
 
 
 def test_missing_assets_name_the_extra(tmp_path):
-    code = "from gaze_train.sim.env import setup_libero; setup_libero()"
+    code = "from gaze_train.sim.libero_env import setup_libero; setup_libero()"
     env = {**os.environ, "LIBERO_ASSETS": str(tmp_path / "none"), "LIBERO_CONFIG_PATH": str(tmp_path)}
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
     assert result.returncode != 0 and "install the libero extra" in result.stderr
@@ -89,7 +89,7 @@ def test_calibration_file_is_json(libero_env, tmp_path):
 def test_sampled_scenes_are_seeded_and_never_the_benchmarks(libero_env):
     """Recording's scenes: drawn from the task's placement regions, the same for the same seed (resets
     in between included), different across seeds, and none of them a benchmark init state."""
-    from gaze_train.sim.env import same_scene
+    from gaze_train.sim.libero_env import same_scene
 
     env = libero_env
     env.scenes = "sampled"
@@ -110,21 +110,25 @@ def test_sampled_scenes_are_seeded_and_never_the_benchmarks(libero_env):
 
 
 def test_split_check_finds_benchmark_scenes_in_training_data():
-    from gaze_train.sim.env import benchmark_init_states
+    from gaze_train.evaluation.results import EpisodeJob
+    from gaze_train.sim.libero_env import benchmark_init_states
+    from gaze_train.sim.meta import SimMeta
     from gaze_train.splits import overlapping_jobs
 
     bench = benchmark_init_states("libero_spatial:2")
-    jobs = [{"task": "libero_spatial:2", "seed": k} for k in range(4)]
-    jobs.append({"task": "libero_spatial:3", "seed": 2})
-    sampled = {"task": "libero_spatial", "scenes": "sampled", "episodes": []}
-    sampled["episodes"] = [{"task": "libero_spatial:2", "seed": 0, "init_state": bench[2].tolist()}]
-    assert overlapping_jobs(jobs, sampled) == [jobs[2]]  # only the task's own init state 2
+    jobs = [EpisodeJob("libero_spatial:2", k, False) for k in range(4)]
+    jobs.append(EpisodeJob("libero_spatial:3", 2, False))
+    scene = {"cameras": {}, "size": 64, "control_freq": 20, "max_steps": 280}
+    sampled = {"task": "libero_spatial", "tasks": ["libero_spatial:2"], "scenes": "sampled"} | scene
+    sampled["episodes"] = [{"episode_index": 0, "task": "libero_spatial:2", "seed": 0}]
+    sampled["episodes"][0]["init_state"] = bench[2].tolist()
+    assert overlapping_jobs(jobs, SimMeta.from_json(sampled)) == [jobs[2]]  # the task's own init state 2
     moved = bench[2].copy()
     moved[10] += 0.01  # the same layout with one object 1 cm away is another scene
     sampled["episodes"][0]["init_state"] = moved.tolist()
-    assert overlapping_jobs(jobs, sampled) == []
-    legacy = {"task": "libero_spatial:2", "episodes": [{"seed": 51}]}  # recorded on init state 51 % 50
-    assert overlapping_jobs(jobs, legacy) == [jobs[1]]
+    assert overlapping_jobs(jobs, SimMeta.from_json(sampled)) == []
+    legacy = {"task": "libero_spatial:2", "episodes": [{"episode_index": 0, "seed": 51}]} | scene
+    assert overlapping_jobs(jobs, SimMeta.from_json(legacy)) == [jobs[1]]  # on init state 51 % 50
 
 
 @pytest.fixture(scope="module")
@@ -149,7 +153,7 @@ def test_libero_spatial_demonstration_records_and_replays(spatial_demo):
     from typer.testing import CliRunner
 
     from gaze_train.cli import app
-    from gaze_train.sim.env import benchmark_init_states, same_scene
+    from gaze_train.sim.libero_env import benchmark_init_states, same_scene
 
     meta = json.loads((spatial_demo / "meta" / "sim.json").read_text())
     assert meta["scenes"] == "sampled" and len(meta["episodes"]) == 1 and meta["render_quality"] == "fast"

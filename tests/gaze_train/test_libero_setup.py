@@ -47,7 +47,7 @@ def test_project_setup_lets_stock_hf_libero_find_the_table_scene(fresh_libero):
     """What the project's own scene builder runs leaves hf-libero usable by any process: the table scene
     stock lerobot opens is found under the package, and importing reads the config instead of writing
     (or prompting for) a default one."""
-    setup = _python("from gaze_train.sim.env import setup_libero; setup_libero()", fresh_libero)
+    setup = _python("from gaze_train.sim.libero_env import setup_libero; setup_libero()", fresh_libero)
     assert setup.returncode == 0, setup.stderr
     stock = _python(
         "import libero.libero as l\n"
@@ -114,14 +114,15 @@ def test_an_assets_folder_of_its_own_is_kept_and_not_overridden_silently(fresh_l
 def test_env_module_sets_no_environment_variable_and_the_config_goes_where_hf_libero_looks(
     fresh_libero, tmp_path, monkeypatch
 ):
-    """Importing `gaze_train.sim.env` leaves the environment alone (MUJOCO_GL is chosen when a scene is
+    """Importing the scene modules leaves the environment alone (MUJOCO_GL is chosen when a scene is
     built), and its LIBERO set-up writes hf-libero's default `~/.libero/config.yaml` rather than pointing
     LIBERO_CONFIG_PATH at a private copy, so stock lerobot reads the same config."""
     monkeypatch.delenv("LIBERO_CONFIG_PATH")
     monkeypatch.delenv("MUJOCO_GL", raising=False)
     monkeypatch.setenv("HOME", str(tmp_path / "home"))
     code = (
-        "import os\nimport gaze_train.sim.env as env\nprint(os.environ.get('MUJOCO_GL'))\n"
+        "import os\nimport gaze_train.sim.robosuite_env, gaze_train.sim.scenes\n"
+        "import gaze_train.sim.libero_env as env\nprint(os.environ.get('MUJOCO_GL'))\n"
         "env.setup_libero()\nprint(os.environ.get('LIBERO_CONFIG_PATH'))"
     )
     result = _python(code, fresh_libero)

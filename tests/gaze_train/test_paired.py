@@ -8,7 +8,8 @@ from pathlib import Path
 import pytest
 
 from gaze_train.errors import RunError
-from gaze_train.evaluate import summarise
+from gaze_train.evaluation.results import EpisodeResult
+from gaze_train.evaluation.stats import summarise
 from gaze_train.paired import PairedTable, mcnemar_exact, pair, paired_difference_ci
 
 
@@ -37,7 +38,7 @@ def _result(successes: dict[tuple[str, int], bool]) -> dict:
         {"task": task, "seed": seed, "success": ok, "instruction": task, "steps": 10}
         for (task, seed), ok in successes.items()
     ]
-    summary = summarise(episodes)
+    summary = summarise([EpisodeResult.from_json(e) for e in episodes]).to_json()
     return (
         {"key": "libero-spatial-standard", "suite": "libero_spatial", "protocol": "standard"}
         | summary

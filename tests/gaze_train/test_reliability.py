@@ -24,7 +24,9 @@ from safetensors.torch import save_file
 
 from gaze_train.checkpoint import resolve_checkpoint
 from gaze_train.errors import ConfigError, RunError
-from gaze_train.evaluate import EvalSettings, write_result
+from gaze_train.evaluation.markdown import write_result
+from gaze_train.evaluation.results import EpisodeResult, EvalResult
+from gaze_train.evaluation.settings import EvalSettings
 from gaze_train.report import write_report
 from gaze_train.resume import trim_metrics
 from tests.support.prep import annotate_fixations
@@ -326,7 +328,7 @@ def test_overlap_files_are_named_after_the_sidecar_and_report_says_which(trained
 
 def test_eval_journal_of_another_checkpoint_is_refused_and_results_name_it(trained, tmp_path):
     from gaze_train.checkpoint import checkpoint_identity
-    from gaze_train.evaluate import _journal_header, _read_journal
+    from gaze_train.evaluation.journal import header, read_journal
 
     run = trained.copy_run(tmp_path / "run")
     s = EvalSettings(suite="robosuite:lift", checkpoint=str(run), tasks=["lift"])
@@ -334,14 +336,14 @@ def test_eval_journal_of_another_checkpoint_is_refused_and_results_name_it(train
     assert before["name"] == "step-000002" and before["step"] == 2 and len(before["sha256"]) == 64
     journal = tmp_path / "eval-lift.partial.jsonl"
     episode = {"task": "lift", "seed": 100000, "success": True, "steps": 5, "instruction": "lift"}
-    journal.write_text(json.dumps(_journal_header(s, before)) + "\n" + json.dumps(episode) + "\n")
-    assert _read_journal(journal, s, before) == [episode]
+    journal.write_text(json.dumps(header(s, before)) + "\n" + json.dumps(episode) + "\n")
+    assert read_journal(journal, s, before) == [EpisodeResult.from_json(episode)]
     train_cli("fit", trained.dataset, "--output", run, "--resume", "--steps", 4, "--no-progress")
     after = checkpoint_identity(resolve_checkpoint(run))
     with pytest.raises(ConfigError, match="episodes of checkpoint step-000002 .* is now step-000004"):
-        _read_journal(journal, s, after)
+        read_journal(journal, s, after)
     journal.write_text("")  # killed before the header: nothing to keep, not "other settings"
-    assert _read_journal(journal, s, after) == []
+    assert read_journal(journal, s, after) == []
     result = {
         "key": "lift-standard",
         "suite": "robosuite:lift",
@@ -349,7 +351,7 @@ def test_eval_journal_of_another_checkpoint_is_refused_and_results_name_it(train
         "checkpoint_used": after,
     }
     result |= {"tasks": {}, "overall": {"episodes": 0, "successes": 0, "rate": 0.0, "ci95": [0.0, 1.0]}}
-    json_path, md_path = write_result(result, tmp_path / "eval", "run")
+    json_path, md_path = write_result(EvalResult.from_json(result), tmp_path / "eval", "run")
     assert json.loads(json_path.read_text())["checkpoint_used"]["sha256"] == after["sha256"]
     assert f"Checkpoint step-000004 (sha256 {after['sha256'][:12]})" in md_path.read_text()
 
@@ -358,7 +360,7 @@ def test_eval_journal_of_another_checkpoint_is_refused_and_results_name_it(train
 
 
 def test_export_refuses_a_truncated_checkpoint(tmp_path):
-    from lerobot_policy_gaze.export import export_base
+    from gaze_train.export import export_base
 
     src = tmp_path / "pretrained_model"
     src.mkdir()

@@ -1,0 +1,110 @@
+"""What an evaluation runs with: `EvalSettings`, completed from the policy's training dataset."""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from gaze_train.choices import EvalPolicy, Perturbation, RenderQuality, choose
+from gaze_train.errors import ConfigError
+from gaze_train.sim.meta import SIM_META, SimMeta
+
+DEFAULT_SIZE = 128  # image size when the policy's dataset was not recorded here
+
+
+@dataclass
+class EvalSettings:
+    suite: str = ""  # what --suite said (labels the result)
+    policy: EvalPolicy = EvalPolicy.checkpoint
+    checkpoint: str | None = None  # run directory or checkpoint directory
+    dataset: str | None = None  # replay: the recorded dataset
+    tasks: list[str] = field(default_factory=list)  # task names (gaze_train.sim.tasks.parse_suite)
+    episodes_per_task: int = 5
+    workers: int = 1
+    seed: int | None = None
+    size: int | None = None  # image size [default: the training dataset's, else 128]
+    render_quality: RenderQuality | None = None  # [default: the training dataset's, else full]
+    cameras: dict[str, str] | None = None  # dataset key -> scene camera
+    control_freq: int = 20
+    max_steps: int | None = None
+    missing_view: str | None = None
+    paraphrase: bool = False
+    perturb: Perturbation | None = None
+    video_dir: str | None = None
+    videos_per_task: int = 1
+    device: str = "cpu"
+    allow_overlap: bool = False  # evaluate scenes a training episode started from (the result is marked)
+
+    def __post_init__(self) -> None:  # settings rebuilt from a dict (workers) or given as strings
+        self.policy = choose(EvalPolicy, self.policy, "--policy")
+        if self.perturb is not None:
+            self.perturb = choose(Perturbation, self.perturb, "--perturb")
+        if self.render_quality is not None:
+            self.render_quality = choose(RenderQuality, self.render_quality, "--render-quality")
+
+    @property
+    def checkpoint_dir(self) -> str:
+        if self.checkpoint is None:
+            raise ConfigError("give a run directory or checkpoint, or --policy scripted / replay")
+        return self.checkpoint
+
+    @property
+    def dataset_dir(self) -> str:
+        if self.dataset is None:
+            raise ConfigError("--policy replay needs --dataset DIR")
+        return self.dataset
+
+    @property
+    def renders(self) -> bool:
+        """Whether scenes render images: a trained policy sees them, videos show them."""
+        return self.policy is EvalPolicy.checkpoint or bool(self.video_dir)
+
+    @property
+    def protocol(self) -> str:
+        parts = []
+        if self.missing_view:
+            parts.append(f"missing-{self.missing_view.split('.')[-1]}")
+        if self.paraphrase:
+            parts.append("paraphrase")
+        if self.perturb:
+            parts.append(self.perturb)
+        return "+".join(parts) or "standard"
+
+    @property
+    def key(self) -> str:
+        """Names the result file: one per suite and protocol, so other evaluations never overwrite it."""
+        suite = self.suite or (f"replay-{Path(self.dataset).name}" if self.dataset else self.policy)
+        return f"{re.sub(r'[^A-Za-z0-9_.]+', '-', suite).strip('-')}-{self.protocol}"
+
+
+def training_dataset(s: EvalSettings) -> str | None:
+    """The dataset the policy learned from (replay: the replayed one)."""
+    if s.policy is EvalPolicy.checkpoint and s.dataset is None:
+        from gaze_train.checkpoint import run_config_of
+
+        cfg = run_config_of(Path(s.checkpoint_dir))
+        return cfg.dataset if cfg else None
+    return s.dataset
+
+
+def scene_defaults(s: EvalSettings) -> EvalSettings:
+    """Image size, render quality, cameras and control rate of the dataset the policy learned from (when it
+    was recorded here). A trained policy is never shown images rendered another way than its dataset's."""
+    dataset = training_dataset(s)
+    meta = SimMeta.read(dataset) if dataset is not None and SimMeta.exists(dataset) else None
+    recorded_quality = meta.render_quality if meta is not None else RenderQuality.full
+    if s.render_quality is None:
+        s.render_quality = recorded_quality
+    elif meta is not None and s.policy is EvalPolicy.checkpoint and s.render_quality != recorded_quality:
+        raise ConfigError(
+            f"--render-quality {s.render_quality}: the policy's dataset {dataset} was recorded with "
+            f"{recorded_quality} rendering ({dataset}/meta/{SIM_META}); leave --render-quality out"
+        )
+    if s.size is None:
+        s.size = DEFAULT_SIZE if meta is None else meta.size
+    if s.cameras is None and meta is not None and meta.cameras:
+        s.cameras = dict(meta.cameras)
+    if meta is not None:
+        s.control_freq = meta.control_freq
+    return s
