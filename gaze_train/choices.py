@@ -60,6 +60,13 @@ class GazeLayer(StrEnum):
     expert = "expert"  # the action expert's queries over the image keys (the last expert layer)
 
 
+class GazeRows(StrEnum):
+    """Which language rows of a lerobot backbone are the queries S is averaged over."""
+
+    task_text = "task-text"  # the instruction's own tokens (Pi0.5: without its state digits)
+    all_lang = "all-lang"  # every real (non-padding) language token
+
+
 class EvalPolicy(StrEnum):
     checkpoint = "checkpoint"  # a trained run or checkpoint
     scripted = "scripted"  # the experts of gaze_train.sim.experts (checks the harness)

@@ -31,6 +31,8 @@ from gaze_train.choices import (
     choose,
 )
 from gaze_train.errors import ConfigError
+from gaze_train.gaze_loss import DEFAULT as GAZE_DEFAULT
+from gaze_train.gaze_loss import GazeLoss
 
 if TYPE_CHECKING:
     from _typeshed import DataclassInstance
@@ -47,8 +49,8 @@ class PolicyConfig:
     # lerobot policy checkpoint to start from, and where the KL pulls (gaze_train.choices.GazeLayer).
     vlm: str | None = None
     pretrained: str | None = None
-    gaze_layer: GazeLayer = GazeLayer.last
-    per_head: bool = False  # lerobot backbones return S per head (set from FitConfig.kl_heads == "each")
+    gaze_layer: GazeLayer = GAZE_DEFAULT.layer
+    per_head: bool = False  # lerobot backbones return S per head (set from FitConfig.gaze_loss.per_head)
     # Unlike lerobot's default (True), which freezes every parameter the KL reaches.
     train_expert_only: bool = False
     # Keep the pretrained vision weights fixed: lerobot's vision encoder, or the lean policy's pretrained
@@ -130,7 +132,7 @@ class FitConfig:
     # "none" (no gaze, lambda forced to 0), "uniform" (G = uniform over the tokens that see the frame),
     # or the path of a gaze-prep sidecar. With a sidecar and lambda 0 the KL and overlap are still logged.
     gaze: str = "none"
-    lambda_: float = 0.1  # weight of mean_views KL(G || S); JSON key "lambda"
+    lambda_: float = GAZE_DEFAULT.weight  # weight of mean_views KL(G || S); JSON key "lambda"
     lambda_warmup: int = 0  # steps over which lambda ramps linearly from 0
     # KL on the head-mean attention ("mean": KL(G || mean_h S_h)) or on every head ("each": mean_h
     # KL(G || S_h), so each head that reads a view is pulled toward gaze).
@@ -152,7 +154,7 @@ class FitConfig:
     val_episodes: int = -1  # held-out episodes; -1 = about 10 % (at least 1 when there are 2+)
     train_episodes_list: list[int] = field(default_factory=list)  # resolved at start
     val_episodes_list: list[int] = field(default_factory=list)
-    overlap_k: int = 10
+    overlap_k: int = GAZE_DEFAULT.overlap_k  # k of the logged top-k attention-gaze overlap
     log_every: int = 10
     eval_every: int = 200
     eval_batches: int = 4
@@ -173,6 +175,16 @@ class FitConfig:
     @property
     def uses_sidecar(self) -> bool:
         return self.gaze not in ("none", "uniform")
+
+    @property
+    def gaze_loss(self) -> GazeLoss:
+        """The gaze term's settings in the vocabulary the loss code reads (shared with the plugin)."""
+        return GazeLoss(
+            weight=self.lambda_,
+            per_head=self.kl_heads is KLHeads.each,
+            layer=self.policy.gaze_layer,
+            overlap_k=self.overlap_k,
+        )
 
     @property
     def kl_weight_active(self) -> bool:

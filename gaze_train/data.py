@@ -21,6 +21,7 @@ fork. `TrainSet` therefore pickles as plain data and opens the dataset and sidec
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -31,12 +32,12 @@ from torch.utils.data import DataLoader, Dataset, Sampler
 
 from gaze_common.hub import stay_offline
 from gaze_common.process import loader_worker_init
-from gaze_prep.lerobot_io import LeRobotReader
+from gaze_prep.lerobot_io import EpisodeInfo, LeRobotReader
 from gaze_prep.patches import Geometry, uniform_patches
 from gaze_prep.sidecar import GazeSidecar
 from gaze_train.backbones.registry import BACKBONES
 from gaze_train.config import PolicyConfig
-from gaze_train.errors import ConfigError, GazeMismatchError
+from gaze_train.errors import ConfigError
 from gaze_train.model.vision import to_canvas
 
 
@@ -55,7 +56,7 @@ class DatasetInfo:
         return [ep.index for ep in self.reader.episodes]
 
 
-def task_table(meta) -> dict[int, str]:
+def task_table(meta: Any) -> dict[int, str]:
     """task_index -> instruction, from lerobot's metadata (its `tasks` frame is indexed by the text)."""
     return {int(meta.tasks.loc[t, "task_index"]): str(t) for t in meta.tasks.index}
 
@@ -75,26 +76,6 @@ def read_dataset(root: str | Path) -> DatasetInfo:
         state_dim=int(np.prod(meta.features["observation.state"]["shape"])),
         action_dim=int(np.prod(meta.features["action"]["shape"])),
     )
-
-
-def open_sidecar(path: str | Path, info: DatasetInfo, policy: PolicyConfig) -> GazeSidecar:
-    """Open a sidecar and refuse it unless it fits the dataset and the policy's tokens."""
-    sidecar = GazeSidecar(path)
-    sidecar.check_dataset(info.reader.fingerprint())
-    missing = [c for c in policy.cameras if c not in sidecar.cameras]
-    if missing:
-        raise GazeMismatchError(
-            f"{path}: the sidecar has no gaze for camera(s) {', '.join(missing)} (it has {', '.join(sidecar.cameras)})"
-        )
-    if sidecar.grid != policy.grid or sidecar.geometry != policy.geometry:
-        raise GazeMismatchError(
-            f"{path}: sidecar patches are a {sidecar.grid}x{sidecar.grid} grid with geometry "
-            f"'{sidecar.geometry}', the policy tokenises a {policy.grid}x{policy.grid} grid with "
-            f"'{policy.geometry}'; re-annotate with --patch-grid {policy.grid} --geometry {policy.geometry} "
-            f"or train with --grid {sidecar.grid} --geometry {sidecar.geometry}"
-        )
-    sidecar.check_rows()  # a NaN or unnormalised row would train a NaN policy: refuse it up front
-    return sidecar
 
 
 def split_episodes(episodes: list[int], n_val: int, seed: int) -> tuple[list[int], list[int]]:
@@ -219,7 +200,7 @@ class TrainSet(Dataset):
     # --- lazily opened resources ------------------------------------------------------------------------
 
     @property
-    def lerobot(self):
+    def lerobot(self) -> Any:
         if self._lerobot is None:
             stay_offline()
             from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -244,7 +225,7 @@ class TrainSet(Dataset):
             )
         return self._sidecar
 
-    def _decode_all(self, reader: LeRobotReader, eps) -> dict[str, Any]:
+    def _decode_all(self, reader: LeRobotReader, eps: list[EpisodeInfo]) -> dict[str, Any]:
         tasks = task_table(reader.meta)
         images, state, action, task_index, episode_end = [], [], [], [], []
         offset = 0
@@ -304,7 +285,7 @@ class StreamBatches(Sampler[list[int]]):
             pos += len(take)
         return out
 
-    def __iter__(self):
+    def __iter__(self) -> Iterator[list[int]]:
         k = self.start
         while True:
             yield self.batch(k)

@@ -7,6 +7,11 @@ They share gaze-prep's root (`gaze_common.errors.GazeVlaError`), so both command
 from __future__ import annotations
 
 from gaze_common.errors import GazeVlaError
+from gaze_prep.errors import SidecarMismatchError
+
+# A sidecar that does not fit the dataset or the policy's token geometry: raised by the one check every
+# trainer asks (`gaze_prep.sidecar.GazeSidecar.check_fits`), under the name gaze-train has always used.
+GazeMismatchError = SidecarMismatchError
 
 
 class GazeTrainError(GazeVlaError):
@@ -15,10 +20,6 @@ class GazeTrainError(GazeVlaError):
 
 class ConfigError(GazeTrainError):
     """An option or config file that cannot be used."""
-
-
-class GazeMismatchError(GazeTrainError):
-    """A sidecar that does not fit the dataset or the policy's token geometry."""
 
 
 class RunError(GazeTrainError):

@@ -8,10 +8,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from gaze_prep.sidecar import GazeSidecar
 from gaze_train.attention import head_mean, topk_overlap
 from gaze_train.checkpoint import load_policy, resolve_checkpoint, run_config_of
 from gaze_train.config import FitConfig
-from gaze_train.data import ItemSpec, TrainSet, open_sidecar, read_dataset
+from gaze_train.data import ItemSpec, TrainSet, read_dataset
 from gaze_train.errors import ConfigError
 
 
@@ -89,11 +90,13 @@ def measure_overlap(
     if not 1 <= k <= cfg.tokens_per_view:
         raise ConfigError(f"--k {k}: must be in 1..{cfg.tokens_per_view} (the policy's tokens per view)")
     info = read_dataset(dataset)
-    sidecar = open_sidecar(gaze, info, cfg)  # refuses a sidecar of another dataset or token grid
     chosen = select_episodes(episodes, info.episodes, run_config_of(Path(run)), Path(dataset))
     frames = [info.reader.episode(e) for e in chosen]
-    # with no valid frame every overlap would be NaN: "nan +- nan" instead of saying why
-    sidecar.check_has_valid(list(cfg.cameras), [(ep.from_index, ep.to_index) for ep in frames])
+    # The one sidecar contract (fit's and the plugin's): with no valid frame among those measured every
+    # overlap would be NaN, "nan +- nan" instead of saying why.
+    sidecar = GazeSidecar(gaze)
+    ranges = [(ep.from_index, ep.to_index) for ep in frames]
+    sidecar.check_fits(info.reader, cfg.cameras, cfg.grid, cfg.geometry, ranges)
     items = TrainSet(ItemSpec.of(cfg, dataset, chosen, gaze), info.reader)
     out: dict[str, list[np.ndarray]] = {"index": [], "overlap": [], "attention": [], "gaze": []}
     for start in range(0, len(items), batch_size):

@@ -12,15 +12,18 @@ import json
 import math
 import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import IO, TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 
+from gaze_prep.sidecar import GazeSidecar
 from gaze_train.attention import head_mean
 from gaze_train.backbones.base import check_kl_reaches, gaze_loss, gaze_overlap
-from gaze_train.backbones.registry import backbone_module
+from gaze_train.backbones.registry import BACKBONES, backbone_module
 from gaze_train.checkpoint import (
     CONFIG,
     METRICS,
@@ -42,7 +45,6 @@ from gaze_train.data import (
     check_gaze_option,
     fixed_batches,
     make_loader,
-    open_sidecar,
     read_dataset,
     split_episodes,
 )
@@ -51,6 +53,9 @@ from gaze_train.foveate import foveate
 from gaze_train.model import GazePolicy
 from gaze_train.model.language import build_vocab
 from gaze_train.resume import resumed_config, trim_metrics
+
+if TYPE_CHECKING:
+    from rich.progress import Progress
 
 
 @dataclass
@@ -63,9 +68,8 @@ class Run:
 
 def settle_policy(cfg: FitConfig) -> None:
     """The policy fields that other settings decide, so a resumed run compares like with like."""
-    cfg.policy.per_head = cfg.kl_heads == "each"  # lerobot backbones return per-head S only when asked
-    if cfg.policy.backbone != "lean":  # a lerobot VLA fixes its own token grid and geometry
-        backbone_module(cfg.policy.backbone).prepare_config(cfg.policy)
+    cfg.policy.per_head = cfg.gaze_loss.per_head  # lerobot backbones return per-head S only when asked
+    backbone_module(cfg.policy.backbone).prepare_config(cfg.policy)  # a lerobot VLA fixes its token grid
 
 
 def resolve(cfg: FitConfig) -> Run:
@@ -83,25 +87,29 @@ def resolve(cfg: FitConfig) -> Run:
     info = read_dataset(cfg.dataset)
     settle_policy(cfg)
     p = cfg.policy
-    sidecar = open_sidecar(cfg.gaze, info, p) if cfg.uses_sidecar else None
+    sidecar = GazeSidecar(cfg.gaze) if cfg.uses_sidecar else None
     known = [c.key for c in info.reader.cameras]
     if not p.cameras:
         p.cameras = [c for c in sidecar.cameras if c in known] if sidecar else known
+    if not cfg.train_episodes_list:
+        cfg.train_episodes_list, cfg.val_episodes_list = split_episodes(
+            info.episodes, cfg.val_episodes, cfg.seed
+        )
+    if sidecar is not None:  # the one sidecar contract (also overlap's and the plugin's)
+        episodes = [info.reader.episode(e) for e in cfg.train_episodes_list]
+        instead = ""
+        if BACKBONES[p.backbone].canvas is None:  # the lean VLA's grid is a setting
+            instead = f"or train with --grid {sidecar.grid} --geometry {sidecar.geometry}"
+        frames = [(ep.from_index, ep.to_index) for ep in episodes]
+        sidecar.check_fits(info.reader, p.cameras, p.grid, p.geometry, frames, instead)
     unknown = [c for c in p.cameras if c not in known]
     if unknown or not p.cameras:
         raise ConfigError(f"{cfg.dataset}: no camera(s) {unknown or p.cameras} (cameras: {', '.join(known)})")
     p.state_dim, p.action_dim = info.state_dim, info.action_dim
     if p.language == "learned" and not p.vocab:
         p.vocab = build_vocab(list(info.tasks.values()))
-    if not cfg.train_episodes_list:
-        cfg.train_episodes_list, cfg.val_episodes_list = split_episodes(
-            info.episodes, cfg.val_episodes, cfg.seed
-        )
     for e in cfg.train_episodes_list + cfg.val_episodes_list:  # missing files: one line, before any write
         info.reader.check_episode(info.reader.episode(e), p.cameras)
-    if sidecar is not None:  # all-uniform gaze trains as if there were none, with KL 0: refuse it
-        episodes = [info.reader.episode(e) for e in cfg.train_episodes_list]
-        sidecar.check_has_valid(p.cameras, [(ep.from_index, ep.to_index) for ep in episodes])
     out = Path(cfg.output or Path("runs") / f"{Path(cfg.dataset).name}-{Path(cfg.gaze).name}")
     cfg.output = str(out)
     return Run(cfg, out, info)
@@ -175,7 +183,9 @@ def to_device(batch: dict, device: torch.device) -> dict:
     }
 
 
-def step_losses(policy, batch: dict, cfg: FitConfig, lam: float, autocast) -> dict[str, torch.Tensor]:
+def step_losses(
+    policy: Any, batch: dict[str, Any], cfg: FitConfig, lam: float, autocast: Callable[[], Any]
+) -> dict[str, torch.Tensor]:
     """Forward one batch: action loss, KL and top-k overlap (the last two when the batch has gaze)."""
     images = batch["images"]
     if cfg.foveate:
@@ -189,17 +199,20 @@ def step_losses(policy, batch: dict, cfg: FitConfig, lam: float, autocast) -> di
     if "gaze" in batch:
         valid = batch["gaze_valid"]
         # gaze_loss is losses.gaze_kl; per-head attention [B, V, H, N] counts every head as its own view
-        regularised = heads if cfg.kl_heads == "each" else attn
+        settings = cfg.gaze_loss
+        regularised = heads if settings.per_head else attn
         kl = gaze_loss(batch["gaze"], regularised if lam > 0 else regularised.detach(), valid)
         out["kl"] = kl
-        out["overlap"] = gaze_overlap(batch["gaze"], attn, valid, cfg.overlap_k)
+        out["overlap"] = gaze_overlap(batch["gaze"], attn, valid, settings.overlap_k)
         if lam > 0:
             out["loss"] = action_loss + lam * kl
     return out
 
 
 @torch.no_grad()
-def held_out_metrics(policy, dataset: TrainSet, cfg: FitConfig, device, autocast) -> dict[str, float]:
+def held_out_metrics(
+    policy: Any, dataset: TrainSet, cfg: FitConfig, device: torch.device, autocast: Callable[[], Any]
+) -> dict[str, float]:
     policy.eval()
     totals: dict[str, list[float]] = {}
     # The flow head draws noise: keep that out of the training RNG stream, which --resume restores.
@@ -249,8 +262,9 @@ def _train(run: Run, resume: bool, overwrite: bool, progress: bool, stop_after: 
     accelerator.init_trackers("logs", config=_flat(cfg.to_dict()))
     set_seed(cfg.seed)
 
-    backbone = backbone_module(cfg.policy.backbone)
-    policy = backbone.build_policy(cfg.policy, run.info.stats).to(accelerator.device)
+    policy = backbone_module(cfg.policy.backbone).build_policy(cfg.policy, run.info.stats)
+    policy = policy.to(accelerator.device)
+    kl_fix = BACKBONES[cfg.policy.backbone].fit_fix  # None: every parameter trains, nothing to check
     optimizer = build_optimizer(policy, cfg)
     scheduler = torch.optim.lr_scheduler.LambdaLR(
         optimizer, lambda s: lr_factor(s, cfg.warmup_steps, cfg.schedule_steps)
@@ -300,8 +314,8 @@ def _train(run: Run, resume: bool, overwrite: bool, progress: bool, stop_after: 
             lam = cfg.lambda_at(step)
             losses = step_losses(policy, batch, cfg, lam, accelerator.autocast)
             check_finite(losses, step, batch, accelerator, run.dir)
-            if step == start and lam > 0 and "kl" in losses and hasattr(backbone, "FIT_FIX"):
-                check_kl_reaches(losses["kl"], model.named_parameters(), backbone.FIT_FIX)
+            if step == start and lam > 0 and "kl" in losses and kl_fix is not None:
+                check_kl_reaches(losses["kl"], model.named_parameters(), kl_fix)
             optimizer.zero_grad(set_to_none=True)
             accelerator.backward(losses["loss"])
             if cfg.grad_clip > 0:
@@ -353,7 +367,9 @@ def _train(run: Run, resume: bool, overwrite: bool, progress: bool, stop_after: 
     return run.dir
 
 
-def check_finite(losses: dict[str, torch.Tensor], step: int, batch: dict, accelerator, run: Path) -> None:
+def check_finite(
+    losses: dict[str, torch.Tensor], step: int, batch: dict[str, Any], accelerator: Any, run: Path
+) -> None:
     """Stop before the update when the loss is NaN or infinite (on any process): one NaN step turns
     every weight NaN, and a run that went on would save and report a broken policy."""
     bad = torch.tensor(float(not torch.isfinite(losses["loss"].detach()).all()), device=accelerator.device)
@@ -372,7 +388,9 @@ def check_finite(losses: dict[str, torch.Tensor], step: int, batch: dict, accele
     )
 
 
-def _log(accelerator, metrics_file, step: int, split: str, values: dict[str, float]) -> None:
+def _log(
+    accelerator: Any, metrics_file: IO[str] | None, step: int, split: str, values: dict[str, float]
+) -> None:
     accelerator.log({f"{split}/{k}": v for k, v in values.items()}, step=step)
     if metrics_file is not None:
         metrics_file.write(json.dumps({"step": step, "split": split, **values}) + "\n")
@@ -394,7 +412,7 @@ def _flat(d: dict, prefix: str = "") -> dict[str, float | int | str | bool]:
     return out
 
 
-def _progress(enabled: bool):
+def _progress(enabled: bool) -> Progress:
     from gaze_common.progress import progress_bar
 
     return progress_bar("fit", enabled, "loss {task.fields[loss]}", "{task.fields[rate]} steps/s")

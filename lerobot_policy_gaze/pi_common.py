@@ -6,24 +6,20 @@ serves both; only the prompt (which language rows are the instruction) and the s
 
 from __future__ import annotations
 
-import json
-from dataclasses import dataclass, fields
-from pathlib import Path
+from collections.abc import Callable
 from typing import Any
 
 import torch
 
-from gaze_train.backbones.base import GazeRows
 from gaze_train.backbones.pi0 import (
-    GAZE_TOKENIZER_STEP,
     OBS_LANGUAGE_TOKENS,
     TASK_ROWS,
     PiAttention,
     gaze_tokenizer_step_class,
-    kl_fix,
     task_rows,
 )
-from gaze_train.choices import GazeLayer
+from gaze_train.backbones.registry import kl_fix
+from gaze_train.choices import GazeLayer, GazeRows
 from gaze_train.errors import ConfigError
 from lerobot_policy_gaze.common import GazeTerm, forward_with_gaze
 
@@ -32,28 +28,24 @@ from lerobot_policy_gaze.common import GazeTerm, forward_with_gaze
 # `--policy.path`, `make_pre_post_processors(pretrained_path=...)`) never imports the processor modules.
 gaze_tokenizer_step_class()
 
-# lerobot's Pi0 / Pi0.5 processors load this tokenizer by name; a local directory works the same way.
-PALIGEMMA_TOKENIZER = "google/paligemma-3b-pt-224"
 
-
-@dataclass
-class PiGazeFields:
-    # The PaliGemma tokenizer: a hub id (from the local cache when offline) or a local directory.
-    gaze_tokenizer: str = PALIGEMMA_TOKENIZER
-
-
-def gaze_forward(policy, parent_forward, batch, reduction: str):
+def gaze_forward(
+    policy: Any,
+    parent_forward: Callable[..., tuple[torch.Tensor, dict[str, Any]]],
+    batch: dict[str, Any],
+    reduction: str,
+) -> tuple[torch.Tensor, dict[str, Any]]:
     """The base policy's forward inside the capture, plus lambda * KL and the logged gaze statistics."""
     if not policy.config.gaze_sidecar:
         return parent_forward(batch, reduction=reduction)
     cfg = policy.config
     if policy._gaze is None:
-        kind = cfg.type.removeprefix("gaze_")
+        loss = cfg.gaze_loss
         policy._gaze = GazeTerm(
             cfg,
             policy._gaze_context,
-            lambda cameras: PiAttention(policy, cameras, cfg.gaze_layer, cfg.gaze_per_head, cfg.gaze_rows),
-            kl_fix(kind, cfg.gaze_layer),
+            lambda cameras: PiAttention(policy, cameras, loss.layer, loss.per_head, loss.rows),
+            kl_fix(cfg.type.removeprefix("gaze_"), loss.layer),
         )
     if policy._task_rows.wanted(batch):
         batch = {**batch, TASK_ROWS: policy._task_rows(batch)}
@@ -73,11 +65,9 @@ class TaskRowMarker:
         self.checked = False
 
     def wanted(self, batch: dict) -> bool:
-        cfg = self.config
+        loss = self.config.gaze_loss
         return (
-            TASK_ROWS not in batch
-            and GazeRows(cfg.gaze_rows) is GazeRows.task_text
-            and GazeLayer(cfg.gaze_layer) is not GazeLayer.expert
+            TASK_ROWS not in batch and loss.rows is GazeRows.task_text and loss.layer is not GazeLayer.expert
         )
 
     def __call__(self, batch: dict) -> torch.Tensor:
@@ -109,19 +99,3 @@ class TaskRowMarker:
                 )
             self.checked = True
         return task_rows(step.input_tokenizer, prompts, self.kind, **encode).to(tokens.device)
-
-
-# What `gaze-train export` (lerobot_policy_gaze.export) changes beyond the shared gaze fields.
-PI_GAZE_FIELDS = tuple(f.name for f in fields(PiGazeFields))
-
-
-def stock_pipeline_file(path: Path) -> None:
-    """Rewrite a saved gaze_pi0 / gaze_pi05 processor pipeline as lerobot's own Pi0 / Pi0.5 one: the gaze
-    tokenizer step becomes `tokenizer_processor` with the same settings (the instruction-row mask it also
-    writes is read only in training), so stock lerobot loads it without this plugin."""
-    pipeline = json.loads(path.read_text())
-    for step in pipeline.get("steps", []):
-        if step.get("registry_name") == GAZE_TOKENIZER_STEP:
-            step["registry_name"] = "tokenizer_processor"
-            step["config"].pop("prompt_kind", None)
-    path.write_text(json.dumps(pipeline, indent=2))

@@ -13,6 +13,7 @@ A table with no usable row is refused.
 from __future__ import annotations
 
 import contextlib
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import cast
@@ -147,7 +148,7 @@ def _numbers(column: pa.ChunkedArray) -> np.ndarray:
     return out
 
 
-def group_samples(samples: pa.Table):
+def group_samples(samples: pa.Table) -> Iterator[tuple[tuple[int, str], pa.Table]]:
     keys = samples.group_by(["episode_index", "camera"]).aggregate([]).to_pylist()
     for key in keys:
         mask = pc.and_(

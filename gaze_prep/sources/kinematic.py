@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 
 from gaze_prep.errors import EpisodeError, SourceConfigError
 from gaze_prep.lerobot_io import CameraInfo, LeRobotReader
@@ -31,7 +32,7 @@ from gaze_prep.sources.base import (
 )
 
 
-def column(table, key: str, width: int | None = None) -> np.ndarray:
+def column(table: pa.Table, key: str, width: int | None = None) -> np.ndarray:
     """A feature as `[n, width]` float64. `key` may slice a vector feature: `observation.state[0:3]`,
     `observation.state[6]` (public LIBERO datasets keep eef pose and gripper inside the state)."""
     name, _, index = key.partition("[")

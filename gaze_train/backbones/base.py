@@ -20,7 +20,8 @@ which camera, its token geometry) lives in its own module; what they share is he
 - `check_kl_reaches`: refuses a set-up in which no trainable parameter receives KL gradient, naming the
   flag to change (lerobot's SmolVLA defaults freeze everything the KL reaches);
 - `CameraAdapter`: what a lerobot backbone's adapter offers (capture S during the base forward);
-- `TrainablePolicy`: what the trainer needs of a backbone's `build_policy(cfg, info)`.
+- `BackboneModule`: what a backbone's module offers the trainer (`prepare_config`, `build_policy`);
+- `TrainablePolicy`: what the trainer needs of the policy `build_policy(cfg, stats)` returns.
 
 The backbones themselves are listed in `registry.py` (`BACKBONES`, `Backbone`), which imports none of
 them, so `--help` never imports lerobot's policies.
@@ -31,9 +32,9 @@ from __future__ import annotations
 from collections.abc import Callable, Iterable
 from contextlib import AbstractContextManager
 from dataclasses import dataclass
-from enum import StrEnum
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -41,10 +42,8 @@ from gaze_train.attention import topk_overlap
 from gaze_train.errors import ConfigError, GazeTrainError
 from gaze_train.losses import EPS, gaze_kl
 
-
-class GazeRows(StrEnum):
-    task_text = "task-text"  # the instruction's own tokens (Pi0.5: without its state digits)
-    all_lang = "all-lang"  # every real (non-padding) language token
+if TYPE_CHECKING:
+    from gaze_train.config import PolicyConfig
 
 
 class NoKLGradient(GazeTrainError):
@@ -218,6 +217,8 @@ def check_kl_reaches(kl: torch.Tensor, named: Iterable[tuple[str, nn.Parameter]]
 # --- what the trainer needs of a backbone ---------------------------------------------------------------
 
 
+# A dataset's statistics as the trainer reads them (feature -> mean / std / q01... -> values).
+Stats = dict[str, dict[str, np.ndarray]]
 # lerobot's processor pipelines (batch dict in, batch dict or action tensor out); lerobot is untyped.
 Processor = Callable[[Any], Any]
 
@@ -237,6 +238,18 @@ class CameraAdapter(Protocol):
     def attention(self) -> torch.Tensor: ...
 
 
+class BackboneModule(Protocol):
+    """What each backbone's module (`registry.BackboneEntry.module`) offers `gaze-train fit`.
+
+    The modules are checked against it by mypy (`registry`'s TYPE_CHECKING block)."""
+
+    def prepare_config(self, p: PolicyConfig) -> None:
+        """Fix the policy fields the backbone decides (a lerobot VLA's token grid, geometry, canvas)."""
+        ...
+
+    def build_policy(self, cfg: PolicyConfig, stats: Stats | None = None) -> TrainablePolicy: ...
+
+
 class TrainablePolicy(Protocol):
     """The contract of `gaze-train fit`, `overlap` and `eval` with a policy (the lean `GazePolicy` is one).
 
@@ -253,3 +266,6 @@ class TrainablePolicy(Protocol):
     ) -> tuple[torch.Tensor, torch.Tensor]: ...
     def select_action(self, observation: dict) -> Any: ...
     def reset(self) -> None: ...
+    # It is a torch module: what the trainer and checkpoints use of nn.Module's interface.
+    def to(self, *args: Any, **kwargs: Any) -> Any: ...
+    def load_state_dict(self, *args: Any, **kwargs: Any) -> Any: ...

@@ -8,5 +8,9 @@ from gaze_train.config import PolicyConfig
 from gaze_train.model import GazePolicy
 
 
+def prepare_config(p: PolicyConfig) -> None:
+    """Nothing to fix: the lean VLA tokenises on the grid and geometry its config asks for (`--grid`)."""
+
+
 def build_policy(cfg: PolicyConfig, stats: dict[str, dict[str, np.ndarray]] | None = None) -> GazePolicy:
     return GazePolicy(cfg, stats)

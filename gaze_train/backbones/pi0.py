@@ -36,27 +36,35 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import json
 import os
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
-from typing import Any
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import torch
 
-from gaze_prep.patches import Geometry
 from gaze_train.backbones.base import (
     AttentionCapture,
-    GazeRows,
     Processor,
+    Stats,
     TokenLayout,
     attention_probs,
     camera_attention,
 )
-from gaze_train.choices import GazeLayer
+from gaze_train.backbones.registry import BACKBONES, Backbone
+from gaze_train.choices import GazeLayer, GazeRows
 from gaze_train.errors import ConfigError, GazeTrainError
 
-GEOMETRY = Geometry.pad_center
-GRID = 16  # 224 px / 14 px SigLIP patches, lerobot's default `image_resolution`
+if TYPE_CHECKING:
+    from gaze_train.backbones.smolvla import SmolVLATrainable
+    from gaze_train.config import PolicyConfig
+
+# The facts of the backbone (gaze_train.backbones.registry); Pi0.5's are the same.
+_FACTS = BACKBONES[Backbone.pi0]
+assert _FACTS.canvas is not None
+GEOMETRY, GRID, CANVAS = _FACTS.geometry, _FACTS.grid, _FACTS.canvas
 KINDS = ("pi0", "pi05")
 OBS_LANGUAGE_TOKENS = "observation.language.tokens"
 OBS_LANGUAGE_ATTENTION_MASK = "observation.language.attention_mask"
@@ -110,7 +118,7 @@ def task_rows(
     return inside & enc["attention_mask"].bool()
 
 
-def gaze_tokenizer_step_class():
+def gaze_tokenizer_step_class() -> type[Any]:
     """`TokenizerProcessorStep` that also writes TASK_ROWS (a class built on first use: lerobot imports
     transformers, which `--help` paths must not pay for)."""
     global _GAZE_STEP
@@ -127,7 +135,7 @@ def gaze_tokenizer_step_class():
 
         prompt_kind: str = "pi0"
 
-        def observation(self, observation):
+        def observation(self, observation: dict[str, Any]) -> dict[str, Any]:
             new = super().observation(observation)
             prompts = self.get_task(self.transition)
             rows = task_rows(
@@ -152,7 +160,9 @@ def gaze_tokenizer_step_class():
 _GAZE_STEP: Any = None
 
 
-def make_pi_processors(config: Any, dataset_stats: dict | None, tokenizer: Any):
+def make_pi_processors(
+    config: Any, dataset_stats: dict[str, Any] | None, tokenizer: Any
+) -> tuple[Processor, Processor]:
     """lerobot's own Pi0 / Pi0.5 pre/post-processor factory with the PaliGemma tokenizer named by the caller
     and the tokenizer step writing TASK_ROWS; every other step is lerobot's.
 
@@ -177,7 +187,7 @@ def make_pi_processors(config: Any, dataset_stats: dict | None, tokenizer: Any):
         else {"tokenizer": tokenizer}
     )
 
-    def tokenizer_step(tokenizer_name: str | None = None, **kwargs: Any):
+    def tokenizer_step(tokenizer_name: str | None = None, **kwargs: Any) -> Any:
         return step_cls(prompt_kind=kind, **source, **kwargs)
 
     saved = module.TokenizerProcessorStep
@@ -274,13 +284,23 @@ class PiAttention:
         self._layout, self._rows = self.layout(batch), self.query_rows(batch)
         original = modeling_gemma.eager_attention_forward
 
-        def eager_attention_forward(module, query, key, value, attention_mask, scaling, *args, **kwargs):
+        def eager_attention_forward(
+            module: Any,
+            query: torch.Tensor,
+            key: torch.Tensor,
+            value: torch.Tensor,
+            attention_mask: torch.Tensor,
+            scaling: float,
+            *args: Any,
+            **kwargs: Any,
+        ) -> Any:
             if module is self.target and self.capture.wants:
                 self.capture.offer(_Captured(module, query, key, attention_mask, scaling))
             return original(module, query, key, value, attention_mask, scaling, *args, **kwargs)
 
         self.capture.arm()
-        modeling_gemma.eager_attention_forward = eager_attention_forward
+        # transformers' signature spells out its keyword arguments; this wrapper passes them all on.
+        modeling_gemma.eager_attention_forward = eager_attention_forward  # type: ignore[assignment]
         try:
             yield
         except BaseException:
@@ -339,35 +359,20 @@ def modeling_repeat_kv(key: torch.Tensor, groups: int) -> torch.Tensor:
     return repeat_kv(key, groups)
 
 
-def kl_fix(kind: str, gaze_layer: GazeLayer | str, flag: str = "--policy.") -> str:
-    """What to change when the KL reaches no trainable parameter (`base.check_kl_reaches`'s `fix`)."""
-    if GazeLayer(gaze_layer) is GazeLayer.expert:
-        return (
-            f"the expert's q_proj and the image keys are frozen; pass {flag}train_expert_only=false, or "
-            "with PEFT target the expert's q_proj"
-        )
-    return (
-        f"{kind}'s VLM is frozen ({flag}train_expert_only=true, or PEFT's default targets, which cover only "
-        f"the action expert); pass {flag}train_expert_only=false, or with PEFT add the VLM's "
-        "language_model.layers.*.self_attn.(q|k)_proj to the targets, or use gaze_layer=expert"
-    )
-
-
 # --- gaze-train fit --policy pi0 | pi05 ------------------------------------------------------------------
 
-FIT_FIX = "drop --train-expert-only (gaze-train's default trains the VLM), or use --gaze-layer expert"
 PALIGEMMA_TOKENIZER = "google/paligemma-3b-pt-224"  # what lerobot's Pi0 / Pi0.5 processors load
 STAT_KEYS = ("mean", "std", "q01", "q99")  # what lerobot's MEAN_STD (Pi0) / QUANTILES (Pi0.5) read
 
 
-def prepare_config(p) -> None:
+def prepare_config(p: PolicyConfig) -> None:
     """The token geometry a Pi0 / Pi0.5 run tokenises with: 16 x 16 per camera of a 224 px canvas, frames
     letterboxed centred (what resize_with_pad_torch gives; at 224 px it is then a no-op)."""
-    p.grid, p.patch_px, p.geometry = GRID, 224 // GRID, GEOMETRY
+    p.grid, p.patch_px, p.geometry = GRID, CANVAS // GRID, GEOMETRY
 
 
 @functools.cache
-def _build_trainable_class():
+def _build_trainable_class() -> type[SmolVLATrainable]:
     from gaze_train.backbones.smolvla import SmolVLATrainable, _stat
 
     class PiTrainable(SmolVLATrainable):
@@ -377,7 +382,7 @@ def _build_trainable_class():
         google/paligemma-3b-pt-224 from the local cache) and chunks back through its post-processor. The
         dataset's stats live in buffers, so a checkpoint is self-contained."""
 
-        def __init__(self, cfg, stats: dict | None = None):
+        def __init__(self, cfg: PolicyConfig, stats: Stats | None = None) -> None:
             torch.nn.Module.__init__(self)
             from lerobot.configs.types import FeatureType, PolicyFeature
             from lerobot.policies.pi0.configuration_pi0 import PI0Config
@@ -429,7 +434,9 @@ def _build_trainable_class():
             return make_pi_processors(self.policy.config, self._stats(), self.cfg.vlm or PALIGEMMA_TOKENIZER)
 
         @torch.no_grad()
-        def predict_chunk(self, images, state, tasks):
+        def predict_chunk(
+            self, images: torch.Tensor, state: torch.Tensor, tasks: list[str]
+        ) -> tuple[torch.Tensor, torch.Tensor]:
             batch = self._preprocess(images, state, tasks)
             self.adapter.capture.close()
             actions = self.policy.predict_action_chunk(batch)  # normalised units
@@ -439,6 +446,31 @@ def _build_trainable_class():
     return PiTrainable
 
 
-def build_policy(cfg, stats=None):
+def build_policy(cfg: PolicyConfig, stats: Stats | None = None) -> SmolVLATrainable:
     """`gaze-train fit --policy pi0 | pi05`: lerobot's policy behind the trainer contract."""
     return _build_trainable_class()(cfg, stats)
+
+
+# --- what the plugin's gaze_pi0 / gaze_pi05 configs add, and their stock form (`gaze-train export`) -----
+
+
+@dataclass
+class PiGazeFields:
+    # The PaliGemma tokenizer: a hub id (from the local cache when offline) or a local directory.
+    gaze_tokenizer: str = PALIGEMMA_TOKENIZER
+
+
+# What `gaze-train export` (gaze_train.export) drops beyond the shared gaze fields.
+PI_GAZE_FIELDS = tuple(f.name for f in fields(PiGazeFields))
+
+
+def stock_pipeline_file(path: Path) -> None:
+    """Rewrite a saved gaze_pi0 / gaze_pi05 processor pipeline as lerobot's own Pi0 / Pi0.5 one: the gaze
+    tokenizer step becomes `tokenizer_processor` with the same settings (the instruction-row mask it also
+    writes is read only in training), so stock lerobot loads it without this plugin."""
+    pipeline = json.loads(path.read_text())
+    for step in pipeline.get("steps", []):
+        if step.get("registry_name") == GAZE_TOKENIZER_STEP:
+            step["registry_name"] = "tokenizer_processor"
+            step["config"].pop("prompt_kind", None)
+    path.write_text(json.dumps(pipeline, indent=2))

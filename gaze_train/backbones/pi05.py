@@ -8,12 +8,10 @@ tokens are kept as query rows (`pi0.task_rows`), and its suffix is the action ch
 from __future__ import annotations
 
 from gaze_train.backbones.pi0 import (
-    FIT_FIX,
     GEOMETRY,
     GRID,
     PiAttention,
     build_policy,
-    kl_fix,
     make_pi_processors,
     prepare_config,
 )
@@ -21,13 +19,11 @@ from gaze_train.backbones.pi0 import (
 KIND = "pi05"
 
 __all__ = [
-    "FIT_FIX",
     "GEOMETRY",
     "GRID",
     "KIND",
     "PiAttention",
     "build_policy",
-    "kl_fix",
     "make_pi_processors",
     "prepare_config",
 ]

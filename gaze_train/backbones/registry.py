@@ -1,7 +1,10 @@
-"""The backbones `gaze-train fit --policy NAME` can train: their names and the facts known before import.
+"""The backbones `gaze-train fit --policy NAME` and the lerobot plugin train, and every fact about each
+that is known before import: its token grid and geometry, its canvas, what its refusals tell the user.
 
-Light on purpose (no torch, no lerobot): the command line builds `--policy`'s choices from `Backbone`,
-and a backbone's module is imported only when it is used (`backbone_module`).
+Light on purpose (no torch, no lerobot): the command line builds `--policy`'s choices and help from
+`BACKBONES`, the adapters and the plugin read their grid, geometry and fixes from here, and a backbone's
+module is imported only when it is used (`backbone_module`). A test ties the Makefile's `POLICY=` table
+and the README's backbone table to these entries.
 """
 
 from __future__ import annotations
@@ -9,9 +12,17 @@ from __future__ import annotations
 import importlib
 from dataclasses import dataclass
 from enum import StrEnum
-from types import ModuleType
+from typing import TYPE_CHECKING, cast
 
 from gaze_prep.patches import Geometry
+from gaze_train.choices import GazeLayer, choose
+
+if TYPE_CHECKING:
+    from gaze_train.backbones import lean, pi0, pi05, smolvla
+    from gaze_train.backbones.base import BackboneModule
+
+    # mypy checks each backbone's module against the interface here (modules implement protocols).
+    _MODULES: tuple[BackboneModule, ...] = (lean, smolvla, pi0, pi05)
 
 
 class Backbone(StrEnum):
@@ -21,46 +32,105 @@ class Backbone(StrEnum):
     pi05 = "pi05"  # lerobot's Pi0.5
 
 
+# What `gaze-train fit` says when the KL reaches no trainable parameter of a lerobot backbone.
+FIT_FIX = "drop --train-expert-only (gaze-train's default trains the VLM), or use --gaze-layer expert"
+_PI_PLUGIN_FIX = (
+    "{kind}'s VLM is frozen (--policy.train_expert_only=true, or PEFT's default targets, which cover only "
+    "the action expert); pass --policy.train_expert_only=false, or with PEFT add the VLM's "
+    "language_model.layers.*.self_attn.(q|k)_proj to the targets, or use gaze_layer=expert"
+)
+_PI_PLUGIN_FIX_EXPERT = (
+    "the expert's q_proj and the image keys are frozen; pass --policy.train_expert_only=false, or "
+    "with PEFT target the expert's q_proj"
+)
+
+
 @dataclass(frozen=True)
 class BackboneEntry:
-    """One `--policy` choice. `module` is imported only when the backbone is used."""
+    """One backbone. `module` (a `base.BackboneModule`) is imported only when the backbone is used."""
 
-    module: str  # provides build_policy(cfg: FitConfig, stats) -> TrainablePolicy and GRID / GEOMETRY
+    module: str
     grid: int  # tokens per side of each camera at the backbone's default resolution
     geometry: Geometry  # how its preprocessing places a frame on the square it tokenises
+    # The side in px of the square canvas it tokenises; None: the lean VLA's own `grid * patch_px`, so
+    # its grid is a setting (`--grid`), where a lerobot backbone's is fixed by its preprocessing.
+    canvas: int | None
     kl_defaults: str  # what `gaze-train fit` changes from the backbone's own defaults so the KL reaches
+    # What the refusal "the KL reaches no trainable parameter" tells the user to change: in `gaze-train
+    # fit` (None: every parameter trains, nothing to check) and in lerobot-train (`--policy.type`).
+    fit_fix: str | None = None
+    plugin: str | None = None  # the plugin's `--policy.type`
+    plugin_fix: str = ""
+    plugin_fix_expert: str = ""  # the same with gaze_layer=expert (empty: plugin_fix)
     # How training canvases are resized: lerobot's resize_with_pad(_torch) is plain bilinear, so a lerobot
     # backbone trains on the pixels its stock preprocessing gives at deployment; the lean VLA antialiases.
     antialias: bool = False
 
+    @property
+    def tokens_per_camera(self) -> int:
+        return self.grid * self.grid
+
+    def kl_fix(self, layer: GazeLayer | str) -> str:
+        """The plugin's fix for a KL that reaches nothing at `gaze_layer=layer`."""
+        expert = choose(GazeLayer, layer, "gaze_layer") is GazeLayer.expert
+        return (self.plugin_fix_expert if expert else "") or self.plugin_fix
+
 
 BACKBONES: dict[Backbone, BackboneEntry] = {
     Backbone.lean: BackboneEntry(
-        "gaze_train.backbones.lean", 16, Geometry.stretch, "every parameter trains", antialias=True
+        "gaze_train.backbones.lean",
+        16,
+        Geometry.stretch,
+        None,
+        "every parameter trains",
+        antialias=True,
     ),
     Backbone.smolvla: BackboneEntry(
         "gaze_train.backbones.smolvla",
-        8,
-        Geometry.pad_bottomright,
+        8,  # 512 px / 16 px SigLIP patches / the connector's pixel shuffle of 4
+        Geometry.pad_bottomright,  # lerobot's resize_with_pad pads left and top
+        512,
         "train_expert_only=false (lerobot's default freezes the whole VLM)",
+        fit_fix=FIT_FIX,
+        plugin="gaze_smolvla",
+        plugin_fix="pass --policy.train_expert_only=false (lerobot's default freezes the VLM), or "
+        "--policy.gaze_layer=expert",
     ),
     Backbone.pi0: BackboneEntry(
         "gaze_train.backbones.pi0",
-        16,
-        Geometry.pad_center,
+        16,  # 224 px / 14 px SigLIP patches, lerobot's default `image_resolution`
+        Geometry.pad_center,  # resize_with_pad_torch letterboxes centred
+        224,
         "train_expert_only=false (lerobot's default for Pi0; PEFT's default targets miss the VLM)",
+        fit_fix=FIT_FIX,
+        plugin="gaze_pi0",
+        plugin_fix=_PI_PLUGIN_FIX.format(kind="pi0"),
+        plugin_fix_expert=_PI_PLUGIN_FIX_EXPERT,
     ),
     Backbone.pi05: BackboneEntry(
         "gaze_train.backbones.pi05",
         16,
         Geometry.pad_center,
+        224,
         "train_expert_only=false (lerobot's default for Pi0.5; PEFT's default targets miss the VLM)",
+        fit_fix=FIT_FIX,
+        plugin="gaze_pi05",
+        plugin_fix=_PI_PLUGIN_FIX.format(kind="pi05"),
+        plugin_fix_expert=_PI_PLUGIN_FIX_EXPERT,
     ),
 }
 assert set(BACKBONES) == set(Backbone), "every Backbone needs its BACKBONES entry"
 
 
-def backbone_module(name: Backbone | str) -> ModuleType:
-    from gaze_train.choices import choose
+def entry(name: Backbone | str) -> BackboneEntry:
+    return BACKBONES[choose(Backbone, name, "--policy")]
 
-    return importlib.import_module(BACKBONES[choose(Backbone, name, "--policy")].module)
+
+def kl_fix(name: Backbone | str, layer: GazeLayer | str) -> str:
+    """What the plugin's refusal names when the KL reaches no trainable parameter of backbone `name`."""
+    return entry(name).kl_fix(layer)
+
+
+def backbone_module(name: Backbone | str) -> BackboneModule:
+    # The modules are checked against the Protocol above (the TYPE_CHECKING block).
+    return cast("BackboneModule", importlib.import_module(entry(name).module))

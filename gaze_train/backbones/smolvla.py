@@ -28,25 +28,31 @@ path, `expert` the expert's own queries over the image keys.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from contextlib import contextmanager
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
+import numpy as np
 import torch
 
 from gaze_prep.patches import Geometry
 from gaze_train.backbones.base import (
     AttentionCapture,
     CameraAdapter,
-    GazeRows,
     Processor,
+    Stats,
     TokenLayout,
     attention_probs,
     camera_attention,
 )
-from gaze_train.choices import GazeLayer
+from gaze_train.backbones.registry import BACKBONES, Backbone
+from gaze_train.choices import GazeLayer, GazeRows
 from gaze_train.errors import ConfigError
 
-GEOMETRY = Geometry.pad_bottomright
+if TYPE_CHECKING:
+    from gaze_train.config import PolicyConfig
+
+GEOMETRY = BACKBONES[Backbone.smolvla].geometry  # lerobot's resize_with_pad pads left and top
 LANG_TOKENS = "observation.language.tokens"
 LANG_MASK = "observation.language.attention_mask"
 
@@ -64,7 +70,7 @@ def tokens_per_side(side: int, patch_size: int, scale_factor: int) -> int:
     return side // unit
 
 
-def image_side(config) -> int:
+def image_side(config: Any) -> int:
     """The side of the square images SigLIP gets: `resize_imgs_with_padding` (lerobot's (width, height)),
     or, without it, the frames as they are, which must then be one square size."""
     size = config.resize_imgs_with_padding
@@ -85,13 +91,13 @@ def image_side(config) -> int:
     return int(next(iter(shapes))[0])
 
 
-def policy_tokens_per_side(policy) -> int:
+def policy_tokens_per_side(policy: Any) -> int:
     vlm_cfg = policy.model.vlm_with_expert.config
     side = image_side(policy.config)
     return tokens_per_side(side, vlm_cfg.vision_config.patch_size, vlm_cfg.scale_factor)
 
 
-def geometry_of(policy) -> Geometry:
+def geometry_of(policy: Any) -> Geometry:
     """`resize_with_pad` places frames bottom-right; without it SigLIP gets frames as they are (square)."""
     return GEOMETRY if policy.config.resize_imgs_with_padding is not None else Geometry.stretch
 
@@ -105,12 +111,12 @@ class SmolVLAAttention:
 
     def __init__(
         self,
-        policy,
+        policy: Any,
         cameras: list[str],
         layer: GazeLayer | str = GazeLayer.last,
-        per_head=False,
+        per_head: bool = False,
         rows: GazeRows | str = GazeRows.task_text,
-    ):
+    ) -> None:
         self.policy = policy
         self.vlm = policy.model.vlm_with_expert
         self.layer = GazeLayer(layer)
@@ -145,17 +151,28 @@ class SmolVLAAttention:
         attn_layer, cross_layer = vlm.forward_attn_layer, vlm.forward_cross_attn_layer
         eager = vlm.eager_attention_forward
 
-        def forward_attn_layer(model_layers, inputs_embeds, layer_idx, *args, **kwargs):
+        def forward_attn_layer(
+            model_layers: Any, inputs_embeds: list[Any], layer_idx: int, *args: Any, **kwargs: Any
+        ) -> Any:
             prefix = inputs_embeds[0].shape[1] if inputs_embeds[0] is not None else 0
             with self._in_layer(layer_idx, "self", prefix):
                 return attn_layer(model_layers, inputs_embeds, layer_idx, *args, **kwargs)
 
-        def forward_cross_attn_layer(model_layers, inputs_embeds, layer_idx, *args, **kwargs):
+        def forward_cross_attn_layer(
+            model_layers: Any, inputs_embeds: list[Any], layer_idx: int, *args: Any, **kwargs: Any
+        ) -> Any:
             prefix = inputs_embeds[0].shape[1] if inputs_embeds[0] is not None else 0
             with self._in_layer(layer_idx, "cross", prefix):
                 return cross_layer(model_layers, inputs_embeds, layer_idx, *args, **kwargs)
 
-        def eager_attention_forward(attention_mask, batch_size, head_dim, q, k, v):
+        def eager_attention_forward(
+            attention_mask: torch.Tensor,
+            batch_size: int,
+            head_dim: int,
+            q: torch.Tensor,
+            k: torch.Tensor,
+            v: torch.Tensor,
+        ) -> Any:
             if (
                 self.capture.should_compute
                 and self._call is not None
@@ -171,7 +188,7 @@ class SmolVLAAttention:
         vlm.eager_attention_forward = eager_attention_forward
 
     @contextmanager
-    def _in_layer(self, layer_idx: int, kind: str, prefix: int):
+    def _in_layer(self, layer_idx: int, kind: str, prefix: int) -> Iterator[None]:
         self._call = {"layer": layer_idx, "kind": kind, "prefix": prefix, "n": 0}
         try:
             yield
@@ -265,14 +282,14 @@ class SmolVLAAttention:
         return rows.to(real.device) & real
 
     @contextmanager
-    def capturing(self, batch: dict[str, torch.Tensor]):
+    def capturing(self, batch: dict[str, Any]) -> Iterator[None]:
         """Arm the capture for one forward pass of `policy.forward(batch)` (a preprocessed batch)."""
         self._layout, self._lang_span = self.layout_of(batch)
         self._prefix_len = self.prefix_length(batch)
         self._rows = self.query_rows(batch)
         self.capture.arm()
         try:
-            yield self
+            yield
         except BaseException:
             self.capture.close()
             raise
@@ -286,10 +303,8 @@ class SmolVLAAttention:
 
 # --- `gaze-train fit --policy smolvla` -----------------------------------------------------------------
 
-FIT_FIX = "drop --train-expert-only (gaze-train's default trains the VLM), or use --gaze-layer expert"
 
-
-def prepare_config(p) -> None:
+def prepare_config(p: PolicyConfig) -> None:
     """Fix the token geometry a SmolVLA run tokenises with: P x P per camera of a square canvas placed
     bottom-right (what lerobot's resize_with_pad gives; at that size it is then a no-op). The side is the
     VLM's image size (512 px: 8 x 8), or `resize_imgs_with_padding` when the run's lerobot fields set it."""
@@ -322,7 +337,7 @@ class SmolVLATrainable(torch.nn.Module):
     action_mean: torch.Tensor
     action_std: torch.Tensor
 
-    def __init__(self, cfg, stats: dict | None = None):
+    def __init__(self, cfg: PolicyConfig, stats: Stats | None = None) -> None:
         super().__init__()
         from lerobot.configs.types import FeatureType, PolicyFeature
         from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
@@ -372,7 +387,13 @@ class SmolVLATrainable(torch.nn.Module):
         }
         return make_smolvla_pre_post_processors(self.policy.config, dataset_stats=stats)
 
-    def _preprocess(self, images, state, tasks, action=None) -> dict:
+    def _preprocess(
+        self,
+        images: torch.Tensor,
+        state: torch.Tensor,
+        tasks: list[str],
+        action: torch.Tensor | None = None,
+    ) -> dict[str, Any]:
         raw: dict = {key: images[:, i].float() for i, key in enumerate(self.cfg.cameras)}
         raw["observation.state"] = state.float()
         raw["action"] = (
@@ -384,7 +405,14 @@ class SmolVLATrainable(torch.nn.Module):
         batch = self.processors()[0](raw)
         return {k: v.to(state.device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
 
-    def forward(self, images, state, tasks, action, action_is_pad):
+    def forward(
+        self,
+        images: torch.Tensor,
+        state: torch.Tensor,
+        tasks: list[str],
+        action: torch.Tensor,
+        action_is_pad: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         batch = self._preprocess(images, state, tasks, action)
         batch["action_is_pad"] = action_is_pad
         with self.adapter.capturing(batch):
@@ -392,7 +420,9 @@ class SmolVLATrainable(torch.nn.Module):
         return loss, self.adapter.attention()
 
     @torch.no_grad()
-    def encode(self, images, state, tasks):
+    def encode(
+        self, images: torch.Tensor, state: torch.Tensor, tasks: list[str]
+    ) -> tuple[None, torch.Tensor]:
         """(None, S): S from a training-style forward (the VLM layers' S does not depend on the actions)."""
         batch = self._preprocess(images, state, tasks)
         with self.adapter.capturing(batch):
@@ -401,7 +431,9 @@ class SmolVLATrainable(torch.nn.Module):
         return None, s.mean(2) if s.dim() == 4 else s
 
     @torch.no_grad()
-    def predict_chunk(self, images, state, tasks):
+    def predict_chunk(
+        self, images: torch.Tensor, state: torch.Tensor, tasks: list[str]
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         batch = self._preprocess(images, state, tasks)
         self.adapter.capture.close()
         actions = self.policy.predict_action_chunk(batch)  # normalised units
@@ -413,7 +445,7 @@ class SmolVLATrainable(torch.nn.Module):
         self.policy.reset()
 
     @torch.no_grad()
-    def select_action(self, observation: dict):
+    def select_action(self, observation: dict[str, Any]) -> np.ndarray:
         from gaze_train.model.policy import image_tensor
         from gaze_train.model.vision import to_canvas
 
@@ -430,13 +462,11 @@ class SmolVLATrainable(torch.nn.Module):
         return self._queue.pop(0).numpy()
 
 
-def _stat(s: dict, key: str, dim: int, default: float) -> torch.Tensor:
-    import numpy as np
-
+def _stat(s: dict[str, Any], key: str, dim: int, default: float) -> torch.Tensor:
     value = np.asarray(s.get(key, np.full(dim, default)), np.float32).reshape(dim)
     t = torch.as_tensor(value)
     return t.clamp_min(1e-3) if key == "std" else t
 
 
-def build_policy(cfg, stats=None) -> SmolVLATrainable:
+def build_policy(cfg: PolicyConfig, stats: Stats | None = None) -> SmolVLATrainable:
     return SmolVLATrainable(cfg, stats)

@@ -7,8 +7,8 @@ from dataclasses import dataclass
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.policies.pi0.configuration_pi0 import PI0Config
 
-from lerobot_policy_gaze.common import GazeFields
-from lerobot_policy_gaze.pi_common import PiGazeFields
+from gaze_train.backbones.pi0 import PiGazeFields
+from gaze_train.gaze_loss import GazeFields
 
 
 @PreTrainedConfig.register_subclass("gaze_pi0")

@@ -3,8 +3,13 @@ and a tokenizer step that also marks the instruction's tokens (`gaze_train.backb
 
 from __future__ import annotations
 
+from typing import Any
+
+from gaze_train.backbones.base import Processor
 from gaze_train.backbones.pi0 import make_pi_processors
 
 
-def make_gaze_pi0_pre_post_processors(config, dataset_stats=None):
+def make_gaze_pi0_pre_post_processors(
+    config: Any, dataset_stats: dict[str, Any] | None = None
+) -> tuple[Processor, Processor]:
     return make_pi_processors(config, dataset_stats, config.gaze_tokenizer)

@@ -7,8 +7,8 @@ from dataclasses import dataclass
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.policies.pi05.configuration_pi05 import PI05Config
 
-from lerobot_policy_gaze.common import GazeFields
-from lerobot_policy_gaze.pi_common import PiGazeFields
+from gaze_train.backbones.pi0 import PiGazeFields
+from gaze_train.gaze_loss import GazeFields
 
 
 @PreTrainedConfig.register_subclass("gaze_pi05")

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
 
-from lerobot_policy_gaze.common import GazeFields
+from gaze_train.gaze_loss import GazeFields
 
 
 @PreTrainedConfig.register_subclass("gaze_smolvla")

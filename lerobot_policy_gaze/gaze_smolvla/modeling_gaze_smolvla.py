@@ -6,23 +6,23 @@ stock `SmolVLAPolicy.from_pretrained` loads the result; inference never reads ga
 
 from __future__ import annotations
 
+from typing import Any
+
+import torch
 from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
 
+from gaze_train.backbones.registry import Backbone, kl_fix
 from gaze_train.backbones.smolvla import SmolVLAAttention
 from lerobot_policy_gaze.common import GazeTerm, forward_with_gaze, refuse_frozen, run_context
 from lerobot_policy_gaze.gaze_smolvla.configuration_gaze_smolvla import GazeSmolVLAConfig
-
-FIX = (
-    "pass --policy.train_expert_only=false (lerobot's default freezes the VLM), or --policy.gaze_layer=expert"
-)
 
 
 class GazeSmolVLAPolicy(SmolVLAPolicy):
     config_class = GazeSmolVLAConfig
     name = "gaze_smolvla"
 
-    def __init__(self, config: GazeSmolVLAConfig, **kwargs):
-        refuse_frozen(config, "smolvla", FIX)
+    def __init__(self, config: GazeSmolVLAConfig, **kwargs: Any) -> None:
+        refuse_frozen(config, Backbone.smolvla)
         context = run_context(config, kwargs.get("dataset_meta"))
         super().__init__(config, **kwargs)
         self._gaze_context = context
@@ -31,17 +31,22 @@ class GazeSmolVLAPolicy(SmolVLAPolicy):
     def _gaze_term(self) -> GazeTerm:
         if self._gaze is None:
             cfg = self.config
+            loss = cfg.gaze_loss
             self._gaze = GazeTerm(
                 cfg,
                 self._gaze_context,
-                lambda cameras: SmolVLAAttention(
-                    self, cameras, cfg.gaze_layer, cfg.gaze_per_head, cfg.gaze_rows
-                ),
-                FIX,
+                lambda cameras: SmolVLAAttention(self, cameras, loss.layer, loss.per_head, loss.rows),
+                kl_fix(Backbone.smolvla, loss.layer),
             )
         return self._gaze
 
-    def forward(self, batch, noise=None, time=None, reduction: str = "mean"):
+    def forward(
+        self,
+        batch: dict[str, Any],
+        noise: torch.Tensor | None = None,
+        time: torch.Tensor | None = None,
+        reduction: str = "mean",
+    ) -> tuple[torch.Tensor, dict[str, Any]]:
         if not self.config.gaze_sidecar:
             return super().forward(batch, noise, time, reduction)
         run = super().forward

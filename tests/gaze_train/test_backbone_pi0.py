@@ -10,7 +10,8 @@ import torch
 
 from gaze_prep.patches import Geometry, project
 from gaze_train.backbones.base import NoKLGradient, check_kl_reaches, gaze_loss
-from gaze_train.backbones.pi0 import TASK_ROWS, PiAttention, kl_fix
+from gaze_train.backbones.pi0 import TASK_ROWS, PiAttention
+from gaze_train.backbones.registry import kl_fix
 from tests.support.pi import raw_batch, tiny_pi, tiny_processors, tiny_tokenizer
 
 CAMERAS = {"observation.images.front": (48, 64), "observation.images.wrist": (32, 32)}

@@ -60,7 +60,7 @@ def test_a_stock_pi0_checkpoint_starts_a_gaze_pi0_run_with_task_text_rows(
     """`--policy.type=gaze_pi0 --policy.pretrained_path=CKPT`: lerobot loads the checkpoint's own (stock)
     preprocessor, which has lerobot's tokenizer step and no instruction-row mask; the default
     `gaze_rows=task-text` still trains at step 1."""
-    from lerobot_policy_gaze.pi_common import stock_pipeline_file
+    from gaze_train.backbones.pi0 import stock_pipeline_file
 
     dataset, sidecar, tokenizer = pi_setup
     ckpt = tmp_path / "pi0"

@@ -160,7 +160,14 @@ def finetune(s: FinetuneSettings, progress: bool = True) -> list[float]:
     return losses
 
 
-def save_checkpoint(model, optimizer, scheduler, generator: torch.Generator, step: int, out: Path) -> None:
+def save_checkpoint(
+    model: GLC,
+    optimizer: torch.optim.Optimizer,
+    scheduler: torch.optim.lr_scheduler.LRScheduler,
+    generator: torch.Generator,
+    step: int,
+    out: Path,
+) -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     save_glc(model, out)
     state = {

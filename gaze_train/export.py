@@ -15,18 +15,12 @@ from pathlib import Path
 from typing import Any
 
 from gaze_common.io import atomic_path
+from gaze_train.backbones.registry import BACKBONES
 from gaze_train.errors import ConfigError
+from gaze_train.gaze_loss import GAZE_FIELDS
 
-BASE_TYPES = {"gaze_smolvla": "smolvla", "gaze_pi0": "pi0", "gaze_pi05": "pi05"}
-GAZE_FIELDS = (
-    "gaze_sidecar",
-    "gaze_lambda",
-    "gaze_layer",
-    "gaze_per_head",
-    "gaze_overlap_k",
-    "gaze_rows",
-    "gaze_dataset_root",  # a field of checkpoints written before it was dropped
-)
+# The plugin's `--policy.type` of each lerobot backbone -> the backbone's own lerobot type.
+BASE_TYPES = {e.plugin: str(name) for name, e in BACKBONES.items() if e.plugin}
 SKIP = {"train_config.json"}
 
 
@@ -72,7 +66,7 @@ def export_base(checkpoint: Path, out: Path, overwrite: bool = False) -> Path:
             config.pop(name, None)
         if kind in ("gaze_pi0", "gaze_pi05"):
             # Pi0 / Pi0.5 also carry gaze_rows / gaze_tokenizer and a gaze tokenizer step in their processors.
-            from lerobot_policy_gaze.pi_common import PI_GAZE_FIELDS, stock_pipeline_file
+            from gaze_train.backbones.pi0 import PI_GAZE_FIELDS, stock_pipeline_file
 
             for name in PI_GAZE_FIELDS:
                 config.pop(name, None)
@@ -135,7 +129,7 @@ def export_gaze_train_run(run: Path, out: Path, overwrite: bool = False) -> Path
         pre.save_pretrained(tmp)
         post.save_pretrained(tmp)
         if inner.config.type in ("pi0", "pi05"):
-            from lerobot_policy_gaze.pi_common import stock_pipeline_file
+            from gaze_train.backbones.pi0 import stock_pipeline_file
 
             for f in tmp.glob("*processor*.json"):
                 stock_pipeline_file(f)

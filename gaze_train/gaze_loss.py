@@ -1,0 +1,95 @@
+"""The gaze term's settings, one vocabulary for both trainers.
+
+`GazeLoss` is what the loss code reads (the trainer's step, the plugin's `GazeTerm`, the adapters): the
+KL's weight, whether it pulls every head or the head average, which attention and which language rows
+S is made of, and the k of the logged top-k overlap, as typed members. Each trainer keeps the spelling
+its users type and converts once:
+
+- `gaze-train fit`: `FitConfig.lambda_` / `kl_heads` / `overlap_k` and `PolicyConfig.gaze_layer`
+  (`--lambda`, `--kl-heads`, `--gaze-layer`, and the JSON keys of configs and saved runs);
+- lerobot-train: the plugin config's `GazeFields` (`--policy.gaze_lambda=...`), which lerobot's draccus
+  parses and saves with every checkpoint.
+
+Both give their `gaze_loss` property (docs/design-notes.md, "One vocabulary for the gaze knobs").
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+from gaze_train.choices import GazeLayer, GazeRows, choose
+from gaze_train.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class GazeLoss:
+    """lambda * KL(G || S) and its logged overlap.
+
+    Args:
+        weight: lambda, the KL's weight in the loss (0: the KL and overlap are logged, not trained).
+        per_head: the mean of per-head KLs (every head that reads a view is pulled toward gaze) instead of
+            the KL of the head-averaged attention.
+        layer: lerobot backbones: which attention S is (`last`, `penultimate` VLM layer, or `expert`).
+        rows: lerobot backbones: which language rows are S's queries (`task-text` or `all-lang`).
+        overlap_k: the k of the logged top-k attention-gaze overlap.
+    """
+
+    weight: float = 0.1
+    per_head: bool = False
+    layer: GazeLayer = GazeLayer.last
+    rows: GazeRows = GazeRows.task_text
+    overlap_k: int = 10
+
+    def __post_init__(self) -> None:
+        # JSON and lerobot's flags give strings; a typo is one line naming the flag, not a later KeyError.
+        object.__setattr__(self, "layer", choose(GazeLayer, self.layer, "gaze_layer"))
+        object.__setattr__(self, "rows", choose(GazeRows, self.rows, "gaze_rows"))
+
+
+DEFAULT = GazeLoss()
+
+
+@dataclass
+class GazeFields:
+    """The gaze term's fields of every gaze_* lerobot policy config (`--policy.gaze_*`); see `GazeLoss`.
+
+    Args:
+        gaze_sidecar: a gaze-prep sidecar of the training dataset (anywhere: it is checked against the
+            dataset lerobot trains on); None trains the base policy.
+        gaze_lambda: `GazeLoss.weight`.
+        gaze_layer: `GazeLoss.layer` (see the README's "Your lerobot VLA").
+        gaze_per_head: `GazeLoss.per_head`.
+        gaze_overlap_k: `GazeLoss.overlap_k`.
+        gaze_rows: `GazeLoss.rows`: the instruction's own tokens (not the newline lerobot appends, nor
+            Pi0.5's state part), or every real token of the prompt.
+    """
+
+    gaze_sidecar: str | None = None
+    gaze_lambda: float = DEFAULT.weight
+    gaze_layer: GazeLayer = DEFAULT.layer
+    gaze_per_head: bool = DEFAULT.per_head
+    gaze_overlap_k: int = DEFAULT.overlap_k
+    gaze_rows: GazeRows = DEFAULT.rows
+
+    @property
+    def gaze_loss(self) -> GazeLoss:
+        return GazeLoss(
+            self.gaze_lambda, self.gaze_per_head, self.gaze_layer, self.gaze_rows, self.gaze_overlap_k
+        )
+
+    def check_gaze_fields(self) -> None:
+        """Refuse a value no run could use, naming the flag; the choices become members."""
+        if not (math.isfinite(self.gaze_lambda) and self.gaze_lambda >= 0):
+            raise ConfigError(f"--policy.gaze_lambda={self.gaze_lambda} must be a finite number >= 0")
+        if self.gaze_overlap_k < 1:
+            raise ConfigError(f"--policy.gaze_overlap_k={self.gaze_overlap_k} must be >= 1")
+        self.gaze_layer = choose(GazeLayer, self.gaze_layer, "--policy.gaze_layer")
+        self.gaze_rows = choose(GazeRows, self.gaze_rows, "--policy.gaze_rows")
+
+
+# What `gaze-train export` drops from a gaze_* checkpoint's config to make it its base type's.
+GAZE_FIELDS = (
+    *(f.name for f in fields(GazeFields)),
+    "gaze_dataset_root",  # a field of checkpoints written before it was dropped
+)
