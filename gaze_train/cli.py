@@ -2,34 +2,27 @@
 
 from __future__ import annotations
 
+import inspect
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
 from gaze_common.cli import friendly
 from gaze_common.io import write_text_atomic
 from gaze_common.output import output_errors
-from gaze_prep.patches import Geometry
-from gaze_train.backbones.registry import BACKBONES, Backbone
+from gaze_train import flags
 from gaze_train.choices import (
-    ActionHead,
-    AttentionForm,
-    AttentionLayers,
     EvalPolicy,
-    GazeLayer,
-    KLHeads,
-    LanguageEncoder,
-    MixedPrecision,
     Perturbation,
     RenderQuality,
-    VisionTrunk,
 )
 from gaze_train.config import FitConfig, PolicyConfig
 
 # Help texts quote these defaults (what a flag left out falls back to), so they are never retyped.
 FIT = FitConfig()
 POLICY = PolicyConfig()
+POLICY_FLAG = "policy__"  # the prefix of `fit`'s parameters that set PolicyConfig fields
 
 app = typer.Typer(
     name="gaze-train",
@@ -51,23 +44,6 @@ def version() -> None:
     from gaze_train import __version__
 
     typer.echo(__version__)
-
-
-def _backbones_help() -> str:
-    each = "; ".join(
-        f"{name}: {e.grid}x{e.grid} tokens per camera, geometry {e.geometry}, {e.kl_defaults}"
-        for name, e in BACKBONES.items()
-    )
-    return (
-        "This project's VLA (lean) or a lerobot VLA, unmodified, through its gaze adapter "
-        f"(smolvla, pi0, pi05). {each} ({POLICY.backbone})."
-    )
-
-
-def _override(target: object, **values: object) -> None:
-    for name, value in values.items():
-        if value is not None:
-            setattr(target, name, value)
 
 
 def _same_path(saved: str, given: str | Path) -> bool:
@@ -106,124 +82,6 @@ def fit(
         Path | None,
         typer.Option(help="JSON file with any FitConfig fields (policy nested); flags override it."),
     ] = None,
-    output: Annotated[Path | None, typer.Option(help="Run directory (default: runs/DATASET-GAZE).")] = None,
-    steps: Annotated[int | None, typer.Option(help=f"Total optimiser steps ({FIT.steps}).")] = None,
-    batch_size: Annotated[
-        int | None, typer.Option(help=f"Batch size per process ({FIT.batch_size}).")
-    ] = None,
-    lambda_: Annotated[
-        float | None, typer.Option("--lambda", help=f"Weight of mean_views KL(G || S) ({FIT.lambda_}).")
-    ] = None,
-    lambda_warmup: Annotated[
-        int | None, typer.Option(help=f"Steps of linear lambda warm-up ({FIT.lambda_warmup}).")
-    ] = None,
-    foveate: Annotated[
-        bool | None,
-        typer.Option(
-            "--foveate/--no-foveate",
-            help="Blur the periphery around the gaze peak instead of the KL (lambda 0); views with "
-            f"flat gaze stay sharp ({'on' if FIT.foveate else 'off'}).",
-        ),
-    ] = None,
-    lr: Annotated[float | None, typer.Option(help=f"Peak AdamW learning rate ({FIT.lr}).")] = None,
-    seed: Annotated[
-        int | None, typer.Option(help=f"Seed of weights, batches and the episode split ({FIT.seed}).")
-    ] = None,
-    workers: Annotated[
-        int | None, typer.Option(help=f"DataLoader worker processes, spawned ({FIT.num_workers}).")
-    ] = None,
-    language: Annotated[
-        LanguageEncoder | None,
-        typer.Option(
-            help=f"A word vocabulary of the dataset's tasks or frozen all-MiniLM-L6-v2 ({POLICY.language})."
-        ),
-    ] = None,
-    vision: Annotated[
-        VisionTrunk | None,
-        typer.Option(
-            help="The lean policy's vision trunk: a learned patch embedding, ResNet-18 (weights from "
-            "--config's vision_weights) or ImageNet-pretrained EfficientNet-Lite0 (weights from its "
-            f"installed package) ({POLICY.vision})."
-        ),
-    ] = None,
-    freeze_vision: Annotated[
-        bool | None,
-        typer.Option(
-            "--freeze-vision/--train-vision",
-            help="Keep pretrained vision weights fixed (the lean policy's pretrained trunk, or lerobot's "
-            "vision encoder) or fine-tune them "
-            f"({'--freeze-vision' if POLICY.freeze_vision_encoder else '--train-vision'}).",
-        ),
-    ] = None,
-    action_head: Annotated[
-        ActionHead | None,
-        typer.Option(help=f"L1 regression or flow matching of the chunk ({POLICY.action_head})."),
-    ] = None,
-    attention_layers: Annotated[
-        AttentionLayers | None,
-        typer.Option(
-            help=f"S from the final layer's keys or averaged over layers ({POLICY.attention_layers})."
-        ),
-    ] = None,
-    attention: Annotated[
-        AttentionForm | None,
-        typer.Option(
-            help="S is a language-query readout the head reads views through (readout), or the final "
-            f"block's own attention rows from the language tokens to each view (self) ({POLICY.attention})."
-        ),
-    ] = None,
-    kl_heads: Annotated[
-        KLHeads | None,
-        typer.Option(help=f"KL on the head-mean attention or on every head ({FIT.kl_heads})."),
-    ] = None,
-    grid: Annotated[
-        int | None,
-        typer.Option(help=f"Tokens per side of each view; must equal the sidecar's ({POLICY.grid})."),
-    ] = None,
-    geometry: Annotated[
-        Geometry | None,
-        typer.Option(
-            help=f"Where the frame sits in the square; must equal the sidecar's ({POLICY.geometry})."
-        ),
-    ] = None,
-    cache_frames: Annotated[
-        bool | None,
-        typer.Option(
-            "--cache-frames/--no-cache-frames",
-            help="Decode every frame once into RAM (small datasets, CPU) "
-            f"({'on' if FIT.cache_frames else 'off'}).",
-        ),
-    ] = None,
-    mixed_precision: Annotated[
-        MixedPrecision | None,
-        typer.Option(help=f"auto: bf16 on CUDA, fp32 on CPU; bf16 also runs on CPU ({FIT.mixed_precision})."),
-    ] = None,
-    policy: Annotated[Backbone | None, typer.Option(help=_backbones_help())] = None,
-    vlm: Annotated[
-        Path | None,
-        typer.Option(
-            help="smolvla: a local VLM directory (config + processor), SmolVLA's vlm_model_name. "
-            "pi0 / pi05: a local PaliGemma tokenizer directory (default google/paligemma-3b-pt-224, "
-            "from the local Hugging Face cache)."
-        ),
-    ] = None,
-    pretrained: Annotated[
-        Path | None,
-        typer.Option(help="smolvla / pi0 / pi05: a local lerobot checkpoint of that policy to start from."),
-    ] = None,
-    gaze_layer: Annotated[
-        GazeLayer | None,
-        typer.Option(help=f"smolvla / pi0 / pi05: the attention the KL pulls ({POLICY.gaze_layer})."),
-    ] = None,
-    train_expert_only: Annotated[
-        bool | None,
-        typer.Option(
-            "--train-expert-only/--train-vlm",
-            help="smolvla / pi0 / pi05: freeze the VLM as lerobot's train_expert_only=true does (the KL "
-            "then reaches only --gaze-layer expert) "
-            f"({'--train-expert-only' if POLICY.train_expert_only else '--train-vlm'}).",
-        ),
-    ] = None,
     resume: Annotated[
         bool,
         typer.Option(
@@ -232,14 +90,9 @@ def fit(
         ),
     ] = False,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing run in --output.")] = False,
-    wandb: Annotated[
-        bool | None,
-        typer.Option(
-            "--wandb/--no-wandb", help=f"Also log to Weights & Biases ({'on' if FIT.wandb else 'off'})."
-        ),
-    ] = None,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
     stop_after: Annotated[int | None, typer.Option(hidden=True)] = None,
+    **settings: Any,
 ) -> None:
     """Train a policy with action loss + lambda * KL(gaze || attention). Multi-GPU: `accelerate launch -m gaze_train.cli fit ...`."""
     from gaze_train.checkpoint import load_run_config
@@ -247,6 +100,7 @@ def fit(
     from gaze_train.resume import with_config_file
     from gaze_train.trainer import fit as run_fit
 
+    output = settings.get("output")
     if resume:  # the run's own settings; only the flags given below change them
         if output is None:
             raise ConfigError("--resume needs --output RUN_DIR: the run directory to continue")
@@ -260,40 +114,25 @@ def fit(
     if not resume or (gaze is not None and not _same_path(cfg.gaze, gaze)):
         cfg.gaze = gaze or "none"
     # Flags given on the command line override the config file; flags left out keep its values.
-    _override(
-        cfg,
-        output=None if output is None else str(output),
-        steps=steps,
-        batch_size=batch_size,
-        lambda_=lambda_,
-        lambda_warmup=lambda_warmup,
-        kl_heads=kl_heads,
-        lr=lr,
-        seed=seed,
-        num_workers=workers,
-        foveate=foveate,
-        cache_frames=cache_frames,
-        mixed_precision=mixed_precision,
-        wandb=wandb,
-    )
-    _override(
-        cfg.policy,
-        language=language,
-        vision=vision,
-        freeze_vision_encoder=freeze_vision,
-        action_head=action_head,
-        attention_layers=attention_layers,
-        attention=attention,
-        grid=grid,
-        geometry=geometry,
-        backbone=policy,
-        vlm=None if vlm is None else str(vlm),
-        pretrained=None if pretrained is None else str(pretrained),
-        gaze_layer=gaze_layer,
-        train_expert_only=train_expert_only,
-    )
+    flags.apply(cfg, settings)
+    flags.apply(cfg.policy, settings, POLICY_FLAG)
     run = run_fit(cfg, resume=resume, overwrite=overwrite, progress=progress, stop_after=stop_after)
     typer.echo(f"run: {run}")
+
+
+def _fit_signature() -> inspect.Signature:
+    """`fit`'s own parameters with every flagged FitConfig / PolicyConfig field as an option between
+    `--config` and `--resume` (gaze_train.flags): a setting is declared once, in its config."""
+    own = [
+        p for p in inspect.signature(fit, eval_str=True).parameters.values() if p.kind is not p.VAR_KEYWORD
+    ]
+    at = [p.name for p in own].index("config") + 1
+    derived = flags.options(FitConfig, FIT) + flags.options(PolicyConfig, POLICY, POLICY_FLAG)
+    plain = [p.replace(kind=p.POSITIONAL_OR_KEYWORD) for p in derived]
+    return inspect.Signature([*own[:at], *plain, *own[at:]])
+
+
+fit.__signature__ = _fit_signature()  # type: ignore[attr-defined]  # what typer reads
 
 
 @app.command()

@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Any
 
 from gaze_common.io import write_text_atomic
 from gaze_prep.patches import Geometry
-from gaze_train.backbones.registry import Backbone
+from gaze_train.backbones.registry import Backbone, backbones_help
 from gaze_train.choices import (
     ActionHead,
     AttentionForm,
@@ -31,6 +31,7 @@ from gaze_train.choices import (
     choose,
 )
 from gaze_train.errors import ConfigError
+from gaze_train.flags import flag
 from gaze_train.gaze_loss import DEFAULT as GAZE_DEFAULT
 from gaze_train.gaze_loss import GazeLoss
 
@@ -44,18 +45,49 @@ class PolicyConfig:
     or, with `backbone`, one of lerobot's VLAs through its gaze adapter (`gaze_train.backbones`)."""
 
     # "lean" or a lerobot VLA ("smolvla", "pi0", "pi05"); see gaze_train.backbones.registry.
-    backbone: Backbone = Backbone.lean
-    # lerobot backbones: a local VLM directory (config + processor, SmolVLA's `vlm_model_name`), a local
-    # lerobot policy checkpoint to start from, and where the KL pulls (gaze_train.choices.GazeLayer).
-    vlm: str | None = None
-    pretrained: str | None = None
-    gaze_layer: GazeLayer = GAZE_DEFAULT.layer
+    backbone: Backbone = field(default=Backbone.lean, metadata=flag(backbones_help(), "--policy"))
+    vlm: str | None = field(
+        default=None,
+        metadata=flag(
+            "smolvla: a local VLM directory (config + processor), SmolVLA's vlm_model_name. "
+            "pi0 / pi05: a local PaliGemma tokenizer directory (default google/paligemma-3b-pt-224, "
+            "from the local Hugging Face cache).",
+            path=True,
+            show_default=False,
+        ),
+    )
+    pretrained: str | None = field(
+        default=None,
+        metadata=flag(
+            "smolvla / pi0 / pi05: a local lerobot checkpoint of that policy to start from.",
+            path=True,
+            show_default=False,
+        ),
+    )
+    gaze_layer: GazeLayer = field(
+        default=GAZE_DEFAULT.layer,
+        metadata=flag("smolvla / pi0 / pi05: the attention the KL pulls."),
+    )
     per_head: bool = False  # lerobot backbones return S per head (set from FitConfig.gaze_loss.per_head)
     # Unlike lerobot's default (True), which freezes every parameter the KL reaches.
-    train_expert_only: bool = False
-    # Keep the pretrained vision weights fixed: lerobot's vision encoder, or the lean policy's pretrained
-    # trunk (efficientnet_lite0, resnet18 with vision_weights); a randomly initialised trunk always trains.
-    freeze_vision_encoder: bool = True
+    train_expert_only: bool = field(
+        default=False,
+        metadata=flag(
+            "smolvla / pi0 / pi05: freeze the VLM as lerobot's train_expert_only=true does (the KL "
+            "then reaches only --gaze-layer expert).",
+            off="--train-vlm",
+        ),
+    )
+    # A randomly initialised trunk always trains.
+    freeze_vision_encoder: bool = field(
+        default=True,
+        metadata=flag(
+            "Keep pretrained vision weights fixed (the lean policy's pretrained trunk, or lerobot's "
+            "vision encoder) or fine-tune them.",
+            "--freeze-vision",
+            off="--train-vision",
+        ),
+    )
     # Any other fields of the lerobot policy's config (e.g. {"num_vlm_layers": 2}).
     lerobot: dict[str, Any] = field(default_factory=dict)
     # Filled from the dataset (and checked against the sidecar) when a run starts.
@@ -64,15 +96,25 @@ class PolicyConfig:
     action_dim: int = 0
     # Token geometry: each view becomes `grid x grid` tokens of a square `grid * patch_px` image. It must
     # equal the sidecar's grid and geometry, which say where gaze mass lands on those tokens.
-    grid: int = 16
+    grid: int = field(default=16, metadata=flag("Tokens per side of each view; must equal the sidecar's."))
     patch_px: int = 8
-    geometry: Geometry = Geometry.stretch  # stretch | pad-center | pad-bottomright | pad-topleft
-    # Vision trunk: "patch" (a learned patch embedding), "resnet18" (torchvision, weights from a local
-    # file) or "efficientnet_lite0" (ImageNet-pretrained, weights from the installed package).
-    vision: VisionTrunk = VisionTrunk.patch
+    geometry: Geometry = field(
+        default=Geometry.stretch,
+        metadata=flag("Where the frame sits in the square; must equal the sidecar's."),
+    )
+    vision: VisionTrunk = field(
+        default=VisionTrunk.patch,
+        metadata=flag(
+            "The lean policy's vision trunk: a learned patch embedding, ResNet-18 (weights from "
+            "--config's vision_weights) or ImageNet-pretrained EfficientNet-Lite0 (weights from its "
+            "installed package)."
+        ),
+    )
     vision_weights: str | None = None
-    # Language: "learned" (word vocabulary of the dataset's tasks) or "minilm" (frozen all-MiniLM-L6-v2).
-    language: LanguageEncoder = LanguageEncoder.learned
+    language: LanguageEncoder = field(
+        default=LanguageEncoder.learned,
+        metadata=flag("A word vocabulary of the dataset's tasks or frozen all-MiniLM-L6-v2."),
+    )
     vocab: list[str] = field(default_factory=list)
     max_words: int = 24
     # Fusion transformer over [language tokens; state token; visual tokens of all views].
@@ -81,18 +123,27 @@ class PolicyConfig:
     heads: int = 4
     mlp_ratio: float = 4.0
     dropout: float = 0.0
-    # Spatial attention S_i used by the action pathway and regularised toward gaze: from the final
-    # layer's keys ("last") or averaged over every layer's keys ("mean", the paper's all-layer variant).
-    attention_layers: AttentionLayers = AttentionLayers.last
-    # Which attention S is: "readout" (a language query Q_lang over the blocks' keys; the policy reads
-    # each view through S into the action head) or "self" (the paper's form: the block's own
-    # self-attention rows from the language tokens to each view's tokens, its real queries and keys;
-    # no readout, vision reaches the head only through the fused state and language tokens).
-    attention: AttentionForm = AttentionForm.readout
+    # Spatial attention S_i used by the action pathway and regularised toward gaze ("mean" is the paper's
+    # all-layer variant).
+    attention_layers: AttentionLayers = field(
+        default=AttentionLayers.last,
+        metadata=flag("S from the final layer's keys or averaged over layers."),
+    )
+    # "self" is the paper's form: its real queries and keys, no readout; vision reaches the head only
+    # through the fused state and language tokens.
+    attention: AttentionForm = field(
+        default=AttentionForm.readout,
+        metadata=flag(
+            "S is a language-query readout the head reads views through (readout), or the final "
+            "block's own attention rows from the language tokens to each view (self)."
+        ),
+    )
     # Action chunk of `chunk` steps; `n_action_steps` of them are executed before the next inference.
     chunk: int = 8
     n_action_steps: int = 4
-    action_head: ActionHead = ActionHead.l1  # l1 | flow (flow matching, Pi-0 style)
+    action_head: ActionHead = field(
+        default=ActionHead.l1, metadata=flag("L1 regression or flow matching of the chunk.")
+    )
     flow_steps: int = 10  # Euler steps at inference for the flow head
 
     @property
@@ -132,16 +183,27 @@ class FitConfig:
     # "none" (no gaze, lambda forced to 0), "uniform" (G = uniform over the tokens that see the frame),
     # or the path of a gaze-prep sidecar. With a sidecar and lambda 0 the KL and overlap are still logged.
     gaze: str = "none"
-    lambda_: float = GAZE_DEFAULT.weight  # weight of mean_views KL(G || S); JSON key "lambda"
-    lambda_warmup: int = 0  # steps over which lambda ramps linearly from 0
-    # KL on the head-mean attention ("mean": KL(G || mean_h S_h)) or on every head ("each": mean_h
-    # KL(G || S_h), so each head that reads a view is pulled toward gaze).
-    kl_heads: KLHeads = KLHeads.mean
-    foveate: bool = False  # blur the periphery around the gaze peak instead of the KL (lambda forced to 0)
+    # JSON key "lambda"
+    lambda_: float = field(
+        default=GAZE_DEFAULT.weight, metadata=flag("Weight of mean_views KL(G || S).", "--lambda")
+    )
+    lambda_warmup: int = field(default=0, metadata=flag("Steps of linear lambda warm-up."))
+    # "each": mean_h KL(G || S_h), so each head that reads a view is pulled toward gaze.
+    kl_heads: KLHeads = field(
+        default=KLHeads.mean, metadata=flag("KL on the head-mean attention or on every head.")
+    )
+    foveate: bool = field(
+        default=False,
+        metadata=flag(
+            "Blur the periphery around the gaze peak instead of the KL (lambda 0); views with flat "
+            "gaze stay sharp.",
+            off="--no-foveate",
+        ),
+    )
     foveate_sigma: float = 0.25  # radius of the sharp region, as a fraction of the image side
-    steps: int = 2000
-    batch_size: int = 32
-    lr: float = 3e-4
+    steps: int = field(default=2000, metadata=flag("Total optimiser steps."))
+    batch_size: int = field(default=32, metadata=flag("Batch size per process."))
+    lr: float = field(default=3e-4, metadata=flag("Peak AdamW learning rate."))
     weight_decay: float = 1e-4
     warmup_steps: int = 100
     # Length of the cosine LR decay; 0 = `steps`, fixed when the run starts. A resumed run with a larger
@@ -149,8 +211,9 @@ class FitConfig:
     # already taken never changes (gaze_train/resume.py).
     schedule_steps: int = 0
     grad_clip: float = 1.0
-    seed: int = 0
-    num_workers: int = 0  # DataLoader workers (spawned); 0 reads in the training process
+    seed: int = field(default=0, metadata=flag("Seed of weights, batches and the episode split."))
+    # 0 reads in the training process
+    num_workers: int = field(default=0, metadata=flag("DataLoader worker processes, spawned.", "--workers"))
     val_episodes: int = -1  # held-out episodes; -1 = about 10 % (at least 1 when there are 2+)
     train_episodes_list: list[int] = field(default_factory=list)  # resolved at start
     val_episodes_list: list[int] = field(default_factory=list)
@@ -161,12 +224,19 @@ class FitConfig:
     save_every: int = 500
     keep_checkpoints: int = 2
     video_backend: str = "pyav"
-    cache_frames: bool = False  # decode every frame once into RAM (small datasets on CPU)
-    mixed_precision: MixedPrecision = (
-        MixedPrecision.auto
-    )  # auto (bf16 on CUDA, fp32 on CPU) | no | bf16 | fp16
-    wandb: bool = False
-    output: str = ""
+    cache_frames: bool = field(
+        default=False,
+        metadata=flag("Decode every frame once into RAM (small datasets, CPU).", off="--no-cache-frames"),
+    )
+    mixed_precision: MixedPrecision = field(
+        default=MixedPrecision.auto,
+        metadata=flag("auto: bf16 on CUDA, fp32 on CPU; bf16 also runs on CPU."),
+    )
+    wandb: bool = field(default=False, metadata=flag("Also log to Weights & Biases.", off="--no-wandb"))
+    output: str = field(
+        default="",
+        metadata=flag("Run directory (default: runs/DATASET-GAZE).", path=True, show_default=False),
+    )
     policy: PolicyConfig = field(default_factory=PolicyConfig)
 
     def __post_init__(self) -> None:

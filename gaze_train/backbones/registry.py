@@ -134,3 +134,15 @@ def kl_fix(name: Backbone | str, layer: GazeLayer | str) -> str:
 def backbone_module(name: Backbone | str) -> BackboneModule:
     # The modules are checked against the Protocol above (the TYPE_CHECKING block).
     return cast("BackboneModule", importlib.import_module(entry(name).module))
+
+
+def backbones_help() -> str:
+    """`gaze-train fit --policy`'s help: every backbone with its facts."""
+    each = "; ".join(
+        f"{name}: {e.grid}x{e.grid} tokens per camera, geometry {e.geometry}, {e.kl_defaults}"
+        for name, e in BACKBONES.items()
+    )
+    return (
+        "This project's VLA (lean) or a lerobot VLA, unmodified, through its gaze adapter "
+        f"(smolvla, pi0, pi05). {each}."
+    )

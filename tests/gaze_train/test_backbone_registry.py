@@ -72,8 +72,8 @@ def test_the_readme_backbone_table_is_the_registrys():
 
 
 def test_the_fit_help_lists_each_backbones_facts():
-    from gaze_train.cli import _backbones_help
+    from gaze_train.backbones.registry import backbones_help
 
-    text = _backbones_help()
+    text = backbones_help()
     for name, entry in BACKBONES.items():
         assert f"{name}: {entry.grid}x{entry.grid} tokens per camera, geometry {entry.geometry}" in text
