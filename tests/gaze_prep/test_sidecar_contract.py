@@ -1,8 +1,8 @@
 """The one sidecar contract, `GazeSidecar.check_fits`: does this sidecar fit this policy and this dataset?
 
 Every refusal is specified here, once; `gaze-train fit`, `gaze-train overlap` and the lerobot plugin
-(`lerobot_policy_gaze.common.GazeTerm`) ask this method, and the door tests below (plus the plugin's own,
-in tests/lerobot_policy_gaze) check that each door's refusal is the contract's, word for word.
+(`lerobot_policy_gaze.common.GazeTerm`) ask this method, and the door tests at the end check that each
+door's refusal is the contract's, word for word.
 """
 
 from __future__ import annotations
@@ -136,3 +136,25 @@ def test_overlap_refuses_with_the_contract(tiny_dataset, sidecar, tmp_path, rese
         fits(coarse, tiny_dataset)
     args = ["overlap", run, "--dataset", tiny_dataset, "--gaze", coarse, "--episodes", "all"]
     assert one_line(train_cli(*args, expect=2)) == f"error: {contract.value}"
+
+
+def test_the_plugin_refuses_with_the_contract(tiny_dataset, sidecar, tmp_path):
+    """lerobot's make_policy of a gaze_smolvla policy (a tiny random SmolVLM, 8 x 8 pad-bottomright
+    tokens) with the module's 4 x 4 stretch sidecar: the gaze term's refusal is the contract's."""
+    pytest.importorskip("num2words", reason="lerobot[smolvla] (num2words) is not installed: run make install")
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+    from lerobot.policies.factory import make_policy
+
+    from gaze_train.backbones.tiny_vlm import write_tiny_smolvlm
+    from lerobot_policy_gaze import GazeSmolVLAConfig
+
+    vlm = write_tiny_smolvlm(tmp_path / "vlm", [f"move the square ({i})" for i in (0, 1)])
+    cfg = GazeSmolVLAConfig(
+        vlm_model_name=str(vlm), gaze_sidecar=str(sidecar), train_expert_only=False, device="cpu"
+    )
+    policy = make_policy(cfg, ds_meta=LeRobotDatasetMetadata("local/x", root=tiny_dataset))
+    with pytest.raises(SidecarMismatchError) as contract:
+        fits(sidecar, tiny_dataset, grid=8, geometry="pad-bottomright")
+    with pytest.raises(SidecarMismatchError) as door:
+        policy._gaze_term()
+    assert str(door.value) == str(contract.value)
