@@ -46,6 +46,8 @@ comma         := ,
 # each task's placement regions; evaluation runs the benchmark's own init states (disjoint, checked).
 # Full size on a GPU machine: make libero LIBERO_K=50 LIBERO_N=50 LIBERO_SIZE=128 LIBERO_GRID=16 \
 #   LIBERO_CONFIG=configs/libero-gpu.json LIBERO_STEPS=30000 LIBERO_RENDER=full WORKERS=16
+# make libero-gpu is the same loop with the gpu profile's defaults below (sized for about 12 minutes on one
+# H100 with 16 CPU cores: estimated, not yet measured); any knob given on the command line still wins.
 # The CPU default records with fast rendering (no multisampling or reflections): the scene's own rendering
 # costs ~0.6 s a step for two 64 px cameras on llvmpipe, fast ~0.23 s. The quality is kept in the dataset's
 # meta/sim.json and eval renders the benchmark's scenes the same way.
@@ -53,25 +55,28 @@ comma         := ,
 # the lean one; the sidecar is then made on that policy's own token grid and geometry.
 POLICY        ?= lean
 VLM           ?=
-LIBERO_K      ?= 2
-LIBERO_N      ?= 1
-LIBERO_SIZE   ?= 64
-LIBERO_GRID   ?= $(if $(filter pi0 pi05,$(POLICY)),16,8)
+LIBERO_PROFILE ?= cpu
+gpu           := $(filter gpu,$(LIBERO_PROFILE))
+LIBERO_K      ?= $(if $(gpu),20,2)
+LIBERO_N      ?= $(if $(gpu),10,1)
+LIBERO_SIZE   ?= $(if $(gpu),128,64)
+LIBERO_GRID   ?= $(if $(or $(gpu),$(filter pi0 pi05,$(POLICY))),16,8)
 LIBERO_GEOMETRY := $(or $(if $(filter smolvla,$(POLICY)),pad-bottomright),$(if $(filter pi0 pi05,$(POLICY)),pad-center),stretch)
-LIBERO_STEPS  ?= 300
-LIBERO_CONFIG ?= configs/libero.json
+LIBERO_STEPS  ?= $(if $(gpu),5000,300)
+LIBERO_CONFIG ?= configs/libero$(if $(gpu),-gpu).json
 LIBERO_MAX_STEPS ?= 280
 LIBERO_EVAL_STEPS ?= 280
-LIBERO_RENDER ?= fast
+LIBERO_RENDER ?= $(if $(gpu),full,fast)
+LIBERO_WORKERS ?= $(if $(gpu),16,$(WORKERS))
 LIBERO_TASKS  ?= libero_spatial
 LIBERO_FIT_ARGS  ?=
 LIBERO_DATA   ?= demo_data/$(subst :,-,$(subst $(comma),_,$(LIBERO_TASKS)))-k$(LIBERO_K)-$(LIBERO_SIZE)px$(if $(filter fast,$(LIBERO_RENDER)),-fast)
 LIBERO_GAZE   := $(LIBERO_DATA)/gaze/kinematic-$(LIBERO_GEOMETRY)-$(LIBERO_GRID)
-LIBERO_RUNS   ?= runs/libero$(if $(filter-out lean,$(POLICY)),-$(POLICY))
+LIBERO_RUNS   ?= runs/libero$(if $(gpu),-gpu)$(if $(filter-out lean,$(POLICY)),-$(POLICY))
 LIBERO_FIT    = $(GT) fit $(LIBERO_DATA) --config $(LIBERO_CONFIG) --steps $(LIBERO_STEPS) --grid $(LIBERO_GRID) \
 	--seed 0 --overwrite $(if $(filter-out lean,$(POLICY)),--policy $(POLICY)) $(if $(VLM),--vlm $(VLM)) $(LIBERO_FIT_ARGS)
 
-.PHONY: help install system-deps test test-quick test-fullsize test-cluster lint bench prep fit eval demo-data demo demo-both libero
+.PHONY: help install system-deps test test-quick test-fullsize test-cluster lint bench prep fit eval demo-data demo demo-both libero libero-gpu
 
 help:  ## list targets
 	@grep -E '^[a-z-]+:.*##' $(MAKEFILE_LIST) | sed 's/:.*## /\t/' | column -t -s $$'\t'
@@ -171,12 +176,12 @@ demo-both: install $(DEMO_DATA)  ## make demo with the readout attention (runs/d
 
 $(LIBERO_DATA):
 	$(GT) sim record --task $(LIBERO_TASKS) --episodes $(LIBERO_K) --size $(LIBERO_SIZE) \
-	  --max-steps $(LIBERO_MAX_STEPS) --render-quality $(LIBERO_RENDER) --workers $(WORKERS) --out $@
+	  --max-steps $(LIBERO_MAX_STEPS) --render-quality $(LIBERO_RENDER) --workers $(LIBERO_WORKERS) --out $@
 
 libero: install $(LIBERO_DATA)  ## LIBERO-Spatial end to end: record, gaze, 3 trainings, overlap, benchmark eval, report (LIBERO_K LIBERO_N LIBERO_STEPS LIBERO_SIZE LIBERO_TASKS POLICY)
 	@test -d $(LIBERO_GAZE) || HF_HUB_OFFLINE=1 $(BIN)/gaze-prep annotate $(LIBERO_DATA) --source kinematic \
 	  -o objects=observation.object_pos --patch-grid $(LIBERO_GRID) --geometry $(LIBERO_GEOMETRY) \
-	  --workers $(WORKERS) --output $(LIBERO_GAZE)
+	  --workers $(LIBERO_WORKERS) --output $(LIBERO_GAZE)
 	$(LIBERO_FIT) --gaze $(LIBERO_GAZE) --lambda 0 --output $(LIBERO_RUNS)/baseline
 	$(LIBERO_FIT) --gaze $(LIBERO_GAZE) --lambda 0.1 --output $(LIBERO_RUNS)/gaze
 	$(LIBERO_FIT) --gaze uniform --lambda 0.1 --output $(LIBERO_RUNS)/uniform
@@ -184,5 +189,8 @@ libero: install $(LIBERO_DATA)  ## LIBERO-Spatial end to end: record, gaze, 3 tr
 	  $(GT) overlap $(LIBERO_RUNS)/$$run --dataset $(LIBERO_DATA) --gaze $(LIBERO_GAZE) || exit 1; done
 	for run in baseline gaze uniform; do \
 	  $(GT) eval $(LIBERO_RUNS)/$$run --suite $(LIBERO_TASKS) --episodes-per-task $(LIBERO_N) \
-	    --max-steps $(LIBERO_EVAL_STEPS) --workers $(WORKERS) --resume || exit 1; done
+	    --max-steps $(LIBERO_EVAL_STEPS) --workers $(LIBERO_WORKERS) --resume || exit 1; done
 	$(GT) report $(LIBERO_RUNS)/baseline $(LIBERO_RUNS)/gaze $(LIBERO_RUNS)/uniform --out $(LIBERO_RUNS)/report
+
+libero-gpu:  ## make libero sized for one GPU and 16 CPU cores: 10 tasks x 20 demos at 128 px, 5000 steps per arm, 10 init states per task
+	$(MAKE) --no-print-directory libero LIBERO_PROFILE=gpu

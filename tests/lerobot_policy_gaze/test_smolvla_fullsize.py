@@ -2,15 +2,21 @@
 (`write_full_size_smolvlm`), SmolVLA's defaults (`num_vlm_layers=16`, `load_vlm_weights=false`), two 4:3
 cameras. The tiny tests' claims, checked where the sizes are a real user's: S has 64 columns per camera
 and sums to 1 per camera in fp32 and under bf16 autocast, a marker pixel lands on the token the
-`pad-bottomright` sidecar gives its mass, and one `gaze-train fit` step with the KL runs in bf16.
+`pad-bottomright` sidecar gives its mass, and one training step with the KL runs through both doors
+(`gaze-train fit` and the installed `lerobot-train --policy.type=gaze_smolvla`), in fp32 and in bf16
+autocast.
 
-Slow: a 450 M-parameter model (306 M trainable) is built per test, batch 1, one step. On 2 cores shared
-with about ten other processes the two tests took 23.5 and 17 min (151 and 176 s of CPU).
+Slow: a 450 M-parameter model (306 M trainable) is built per test, batch 1, one step, about 10 GB of
+memory. Run by `make test-fullsize`, not by `make test`.
 """
 
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -99,10 +105,11 @@ def test_full_size_s_has_64_columns_per_camera_and_the_marker_lands_on_its_token
     assert tokens == expected
 
 
-def test_one_gaze_train_fit_step_with_the_kl_at_full_size_in_bf16(
-    full_vlm, dataset, tmp_path, reset_accelerate
+@pytest.mark.parametrize("mixed_precision", ["no", "bf16"])
+def test_one_gaze_train_fit_step_with_the_kl_at_full_size(
+    full_vlm, dataset, tmp_path, reset_accelerate, mixed_precision
 ):
-    """bf16 autocast (what `auto` is on CUDA); the fp32 step is the one every tiny fit test takes."""
+    """fp32 and bf16 autocast (what `auto` is on CUDA)."""
     from gaze_train.config import FitConfig, PolicyConfig
     from gaze_train.trainer import fit
 
@@ -115,9 +122,32 @@ def test_one_gaze_train_fit_step_with_the_kl_at_full_size_in_bf16(
         batch_size=1,
         val_episodes=0,
         cache_frames=True,
-        mixed_precision="bf16",
+        mixed_precision=mixed_precision,
         policy=PolicyConfig(backbone="smolvla", vlm=str(full_vlm), chunk=4, n_action_steps=4),
     )
     run = fit(cfg, progress=False)
     (line,) = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert line["kl"] > 0 and np.isfinite(line["loss"]) and 0 <= line["overlap"] <= 1
+
+
+@pytest.mark.parametrize("amp", [False, True])
+def test_one_lerobot_train_step_with_the_kl_at_full_size(full_vlm, dataset, tmp_path, amp):
+    """The installed `lerobot-train`, SmolVLA's defaults but for one step at batch 1; `use_amp` is how
+    lerobot-train runs SmolVLA in bf16 (autocast in the device's default type, bf16 on CPU)."""
+    root, sidecar = dataset
+    out = tmp_path / "out"
+    command = [
+        str(Path(sys.executable).parent / "lerobot-train"), "--policy.type=gaze_smolvla",
+        f"--policy.vlm_model_name={full_vlm}", "--policy.load_vlm_weights=false",
+        "--policy.train_expert_only=false", f"--policy.gaze_sidecar={sidecar}", "--policy.gaze_lambda=0.1",
+        f"--policy.use_amp={str(amp).lower()}", "--policy.device=cpu", "--policy.push_to_hub=false",
+        "--dataset.repo_id=local/full", f"--dataset.root={root}", "--dataset.video_backend=pyav",
+        "--steps=1", "--batch_size=1", "--num_workers=0", "--log_freq=1", f"--output_dir={out}",
+    ]  # fmt: skip
+    env = {**os.environ, "HF_HUB_OFFLINE": "1"}
+    run = subprocess.run(command, capture_output=True, text=True, env=env, cwd=tmp_path, timeout=3600)
+    assert run.returncode == 0, run.stderr[-3000:]
+    log = run.stdout + run.stderr
+    kl = float(log.split("gaze_kl:")[-1].split()[0])
+    assert np.isfinite(kl) and kl > 0
+    assert (out / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").is_file()

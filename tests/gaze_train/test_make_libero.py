@@ -1,0 +1,71 @@
+"""`make libero-gpu`: the LIBERO loop with the gpu profile (`make libero LIBERO_PROFILE=gpu`). Its full size
+needs a GPU machine; here the same target runs end to end at a CPU size (one task, two demonstrations, two
+steps per arm, one benchmark init state, a few evaluation steps), and its full-size commands are checked
+as `make -n` prints them.
+
+Slow: recording two LIBERO demonstrations, three trainings, three evaluations in their own processes.
+`-o install` keeps make from reinstalling the package under the running suite.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from tests.support.rendering import needs_gl
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def make(*args: str, dry: bool = False, env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "MAKEFLAGS": "", **(env or {})}
+    command = ["make", "--no-print-directory", "-o", "install", *(["-n"] if dry else []), *args]
+    return subprocess.run(command, cwd=ROOT, capture_output=True, text=True, env=env, timeout=1800)
+
+
+def test_libero_gpu_is_make_libero_with_the_gpu_profile():
+    dry = make("libero-gpu", dry=True)
+    assert dry.returncode == 0, dry.stderr
+    assert "libero LIBERO_PROFILE=gpu" in dry.stdout
+
+
+def test_the_gpu_profile_records_trains_and_evaluates_at_gpu_size(tmp_path):
+    dry = make("libero", "LIBERO_PROFILE=gpu", f"LIBERO_DATA={tmp_path}/data", dry=True)
+    assert dry.returncode == 0, dry.stderr
+    record, *_ = [line for line in dry.stdout.splitlines() if "sim record" in line]
+    assert "--task libero_spatial --episodes 20 --size 128" in record
+    (follow,) = [line for line in dry.stdout.splitlines() if "--render-quality" in line]
+    assert "--render-quality full --workers 16" in follow
+    fits = [line for line in dry.stdout.splitlines() if " fit " in line]
+    assert len(fits) == 3 and all(
+        "--config configs/libero-gpu.json --steps 5000 --grid 16" in f for f in fits
+    )
+    evals = [line for line in dry.stdout.splitlines() if "--episodes-per-task" in line]
+    assert evals and "--episodes-per-task 10" in evals[0]
+    assert (ROOT / "configs" / "libero-gpu.json").is_file()
+
+
+@needs_gl
+@pytest.mark.slow
+def test_make_libero_gpu_runs_end_to_end_at_a_cpu_size(tmp_path):
+    data, runs = tmp_path / "data", tmp_path / "runs"
+    small = [
+        "LIBERO_TASKS=libero_spatial:1", "LIBERO_K=2", "LIBERO_N=1", "LIBERO_SIZE=64", "LIBERO_GRID=8",
+        "LIBERO_STEPS=2", "LIBERO_RENDER=fast", "LIBERO_WORKERS=1", "LIBERO_EVAL_STEPS=3",
+        "LIBERO_FIT_ARGS=--num-workers 0 --batch-size 8", f"LIBERO_DATA={data}", f"LIBERO_RUNS={runs}",
+    ]  # fmt: skip
+    # libero-gpu's own sub-make would reinstall (make does not pass -o on); the profile is the same call
+    run = make("libero", "LIBERO_PROFILE=gpu", *small, env={"LIBERO_CONFIG_PATH": str(tmp_path / "config")})
+    assert run.returncode == 0, (run.stdout + run.stderr)[-4000:]
+    report = (runs / "report" / "report.md").read_text()
+    assert "Paired comparison" in report
+    for arm in ("baseline", "gaze", "uniform"):
+        config = json.loads((runs / arm / "config.json").read_text())
+        assert config["steps"] == 2 and config["policy"]["dim"] == 256  # configs/libero-gpu.json's policy
+        (result,) = (runs / arm / "eval").glob("eval-*.json")
+        episodes = json.loads(result.read_text())["episodes"]
+        assert [(e["task"], e["seed"]) for e in episodes] == [("libero_spatial:1", 0)]
