@@ -3,7 +3,8 @@ dataset lerobot trains on, the same gaze-row checks as `gaze-train fit`, lerobot
 pretrained start, `--policy.path` of a gaze checkpoint with `--rename_map`, and bf16 autocast.
 
 All on the tiny four-episode, two-camera dataset with a tiny random SmolVLM (no GL, nothing downloaded);
-runs go through lerobot's own `lerobot-train` (in-process, or the installed command for the issue's).
+runs go through lerobot's own `lerobot-train` in-process. The issue's command itself, run by the installed
+`lerobot-train` with a sidecar made in another folder, is test_plugin_smolvla's (on the recorded sim data).
 """
 
 from __future__ import annotations
@@ -20,7 +21,6 @@ import torch
 from gaze_prep.errors import SidecarError
 from gaze_train.errors import ConfigError, GazeMismatchError
 from tests.support.prep import cli, fixation_table
-from tests.support.smolvla import run_issue_command
 
 pytest.importorskip("num2words", reason="lerobot[smolvla] (num2words) is not installed: run make install")
 
@@ -92,17 +92,6 @@ def copy_sidecar(sidecar: Path, into: Path, edit) -> Path:
     shutil.copytree(sidecar, into)
     edit(zarr.open_group(str(into / "gaze.zarr"), mode="r+"))
     return into
-
-
-@pytest.mark.slow
-def test_the_issue_command_trains_with_a_sidecar_made_in_another_folder(tiny_gaze, tmp_path):
-    """Issue 20's "Done when" command, verbatim but for paths (plus a log line per step, no workers)."""
-    ds, sidecar, vlm = tiny_gaze
-    out = tmp_path / "out"
-    run = run_issue_command(ds, sidecar, vlm, out)
-    assert run.returncode == 0, run.stderr[-3000:]
-    assert "gaze_kl" in run.stdout + run.stderr
-    assert (out / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").is_file()
 
 
 def test_a_sidecar_of_another_dataset_is_refused_naming_both(tiny_gaze, tmp_path):

@@ -10,44 +10,43 @@ import pytest
 import torch
 
 from tests.support.prep import cli
-from tests.support.rendering import require_gl
 from tests.support.smolvla import run_issue_command
 
 pytest.importorskip("num2words", reason="lerobot[smolvla] (num2words) is not installed: run make install")
 
 
 @pytest.fixture(scope="module")
-def sim_gaze(tmp_path_factory):
-    """(dataset, sidecar, vlm): 2 scripted pick episodes, kinematic gaze on SmolVLA's 8x8 bottom-right grid."""
-    require_gl()
-    from typer.testing import CliRunner
-
+def sim_gaze(pick_recording, tmp_path_factory):
+    """(dataset, sidecar, vlm): 2 scripted pick episodes, kinematic gaze on SmolVLA's 8x8 bottom-right grid,
+    the sidecar made by `gaze-prep annotate DATASET --output SIDECAR` in a folder of its own."""
     from gaze_train.backbones.tiny_vlm import write_tiny_smolvlm
-    from gaze_train.cli import app
 
     root = tmp_path_factory.mktemp("plugin")
-    ds = root / "pick"
-    args = ["sim", "record", "--task", "pick", "--episodes", "2", "--size", "64", "--out", str(ds)]
-    result = CliRunner().invoke(app, [*args, "--no-progress"])
-    assert result.exit_code == 0, result.output
+    ds = shutil.copytree(pick_recording, root / "pick")
+    sidecar = root / "elsewhere" / "kinematic"
     cli(
         "annotate", ds, "--source", "kinematic", "-o", "objects=observation.object_pos",
-        "--patch-grid", "8", "--geometry", "pad-bottomright", "--workers", "1",
+        "--patch-grid", "8", "--geometry", "pad-bottomright", "--workers", "1", "--output", sidecar,
     )  # fmt: skip
     import pyarrow.parquet as pq
 
     tasks = list(pq.read_table(ds / "meta" / "tasks.parquet").to_pandas().index.astype(str))
-    return ds, ds / "gaze" / "kinematic", write_tiny_smolvlm(root / "vlm", tasks)
+    return ds, sidecar, write_tiny_smolvlm(root / "vlm", tasks)
 
 
 @pytest.mark.slow
 def test_lerobot_train_runs_gaze_smolvla_and_the_export_loads_as_smolvla(sim_gaze, tmp_path):
+    """Issue 20's "Done when" command, verbatim but for paths (plus a log line per step, no workers), run
+    by the installed `lerobot-train` with a sidecar made in another folder; then the export loads as a
+    stock SmolVLA. (The one run of the installed command on this path: the tiny dataset's runs go
+    through lerobot-train in-process, in test_plugin_real_use.)"""
     ds, sidecar, vlm = sim_gaze
     out = tmp_path / "out"
     run = run_issue_command(ds, sidecar, vlm, out)
     assert run.returncode == 0, run.stderr[-3000:]
     log = run.stdout + run.stderr
     assert "gaze_kl" in log and "gaze_overlap" in log  # lerobot's MetricsTracker logged the gaze term
+    assert (out / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").is_file()
     saved = json.loads((out / "checkpoints" / "last" / "pretrained_model" / "config.json").read_text())
     assert saved["type"] == "gaze_smolvla" and saved["gaze_lambda"] == 0.1
 
