@@ -4,6 +4,7 @@ journalled as it goes so that an interrupted run resumes where it stopped."""
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from gaze_common.progress import progress_bar
@@ -29,7 +30,9 @@ def _weights(s: EvalSettings) -> Weights | None:
     return checkpoint_identity(resolve_checkpoint(s.checkpoint_dir))
 
 
-def _run_jobs(s: EvalSettings, todo: list[EpisodeJob], done, journal: Path | None) -> None:
+def _run_jobs(
+    s: EvalSettings, todo: list[EpisodeJob], done: Callable[[EpisodeResult], None], journal: Path | None
+) -> None:
     """Run `todo`, calling `done(result)` as each episode finishes (in the order they finish)."""
     if not todo:
         return

@@ -52,7 +52,7 @@ class TaskSpec:
     target: str = ""  # pick / pickplace: the cube or object to move
 
 
-def fast_rendering(sim) -> None:
+def fast_rendering(sim: Any) -> None:
     """Render `sim`'s offscreen cameras without multisampling or reflections (`RenderQuality.fast`).
 
     On a CPU rasteriser (Mesa llvmpipe) a LIBERO camera image costs about as much at 64 px as at 128 px:

@@ -7,6 +7,7 @@ the demonstrators of the recorder and the harness checks of evaluation.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -286,7 +287,12 @@ def _yaw_error(axis_angle: np.ndarray, side: np.ndarray) -> float:
     return float((err + np.pi / 2) % np.pi - np.pi / 2)
 
 
-def run_expert(env: SimEnv, seed: int, extra_steps: int = 5, on_step=None) -> tuple[bool, int]:
+def run_expert(
+    env: SimEnv,
+    seed: int,
+    extra_steps: int = 5,
+    on_step: Callable[[dict, np.ndarray], None] | None = None,
+) -> tuple[bool, int]:
     """One episode with the scripted expert; `on_step(obs, action)` sees every (observation, action)
     pair as recorded. Stops `extra_steps` after success. Returns (success, steps)."""
     obs = env.reset(seed)

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import queue
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -48,7 +48,7 @@ class TaskScheduler:
         return self.left[task].pop(0)
 
 
-def _serve(factory: Callable, args: tuple, wid: int, inbox, outbox, log: str | None) -> None:
+def _serve(factory: Callable, args: tuple, wid: int, inbox: Any, outbox: Any, log: str | None) -> None:
     """A worker process: `factory(*args)` once (an object with run(job) and close()), then jobs until None."""
     from gaze_train.sim.quiet import all_output_to, silence_library_bars
 
@@ -101,7 +101,7 @@ class ScenePool:
         self.holding: dict[int, str | None] = {}
         self.clean = False
 
-    def _message(self):
+    def _message(self) -> tuple[str, int, Any]:
         while True:
             try:
                 return self.outbox.get(timeout=5)
@@ -113,7 +113,7 @@ class ScenePool:
                         f"worker {dead[0]} died (exit code {self.procs[dead[0]].exitcode}){where}"
                     ) from None
 
-    def results(self, jobs: list[dict[str, Any]]):
+    def results(self, jobs: list[dict[str, Any]]) -> Iterator[tuple[int, dict[str, Any]]]:
         """Run `jobs`; yield (job index, result) as each finishes."""
         order = {id(job): i for i, job in enumerate(jobs)}
         scheduler, busy = TaskScheduler(jobs, self.holding), 0
@@ -143,7 +143,7 @@ class ScenePool:
         for _, result in self.results(jobs):
             done(result)
 
-    def in_order(self, jobs: list[dict[str, Any]]):
+    def in_order(self, jobs: list[dict[str, Any]]) -> Iterator[dict[str, Any]]:
         """Yield the results in job order, each as soon as it and all before it are done, so what is
         written from them does not depend on the number of workers."""
         waiting: dict[int, dict[str, Any]] = {}
@@ -157,7 +157,7 @@ class ScenePool:
     def __enter__(self) -> ScenePool:
         return self
 
-    def __exit__(self, exc_type, *_) -> None:
+    def __exit__(self, exc_type: type[BaseException] | None, *_: object) -> None:
         for inbox in self.inboxes:  # idle workers stop at once; busy ones are not waited for on errors
             inbox.put(None)
         for proc in self.procs:

@@ -14,8 +14,10 @@ from __future__ import annotations
 
 import json
 import shutil
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -23,6 +25,10 @@ from gaze_train.choices import RenderQuality, choose
 from gaze_train.errors import SimError
 from gaze_train.sim.meta import RecordedEpisode, SceneSource, SimMeta
 from gaze_train.sim.tasks import TaskName, parse_suite
+
+if TYPE_CHECKING:
+    from gaze_prep.lerobot_io import LeRobotReader
+    from gaze_train.sim.env import SimEnv
 
 
 @dataclass
@@ -56,7 +62,7 @@ def _features(frame: dict, cameras: dict[str, str], size: int, n_objects: int) -
     return f
 
 
-def _calibration_index(env) -> dict:
+def _calibration_index(env: SimEnv) -> dict:
     """meta/cameras.json: every camera's calibration lives in per-frame features (the wrist camera moves)."""
     return {
         key: {"intrinsics": f"observation.cam{i}.intrinsics", "extrinsics": f"observation.cam{i}.extrinsics"}
@@ -83,9 +89,9 @@ class _Recorder:
 
     def __init__(self, s: RecordSettings):
         self.s = s
-        self.envs: dict = {}
+        self.envs: dict[str, SimEnv] = {}
 
-    def env(self, task: str):
+    def env(self, task: str) -> SimEnv:
         if task not in self.envs:
             from gaze_train.sim.scenes import make_env
 
@@ -161,10 +167,10 @@ class _LocalRunner:
     def __init__(self, worker: _Recorder):
         self.worker = worker
 
-    def in_order(self, jobs: list[dict]):
+    def in_order(self, jobs: list[dict]) -> Iterator[dict]:
         return map(self.worker.run, jobs)
 
-    def __exit__(self, *_) -> None:
+    def __exit__(self, *_: object) -> None:
         self.worker.close()
 
 
@@ -320,7 +326,7 @@ def record(
     return RecordSummary(out, len(kept), attempts, sum(e.steps for e in kept))
 
 
-def recorded_actions(reader, episode_index: int) -> np.ndarray:
+def recorded_actions(reader: LeRobotReader, episode_index: int) -> np.ndarray:
     """The actions of one episode `[T, A]`, exactly as the simulator received them."""
     table = reader.episode_table(reader.episode(episode_index))
     return np.asarray(table["action"].to_pylist(), np.float32)
