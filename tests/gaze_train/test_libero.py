@@ -49,10 +49,21 @@ def test_scene_and_calibration_land_on_the_objects(libero_env):
     assert k[0, 0] < 0 < k[1, 1]
 
 
-def test_suite_calibration_recomposes_the_wrist_camera(libero_env, tmp_path):
-    from gaze_train.sim.calibrate import calibrate
+def test_suite_calibration_file_recomposes_the_wrist_camera(libero_env, tmp_path):
+    """`gaze-train sim calibrate` writes the suite's calibration as JSON; what it wrote puts the static
+    camera where the scene has it and recomposes the wrist camera from the state. (One calibration: each
+    builds its own LIBERO scene.)"""
+    from typer.testing import CliRunner
 
-    cal = calibrate("libero_spatial", size=96)
+    from gaze_train.cli import app
+
+    out = tmp_path / "cameras.json"
+    result = CliRunner().invoke(
+        app, ["sim", "calibrate", "--suite", "libero_spatial", "--out", str(out), "--size", "96"]
+    )
+    assert result.exit_code == 0, result.stdout
+    cal = json.loads(out.read_text())
+    assert cal[WRIST]["extrinsics"]["eef_pose"] == "observation.state[0:6]"
     assert set(cal) == {AGENT, WRIST}
     assert np.allclose(cal[AGENT]["extrinsics"], libero_env.calibration(AGENT)[1], atol=1e-6)
     libero_env.reset(3)
@@ -71,19 +82,6 @@ def test_missing_assets_name_the_extra(tmp_path):
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
     assert result.returncode != 0 and "install the libero extra" in result.stderr
     assert not (tmp_path / "config.yaml").exists()
-
-
-def test_calibration_file_is_json(libero_env, tmp_path):
-    from typer.testing import CliRunner
-
-    from gaze_train.cli import app
-
-    out = tmp_path / "cameras.json"
-    result = CliRunner().invoke(
-        app, ["sim", "calibrate", "--suite", "libero_spatial", "--out", str(out), "--size", "96"]
-    )
-    assert result.exit_code == 0, result.stdout
-    assert json.loads(out.read_text())[WRIST]["extrinsics"]["eef_pose"] == "observation.state[0:6]"
 
 
 def test_sampled_scenes_are_seeded_and_never_the_benchmarks(libero_env):
@@ -134,14 +132,16 @@ def test_split_check_finds_benchmark_scenes_in_training_data():
 @pytest.fixture(scope="module")
 def spatial_demo(libero_config, tmp_path_factory):
     """A scripted LIBERO-Spatial task-1 demonstration at 64 px, in a sampled scene, rendered fast (what
-    `make libero` records on CPU)."""
+    `make libero` records on CPU). From seed 1: the expert fails seed 0's scene after all 300 steps and
+    solves seed 1's in 116, so starting there records 116 steps instead of 416."""
     from typer.testing import CliRunner
 
     from gaze_train.cli import app
 
     out = tmp_path_factory.mktemp("libero") / "spatial1"
-    args = ["sim", "record", "--task", "libero_spatial:1", "--episodes", "1", "--out", str(out)]
-    result = CliRunner().invoke(app, args + ["--size", "64", "--render-quality", "fast", "--no-progress"])
+    args = ["sim", "record", "--task", "libero_spatial:1", "--episodes", "1", "--seed", "1"]
+    args += ["--out", str(out), "--size", "64", "--render-quality", "fast", "--no-progress"]
+    result = CliRunner().invoke(app, args)
     assert result.exit_code == 0, result.stdout + result.stderr
     assert "Svt[info]" not in result.stdout + result.stderr
     assert "using task orders" not in result.stdout  # hf-libero's print on building a suite
