@@ -31,7 +31,7 @@ from gaze_common.output import exclusive_dir, output_errors
 from gaze_prep.sources.base import sha256_file
 from gaze_train.config import FitConfig, PolicyConfig
 from gaze_train.errors import ConfigError, RunError
-from gaze_train.model import GazePolicy
+from gaze_train.model.policy import GazePolicy
 
 CONFIG = "config.json"
 CHECKPOINTS = "checkpoints"
@@ -103,7 +103,7 @@ def load_policy(path: str | Path, device: str | torch.device = "cpu") -> GazePol
         cfg = PolicyConfig.from_dict(json.loads((ckpt / POLICY).read_text()), str(ckpt / POLICY))
     except (FileNotFoundError, json.JSONDecodeError, ConfigError) as exc:
         raise RunError(f"{ckpt / POLICY}: cannot read the policy config ({exc})")
-    from gaze_train.backbones.registry import backbone_module
+    from gaze_train.backbones.loader import backbone_module
 
     policy = backbone_module(cfg.backbone).build_policy(cfg)
     try:
@@ -135,7 +135,9 @@ def load_training_state(ckpt: Path) -> dict:
     try:
         return torch.load(ckpt / STATE, map_location="cpu", weights_only=True)
     except Exception as exc:  # a truncated or foreign file: torch raises several types
-        raise RunError(f"{ckpt / STATE}: cannot read the training state ({type(exc).__name__}); {exc}")
+        # torch's own text spans lines (its weights_only advice); its first line says what was wrong
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+        raise RunError(f"{ckpt / STATE}: cannot read the training state ({type(exc).__name__}); {first}")
 
 
 def verify_checksum(ckpt: Path, name: str) -> None:

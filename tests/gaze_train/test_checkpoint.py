@@ -169,10 +169,6 @@ def test_a_training_state_that_is_not_plain_tensors_is_refused(tmp_path):
     assert message.startswith(f"{ckpt / STATE}: cannot read the training state (UnpicklingError)")
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="gaze_train/checkpoint.py:138 appends torch's own UnpicklingError text, which spans lines",
-)
 def test_a_training_state_that_is_not_plain_tensors_is_refused_in_one_line(tmp_path):
     assert "\n" not in refused(_pickled_object_state(tmp_path), load_training_state, one_line=False)
 
