@@ -42,7 +42,8 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 from gaze_prep.settings import GLCPrecision  # noqa: E402
-from gaze_prep.sources.glc import GLC, heatmaps_from_logits, save_glc  # noqa: E402
+from gaze_prep.sources.glc.checkpoint import save_glc  # noqa: E402
+from gaze_prep.sources.glc.model import GLC, heatmaps_from_logits  # noqa: E402
 from gaze_prep.sources.glc.precision import autocast, for_precision  # noqa: E402
 from tests.support.glc import filled_glc, reference_glc  # noqa: E402
 

@@ -35,11 +35,11 @@ from gaze_common.hub import stay_offline  # noqa: E402
 
 stay_offline()
 
-from gaze_prep.sources.glc import GLC, GLCConfig, heatmaps_from_logits  # noqa: E402
 from gaze_prep.sources.glc.dense import sample_step  # noqa: E402
+from gaze_prep.sources.glc.model import GLC, GLCConfig, heatmaps_from_logits  # noqa: E402
 from gaze_train.config import FitConfig, PolicyConfig  # noqa: E402
 from gaze_train.data import TrainSet, read_dataset  # noqa: E402
-from gaze_train.model import GazePolicy  # noqa: E402
+from gaze_train.model.policy import GazePolicy  # noqa: E402
 from gaze_train.trainer import build_optimizer, item_spec, resolve, step_losses  # noqa: E402
 
 

@@ -23,7 +23,8 @@ import torch
 from gaze_prep.sidecar import GazeSidecar
 from gaze_train.attention import head_mean
 from gaze_train.backbones.base import check_kl_reaches, gaze_loss, gaze_overlap
-from gaze_train.backbones.registry import BACKBONES, backbone_module
+from gaze_train.backbones.loader import backbone_module
+from gaze_train.backbones.registry import BACKBONES
 from gaze_train.checkpoint import (
     CONFIG,
     METRICS,
@@ -50,8 +51,8 @@ from gaze_train.data import (
 )
 from gaze_train.errors import ConfigError, RunError
 from gaze_train.foveate import foveate
-from gaze_train.model import GazePolicy
 from gaze_train.model.language import build_vocab
+from gaze_train.model.policy import GazePolicy
 from gaze_train.resume import resumed_config, trim_metrics
 
 if TYPE_CHECKING:

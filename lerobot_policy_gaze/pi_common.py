@@ -16,9 +16,9 @@ from gaze_train.backbones.pi0 import (
     TASK_ROWS,
     PiAttention,
     gaze_tokenizer_step_class,
-    task_rows,
 )
 from gaze_train.backbones.registry import kl_fix
+from gaze_train.backbones.task_text import task_rows
 from gaze_train.choices import GazeLayer, GazeRows
 from gaze_train.errors import ConfigError
 from lerobot_policy_gaze.common import GazeTerm, forward_with_gaze

@@ -24,7 +24,7 @@ which camera, its token geometry) lives in its own module; what they share is he
 - `TrainablePolicy`: what the trainer needs of the policy `build_policy(cfg, stats)` returns.
 
 The backbones themselves are listed in `registry.py` (`BACKBONES`, `Backbone`), which imports none of
-them, so `--help` never imports lerobot's policies.
+them, so `--help` never imports lerobot's policies; `loader.backbone_module` imports one when it is used.
 """
 
 from __future__ import annotations

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from gaze_train.config import PolicyConfig
-from gaze_train.model import GazePolicy
+from gaze_train.model.policy import GazePolicy
 
 
 def prepare_config(p: PolicyConfig) -> None:

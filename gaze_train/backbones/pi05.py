@@ -2,7 +2,8 @@
 
 Pi0.5 shares Pi0's PaliGemma + expert layer loop and 16 x 16 centred-letterbox image tokens; its language
 tokens are `Task: <instruction>, State: <256-bin digits>;\\nAction: `, of which only the instruction's
-tokens are kept as query rows (`pi0.task_rows`), and its suffix is the action chunk alone (no state token).
+tokens are kept as query rows (`task_text.task_rows`), and its suffix is the action chunk alone (no state
+token).
 """
 
 from __future__ import annotations

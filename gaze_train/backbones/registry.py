@@ -3,26 +3,18 @@ that is known before import: its token grid and geometry, its canvas, what its r
 
 Light on purpose (no torch, no lerobot): the command line builds `--policy`'s choices and help from
 `BACKBONES`, the adapters and the plugin read their grid, geometry and fixes from here, and a backbone's
-module is imported only when it is used (`backbone_module`). A test ties the Makefile's `POLICY=` table
+module is imported only when it is used (`loader.backbone_module`). It imports no backbone, so the
+adapters can read it without a cycle. A test ties the Makefile's `POLICY=` table
 and the README's backbone table to these entries.
 """
 
 from __future__ import annotations
 
-import importlib
 from dataclasses import dataclass
 from enum import StrEnum
-from typing import TYPE_CHECKING, cast
 
 from gaze_prep.patches import Geometry
 from gaze_train.choices import GazeLayer, choose
-
-if TYPE_CHECKING:
-    from gaze_train.backbones import lean, pi0, pi05, smolvla
-    from gaze_train.backbones.base import BackboneModule
-
-    # mypy checks each backbone's module against the interface here (modules implement protocols).
-    _MODULES: tuple[BackboneModule, ...] = (lean, smolvla, pi0, pi05)
 
 
 class Backbone(StrEnum):
@@ -47,7 +39,7 @@ _PI_PLUGIN_FIX_EXPERT = (
 
 @dataclass(frozen=True)
 class BackboneEntry:
-    """One backbone. `module` (a `base.BackboneModule`) is imported only when the backbone is used."""
+    """One backbone. `module` (a `base.BackboneModule`) is imported only when used (`loader.py`)."""
 
     module: str
     grid: int  # tokens per side of each camera at the backbone's default resolution
@@ -129,11 +121,6 @@ def entry(name: Backbone | str) -> BackboneEntry:
 def kl_fix(name: Backbone | str, layer: GazeLayer | str) -> str:
     """What the plugin's refusal names when the KL reaches no trainable parameter of backbone `name`."""
     return entry(name).kl_fix(layer)
-
-
-def backbone_module(name: Backbone | str) -> BackboneModule:
-    # The modules are checked against the Protocol above (the TYPE_CHECKING block).
-    return cast("BackboneModule", importlib.import_module(entry(name).module))
 
 
 def backbones_help() -> str:

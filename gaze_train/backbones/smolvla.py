@@ -17,7 +17,7 @@ prefix length the layer sees against the layout, refusing a mismatch rather than
 
 Rows: with `gaze_rows=task-text` (the default) only the instruction's own tokens, not the `\\n` lerobot's
 `NewLineTaskProcessorStep` appends (SmolVLM's tokenizer gives it a token) nor padding; the adapter finds
-them by re-tokenising the batch's `task` prompts with offsets (`pi0.task_rows`), so the stock
+them by re-tokenising the batch's `task` prompts with offsets (`task_text.task_rows`), so the stock
 preprocessor serves. `all-lang` keeps every real language token.
 
 What each `gaze_layer` touches (see docs/design-notes.md): the expert reads each VLM layer's keys and
@@ -46,6 +46,7 @@ from gaze_train.backbones.base import (
     camera_attention,
 )
 from gaze_train.backbones.registry import BACKBONES, Backbone
+from gaze_train.backbones.task_text import task_rows
 from gaze_train.choices import GazeLayer, GazeRows
 from gaze_train.errors import ConfigError
 
@@ -260,8 +261,6 @@ class SmolVLAAttention:
         real = batch[LANG_MASK].bool()
         if self.rows is GazeRows.all_lang:
             return real
-        from gaze_train.backbones.pi0 import task_rows
-
         prompts = batch.get("task")
         if prompts is None:
             raise ConfigError(

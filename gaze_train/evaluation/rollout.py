@@ -20,7 +20,7 @@ from gaze_train.sim.record import recorded_actions
 
 if TYPE_CHECKING:
     from gaze_prep.lerobot_io import LeRobotReader
-    from gaze_train.model import GazePolicy
+    from gaze_train.model.policy import GazePolicy
     from gaze_train.sim.env import SimEnv
 
 Actor = Callable[[dict], np.ndarray]

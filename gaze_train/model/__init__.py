@@ -1,5 +1,5 @@
-"""The lean VLA policy (`GazePolicy`) and its parts: views, language, fusion, action heads."""
+"""The lean VLA policy (`model.policy.GazePolicy`) and its parts: views, language, fusion, action heads.
 
-from gaze_train.model.policy import GazePolicy
-
-__all__ = ["GazePolicy"]
+Nothing is re-exported here: each part imports the others by module, so importing `model.vision` (as the
+SmolVLA adapter does) does not load the policy, its config and the backbone registry behind it.
+"""

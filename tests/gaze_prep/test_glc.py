@@ -14,11 +14,10 @@ from gaze_prep.errors import SourceConfigError
 from gaze_prep.lerobot_io import LeRobotReader
 from gaze_prep.settings import GLCPrecision
 from gaze_prep.sidecar_validate import validate
-from gaze_prep.sources.glc import GLC, GLCConfig, load_glc, save_glc
-from gaze_prep.sources.glc.checkpoint import config_from_state_dict, save_official_format
+from gaze_prep.sources.glc.checkpoint import config_from_state_dict, load_glc, save_glc, save_official_format
 from gaze_prep.sources.glc.dense import clip_plan, crop_geometry, crop_to_frame, dense_gaze, sample_step
 from gaze_prep.sources.glc.finetune import glc_kl_loss, labels_to_crop
-from gaze_prep.sources.glc.model import glc_attention, heatmaps_from_logits
+from gaze_prep.sources.glc.model import GLC, GLCConfig, glc_attention, heatmaps_from_logits
 from gaze_prep.sources.glc.precision import autocast, for_precision
 from tests.support.datasets import TINY_LENGTHS
 from tests.support.glc import filled_glc, reference_glc

@@ -69,7 +69,7 @@ def test_token_sees_its_own_canvas_cell():
 
 
 def test_lean_policy_trains_on_the_pretrained_trunk():
-    from gaze_train.model import GazePolicy
+    from gaze_train.model.policy import GazePolicy
 
     torch.manual_seed(0)
     cfg = tiny_policy(

@@ -19,7 +19,7 @@ from gaze_train.data import ItemSpec, StreamBatches, TrainSet, read_dataset
 from gaze_train.errors import ConfigError, GazeMismatchError
 from gaze_train.foveate import foveate
 from gaze_train.losses import gaze_kl
-from gaze_train.model import GazePolicy
+from gaze_train.model.policy import GazePolicy
 from gaze_train.overlap import measure_overlap, select_episodes
 from gaze_train.trainer import fit, item_spec
 from tests.support.prep import annotate_fixations, cli, edit_info
