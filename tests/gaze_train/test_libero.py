@@ -205,11 +205,14 @@ def test_libero_record_fit_eval_on_benchmark_scenes(spatial_demo, tmp_path):
 
 
 @pytest.mark.slow
-def test_lerobot_eval_runs_a_gaze_trained_smolvla_export_on_libero(spatial_demo, tmp_path):
+@pytest.mark.usefixtures("reset_accelerate")
+def test_lerobot_eval_runs_a_gaze_trained_smolvla_export_on_libero(spatial_demo, tmp_path, monkeypatch):
     """lerobot's own evaluation of a gaze-trained policy: `lerobot-train --policy.type=gaze_smolvla` on
     the recorded LIBERO-Spatial task-1 demonstration, `gaze-train export`, then stock `lerobot-eval
     --env.type=libero` on that task for one episode capped at 3 steps, the env's cameras mapped to the
-    dataset's names; lerobot writes its eval_info.json (and the episode's video)."""
+    dataset's names; lerobot writes its eval_info.json (and the episode's video). lerobot-train runs
+    in-process (its own main; starting the installed command is test_plugin_smolvla's, and costs ~50 s
+    of imports), lerobot-eval as the installed command."""
     pytest.importorskip("num2words", reason="lerobot[smolvla] (num2words) is not installed: run make install")
     import av
     import pyarrow.parquet as pq
@@ -236,14 +239,17 @@ def test_lerobot_eval_runs_a_gaze_trained_smolvla_export_on_libero(spatial_demo,
         assert done.returncode == 0, done.stderr[-3000:]
         return done
 
+    from lerobot.scripts import lerobot_train
+
     out = tmp_path / "train"
-    run(
-        str(bin_dir / "lerobot-train"), "--policy.type=gaze_smolvla", f"--policy.vlm_model_name={vlm}",
+    monkeypatch.setattr(sys, "argv", [
+        "lerobot-train", "--policy.type=gaze_smolvla", f"--policy.vlm_model_name={vlm}",
         "--policy.load_vlm_weights=false", "--policy.train_expert_only=false",
         f"--policy.gaze_sidecar={sidecar}", "--policy.gaze_lambda=0.1", "--policy.push_to_hub=false",
         "--dataset.repo_id=local/libero", f"--dataset.root={spatial_demo}", "--steps=2", "--batch_size=2",
         f"--output_dir={out}", "--num_workers=0",
-    )  # fmt: skip
+    ])  # fmt: skip
+    lerobot_train.main()
     exported = tmp_path / "smolvla"
     result = CliRunner().invoke(app, ["export", str(out), "--out", str(exported)])
     assert result.exit_code == 0, result.output
