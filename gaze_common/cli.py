@@ -1,4 +1,5 @@
-"""Command-line glue shared by `gaze-prep` and `gaze-train`: one-line errors and KEY=VALUE options."""
+"""Command-line glue shared by `gaze-prep` and `gaze-train`: their apps, one-line errors and KEY=VALUE
+options."""
 
 from __future__ import annotations
 
@@ -9,6 +10,25 @@ from typing import Any
 import typer
 
 from gaze_common.errors import GazeVlaError
+
+
+def command_app(help: str, name: str | None = None) -> typer.Typer:
+    """A `gaze-prep` / `gaze-train` app (or sub-app, `gaze-train sim`).
+
+    Its help is written as click writes it, not as rich's table: at 80 columns rich gives the type
+    column a width of its own and folds a choice list mid-word (`<stretch|pad-cen` / `ter|...>`),
+    and cuts a `--no-x` flag short. click keeps an option and its choices on one line and wraps the help
+    beside it (tests/gaze_common/test_help_width.py renders every command at 80 columns)."""
+    return typer.Typer(
+        name=name,
+        help=help,
+        no_args_is_help=True,
+        add_completion=False,
+        pretty_exceptions_enable=False,
+        rich_markup_mode=None,
+        # The terminal's width, as rich's help had (click's own cap is 80 columns).
+        context_settings={"max_content_width": 100_000},
+    )
 
 
 def friendly[F: Callable[..., Any]](fn: F) -> F:

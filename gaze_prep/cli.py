@@ -12,7 +12,7 @@ from typing import Annotated
 
 import typer
 
-from gaze_common.cli import friendly, key_values
+from gaze_common.cli import command_app, friendly, key_values
 from gaze_prep.aggregate import WindowWeights
 from gaze_prep.executors import ExecutorKind
 from gaze_prep.finetune_settings import FinetuneSettings, GLCArchitecture
@@ -20,13 +20,10 @@ from gaze_prep.patches import Coverage, Geometry
 from gaze_prep.settings import AnnotateSettings, GLCPrecision
 from gaze_prep.sources import SourceName
 
-app = typer.Typer(
-    name="gaze-prep",
-    help="Precompute gaze for a LeRobot v3.0 dataset into an aligned sidecar (Zarr + Parquet + manifest). "
+app = command_app(
+    "Precompute gaze for a LeRobot v3.0 dataset into an aligned sidecar (Zarr + Parquet + manifest). "
     "The dataset itself is never modified.",
-    no_args_is_help=True,
-    add_completion=False,
-    pretty_exceptions_enable=False,
+    "gaze-prep",
 )
 
 # The defaults of every option that has a setting: one place to change them.

@@ -8,7 +8,7 @@ from typing import Annotated, Any
 
 import typer
 
-from gaze_common.cli import friendly
+from gaze_common.cli import command_app, friendly
 from gaze_common.io import write_text_atomic
 from gaze_common.output import output_errors
 from gaze_train import flags
@@ -17,23 +17,19 @@ from gaze_train.choices import (
     Perturbation,
     RenderQuality,
 )
-from gaze_train.config import FitConfig, PolicyConfig
+from gaze_train.config import FitConfig, GazeSpec, PolicyConfig
 
 # Help texts quote these defaults (what a flag left out falls back to), so they are never retyped.
 FIT = FitConfig()
 POLICY = PolicyConfig()
 POLICY_FLAG = "policy__"  # the prefix of `fit`'s parameters that set PolicyConfig fields
 
-app = typer.Typer(
-    name="gaze-train",
-    help="Train and evaluate VLA policies with a gaze prior (KL(gaze || attention) while training, nothing at inference).",
-    no_args_is_help=True,
-    add_completion=False,
-    pretty_exceptions_enable=False,
+app = command_app(
+    "Train and evaluate VLA policies with a gaze prior (KL(gaze || attention) while training, nothing at inference).",
+    "gaze-train",
 )
-sim = typer.Typer(
-    help="robosuite and LIBERO scenes: record scripted demonstrations as LeRobot datasets, replay them, calibrate cameras.",
-    no_args_is_help=True,
+sim = command_app(
+    "robosuite and LIBERO scenes: record scripted demonstrations as LeRobot datasets, replay them, calibrate cameras."
 )
 app.add_typer(sim, name="sim")
 
@@ -111,8 +107,8 @@ def fit(
         cfg = FitConfig.load(config) if config else FitConfig()
     if not (resume and _same_path(cfg.dataset, dataset)):
         cfg.dataset = str(dataset)
-    if not resume or (gaze is not None and not _same_path(cfg.gaze, gaze)):
-        cfg.gaze = gaze or "none"
+    if not resume or (gaze is not None and not cfg.gaze.same_as(GazeSpec.parse(gaze))):
+        cfg.gaze = GazeSpec.parse(gaze or "none")
     # Flags given on the command line override the config file; flags left out keep its values.
     flags.apply(cfg, settings)
     flags.apply(cfg.policy, settings, POLICY_FLAG)
@@ -169,25 +165,18 @@ def overlap(
     independent source (--independent) it says whether the attention found what that source sees.
     Run directories also get RUN_DIR/overlap-SIDECAR-kK.json (named after the sidecar measured), which
     `gaze-train report` reads."""
-    import json
-
     from gaze_train.errors import ConfigError
-    from gaze_train.overlap import measure_overlap
-    from gaze_train.report import overlap_figures, overlap_file, overlap_summary
+    from gaze_train.overlap import OverlapSummary, measure_overlap
+    from gaze_train.report import overlap_figures
 
     result = measure_overlap(run, dataset, gaze, k, episodes, batch_size)
-    summary = overlap_summary(result, run, episodes)
-    summary["gaze"] = str(gaze.absolute())
-    summary["independent"] = {}
+    others = {}
     for other in independent or []:
-        o = measure_overlap(run, dataset, other, k, episodes, batch_size)
-        summary["independent"][other.name] = {"sidecar": str(other), "mean": o.mean}
-        typer.echo(f"against {other} (independent): {o.mean:.4f}")
+        others[other] = measure_overlap(run, dataset, other, k, episodes, batch_size)
+        typer.echo(f"against {other} (independent): {others[other].mean:.4f}")
+    summary = OverlapSummary.of(result, run, episodes, gaze, others)
     if (run / "config.json").is_file():
-        saved = run / overlap_file(k, gaze)
-        with output_errors(run, ConfigError, "rerun"):
-            write_text_atomic(saved, json.dumps(summary, indent=2) + "\n")
-        typer.echo(f"wrote {saved}")
+        typer.echo(f"wrote {summary.write(run)}")
     if figures is not None:
         base = None
         if baseline is not None:
@@ -198,7 +187,7 @@ def overlap(
         typer.echo(f"wrote {len(written)} figures to {figures}")
     for cam, (mean, std) in result.per_camera().items():
         typer.echo(f"{cam}: {mean:.4f} +- {std:.4f} over {len(result.indices)} frames")
-    typer.echo(f"chance level (uniform attention): {summary['chance']:.4f}")
+    typer.echo(f"chance level (uniform attention): {summary.chance:.4f}")
     typer.echo(f"{result.mean:.6f}")
 
 
@@ -211,7 +200,8 @@ def eval_(
     suite: Annotated[
         str | None,
         typer.Option(
-            help="libero_spatial|libero_object|libero_goal|libero_10, robosuite:lift,stack,pickplace:milk ..."
+            help="A LIBERO suite (libero_spatial, libero_object, libero_goal or libero_10) or robosuite "
+            "scenes, e.g. robosuite:lift,stack,pickplace:milk."
         ),
     ] = None,
     policy: Annotated[
@@ -266,20 +256,12 @@ def eval_(
     from gaze_train.evaluation.markdown import write_result
     from gaze_train.evaluation.run import evaluate
     from gaze_train.evaluation.settings import EvalSettings
-    from gaze_train.sim.tasks import parse_suite
 
-    if policy == "checkpoint" and target is None:
-        raise ConfigError("give a run directory or checkpoint, or --policy scripted / replay")
-    if policy == "replay" and dataset is None:
-        raise ConfigError("--policy replay needs --dataset DIR")
-    if policy != "replay" and not suite:
-        raise ConfigError("--suite is required (e.g. libero_spatial or robosuite:lift)")
     settings = EvalSettings(
         suite=suite or "",
         policy=policy,
         checkpoint=target,
         dataset=None if dataset is None else str(dataset),
-        tasks=[str(t) for t in parse_suite(suite)] if suite else [],
         episodes_per_task=episodes_per_task,
         workers=workers,
         seed=seed,
@@ -292,7 +274,7 @@ def eval_(
         video_dir=None if video_dir is None else str(video_dir),
         videos_per_task=videos_per_task,
         allow_overlap=allow_overlap,
-    )
+    ).checked()
     if output is None:
         output = (
             Path(target) / "eval" if target and (Path(target) / "config.json").is_file() else Path("eval")
@@ -340,8 +322,8 @@ def sim_record(
     cameras: Annotated[
         str | None,
         typer.Option(
-            help="KEY=SCENE_CAMERA,... (default: observation.images.image=agentview,"
-            "observation.images.wrist_image=robot0_eye_in_hand)."
+            help="KEY=SCENE_CAMERA,... (default: agentview as observation.images.image and "
+            "robot0_eye_in_hand as observation.images.wrist_image)."
         ),
     ] = None,
     size: Annotated[int, typer.Option(help="Square image size.")] = 128,

@@ -175,14 +175,79 @@ class PolicyConfig:
         return _build(cls, d, where)
 
 
+class GazeKind(StrEnum):
+    """What `--gaze` (config.json's "gaze") names."""
+
+    none = "none"  # no gaze: the baseline, lambda forced to 0
+    uniform = "uniform"  # G = uniform over the tokens that see the frame
+    sidecar = "sidecar"  # a gaze-prep sidecar directory: any other value is its path
+
+
+@dataclass(frozen=True)
+class GazeSpec:
+    """`--gaze` parsed once: none, uniform or a sidecar's path. It is saved as the string it was given
+    (`str(spec)`: "none", "uniform" or the path), so config.json files written before it still load."""
+
+    kind: GazeKind
+    path: Path | None = None  # the sidecar's, for GazeKind.sidecar only
+
+    @classmethod
+    def parse(cls, value: GazeSpec | str | Path) -> GazeSpec:
+        if isinstance(value, GazeSpec):
+            return value
+        if not isinstance(value, str | Path):
+            raise ConfigError(f"gaze {value!r}: expected none, uniform or a sidecar directory")
+        text = str(value)
+        if text in (GazeKind.none, GazeKind.uniform):
+            return cls(GazeKind(text))
+        return cls.sidecar(text)
+
+    @classmethod
+    def sidecar(cls, path: str | Path) -> GazeSpec:
+        """A sidecar path, even one named "none" (`gaze-train overlap --gaze DIR` takes only paths)."""
+        return cls(GazeKind.sidecar, Path(path))
+
+    @property
+    def is_none(self) -> bool:
+        return self.kind is GazeKind.none
+
+    @property
+    def is_uniform(self) -> bool:
+        return self.kind is GazeKind.uniform
+
+    @property
+    def sidecar_path(self) -> Path | None:
+        return self.path if self.kind is GazeKind.sidecar else None
+
+    @property
+    def name(self) -> str:
+        """The sidecar directory's name, or the kind (a run directory's default name ends with it)."""
+        return self.path.name if self.path is not None else self.kind.value
+
+    def absolute(self) -> GazeSpec:
+        return GazeSpec.sidecar(self.path.absolute()) if self.path is not None else self
+
+    def same_as(self, other: GazeSpec) -> bool:
+        """Names the same gaze: the same kind and, for sidecars, one directory."""
+        if self.path is None or other.path is None:
+            return self.kind is other.kind
+        return self.path.resolve() == other.path.resolve()
+
+    def __str__(self) -> str:
+        return str(self.path) if self.path is not None else self.kind.value
+
+
+NO_GAZE = GazeSpec(GazeKind.none)
+
+
 @dataclass
 class FitConfig:
     """One training run of `gaze-train fit`."""
 
     dataset: str = ""
-    # "none" (no gaze, lambda forced to 0), "uniform" (G = uniform over the tokens that see the frame),
-    # or the path of a gaze-prep sidecar. With a sidecar and lambda 0 the KL and overlap are still logged.
-    gaze: str = "none"
+    # None, uniform or a gaze-prep sidecar (GazeSpec; JSON: "none", "uniform" or the sidecar's path).
+    # With a sidecar and lambda 0 the KL and overlap are still logged.
+    gaze: GazeSpec = NO_GAZE
     # JSON key "lambda"
     lambda_: float = field(
         default=GAZE_DEFAULT.weight, metadata=flag("Weight of mean_views KL(G || S).", "--lambda")
@@ -241,10 +306,11 @@ class FitConfig:
 
     def __post_init__(self) -> None:
         _choose_all(self, _FIT_CHOICES, "")
+        self.gaze = GazeSpec.parse(self.gaze)  # JSON gives a string
 
     @property
     def uses_sidecar(self) -> bool:
-        return self.gaze not in ("none", "uniform")
+        return self.gaze.sidecar_path is not None
 
     @property
     def gaze_loss(self) -> GazeLoss:
@@ -258,7 +324,7 @@ class FitConfig:
 
     @property
     def kl_weight_active(self) -> bool:
-        return self.gaze != "none" and not self.foveate and self.lambda_ > 0
+        return not self.gaze.is_none and not self.foveate and self.lambda_ > 0
 
     def lambda_at(self, step: int) -> float:
         if not self.kl_weight_active:
@@ -269,10 +335,11 @@ class FitConfig:
 
     def check(self) -> None:
         _choose_all(self, _FIT_CHOICES, "")
+        self.gaze = GazeSpec.parse(self.gaze)  # a field set after construction
         _check_ranges(self, _FIT_RANGES, "")
-        if self.foveate and self.gaze == "none":
+        if self.foveate and self.gaze.is_none:
             raise ConfigError("--foveate needs gaze to foveate around: pass --gaze SIDECAR")
-        if self.foveate and self.gaze == "uniform":
+        if self.foveate and self.gaze.is_uniform:
             raise ConfigError(
                 "--foveate with uniform gaze: a flat map has no peak to keep sharp; pass --gaze SIDECAR"
             )
@@ -283,6 +350,7 @@ class FitConfig:
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d["policy"] = self.policy.to_dict()
+        d["gaze"] = str(self.gaze)  # the string --gaze takes (asdict would nest the GazeSpec)
         d["lambda"] = d.pop("lambda_")
         return d
 

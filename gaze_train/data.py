@@ -5,7 +5,7 @@ Each item is
     state         [D]                            raw (the policy normalises with the dataset's stats)
     action        [H, A], action_is_pad [H]      lerobot's `delta_timestamps` chunk and its padding mask
     task          str
-    gaze          [V, P*P], gaze_valid [V]       sidecar rows (or uniform), present unless gaze is "none"
+    gaze          [V, P*P], gaze_valid [V]       sidecar rows (or uniform), present unless gaze is none
     index         int                            the global frame index
 
 Two ways to get the same items:
@@ -36,7 +36,7 @@ from gaze_prep.lerobot_io import EpisodeInfo, LeRobotReader
 from gaze_prep.patches import Geometry, uniform_patches
 from gaze_prep.sidecar import GazeSidecar
 from gaze_train.backbones.registry import BACKBONES
-from gaze_train.config import PolicyConfig
+from gaze_train.config import NO_GAZE, GazeSpec, PolicyConfig
 from gaze_train.errors import ConfigError
 from gaze_train.model.vision import to_canvas
 
@@ -100,9 +100,12 @@ class ItemSpec:
     image_size: int
     grid: int
     geometry: Geometry
-    gaze: str = "none"  # none | uniform | sidecar path
+    gaze: GazeSpec = NO_GAZE
     video_backend: str = "pyav"
     antialias: bool = True  # the backbone's resize filter (registry.BackboneEntry.antialias)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "gaze", GazeSpec.parse(self.gaze))  # frozen; a string is parsed once
 
     @classmethod
     def of(
@@ -110,7 +113,7 @@ class ItemSpec:
         policy: PolicyConfig,
         root: str | Path,
         episodes: list[int],
-        gaze: str | Path = "none",
+        gaze: GazeSpec | str | Path = NO_GAZE,
         video_backend: str = "pyav",
     ) -> ItemSpec:
         """The items `policy` trains on or is measured on: its cameras, chunk and token grid."""
@@ -122,7 +125,7 @@ class ItemSpec:
             image_size=policy.image_size,
             grid=policy.grid,
             geometry=policy.geometry,
-            gaze=str(gaze),
+            gaze=GazeSpec.parse(gaze),
             video_backend=video_backend,
             antialias=BACKBONES[policy.backbone].antialias,
         )
@@ -136,7 +139,7 @@ class TrainSet(Dataset):
         eps = [reader.episode(e) for e in sorted(spec.episodes)]
         self.indices = np.concatenate([np.arange(ep.from_index, ep.to_index) for ep in eps])
         self._uniform = None
-        if spec.gaze == "uniform":
+        if spec.gaze.is_uniform:
             self._uniform = np.stack(
                 [
                     uniform_patches((c.height, c.width), spec.grid, spec.geometry)
@@ -160,10 +163,10 @@ class TrainSet(Dataset):
 
     def __getitem__(self, i: int) -> dict[str, Any]:
         item = self._cached_item(self._cache, i) if self._cache is not None else self._streamed_item(i)
-        if self.spec.gaze == "uniform":
+        if self.spec.gaze.is_uniform:
             item["gaze"] = torch.from_numpy(self._uniform)
             item["gaze_valid"] = torch.ones(len(self.spec.cameras), dtype=torch.bool)
-        elif self.spec.gaze != "none":
+        elif self.spec.gaze.sidecar_path is not None:
             patches, valid = self.sidecar.rows([int(item["index"])])
             order = self._sidecar_order
             item["gaze"] = torch.from_numpy(np.ascontiguousarray(patches[0, order]))
@@ -218,7 +221,10 @@ class TrainSet(Dataset):
     @property
     def sidecar(self) -> GazeSidecar:
         if self._sidecar is None:
-            sidecar = GazeSidecar(self.spec.gaze)
+            path = self.spec.gaze.sidecar_path
+            if path is None:
+                raise ConfigError(f"items with gaze {self.spec.gaze} have no sidecar")
+            sidecar = GazeSidecar(path)
             self._sidecar, self._sidecar_order = (
                 sidecar,
                 [sidecar.cameras.index(c) for c in self.spec.cameras],
@@ -316,8 +322,7 @@ def fixed_batches(n: int, batch_size: int, count: int, seed: int) -> list[list[i
     return [order[i : i + batch_size].tolist() for i in range(0, min(n, count * batch_size), batch_size)]
 
 
-def check_gaze_option(gaze: str) -> None:
-    if gaze in ("none", "uniform"):
-        return
-    if not Path(gaze).exists():
+def check_gaze_option(gaze: GazeSpec) -> None:
+    path = gaze.sidecar_path
+    if path is not None and not path.exists():
         raise ConfigError(f"--gaze {gaze}: expected none, uniform or a sidecar directory (no such path)")

@@ -2,16 +2,23 @@
 
 from __future__ import annotations
 
+import dataclasses
+import json
+import re
 from dataclasses import dataclass
+from enum import StrEnum
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 
+from gaze_common.io import write_text_atomic
+from gaze_common.output import output_errors
 from gaze_prep.sidecar import GazeSidecar
 from gaze_train.attention import head_mean, topk_overlap
 from gaze_train.checkpoint import load_policy, resolve_checkpoint, run_config_of
-from gaze_train.config import FitConfig
+from gaze_train.config import FitConfig, GazeSpec
 from gaze_train.data import ItemSpec, TrainSet, read_dataset
 from gaze_train.errors import ConfigError
 
@@ -39,12 +46,90 @@ class OverlapResult:
         }
 
 
+@dataclass(frozen=True)
+class CameraOverlap:
+    mean: float
+    std: float  # over the frames with valid gaze
+
+
+@dataclass(frozen=True)
+class IndependentOverlap:
+    sidecar: str  # as given to --independent
+    mean: float
+
+
+@dataclass(frozen=True)
+class OverlapSummary:
+    """What `gaze-train overlap` saves in a run directory (`gaze-train report` reads it): the fields in
+    this order are RUN_DIR/overlap-SIDECAR-kK.json's keys."""
+
+    run: str
+    k: int
+    episodes: str  # as given to --episodes
+    frames: int
+    mean: float
+    chance: float  # what a uniform (or gaze-blind random) attention scores: k / tokens per view
+    cameras: dict[str, CameraOverlap]
+    gaze: str  # the sidecar measured against, absolute
+    independent: dict[str, IndependentOverlap]  # sidecar name -> its overlap
+
+    @classmethod
+    def of(
+        cls,
+        result: OverlapResult,
+        run: Path,
+        episodes: str,
+        gaze: Path,
+        independent: dict[Path, OverlapResult] | None = None,
+    ) -> OverlapSummary:
+        return cls(
+            run=str(run),
+            k=result.k,
+            episodes=episodes,
+            frames=int(len(result.indices)),
+            mean=result.mean,
+            chance=result.k / result.attention.shape[-1],
+            cameras={c: CameraOverlap(m, s) for c, (m, s) in result.per_camera().items()},
+            gaze=str(gaze.absolute()),
+            independent={
+                path.name: IndependentOverlap(str(path), other.mean)
+                for path, other in (independent or {}).items()
+            },
+        )
+
+    def to_json(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def write(self, run: Path) -> Path:
+        """RUN_DIR/overlap-SIDECAR-kK.json, atomically; the one place it is written."""
+        path = run / overlap_file(self.k, Path(self.gaze))
+        with output_errors(run, ConfigError, "rerun"):
+            write_text_atomic(path, json.dumps(self.to_json(), indent=2) + "\n")
+        return path
+
+
+def overlap_file(k: int, gaze: Path) -> str:
+    """RUN_DIR's summary of `gaze-train overlap`, named after the sidecar measured (and k), so that
+    measuring against another sidecar adds a file instead of replacing the last one."""
+    label = re.sub(r"[^A-Za-z0-9_.-]+", "-", Path(gaze).name).strip("-") or "sidecar"
+    return f"overlap-{label}-k{k}.json"
+
+
+class RunSplit(StrEnum):
+    """The named choices of `--episodes` (the other is comma-separated indices)."""
+
+    all = "all"
+    train = "train"  # the run's training episodes
+    val = "val"  # the run's held-out episodes
+
+
 def select_episodes(
     which: str, all_episodes: list[int], cfg: FitConfig | None, dataset: Path | None = None
 ) -> list[int]:
-    if which == "all":
+    split = RunSplit(which) if which in RunSplit else None  # else indices
+    if split is RunSplit.all:
         return all_episodes
-    if which in ("train", "val"):
+    if split is not None:
         if cfg is None:
             raise ConfigError(f"--episodes {which} needs a run directory (a bare checkpoint has no split)")
         if dataset is not None and not same_dataset(Path(dataset), Path(cfg.dataset)):
@@ -52,7 +137,7 @@ def select_episodes(
                 f"--episodes {which} is the run's split of {cfg.dataset}, not of {dataset}; "
                 "on another dataset pass --episodes all or episode indices"
             )
-        chosen = cfg.val_episodes_list if which == "val" else cfg.train_episodes_list
+        chosen = cfg.val_episodes_list if split is RunSplit.val else cfg.train_episodes_list
         if not chosen:
             raise ConfigError("the run holds out no episodes; use --episodes train or all")
         return chosen
@@ -97,7 +182,7 @@ def measure_overlap(
     sidecar = GazeSidecar(gaze)
     ranges = [(ep.from_index, ep.to_index) for ep in frames]
     sidecar.check_fits(info.reader, cfg.cameras, cfg.grid, cfg.geometry, ranges)
-    items = TrainSet(ItemSpec.of(cfg, dataset, chosen, gaze), info.reader)
+    items = TrainSet(ItemSpec.of(cfg, dataset, chosen, GazeSpec.sidecar(gaze)), info.reader)
     out: dict[str, list[np.ndarray]] = {"index": [], "overlap": [], "attention": [], "gaze": []}
     for start in range(0, len(items), batch_size):
         batch = torch.utils.data.default_collate(

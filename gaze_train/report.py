@@ -10,7 +10,6 @@
 from __future__ import annotations
 
 import json
-import re
 from pathlib import Path
 from typing import Any
 
@@ -18,6 +17,7 @@ import numpy as np
 
 from gaze_common.io import read_jsonl, write_text_atomic
 from gaze_prep.render import patches_to_frame
+from gaze_train.config import GazeSpec
 from gaze_train.errors import RunError
 from gaze_train.evaluation.markdown import markdown_table, split_note
 from gaze_train.evaluation.results import EvalResult
@@ -35,19 +35,6 @@ def _pyplot():
 
 
 # --- overlap -----------------------------------------------------------------------------------------------
-
-
-def overlap_summary(result, run: Path | None = None, episodes: str = "") -> dict[str, Any]:
-    n_tokens = result.attention.shape[-1]
-    return {
-        "run": str(run) if run else None,
-        "k": result.k,
-        "episodes": episodes,
-        "frames": int(len(result.indices)),
-        "mean": result.mean,
-        "chance": result.k / n_tokens,  # what a uniform (or gaze-blind random) attention scores
-        "cameras": {c: {"mean": m, "std": s} for c, (m, s) in result.per_camera().items()},
-    }
 
 
 def overlap_figures(result, out: Path, grid: int, baseline=None, n_frames: int = 4) -> list[Path]:
@@ -117,13 +104,6 @@ def _read_jsonl(path: Path) -> list[dict]:
     return read_jsonl(path) if path.is_file() else []  # a last line torn by a kill is left out
 
 
-def overlap_file(k: int, gaze: Path) -> str:
-    """RUN_DIR's summary of `gaze-train overlap`, named after the sidecar measured (and k), so that
-    measuring against another sidecar adds a file instead of replacing the last one."""
-    label = re.sub(r"[^A-Za-z0-9_.-]+", "-", Path(gaze).name).strip("-") or "sidecar"
-    return f"overlap-{label}-k{k}.json"
-
-
 def _overlaps(run: Path, cfg: dict) -> list[dict[str, Any]]:
     """The run's overlap summaries, the one that `report` shows first: against the sidecar the run was
     trained on if there is one, else the most recently measured."""
@@ -132,15 +112,15 @@ def _overlaps(run: Path, cfg: dict) -> list[dict[str, Any]]:
         summary = json.loads(path.read_text())
         summary["file"] = path.name
         found.append(summary)
-    trained = cfg.get("gaze", "")
+    trained = GazeSpec.parse(cfg.get("gaze", "none")).sidecar_path
 
     def own(summary: dict[str, Any]) -> bool:
         gaze = summary.get("gaze")
-        if not gaze or not trained:
+        if not gaze or trained is None:
             return False
-        if Path(trained).is_absolute():
-            return Path(gaze).resolve() == Path(trained).resolve()
-        return Path(gaze).name == Path(trained).name  # an older run saved a relative path: its name
+        if trained.is_absolute():
+            return Path(gaze).resolve() == trained.resolve()
+        return Path(gaze).name == trained.name  # an older run saved a relative path: its name
 
     return sorted(found, key=lambda s: not own(s))  # stable: newest first within each group
 
@@ -164,11 +144,10 @@ def load_run(run: Path) -> dict[str, Any]:
 def _variant(cfg: dict) -> str:
     if cfg["foveate"]:
         return "foveated"
-    if cfg["gaze"] == "none":
+    gaze = GazeSpec.parse(cfg["gaze"])
+    if gaze.is_none:
         return "no gaze"
-    if cfg["gaze"] == "uniform":
-        return f"uniform, lambda {cfg['lambda']}"
-    return f"{Path(cfg['gaze']).name}, lambda {cfg['lambda']}"
+    return f"{gaze.name}, lambda {cfg['lambda']}"  # "uniform" or the sidecar's name
 
 
 # The paper's Table 8 (LIBERO-Spatial, mean success over its 10 tasks). Its policy, data and budget are
@@ -179,9 +158,10 @@ PAPER_LIBERO_SPATIAL = {"no gaze": 85.9, "gaze": 95.5, "uniform": 57.1}
 def _paper_variant(cfg: dict) -> str | None:
     if cfg["foveate"]:
         return None
-    if cfg["gaze"] == "none" or not cfg["lambda"]:
+    gaze = GazeSpec.parse(cfg["gaze"])
+    if gaze.is_none or not cfg["lambda"]:
         return "no gaze"
-    return "uniform" if cfg["gaze"] == "uniform" else "gaze"
+    return "uniform" if gaze.is_uniform else "gaze"
 
 
 def paper_reference(runs: dict[str, dict[str, Any]]) -> str:

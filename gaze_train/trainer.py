@@ -37,7 +37,8 @@ from gaze_train.checkpoint import (
     run_writer,
     save_checkpoint,
 )
-from gaze_train.config import FitConfig
+from gaze_train.choices import LanguageEncoder, MixedPrecision
+from gaze_train.config import FitConfig, GazeSpec
 from gaze_train.data import (
     DatasetInfo,
     ItemSpec,
@@ -81,14 +82,13 @@ def resolve(cfg: FitConfig) -> Run:
     cfg.check()
     # Absolute, so that `--resume` and `eval` from another working directory find them again.
     cfg.dataset = str(Path(cfg.dataset).absolute())
-    if cfg.uses_sidecar:
-        cfg.gaze = str(Path(cfg.gaze).absolute())
+    cfg.gaze = cfg.gaze.absolute()
     if cfg.schedule_steps <= 0:  # fixed now, so that extending the run later keeps the same schedule
         cfg.schedule_steps = cfg.steps
     info = read_dataset(cfg.dataset)
     settle_policy(cfg)
     p = cfg.policy
-    sidecar = GazeSidecar(cfg.gaze) if cfg.uses_sidecar else None
+    sidecar = None if cfg.gaze.sidecar_path is None else GazeSidecar(cfg.gaze.sidecar_path)
     known = [c.key for c in info.reader.cameras]
     if not p.cameras:
         p.cameras = [c for c in sidecar.cameras if c in known] if sidecar else known
@@ -107,11 +107,11 @@ def resolve(cfg: FitConfig) -> Run:
     if unknown or not p.cameras:
         raise ConfigError(f"{cfg.dataset}: no camera(s) {unknown or p.cameras} (cameras: {', '.join(known)})")
     p.state_dim, p.action_dim = info.state_dim, info.action_dim
-    if p.language == "learned" and not p.vocab:
+    if p.language is LanguageEncoder.learned and not p.vocab:
         p.vocab = build_vocab(list(info.tasks.values()))
     for e in cfg.train_episodes_list + cfg.val_episodes_list:  # missing files: one line, before any write
         info.reader.check_episode(info.reader.episode(e), p.cameras)
-    out = Path(cfg.output or Path("runs") / f"{Path(cfg.dataset).name}-{Path(cfg.gaze).name}")
+    out = Path(cfg.output or Path("runs") / f"{Path(cfg.dataset).name}-{cfg.gaze.name}")
     cfg.output = str(out)
     return Run(cfg, out, info)
 
@@ -128,8 +128,8 @@ def open_run(cfg: FitConfig, resume: bool, overwrite: bool = False) -> Run:
         wanted = copy.deepcopy(cfg)
         settle_policy(wanted)
         merged, changes = resumed_config(load_run_config(out), wanted, out)
-        gaze = Path(merged.gaze)
-        if merged.uses_sidecar and not gaze.is_absolute() and not gaze.exists():
+        gaze = merged.gaze.sidecar_path
+        if gaze is not None and not gaze.is_absolute() and not gaze.exists():
             raise RunError(
                 f"--resume: the run's sidecar {gaze} ({out / CONFIG}) is relative to the directory the "
                 "run was started in and is not found from here; resume from that directory, or pass "
@@ -155,7 +155,7 @@ def write_run(run: Run, resume: bool, overwrite: bool) -> None:
         run.cfg.save(run.dir / CONFIG)
 
 
-def item_spec(cfg: FitConfig, episodes: list[int], gaze: str | None = None) -> ItemSpec:
+def item_spec(cfg: FitConfig, episodes: list[int], gaze: GazeSpec | str | None = None) -> ItemSpec:
     return ItemSpec.of(
         cfg.policy, cfg.dataset, episodes, cfg.gaze if gaze is None else gaze, cfg.video_backend
     )
@@ -247,8 +247,8 @@ def _train(run: Run, resume: bool, overwrite: bool, progress: bool, stop_after: 
     from accelerate.utils import set_seed
 
     cfg = run.cfg
-    precision: str = cfg.mixed_precision
-    if precision == "auto":
+    precision = str(cfg.mixed_precision)
+    if cfg.mixed_precision is MixedPrecision.auto:
         precision = "bf16" if torch.cuda.is_available() else "no"
     trackers = ["tensorboard"] + (["wandb"] if cfg.wandb else [])
     # accelerate joins a torchrun / `accelerate launch` group on CPU only when asked to stay on CPU.

@@ -11,6 +11,8 @@ from gaze_train.errors import ConfigError
 from gaze_train.sim.meta import SIM_META, SimMeta
 
 DEFAULT_SIZE = 128  # image size when the policy's dataset was not recorded here
+NEEDS_CHECKPOINT = "give a run directory or checkpoint, or --policy scripted / replay"
+NEEDS_DATASET = "--policy replay needs --dataset DIR"
 
 
 @dataclass
@@ -43,16 +45,36 @@ class EvalSettings:
         if self.render_quality is not None:
             self.render_quality = choose(RenderQuality, self.render_quality, "--render-quality")
 
+    def checked(self) -> EvalSettings:
+        """These settings with the suite's tasks parsed, refused before anything runs when the policy
+        lacks what it needs (what `gaze-train eval` runs)."""
+        from gaze_train.sim.tasks import parse_suite
+
+        self.check()
+        if self.suite and not self.tasks:
+            self.tasks = [str(t) for t in parse_suite(self.suite)]
+        return self
+
+    def check(self) -> None:
+        """A trained policy needs its checkpoint, replay its dataset, the others a suite (replay runs the
+        dataset's own tasks)."""
+        if self.policy is EvalPolicy.checkpoint and self.checkpoint is None:
+            raise ConfigError(NEEDS_CHECKPOINT)
+        if self.policy is EvalPolicy.replay and self.dataset is None:
+            raise ConfigError(NEEDS_DATASET)
+        if self.policy is not EvalPolicy.replay and not self.suite:
+            raise ConfigError("--suite is required (e.g. libero_spatial or robosuite:lift)")
+
     @property
     def checkpoint_dir(self) -> str:
         if self.checkpoint is None:
-            raise ConfigError("give a run directory or checkpoint, or --policy scripted / replay")
+            raise ConfigError(NEEDS_CHECKPOINT)
         return self.checkpoint
 
     @property
     def dataset_dir(self) -> str:
         if self.dataset is None:
-            raise ConfigError("--policy replay needs --dataset DIR")
+            raise ConfigError(NEEDS_DATASET)
         return self.dataset
 
     @property

@@ -477,16 +477,12 @@ def test_help_texts_keep_their_defaults():
     """Rich reads `[...]` in help text as markup and drops it; defaults are written in parentheses."""
     from gaze_prep.cli import app as prep_app
 
-    wide = {"COLUMNS": "250"}
-    assert "(default: runs/DATASET-GAZE)" in CliRunner().invoke(app, ["fit", "--help"], env=wide).stdout
-    assert (
-        "(LIBERO: 0 = init state 0; robosuite: 100000)"
-        in CliRunner().invoke(app, ["eval", "--help"], env=wide).stdout
-    )
-    assert (
-        "(default: DATASET/gaze/NAME)"
-        in CliRunner().invoke(prep_app, ["annotate", "--help"], env=wide).stdout
-    )
+    def shown(cli, command):  # CliRunner wraps help at 80 columns: compare with the lines joined
+        return " ".join(CliRunner().invoke(cli, [command, "--help"]).stdout.split())
+
+    assert "(default: runs/DATASET-GAZE)" in shown(app, "fit")
+    assert "(LIBERO: 0 = init state 0; robosuite: 100000)" in shown(app, "eval")
+    assert "(default: DATASET/gaze/NAME)" in shown(prep_app, "annotate")
 
 
 def test_minilm_run_reloads_and_reads_new_instructions(tiny_dataset, tmp_path):
