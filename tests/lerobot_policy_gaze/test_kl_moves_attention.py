@@ -1,59 +1,181 @@
-"""The KL moves a lerobot VLA's attention: a tiny SmolVLA trained by `gaze-train fit` with its defaults
-(lr 3e-4, 100 warm-up steps, lambda 0.1) ends with a held-out top-10 overlap clearly above the lambda = 0
-run of the same seed and steps (README "Your lerobot VLA", "Does the KL move a lerobot VLA's attention?").
+"""The KL moves a lerobot VLA's attention (issue 20 item 4; README "Does the KL move a lerobot VLA's
+attention?"): on a recorded sim `pick` dataset with kinematic gaze, a tiny SmolVLA trained with lambda 0.1
+ends with a top-10 overlap clearly above the lambda = 0 run of the same seed and steps, through both doors:
+`gaze-train fit` (its held-out episode) and `lerobot-train --policy.type=gaze_smolvla` (the
+`gaze_overlap` it logs over the last quarter of the run, training batches); and so does a tiny Pi0
+through `lerobot-train --policy.type=gaze_pi0`.
 
-The tiny dataset's gaze is one fixation per frame on its moving square (8 x 8, pad-bottomright, SmolVLA's
-grid); one of its four episodes is held out. Measured with these settings: 0.71 against 0.21 after 40
-steps (0.43 against 0.25 after 20), so the margin asserted below leaves room for run-to-run noise.
-Slow: two 40-step runs at batch 8 (6 min, 200 s of CPU, on 2 cores shared with about ten processes).
+Settings a tiny model trained from scratch for a few dozen steps needs, and nothing else: lr 1e-3 (lerobot's
+presets, 1e-4 / 2.5e-5, are fine-tuning rates for pretrained VLMs; gaze-train fit's 3e-4 decays to 10 % in
+a short run) with a short warm-up, and a SmolVLM whose SigLIP takes the 64 px frames as they are (4 px
+patches, pixel shuffle 2: still 8 x 8 tokens per camera, pad-bottomright), which makes a step about ten
+times cheaper than the 512 px tiny SmolVLM.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
+import sys
+from collections.abc import Iterator
 
 import pytest
 
-from tests.support.prep import annotate_fixations
+from tests.support.prep import cli
+from tests.support.rendering import require_gl
 
 pytest.importorskip("num2words", reason="lerobot[smolvla] (num2words) is not installed: run make install")
 
-STEPS = 40
-MARGIN = 0.25  # held-out top-10 overlap (of 64 tokens), lambda = 0.1 minus lambda = 0
+EPISODES = 4  # gaze-train fit holds the last one out (val_episodes=1)
+BATCH = 8
+LR = 1e-3
+# overlap(lambda = 0.1) - overlap(lambda = 0): top-10 of 64 (SmolVLA) or 256 (Pi0) tokens per camera.
+MARGIN = 0.08
+KL_MARGIN = 0.1  # KL(G || S) of the lambda = 0 run minus that of the lambda = 0.1 run
+# SmolVLA's `last` layer is frozen whole by lerobot (train_expert_only=false included): its random q / k
+# projections keep S nearly flat, and 40-60 steps barely move it (README); `penultimate` trains its own.
+LAYER = "penultimate"
+GRIDS = {"smolvla": (8, "pad-bottomright"), "pi0": (16, "pad-center")}
 
 
-def held_out_overlap(dataset, sidecar, vlm, out, lam: float) -> float:
+@pytest.fixture(scope="module")
+def pick(tmp_path_factory):
+    """(dataset, vlm dir, tokenizer dir): scripted `pick` at 64 px, kinematic gaze for both backbones."""
+    require_gl()
+    import pyarrow.parquet as pq
+    from typer.testing import CliRunner
+
+    from gaze_train.backbones.tiny_vlm import write_tiny_smolvlm
+    from gaze_train.cli import app
+    from tests.support.pi import tiny_tokenizer
+
+    root = tmp_path_factory.mktemp("kl")
+    ds = root / "pick"
+    args = ["sim", "record", "--task", "pick", "--episodes", str(EPISODES), "--size", "64", "--out", str(ds)]
+    result = CliRunner().invoke(app, [*args, "--no-progress"])
+    assert result.exit_code == 0, result.output
+    for kind, (grid, geometry) in GRIDS.items():
+        cli(
+            "annotate", ds, "--source", "kinematic", "-o", "objects=observation.object_pos", "--name", kind,
+            "--patch-grid", str(grid), "--geometry", geometry, "--workers", "1", "--no-progress",
+        )  # fmt: skip
+    tasks = list(pq.read_table(ds / "meta" / "tasks.parquet").to_pandas().index.astype(str))
+    vlm = write_tiny_smolvlm(root / "vlm", tasks, image_size=64, patch_size=4, scale_factor=2)
+    tokenizer = root / "tokenizer"
+    tiny_tokenizer().save_pretrained(tokenizer)
+    return ds, vlm, tokenizer
+
+
+@contextlib.contextmanager
+def small_vocab_pi() -> Iterator[None]:
+    """`tiny_pi_patches` with a 512-token PaliGemma vocabulary instead of the hard-coded 257152 (the tiny
+    tokenizer's ids stop below 300): a Pi0 step costs about a third less, the layers are the same."""
+    from lerobot.policies.pi0 import modeling_pi0
+
+    from tests.support.pi import tiny_pi_patches
+
+    with tiny_pi_patches():
+        tiny = modeling_pi0.PaliGemmaForConditionalGenerationWithPiGemma
+
+        class SmallVocab(tiny):  # type: ignore[misc, valid-type]
+            def __init__(self, config):
+                config.text_config.vocab_size = 512
+                super().__init__(config)
+
+        modeling_pi0.PaliGemmaForConditionalGenerationWithPiGemma = SmallVocab
+        try:
+            yield
+        finally:
+            modeling_pi0.PaliGemmaForConditionalGenerationWithPiGemma = tiny
+
+
+def fit_metrics(pick, out, lam: float, steps: int) -> dict[str, float]:
+    """The held-out metrics at the end of a `gaze-train fit --policy smolvla` run."""
     from gaze_train.config import FitConfig, PolicyConfig
     from gaze_train.trainer import fit
 
+    ds, vlm, _ = pick
     cfg = FitConfig(
-        dataset=str(dataset),
-        gaze=str(sidecar),
+        dataset=str(ds),
+        gaze=str(ds / "gaze" / "smolvla"),
         lambda_=lam,
         output=str(out),
-        steps=STEPS,
-        batch_size=8,
+        steps=steps,
+        batch_size=BATCH,
+        lr=LR,
+        warmup_steps=4,
         seed=0,
         val_episodes=1,
-        eval_every=STEPS // 2,
-        log_every=STEPS // 2,
-        save_every=10 * STEPS,
+        eval_every=steps,
+        log_every=steps,
+        save_every=10 * steps,
         cache_frames=True,
-        policy=PolicyConfig(backbone="smolvla", vlm=str(vlm), chunk=4, n_action_steps=2),
+        policy=PolicyConfig(backbone="smolvla", vlm=str(vlm), chunk=4, gaze_layer=LAYER),
     )
     run = fit(cfg, progress=False)
     lines = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
-    return [m for m in lines if m["split"] == "val"][-1]["overlap"]
+    return [m for m in lines if m["split"] == "val"][-1]
+
+
+def lerobot_args(kind: str, vlm, tokenizer) -> list[str]:
+    if kind == "smolvla":
+        return [
+            "--policy.type=gaze_smolvla", f"--policy.vlm_model_name={vlm}", "--policy.load_vlm_weights=false",
+            "--policy.train_expert_only=false", "--policy.resize_imgs_with_padding=[64,64]",
+            f"--policy.gaze_layer={LAYER}",
+        ]  # fmt: skip
+    return [
+        "--policy.type=gaze_pi0",
+        f"--policy.gaze_tokenizer={tokenizer}",
+        "--policy.tokenizer_max_length=16",
+    ]
+
+
+def lerobot_metrics(
+    pick, out, monkeypatch, capsys, kind: str, lam: float, steps: int, batch: int
+) -> dict[str, float]:
+    """`gaze_overlap` / `gaze_kl` as lerobot-train logs them at its last log: the mean over the last quarter
+    of the run (lerobot's meters average the steps since the previous log)."""
+    from lerobot.scripts import lerobot_train
+
+    ds, vlm, tokenizer = pick
+    args = [
+        *lerobot_args(kind, vlm, tokenizer), f"--policy.gaze_sidecar={ds / 'gaze' / kind}",
+        f"--policy.gaze_lambda={lam}", f"--policy.optimizer_lr={LR}", "--policy.push_to_hub=false",
+        "--policy.device=cpu", "--policy.chunk_size=4", "--policy.n_action_steps=4",
+        "--dataset.repo_id=local/pick", f"--dataset.root={ds}", "--dataset.video_backend=pyav",
+        f"--steps={steps}", f"--batch_size={batch}", f"--log_freq={steps // 4}", "--save_checkpoint=false",
+        "--num_workers=0", "--seed=0", f"--output_dir={out}",
+    ]  # fmt: skip
+    monkeypatch.setattr(sys, "argv", ["lerobot-train", *args])
+    capsys.readouterr()
+    with small_vocab_pi():
+        lerobot_train.main()
+    # lerobot's init_logging replaces the root handlers with its own console handler (stderr).
+    text = capsys.readouterr().err
+    logged = {
+        name: [float(w.split(":")[1]) for w in text.split() if w.startswith(f"gaze_{name}:")]
+        for name in ("overlap", "kl")
+    }
+    assert all(len(v) == 4 for v in logged.values()), text[-2000:]
+    return {name: v[-1] for name, v in logged.items()}
 
 
 @pytest.mark.slow
-def test_gaze_train_fit_defaults_move_smolvla_attention_toward_held_out_gaze(
-    tiny_dataset, tmp_path, reset_accelerate
-):
-    from gaze_train.backbones.tiny_vlm import write_tiny_smolvlm
+def test_gaze_train_fit_moves_held_out_smolvla_attention_toward_gaze(pick, tmp_path, reset_accelerate):
+    with_kl = fit_metrics(pick, tmp_path / "kl", 0.1, steps=60)
+    without = fit_metrics(pick, tmp_path / "none", 0.0, steps=60)
+    assert with_kl["overlap"] - without["overlap"] >= MARGIN, (with_kl, without)
+    assert without["kl"] - with_kl["kl"] >= KL_MARGIN, (with_kl, without)
 
-    sidecar = annotate_fixations(tiny_dataset, tmp_path, "--patch-grid", "8", "--geometry", "pad-bottomright")
-    vlm = write_tiny_smolvlm(tmp_path / "vlm", ["move the square (0)", "move the square (1)"])
-    with_kl = held_out_overlap(tiny_dataset, sidecar, vlm, tmp_path / "kl", 0.1)
-    without = held_out_overlap(tiny_dataset, sidecar, vlm, tmp_path / "none", 0.0)
-    assert with_kl - without >= MARGIN, (with_kl, without)
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("kind", "steps", "batch"), [("smolvla", 40, BATCH), ("pi0", 32, 4)])
+def test_lerobot_train_moves_attention_toward_gaze(
+    pick, tmp_path, monkeypatch, capsys, reset_accelerate, kind, steps, batch
+):
+    """Pi0 through this door only: at batch 4 a step still costs about four SmolVLA steps."""
+    with_kl = lerobot_metrics(pick, tmp_path / "kl", monkeypatch, capsys, kind, 0.1, steps, batch)
+    without = lerobot_metrics(pick, tmp_path / "none", monkeypatch, capsys, kind, 0.0, steps, batch)
+    assert with_kl["overlap"] - without["overlap"] >= MARGIN, (with_kl, without)
+    assert without["kl"] - with_kl["kl"] >= KL_MARGIN, (with_kl, without)
