@@ -27,6 +27,18 @@ def exit_with_parent() -> None:
     threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
 
 
+def normal_scheduling() -> None:
+    """Put the calling thread back under the normal time-sharing scheduler.
+
+    The AV1 encoder lerobot writes videos with (libsvtav1) switches the thread that calls it to
+    SCHED_FIFO priority 99 when the process runs as root. Every process started from that thread
+    inherits it, and two real-time processes that wait on each other by polling never yield the cores
+    to the one they wait for: on 2 cores a 2-worker job then stalls for ever. Call this after encoding.
+    """
+    if hasattr(os, "sched_getscheduler") and os.sched_getscheduler(0) != os.SCHED_OTHER:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+
 def loader_worker_init(worker_id: int) -> None:
     """`DataLoader(worker_init_fn=...)`: the loader's workers end with the training process."""
     exit_with_parent()

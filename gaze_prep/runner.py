@@ -18,6 +18,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from gaze_common.process import normal_scheduling
 from gaze_common.progress import progress_bar
 from gaze_prep.bounds import check_workers
 from gaze_prep.errors import GazePrepError, SidecarError
@@ -69,6 +70,7 @@ def run_job(
     progress: bool = True,
 ) -> RunSummary:
     """Run a planned job to a complete sidecar (or submit it, for SLURM), holding the output's lock."""
+    normal_scheduling()  # workers inherit the caller's scheduler (gaze_common.process)
     check_workers(workers)
     check_executor_options(executor, executor_options or {})
     mark_main_process()  # workers started from here die with this process

@@ -20,6 +20,7 @@ from pathlib import Path
 import pytest
 
 from gaze_common.hub import stay_offline
+from gaze_common.process import normal_scheduling
 from tests.support.datasets import LINGZU, build_tiny_dataset
 from tests.support.rendering import require_gl
 
@@ -63,8 +64,18 @@ def built_once(tmp_path_factory, name: str, build: Callable[[Path], object]) -> 
         if not done.exists():
             shutil.rmtree(out, ignore_errors=True)  # what a failed build left
             build(out)
+            normal_scheduling()  # building wrote videos (see _normal_scheduling)
             done.touch()
     return out
+
+
+@pytest.fixture(autouse=True)
+def _normal_scheduling():
+    """A test that writes a LeRobot dataset as root leaves this worker SCHED_FIFO (lerobot's AV1
+    encoder raises the calling thread's priority); the processes later tests start would inherit it,
+    and two polling real-time workers on 2 cores starve what they wait for (gaze_common.process)."""
+    yield
+    normal_scheduling()
 
 
 @pytest.fixture(scope="session")

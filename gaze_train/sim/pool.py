@@ -19,7 +19,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
-from gaze_common.process import exit_with_parent
+from gaze_common.process import exit_with_parent, normal_scheduling
 from gaze_train.errors import RunError
 
 
@@ -81,6 +81,7 @@ class ScenePool:
     context manager."""
 
     def __init__(self, factory: Callable, args: tuple, workers: int, log: Path | None = None):
+        normal_scheduling()  # workers inherit the caller's scheduler (gaze_common.process)
         ctx = mp.get_context("spawn")
         if log is not None:
             log.parent.mkdir(parents=True, exist_ok=True)

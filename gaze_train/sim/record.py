@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from gaze_common.process import normal_scheduling
 from gaze_train.choices import RenderQuality, choose
 from gaze_train.errors import SimError
 from gaze_train.sim.meta import RecordedEpisode, SceneSource, SimMeta
@@ -276,6 +277,7 @@ def record(
                         for frame in frames:
                             ds.add_frame({**frame, "task": result["instruction"]})
                         ds.save_episode()
+                    normal_scheduling()  # the AV1 encoder leaves a root process real-time
                     count[t] += 1
                     kept.append(
                         RecordedEpisode(
@@ -292,6 +294,7 @@ def record(
         if ds is not None:
             with native_output_to(log):
                 ds.finalize()
+            normal_scheduling()
     except BaseException as e:
         failed = type(e)
         shutil.rmtree(tmp, ignore_errors=True)
