@@ -101,7 +101,7 @@ install: system-deps  ## .venv with Python 3.12 and an editable install (EXTRAS=
 	@# stock lerobot's LIBERO env reads the assets from hf-libero's package and ~/.libero/config.yaml
 	$(if $(findstring libero,$(EXTRAS)),$(BIN)/python -m gaze_train.sim.libero_setup)
 
-test: install  ## run the test suite (about 20 minutes on 2 idle cores), then the Ray and Slurm cluster tests (about 2 minutes)
+test: install  ## run the test suite (472 tests; 37 min here on 2 cores shared with other jobs), then the Ray and Slurm cluster tests (about 2 minutes)
 	HF_HUB_OFFLINE=1 $(BIN)/python -m pytest -n 2 -q --durations=15 -m "not cluster and not fullsize" tests
 	$(MAKE) --no-print-directory test-cluster
 

@@ -23,11 +23,6 @@ from gaze_train.choices import GazeLayer, GazeRows
 from gaze_train.errors import ConfigError
 from lerobot_policy_gaze.common import GazeTerm, forward_with_gaze
 
-# Registered when a gaze_pi0 / gaze_pi05 config is imported (lerobot's plugin discovery imports this
-# package): a saved gaze pipeline names the step, and lerobot's pretrained-pipeline path (`--resume`,
-# `--policy.path`, `make_pre_post_processors(pretrained_path=...)`) never imports the processor modules.
-gaze_tokenizer_step_class()
-
 
 def gaze_forward(
     policy: Any,

@@ -12,6 +12,7 @@ worker and in what order the workers take them.
 from __future__ import annotations
 
 import fcntl
+import logging
 import os
 import shutil
 from collections.abc import Callable
@@ -76,6 +77,17 @@ def _normal_scheduling():
     and two polling real-time workers on 2 cores starve what they wait for (gaze_common.process)."""
     yield
     normal_scheduling()
+
+
+@pytest.fixture(autouse=True)
+def _no_leaked_log_handlers():
+    """A test that runs lerobot's scripts in-process gets `init_logging`'s handlers on the root logger,
+    bound to that test's captured stream; later tests in the worker would log to the closed stream
+    ("--- Logging error ---" on stderr). Each test leaves the root logger's handlers as it found them."""
+    before = list(logging.root.handlers)
+    yield
+    for handler in [h for h in logging.root.handlers if h not in before]:
+        logging.root.removeHandler(handler)
 
 
 @pytest.fixture(scope="session")

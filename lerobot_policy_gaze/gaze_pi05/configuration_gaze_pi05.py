@@ -7,8 +7,13 @@ from dataclasses import dataclass
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.policies.pi05.configuration_pi05 import PI05Config
 
-from gaze_train.backbones.pi0 import PiGazeFields
+from gaze_train.backbones.pi0 import PiGazeFields, gaze_tokenizer_step_class
 from gaze_train.gaze_loss import GazeFields
+
+# Registered when a gaze_pi0 / gaze_pi05 config is imported (lerobot's plugin discovery imports this
+# package): a saved gaze pipeline names the step, and lerobot's pretrained-pipeline path (`--resume`,
+# `--policy.path`, `make_pre_post_processors(pretrained_path=...)`) never imports the processor modules.
+gaze_tokenizer_step_class()
 
 
 @PreTrainedConfig.register_subclass("gaze_pi05")

@@ -56,7 +56,7 @@ def test_make_libero_gpu_runs_end_to_end_at_a_cpu_size(tmp_path):
     small = [
         "LIBERO_TASKS=libero_spatial:1", "LIBERO_K=2", "LIBERO_N=1", "LIBERO_SIZE=64", "LIBERO_GRID=8",
         "LIBERO_STEPS=2", "LIBERO_RENDER=fast", "LIBERO_WORKERS=1", "LIBERO_EVAL_STEPS=3",
-        "LIBERO_FIT_ARGS=--num-workers 0 --batch-size 8", f"LIBERO_DATA={data}", f"LIBERO_RUNS={runs}",
+        "LIBERO_FIT_ARGS=--workers 0 --batch-size 8", f"LIBERO_DATA={data}", f"LIBERO_RUNS={runs}",
     ]  # fmt: skip
     # libero-gpu's own sub-make would reinstall (make does not pass -o on); the profile is the same call
     run = make("libero", "LIBERO_PROFILE=gpu", *small, env={"LIBERO_CONFIG_PATH": str(tmp_path / "config")})
