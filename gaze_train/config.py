@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Any
 
 from gaze_common.io import write_text_atomic
 from gaze_prep.patches import Geometry
-from gaze_train.backbones.registry import Backbone, backbones_help
+from gaze_train.backbones.registry import BACKBONES, Backbone, backbones_help, gaze_layer_help
 from gaze_train.choices import (
     ActionHead,
     AttentionForm,
@@ -64,10 +64,9 @@ class PolicyConfig:
             show_default=False,
         ),
     )
-    gaze_layer: GazeLayer = field(
-        default=GAZE_DEFAULT.layer,
-        metadata=flag("smolvla / pi0 / pi05: the attention the KL pulls."),
-    )
+    # None: the backbone's default (`registry.BackboneEntry.gaze_layer`); a run's config.json records the
+    # one it used.
+    gaze_layer: GazeLayer | None = field(default=None, metadata=flag(gaze_layer_help(), show_default=False))
     per_head: bool = False  # lerobot backbones return S per head (set from FitConfig.gaze_loss.per_head)
     # Unlike lerobot's default (True), which freezes every parameter the KL reaches.
     train_expert_only: bool = field(
@@ -156,6 +155,11 @@ class PolicyConfig:
 
     def __post_init__(self) -> None:
         _choose_all(self, _POLICY_CHOICES, "policy.")  # JSON gives strings
+
+    @property
+    def attention_layer(self) -> GazeLayer:
+        """The lerobot backbone's attention S: `gaze_layer`, or the backbone's default."""
+        return self.gaze_layer or BACKBONES[choose(Backbone, self.backbone, "policy.backbone")].gaze_layer
 
     def check(self) -> None:
         _choose_all(self, _POLICY_CHOICES, "policy.")  # a field set after construction
@@ -318,7 +322,7 @@ class FitConfig:
         return GazeLoss(
             weight=self.lambda_,
             per_head=self.kl_heads is KLHeads.each,
-            layer=self.policy.gaze_layer,
+            layer=self.policy.attention_layer,
             overlap_k=self.overlap_k,
         )
 
@@ -389,6 +393,7 @@ _POLICY_CHOICES: dict[str, type[StrEnum]] = {
     "action_head": ActionHead,
 }
 _FIT_CHOICES: dict[str, type[StrEnum]] = {"kl_heads": KLHeads, "mixed_precision": MixedPrecision}
+_NONE_MEANS_DEFAULT = {"gaze_layer"}  # choice fields whose None is "the backbone's default"
 
 
 @dataclass(frozen=True)
@@ -485,7 +490,10 @@ def _check_ranges(cfg: object, ranges: dict[str, Range], prefix: str) -> None:
 
 def _choose_all(cfg: object, choices: dict[str, type[StrEnum]], prefix: str) -> None:
     for name, kind in choices.items():
-        setattr(cfg, name, choose(kind, getattr(cfg, name), prefix + name))
+        value = getattr(cfg, name)
+        if value is None and name in _NONE_MEANS_DEFAULT:
+            continue
+        setattr(cfg, name, choose(kind, value, prefix + name))
 
 
 def _build[T: DataclassInstance](kind: type[T], values: dict[str, Any], where: str) -> T:

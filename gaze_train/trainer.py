@@ -71,6 +71,7 @@ class Run:
 def settle_policy(cfg: FitConfig) -> None:
     """The policy fields that other settings decide, so a resumed run compares like with like."""
     cfg.policy.per_head = cfg.gaze_loss.per_head  # lerobot backbones return per-head S only when asked
+    cfg.policy.gaze_layer = cfg.policy.attention_layer  # the backbone's default, written in the run's config
     backbone_module(cfg.policy.backbone).prepare_config(cfg.policy)  # a lerobot VLA fixes its token grid
 
 

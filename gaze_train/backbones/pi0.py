@@ -369,7 +369,7 @@ def _build_trainable_class() -> type[SmolVLATrainable]:
                 self.policy = policy_cls.from_pretrained(cfg.pretrained, config=config)
             else:
                 self.policy = policy_cls(config)
-            self.adapter = PiAttention(self.policy, cfg.cameras, cfg.gaze_layer, cfg.per_head)
+            self.adapter = PiAttention(self.policy, cfg.cameras, cfg.attention_layer, cfg.per_head)
             for name, dim in (("state", cfg.state_dim), ("action", cfg.action_dim)):
                 s = (stats or {}).get("observation.state" if name == "state" else "action", {})
                 # Pi0.5 normalises by the 1st/99th percentiles; a dataset without them falls back to its range.

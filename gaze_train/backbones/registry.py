@@ -57,6 +57,9 @@ class BackboneEntry:
     # How training canvases are resized: lerobot's resize_with_pad(_torch) is plain bilinear, so a lerobot
     # backbone trains on the pixels its stock preprocessing gives at deployment; the lean VLA antialiases.
     antialias: bool = False
+    # The attention S the KL pulls unless `gaze_layer` says otherwise (lerobot backbones; docs/results.md,
+    # "Does the KL move a lerobot VLA's attention?", has the measurements behind each choice).
+    gaze_layer: GazeLayer = GazeLayer.last
 
     @property
     def tokens_per_camera(self) -> int:
@@ -87,6 +90,9 @@ BACKBONES: dict[Backbone, BackboneEntry] = {
         plugin="gaze_smolvla",
         plugin_fix="pass --policy.train_expert_only=false (lerobot's default freezes the VLM), or "
         "--policy.gaze_layer=expert",
+        # lerobot freezes the last VLM layer whole even with train_expert_only=false (its output reaches
+        # nothing), so S there comes from fixed projections; the layer below trains and is on the action path.
+        gaze_layer=GazeLayer.penultimate,
     ),
     Backbone.pi0: BackboneEntry(
         "gaze_train.backbones.pi0",
@@ -121,6 +127,12 @@ def entry(name: Backbone | str) -> BackboneEntry:
 def kl_fix(name: Backbone | str, layer: GazeLayer | str) -> str:
     """What the plugin's refusal names when the KL reaches no trainable parameter of backbone `name`."""
     return entry(name).kl_fix(layer)
+
+
+def gaze_layer_help() -> str:
+    """What `--gaze-layer` defaults to, per lerobot backbone."""
+    each = ", ".join(f"{name} {e.gaze_layer}" for name, e in BACKBONES.items() if e.plugin)
+    return f"smolvla / pi0 / pi05: the attention the KL pulls (default: the backbone's: {each})."
 
 
 def backbones_help() -> str:

@@ -114,7 +114,7 @@ class SmolVLAAttention:
         self,
         policy: Any,
         cameras: list[str],
-        layer: GazeLayer | str = GazeLayer.last,
+        layer: GazeLayer | str = BACKBONES[Backbone.smolvla].gaze_layer,
         per_head: bool = False,
         rows: GazeRows | str = GazeRows.task_text,
     ) -> None:
@@ -362,7 +362,7 @@ class SmolVLATrainable(torch.nn.Module):
             self.policy = SmolVLAPolicy.from_pretrained(cfg.pretrained, config=config)
         else:
             self.policy = SmolVLAPolicy(config)
-        self.adapter = SmolVLAAttention(self.policy, cfg.cameras, cfg.gaze_layer, cfg.per_head)
+        self.adapter = SmolVLAAttention(self.policy, cfg.cameras, cfg.attention_layer, cfg.per_head)
         for name, dim in (("state", cfg.state_dim), ("action", cfg.action_dim)):
             s = (stats or {}).get("observation.state" if name == "state" else "action", {})
             self.register_buffer(f"{name}_mean", _stat(s, "mean", dim, 0.0))

@@ -8,6 +8,8 @@ from lerobot.configs.policies import PreTrainedConfig
 from lerobot.policies.pi0.configuration_pi0 import PI0Config
 
 from gaze_train.backbones.pi0 import PiGazeFields, gaze_tokenizer_step_class
+from gaze_train.backbones.registry import BACKBONES, Backbone
+from gaze_train.choices import GazeLayer
 from gaze_train.gaze_loss import GazeFields
 
 # Registered when a gaze_pi0 / gaze_pi05 config is imported (lerobot's plugin discovery imports this
@@ -23,6 +25,8 @@ class GazePI0Config(GazeFields, PiGazeFields, PI0Config):
     over each camera's 16 x 16 tokens (annotate with --patch-grid 16 --geometry pad-center). The KL needs
     trainable parameters upstream of S: keep `train_expert_only=false` (Pi0's default) for last and
     penultimate."""
+
+    gaze_layer: GazeLayer = BACKBONES[Backbone.pi0].gaze_layer  # the registry's default for pi0
 
     def __post_init__(self) -> None:
         super().__post_init__()

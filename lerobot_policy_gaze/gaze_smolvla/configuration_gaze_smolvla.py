@@ -7,15 +7,19 @@ from dataclasses import dataclass
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
 
+from gaze_train.backbones.registry import BACKBONES, Backbone
+from gaze_train.choices import GazeLayer
 from gaze_train.gaze_loss import GazeFields
 
 
 @PreTrainedConfig.register_subclass("gaze_smolvla")
 @dataclass
 class GazeSmolVLAConfig(GazeFields, SmolVLAConfig):
-    """SmolVLA trained with loss + gaze_lambda * KL(G || S); S from `gaze_layer` (last | penultimate |
-    expert). The KL needs trainable parameters upstream of S: with the VLM layers, pass
+    """SmolVLA trained with loss + gaze_lambda * KL(G || S); S from `gaze_layer` (penultimate, the default
+    | last | expert). The KL needs trainable parameters upstream of S: with the VLM layers, pass
     `--policy.train_expert_only=false` (lerobot's default freezes the whole VLM)."""
+
+    gaze_layer: GazeLayer = BACKBONES[Backbone.smolvla].gaze_layer  # the registry's default for smolvla
 
     def __post_init__(self) -> None:
         super().__post_init__()

@@ -77,3 +77,49 @@ def test_the_fit_help_lists_each_backbones_facts():
     text = backbones_help()
     for name, entry in BACKBONES.items():
         assert f"{name}: {entry.grid}x{entry.grid} tokens per camera, geometry {entry.geometry}" in text
+
+
+# --- the attention S each backbone's KL pulls by default ---------------------------------------------
+
+
+def test_smolvla_defaults_to_the_penultimate_vlm_layer_and_pi_to_the_last():
+    """lerobot freezes SmolVLA's last VLM layer whole (docs/results.md has the runs that decided it)."""
+    from gaze_train.choices import GazeLayer
+
+    assert BACKBONES[Backbone.smolvla].gaze_layer is GazeLayer.penultimate
+    assert BACKBONES[Backbone.pi0].gaze_layer is GazeLayer.last
+    assert BACKBONES[Backbone.pi05].gaze_layer is GazeLayer.last
+
+
+@pytest.mark.parametrize("backbone", LEROBOT)
+def test_fit_takes_the_backbones_default_layer_unless_one_is_given(backbone):
+    from gaze_train.choices import GazeLayer
+    from gaze_train.config import FitConfig, PolicyConfig
+
+    cfg = FitConfig(policy=PolicyConfig.from_dict({"backbone": str(backbone), "gaze_layer": None}))
+    assert cfg.gaze_loss.layer is BACKBONES[backbone].gaze_layer
+    cfg.policy.gaze_layer = GazeLayer.expert
+    cfg.check()
+    assert cfg.gaze_loss.layer is GazeLayer.expert
+
+
+def test_a_fit_run_writes_the_layer_it_used_into_its_config(tmp_path):
+    from gaze_train.backbones.tiny_vlm import write_tiny_smolvlm
+    from gaze_train.config import FitConfig, PolicyConfig
+    from gaze_train.trainer import settle_policy
+
+    vlm = write_tiny_smolvlm(tmp_path / "vlm", ["pick up the cube"])
+    cfg = FitConfig(policy=PolicyConfig(backbone=Backbone.smolvla, vlm=str(vlm)))
+    settle_policy(cfg)
+    assert cfg.to_dict()["policy"]["gaze_layer"] == "penultimate"  # a resumed run keeps what it trained
+
+
+@pytest.mark.parametrize("backbone", LEROBOT)
+def test_the_plugins_config_takes_the_same_default(backbone):
+    pytest.importorskip("num2words", reason="lerobot[smolvla] (num2words) is not installed: run make install")
+    from lerobot.configs.policies import PreTrainedConfig
+
+    import lerobot_policy_gaze  # noqa: F401  (registers the gaze_* types)
+
+    config = PreTrainedConfig.get_choice_class(str(BACKBONES[backbone].plugin))(device="cpu")
+    assert config.gaze_layer is BACKBONES[backbone].gaze_layer

@@ -32,9 +32,8 @@ LR = 1e-3
 # overlap(lambda = 0.1) - overlap(lambda = 0): top-10 of 64 (SmolVLA) or 256 (Pi0) tokens per camera.
 MARGIN = 0.08
 KL_MARGIN = 0.1  # KL(G || S) of the lambda = 0 run minus that of the lambda = 0.1 run
-# SmolVLA's `last` layer is frozen whole by lerobot (train_expert_only=false included): its random q / k
-# projections keep S nearly flat, and 40-60 steps barely move it (README); `penultimate` trains its own.
-LAYER = "penultimate"
+# Each backbone's default gaze_layer (SmolVLA's penultimate: lerobot freezes its last VLM layer whole,
+# whose random q / k projections keep S nearly flat; docs/results.md), as a user who sets none gets.
 GRIDS = {"smolvla": (8, "pad-bottomright"), "pi0": (16, "pad-center")}
 
 
@@ -110,7 +109,7 @@ def fit_metrics(pick, out, lam: float, steps: int) -> dict[str, float]:
         log_every=steps,
         save_every=10 * steps,
         cache_frames=True,
-        policy=PolicyConfig(backbone="smolvla", vlm=str(vlm), chunk=4, gaze_layer=LAYER),
+        policy=PolicyConfig(backbone="smolvla", vlm=str(vlm), chunk=4),
     )
     run = fit(cfg, progress=False)
     lines = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
@@ -122,7 +121,6 @@ def lerobot_args(kind: str, vlm, tokenizer) -> list[str]:
         return [
             "--policy.type=gaze_smolvla", f"--policy.vlm_model_name={vlm}", "--policy.load_vlm_weights=false",
             "--policy.train_expert_only=false", "--policy.resize_imgs_with_padding=[64,64]",
-            f"--policy.gaze_layer={LAYER}",
         ]  # fmt: skip
     return [
         "--policy.type=gaze_pi0",
