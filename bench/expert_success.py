@@ -19,7 +19,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def main() -> None:
+    from gaze_train.sim.env import SceneSettings
     from gaze_train.sim.experts import run_expert
+    from gaze_train.sim.meta import SceneSource
     from gaze_train.sim.scenes import make_env
 
     parser = argparse.ArgumentParser(
@@ -39,7 +41,7 @@ def main() -> None:
     print(f"{'task':18s} {'success':>9s} {'mean steps (successes)':>24s} {'seconds':>8s}")
     total = wins_all = 0
     for task in tasks:
-        env = make_env(task, render=False, scenes=args.scenes)
+        env = make_env(SceneSettings(task, render=False, scenes=SceneSource(args.scenes)))
         start = time.perf_counter()
         results = [run_expert(env, seed) for seed in range(args.episodes)]
         wins = [steps for ok, steps in results if ok]

@@ -27,9 +27,12 @@ stay_offline()
 
 def step_time(task: str, size: int, steps: int, quality: str | None) -> tuple[float, np.ndarray | None]:
     """Seconds per step (quality None: no cameras) and the last agentview frame."""
+    from gaze_train.choices import RenderQuality
+    from gaze_train.sim.env import SceneSettings
     from gaze_train.sim.scenes import make_env
 
-    env = make_env(task, size=size, render=quality is not None, quality=quality or "full")
+    look = RenderQuality(quality or "full")
+    env = make_env(SceneSettings(task, size=size, render=quality is not None, quality=look))
     try:
         obs = env.reset(0)
         start = time.perf_counter()

@@ -24,9 +24,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 def run(task: str, steps: int, size: int, barrier) -> float:
     import numpy as np
 
+    from gaze_train.sim.env import SceneSettings
     from gaze_train.sim.robosuite_env import RobosuiteEnv
 
-    env = RobosuiteEnv(task, size=size)
+    env = RobosuiteEnv(SceneSettings(task, size=size))
     env.reset(0)
     for _ in range(3):  # renderer and caches warm
         env.step(np.zeros(7))

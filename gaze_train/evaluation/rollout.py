@@ -45,16 +45,20 @@ class Worker:
 
     def env(self, task: str) -> SimEnv:
         if task not in self.envs:
+            from gaze_train.sim.env import SceneSettings
             from gaze_train.sim.scenes import make_env
 
+            s = self.s
             self.envs[task] = make_env(
-                task,
-                self.s.cameras,
-                DEFAULT_SIZE if self.s.size is None else self.s.size,
-                self.s.control_freq,
-                self.s.max_steps,
-                self.s.renders,
-                quality=self.s.render_quality or RenderQuality.full,
+                SceneSettings(
+                    task,
+                    s.cameras,
+                    DEFAULT_SIZE if s.size is None else s.size,
+                    s.control_freq,
+                    s.max_steps,
+                    s.renders,
+                    quality=s.render_quality or RenderQuality.full,
+                )
             )
         return self.envs[task]
 

@@ -16,9 +16,10 @@ from gaze_prep.sources.kinematic import pose_matrix
 def calibrate(
     suite: str, size: int = 256, cameras: dict[str, str] | None = None, task_index: int = 0
 ) -> dict:
+    from gaze_train.sim.env import SceneSettings
     from gaze_train.sim.libero_env import LiberoEnv
 
-    env = LiberoEnv(f"{suite}:{task_index}", cameras, size=size)
+    env = LiberoEnv(SceneSettings(f"{suite}:{task_index}", cameras, size=size))
     obs = env.reset(0)
     world_eef = pose_matrix(
         obs["state"][None, :3].astype(np.float64), obs["state"][None, 3:6].astype(np.float64)

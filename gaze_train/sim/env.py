@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from gaze_train.choices import RenderQuality, choose
+from gaze_train.sim.meta import SceneSource
 from gaze_train.sim.tasks import TaskName
 
 
@@ -39,6 +40,39 @@ DEFAULT_CAMERAS = {
     "observation.images.image": "agentview",
     "observation.images.wrist_image": "robot0_eye_in_hand",
 }
+
+
+@dataclass(frozen=True)
+class SceneSettings:
+    """How to build a scene: what `make_env`, `RobosuiteEnv` and `LiberoEnv` take.
+
+    Args:
+        task: a task name (`gaze_train.sim.tasks`).
+        cameras: dataset key -> scene camera name (None: `DEFAULT_CAMERAS`).
+        size: square image size in pixels.
+        control_freq: policy steps per second.
+        max_steps: episode limit (None: the benchmark's, 300 for robosuite tasks, the suite's for LIBERO).
+        render: False skips images (replay, physics-only benchmarks).
+        seed: the seed the first task spec is resolved with (pickplace: it picks the object).
+        scenes: LIBERO: the benchmark's init states or freshly sampled placements (`LiberoEnv`); a
+            robosuite scene follows the seed alone.
+        quality: how the cameras render (`RenderQuality`); `fast` gives other images than `full`, so a
+            policy is evaluated with the quality its dataset was recorded with.
+    """
+
+    task: str
+    cameras: dict[str, str] | None = None
+    size: int = 128
+    control_freq: int = 20
+    max_steps: int | None = None
+    render: bool = True
+    seed: int = 0
+    scenes: SceneSource = SceneSource.benchmark
+    quality: RenderQuality = RenderQuality.full
+
+    def __post_init__(self) -> None:  # callers pass strings from JSON and flags
+        object.__setattr__(self, "scenes", choose(SceneSource, self.scenes, "scenes"))
+        object.__setattr__(self, "quality", choose(RenderQuality, self.quality, "render quality"))
 
 
 @dataclass(frozen=True)
@@ -81,43 +115,24 @@ def axis_angle(quat_xyzw: np.ndarray) -> np.ndarray:
 
 
 class SimEnv:
-    """A scene with offscreen cameras; subclasses build it (`_build`), name its task (`_resolve`),
-    reset it, judge success and list its objects.
-
-    Args:
-        task: a task name (`gaze_train.sim.tasks`).
-        cameras: dataset key -> scene camera name.
-        size: square image size in pixels.
-        control_freq: policy steps per second.
-        max_steps: episode limit.
-        render: False skips images (replay, physics-only benchmarks).
-        seed: the seed the first task spec is resolved with (pickplace: it picks the object).
-        quality: how the cameras render (`RenderQuality`); `fast` gives other images than `full`, so a
-            policy is evaluated with the quality its dataset was recorded with.
-    """
+    """A scene with offscreen cameras, built from `SceneSettings`; subclasses build it (`_build`), name
+    its task (`_resolve`), reset it, judge success and list its objects. `max_steps` is the settings'
+    limit resolved by the subclass (its benchmark's default when the settings give none)."""
 
     # How returned frames relate to MuJoCo's bottom-up render: robosuite flips rows; LIBERO's convention
     # (lerobot's LIBERO datasets) flips rows and columns, which mirrors the view left-right.
     mirror_columns = False
 
-    def __init__(
-        self,
-        task: str,
-        cameras: dict[str, str] | None,
-        size: int,
-        control_freq: int,
-        max_steps: int,
-        render: bool = True,
-        seed: int = 0,
-        quality: str = RenderQuality.full,
-    ):
+    def __init__(self, settings: SceneSettings, max_steps: int):
         use_offscreen_gl()
-        self.task = task
-        self.task_name = TaskName.parse(task)
-        self.quality = choose(RenderQuality, quality, "render quality")
-        self.spec = self._resolve(seed)
-        self.cameras = dict(cameras or DEFAULT_CAMERAS)
-        self.size, self.control_freq, self.max_steps, self.render = size, control_freq, max_steps, render
+        self.settings = settings
+        self.task = settings.task
+        self.task_name = TaskName.parse(settings.task)
+        self.quality = settings.quality
+        self.spec = self._resolve(settings.seed)
+        self.cameras = dict(settings.cameras or DEFAULT_CAMERAS)
+        self.size, self.control_freq, self.render = settings.size, settings.control_freq, settings.render
+        self.max_steps = max_steps
         self.env = self._build()
         if self.render and self.quality is RenderQuality.fast:
             fast_rendering(self.sim)

@@ -12,9 +12,8 @@ from typing import Any
 
 import numpy as np
 
-from gaze_train.choices import RenderQuality, choose
 from gaze_train.errors import SimError
-from gaze_train.sim.env import SimEnv, TaskSpec
+from gaze_train.sim.env import SceneSettings, SimEnv, TaskSpec
 from gaze_train.sim.meta import SceneSource
 from gaze_train.sim.tasks import LiberoSuite, TaskName
 
@@ -67,7 +66,7 @@ def libero_suite(name: LiberoSuite) -> Any:
 
 
 class LiberoEnv(SimEnv):
-    """A LIBERO task (`libero_spatial:<id>`...) with the benchmark's bddl file (arguments: `SimEnv`;
+    """A LIBERO task (`libero_spatial:<id>`...) with the benchmark's bddl file (`SceneSettings`;
     `max_steps` defaults to the suite's).
 
     Scenes (`scenes`):
@@ -83,29 +82,17 @@ class LiberoEnv(SimEnv):
 
     mirror_columns = True
 
-    def __init__(
-        self,
-        task: str,
-        cameras: dict[str, str] | None = None,
-        size: int = 128,
-        control_freq: int = 20,
-        max_steps: int | None = None,
-        render: bool = True,
-        seed: int = 0,
-        scenes: str = SceneSource.benchmark,
-        quality: str = RenderQuality.full,
-    ):
-        self.scenes = choose(SceneSource, scenes, "scenes")
+    def __init__(self, settings: SceneSettings):
+        self.scenes = settings.scenes
         if self.scenes is SceneSource.seed:
-            raise SimError(f"scenes={scenes!r}: expected benchmark or sampled")
-        suite_name, self.task_index = _libero_task(task)
+            raise SimError(f"scenes={self.scenes}: expected benchmark or sampled")
+        suite_name, self.task_index = _libero_task(settings.task)
         suite = libero_suite(suite_name)
         if self.task_index >= suite.n_tasks:
-            raise SimError(f"{task}: {suite_name} has tasks 0..{suite.n_tasks - 1}")
+            raise SimError(f"{settings.task}: {suite_name} has tasks 0..{suite.n_tasks - 1}")
         self.lib_task = suite.get_task(self.task_index)
         self.init_states = suite.get_task_init_states(self.task_index)
-        steps = max_steps or suite_name.max_steps
-        super().__init__(task, cameras, size, control_freq, steps, render, seed, quality)
+        super().__init__(settings, settings.max_steps or suite_name.max_steps)
         # Fixtures (cabinet, stove...) are placed by editing the compiled model's body poses, and objects
         # on a fixture's region are placed from its site positions: a soft reset would place them relative
         # to the previous episode's fixtures. Resets start from the model file's poses, so a seed alone

@@ -94,18 +94,21 @@ class _Recorder:
 
     def env(self, task: str) -> SimEnv:
         if task not in self.envs:
+            from gaze_train.sim.env import SceneSettings
             from gaze_train.sim.scenes import make_env
 
             s = self.s
             # LIBERO: fresh placements from the task's regions, never the benchmark's init states
             self.envs[task] = make_env(
-                task,
-                s.cameras,
-                s.size,
-                s.control_freq,
-                s.max_steps,
-                scenes=SceneSource.sampled,
-                quality=s.quality,
+                SceneSettings(
+                    task,
+                    s.cameras,
+                    s.size,
+                    s.control_freq,
+                    s.max_steps,
+                    scenes=SceneSource.sampled,
+                    quality=s.quality,
+                )
             )
         return self.envs[task]
 
@@ -339,6 +342,7 @@ def replay(dataset: Path, episodes: list[int] | None = None) -> list[tuple[int, 
     """Re-run each episode's recorded actions from its scene (LIBERO: its recorded initial state;
     robosuite: its seed); success per episode."""
     from gaze_prep.lerobot_io import LeRobotReader
+    from gaze_train.sim.env import SceneSettings
     from gaze_train.sim.scenes import make_env
 
     meta = SimMeta.read(dataset)
@@ -350,12 +354,9 @@ def replay(dataset: Path, episodes: list[int] | None = None) -> list[tuple[int, 
             continue
         if info.task not in envs:
             envs[info.task] = make_env(
-                info.task,
-                meta.cameras,
-                size=meta.size,
-                control_freq=meta.control_freq,
-                max_steps=meta.max_steps,
-                render=False,
+                SceneSettings(
+                    info.task, meta.cameras, meta.size, meta.control_freq, meta.max_steps, render=False
+                )
             )
         env = envs[info.task]
         actions = recorded_actions(reader, info.episode_index)

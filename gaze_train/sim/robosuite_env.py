@@ -11,9 +11,8 @@ from typing import Any
 
 import numpy as np
 
-from gaze_train.choices import RenderQuality
 from gaze_train.errors import SimError
-from gaze_train.sim.env import SimEnv, TaskSpec
+from gaze_train.sim.env import SceneSettings, SimEnv, TaskSpec
 from gaze_train.sim.tasks import RobosuiteTask, TaskName
 
 MAX_STEPS = 300
@@ -35,20 +34,10 @@ def resolve_task(name: str, seed: int = 0) -> TaskSpec:
 
 
 class RobosuiteEnv(SimEnv):
-    """A robosuite task with offscreen cameras (arguments: `SimEnv`)."""
+    """A robosuite task with offscreen cameras (`SceneSettings`; the scene follows the seed alone)."""
 
-    def __init__(
-        self,
-        task: str,
-        cameras: dict[str, str] | None = None,
-        size: int = 128,
-        control_freq: int = 20,
-        max_steps: int = MAX_STEPS,
-        render: bool = True,
-        seed: int = 0,
-        quality: str = RenderQuality.full,
-    ):
-        super().__init__(task, cameras, size, control_freq, max_steps, render, seed, quality)
+    def __init__(self, settings: SceneSettings):
+        super().__init__(settings, settings.max_steps or MAX_STEPS)
 
     def _resolve(self, seed: int) -> TaskSpec:
         return resolve_task(self.task, seed)

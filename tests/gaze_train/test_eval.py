@@ -118,13 +118,14 @@ def test_paraphrase_table_applies():
 
 
 def test_missing_view_blanks_exactly_one_camera_and_perturbations():
+    from gaze_train.sim.env import SceneSettings
     from gaze_train.sim.robosuite_env import RobosuiteEnv
 
     assert resolve_view("robot0_eye_in_hand", DEFAULT_CAMERAS) == WRIST
     assert resolve_view(AGENT, DEFAULT_CAMERAS) == AGENT
     with pytest.raises(Exception, match="cameras are"):
         resolve_view("frontview", DEFAULT_CAMERAS)
-    env = RobosuiteEnv("lift", size=64)
+    env = RobosuiteEnv(SceneSettings("lift", size=64))
     obs = env.reset(0)
     before = {k: obs[k].copy() for k in (AGENT, WRIST)}
     cams = [AGENT, WRIST]

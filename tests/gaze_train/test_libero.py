@@ -27,9 +27,10 @@ def libero_config(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def libero_env(libero_config):
+    from gaze_train.sim.env import SceneSettings
     from gaze_train.sim.libero_env import LiberoEnv
 
-    env = LiberoEnv("libero_spatial:0", size=96)
+    env = LiberoEnv(SceneSettings("libero_spatial:0", size=96))
     yield env
     env.close()
 

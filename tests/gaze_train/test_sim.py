@@ -30,9 +30,10 @@ def train_cli(*args, expect: int = 0):
 
 @pytest.fixture(scope="module")
 def lift_env():
+    from gaze_train.sim.env import SceneSettings
     from gaze_train.sim.robosuite_env import RobosuiteEnv
 
-    env = RobosuiteEnv("lift", size=96)
+    env = RobosuiteEnv(SceneSettings("lift", size=96))
     yield env
     env.close()
 
@@ -70,12 +71,13 @@ def test_fast_rendering_drops_multisampling_and_keeps_the_scene(lift_env):
     only the model's setting) and turns reflections off; the scene and its layout stay the same."""
     import mujoco
 
+    from gaze_train.sim.env import SceneSettings
     from gaze_train.sim.robosuite_env import RobosuiteEnv
 
     full_ctx = lift_env.sim._render_context_offscreen
     assert full_ctx.con.offSamples > 0 and full_ctx.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] == 1
     full = lift_env.reset(3)[AGENT].astype(float)
-    fast_env = RobosuiteEnv("lift", size=96, quality="fast")
+    fast_env = RobosuiteEnv(SceneSettings("lift", size=96, quality="fast"))
     try:
         ctx = fast_env.sim._render_context_offscreen
         assert ctx.con.offSamples == 0 and ctx.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] == 0
@@ -188,10 +190,11 @@ def test_recording_is_repeatable_for_a_seed(recorded, tmp_path):
 
 
 def test_resets_are_exact_within_a_process():
+    from gaze_train.sim.env import SceneSettings
     from gaze_train.sim.experts import run_expert
     from gaze_train.sim.robosuite_env import RobosuiteEnv
 
-    env = RobosuiteEnv("lift", render=False)
+    env = RobosuiteEnv(SceneSettings("lift", render=False))
     runs = []
     for _ in range(2):
         states: list[np.ndarray] = []
