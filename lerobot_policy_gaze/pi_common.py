@@ -17,11 +17,32 @@ from gaze_train.backbones.pi0 import (
     PiAttention,
     gaze_tokenizer_step_class,
 )
-from gaze_train.backbones.registry import kl_fix
+from gaze_train.backbones.registry import Backbone, kl_fix
 from gaze_train.backbones.task_text import task_rows
 from gaze_train.choices import GazeLayer, GazeRows
 from gaze_train.errors import ConfigError
-from lerobot_policy_gaze.common import GazeTerm, forward_with_gaze
+from lerobot_policy_gaze.common import GazeTerm, forward_with_gaze, refuse_frozen, run_context
+
+
+class PiGazePolicy:
+    """The gaze term of `gaze_pi0` / `gaze_pi05`, mixed in before lerobot's PI0Policy / PI05Policy
+    (`class GazePI0Policy(PiGazePolicy, PI0Policy)`): refuses a frozen VLM before building, reads the run's
+    context (dataset, sidecar) and adds the KL to the training forward. `backbone` names the registry
+    entry."""
+
+    backbone: Backbone
+    config: Any
+
+    def __init__(self, config: Any, **kwargs: Any) -> None:
+        refuse_frozen(config, self.backbone)
+        context = run_context(config, kwargs.get("dataset_meta"))
+        super().__init__(config, **kwargs)  # type: ignore[call-arg]  # lerobot's policy, next in the MRO
+        self._gaze_context = context
+        self._gaze: GazeTerm | None = None
+        self._task_rows = TaskRowMarker(config)
+
+    def forward(self, batch: dict[str, Any], reduction: str = "mean") -> tuple[torch.Tensor, dict[str, Any]]:
+        return gaze_forward(self, super().forward, batch, reduction)  # type: ignore[misc]
 
 
 def gaze_forward(
