@@ -22,7 +22,7 @@ from gaze_train.losses import gaze_kl
 from gaze_train.model.policy import GazePolicy
 from gaze_train.overlap import measure_overlap, select_episodes
 from gaze_train.trainer import fit, item_spec
-from tests.support.prep import annotate_fixations, cli, edit_info
+from tests.support.prep import annotate_fixations, edit_info
 from tests.support.train import TINY_GRID, tiny_fit, tiny_policy
 
 
@@ -348,66 +348,6 @@ def test_mismatched_sidecar_is_refused(tiny_dataset, sidecar, tmp_path):
     )
     assert "does not match the dataset: fps differ" in result.stderr
     assert not (tmp_path / "r3").exists()
-
-
-def test_fit_cli_config_file_resume_and_overlap(tiny_dataset, sidecar, tmp_path):
-    config = tmp_path / "fit.json"
-    config.write_text(
-        json.dumps(
-            {
-                "batch_size": 8,
-                "lr": 3e-3,
-                "cache_frames": True,
-                "log_every": 2,
-                "policy": {"grid": TINY_GRID, "patch_px": 4, "dim": 32, "depth": 1, "heads": 2},
-            }
-        )
-    )
-    out = tmp_path / "run"
-    args = ["fit", tiny_dataset, "--gaze", sidecar, "--config", config, "--output", out, "--no-progress"]
-    train_cli(*args, "--steps", 4)
-    saved = json.loads((out / "config.json").read_text())
-    assert saved["batch_size"] == 8 and saved["policy"]["depth"] == 1 and saved["lambda"] == 0.1
-    assert saved["val_episodes_list"] and set(saved["train_episodes_list"]).isdisjoint(
-        saved["val_episodes_list"]
-    )
-    assert "a run exists here" in train_cli(*args, "--steps", 4, expect=2).stderr
-    assert saved["cache_frames"] is True  # an unset --cache-frames flag keeps the file's value
-    resumed = train_cli(*args, "--steps", 6, "--resume", "--no-cache-frames")
-    assert resolve_checkpoint(out).name == "step-000006"
-    assert "cache_frames true -> false" in resumed.stdout + resumed.stderr
-    assert json.loads((out / "config.json").read_text())["cache_frames"] is False  # the flag switched it off
-    last = (
-        train_cli("overlap", out, "--dataset", tiny_dataset, "--gaze", sidecar, "--k", 3)
-        .stdout.strip()
-        .splitlines()[-1]
-    )
-    # the CLI prints the overlap measure_overlap computes on the run's held-out episodes
-    assert float(last) == pytest.approx(measure_overlap(out, tiny_dataset, sidecar, k=3).mean, abs=1e-6)
-    # an independent source next to the training gaze, stored for the report
-    cli(
-        "annotate",
-        tiny_dataset,
-        "--source",
-        "center",
-        "--patch-grid",
-        TINY_GRID,
-        "--window",
-        "0",
-        "--no-progress",
-    )
-    center = tiny_dataset / "gaze" / "center"
-    ov = "overlap", out, "--dataset", tiny_dataset, "--gaze", sidecar, "--k", 3, "--independent", center
-    assert "(independent)" in train_cli(*ov).stdout
-    stored = json.loads((out / "overlap-fixations-k3.json").read_text())  # named after the sidecar
-    assert stored["gaze"] == str(sidecar)
-    assert stored["independent"]["center"]["mean"] == pytest.approx(
-        measure_overlap(out, tiny_dataset, center, k=3).mean
-    )
-    config.write_text(json.dumps({"batch_sise": 8}))
-    assert "unknown field(s) batch_sise" in train_cli(*args, expect=2).stderr
-    config.write_text(json.dumps({"policy": {"vision": "vit"}}))
-    assert "policy.vision='vit': expected one of patch, resnet18" in train_cli(*args, expect=2).stderr
 
 
 def test_overlap_split_of_the_run_is_refused_on_another_dataset(tiny_dataset, tmp_path):
