@@ -160,93 +160,84 @@ def test_wilson_interval_and_markdown_table():
     assert f"| **all** | **{cell[:4]}**{cell[4:]} |" in table
 
 
-@pytest.mark.slow
-def test_trained_runs_through_eval_overlap_figures_and_report(picked, tmp_path):
+# --- a trained run through eval, overlap --figures and report: one behaviour per test, on two 6-step runs
+# of the picked dataset (baseline lambda 0, gaze lambda 1) built once for the module.
+
+PICK_SUITE = "robosuite:pick:red,pick:green"
+MISSING_WRIST = ["--missing-view", "robot0_eye_in_hand"]
+
+
+@pytest.fixture(scope="module")
+def trained(picked, tmp_path_factory) -> dict:
+    """{"baseline": run, "gaze": run, "videos": dir}, both runs evaluated on PICK_SUITE without the wrist
+    camera (the gaze run with 2 workers and videos) and measured by `overlap` on all episodes at k = 2."""
+    root = tmp_path_factory.mktemp("trained")
     gaze = picked / "gaze" / "kinematic"
     runs = {}
     for name, lam in (("baseline", 0.0), ("gaze", 1.0)):
-        cfg = tiny_fit(picked, tmp_path / name, str(gaze), lambda_=lam, steps=6, log_every=2, eval_every=3)
+        cfg = tiny_fit(picked, root / name, str(gaze), lambda_=lam, steps=6, log_every=2, eval_every=3)
         runs[name] = fit(cfg, progress=False)
-    videos = tmp_path / "videos"
-    result = train_cli(
-        "eval",
-        runs["gaze"],
-        "--suite",
-        "robosuite:pick:red,pick:green",
-        "--episodes-per-task",
-        1,
-        "--workers",
-        2,
-        "--max-steps",
-        6,
-        "--missing-view",
-        "robot0_eye_in_hand",
-        "--video-dir",
-        videos,
-        "--no-progress",
-    )
-    saved = json.loads(
-        (runs["gaze"] / "eval" / "eval-robosuite-pick-red-pick-green-missing-wrist_image.json").read_text()
-    )
-    assert saved["overall"]["episodes"] == 2 and last_rate(result).startswith("success rate:")
-    assert sorted(p.name for p in videos.iterdir()) == [
-        "pick-green-seed100000.mp4",
-        "pick-red-seed100000.mp4",
-    ]
+    videos = root / "videos"
+    runs["gaze_stdout"] = train_cli(
+        "eval", runs["gaze"], "--suite", PICK_SUITE, "--episodes-per-task", 1, "--workers", 2,
+        "--max-steps", 6, *MISSING_WRIST, "--video-dir", videos, "--no-progress",
+    ).stdout  # fmt: skip
+    train_cli(
+        "eval", runs["baseline"], "--suite", PICK_SUITE, "--episodes-per-task", 1, "--max-steps", 4,
+        *MISSING_WRIST, "--no-progress",
+    )  # fmt: skip
+    for name in ("baseline", "gaze"):
+        train_cli("overlap", runs[name], "--dataset", picked, "--gaze", gaze, "--episodes", "all", "--k", 2)
+    return {**runs, "videos": videos}
+
+
+@pytest.mark.slow
+def test_eval_of_a_trained_run_writes_its_result_and_checks_the_split(trained):
+    name = "eval-robosuite-pick-red-pick-green-missing-wrist_image.json"
+    saved = json.loads((trained["gaze"] / "eval" / name).read_text())
+    assert saved["overall"]["episodes"] == 2
+    assert trained["gaze_stdout"].strip().splitlines()[-1].startswith("success rate:")
     assert saved["split"]["checked"] and saved["split"]["overlapping_episodes"] == 0
-    # seed 1 is a training scene (the recorded green-cube episode): refused, then run and marked
-    overlap_args = ["eval", runs["gaze"], "--suite", "pick:red", "--seed", 1, "--episodes-per-task", 1]
-    overlap_args += ["--max-steps", 2, "--output", tmp_path / "overlap", "--no-progress"]
-    refused = train_cli(*overlap_args, expect=2)
+
+
+@pytest.mark.slow
+def test_eval_writes_one_video_per_episode(trained):
+    names = sorted(p.name for p in trained["videos"].iterdir())
+    assert names == ["pick-green-seed100000.mp4", "pick-red-seed100000.mp4"]
+
+
+@pytest.mark.slow
+def test_a_training_scene_is_refused_and_marked_when_allowed(trained, tmp_path):
+    """Seed 1 is a training scene (the recorded green-cube episode)."""
+    args = ["eval", trained["gaze"], "--suite", "pick:red", "--seed", 1, "--episodes-per-task", 1]
+    args += ["--max-steps", 2, "--output", tmp_path / "overlap", "--no-progress"]
+    refused = train_cli(*args, expect=2)
     assert "1 of 1 evaluation scenes are scenes the policy was trained on (pick:red seed 1" in (
         refused.stdout + refused.stderr
     )
     assert not (tmp_path / "overlap").exists()
-    train_cli(*overlap_args, "--allow-overlap")
+    train_cli(*args, "--allow-overlap")
     marked = (tmp_path / "overlap" / "eval-pick-red-standard.md").read_text()
     assert "1 of 1 episodes ran in scenes the policy was trained on" in marked
-    train_cli(
-        "eval",
-        runs["baseline"],
-        "--suite",
-        "robosuite:pick:red,pick:green",
-        "--episodes-per-task",
-        1,
-        "--max-steps",
-        4,
-        "--missing-view",
-        "robot0_eye_in_hand",
-        "--no-progress",
-    )
+
+
+@pytest.mark.slow
+def test_overlap_figures_draw_the_per_camera_plot_and_the_asked_frames(trained, picked, tmp_path):
     figures = tmp_path / "figures"
-    for run in runs.values():
-        train_cli("overlap", run, "--dataset", picked, "--gaze", gaze, "--episodes", "all", "--k", 2)
     train_cli(
-        "overlap",
-        runs["gaze"],
-        "--dataset",
-        picked,
-        "--gaze",
-        gaze,
-        "--episodes",
-        "all",
-        "--k",
-        2,
-        "--figures",
-        figures,
-        "--baseline",
-        runs["baseline"],
-        "--frames",
-        2,
-    )
+        "overlap", trained["gaze"], "--dataset", picked, "--gaze", picked / "gaze" / "kinematic",
+        "--episodes", "all", "--k", 2, "--figures", figures, "--baseline", trained["baseline"], "--frames", 2,
+    )  # fmt: skip
     assert (figures / "overlap-per-camera.png").is_file() and len(list(figures.glob("frame-*.png"))) == 2
+
+
+@pytest.mark.slow
+def test_report_joins_the_runs_evals_and_overlaps(trained, tmp_path):
     out = tmp_path / "report"
-    train_cli("report", runs["baseline"], runs["gaze"], "--out", out)
+    train_cli("report", trained["baseline"], trained["gaze"], "--out", out)
     text = (out / "report.md").read_text()
-    assert (
-        "| task | baseline | gaze |" in text
-        and "## Success per task: robosuite:pick:red,pick:green, missing-wrist_image" in text
-    )
+    assert "| task | baseline | gaze |" in text
+    assert "## Success per task: robosuite:pick:red,pick:green, missing-wrist_image" in text
     assert "kinematic, lambda 1.0" in text and "(k=2, chance 0.125)" in text
     assert {p.name for p in out.glob("*.png")} == {
         "curves.png",
