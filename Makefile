@@ -98,6 +98,14 @@ install: system-deps  ## .venv with Python 3.12 and an editable install (EXTRAS=
 	@# the distribution was called gaze-vla before it became lerobot_policy_gaze (lerobot's plugin prefix)
 	@uv pip uninstall -q --python $(BIN)/python gaze-vla 2>/dev/null || true
 	uv pip install -q --python $(BIN)/python -e ".[$(EXTRAS)]"
+	@# uv writes no .pyc, and where PYTHONDONTWRITEBYTECODE is set (CI images, containers) Python never
+	@# caches one either: every process recompiled torch, transformers and lerobot on import (~35 s of CPU
+	@# each). Compiled here once per install (the stamp), the project's own modules each time. A few
+	@# third-party files are not valid Python 3 (templates, py2 examples); their errors do not matter.
+	@test $(VENV)/.compiled -nt pyproject.toml || { $(BIN)/python -m compileall -q -j 0 \
+	  "$$($(BIN)/python -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')" >/dev/null 2>&1; \
+	  touch $(VENV)/.compiled; }
+	@$(BIN)/python -m compileall -q -j 0 gaze_common gaze_prep gaze_train lerobot_policy_gaze >/dev/null 2>&1 || true
 	@# stock lerobot's LIBERO env reads the assets from hf-libero's package and ~/.libero/config.yaml
 	$(if $(findstring libero,$(EXTRAS)),$(BIN)/python -m gaze_train.sim.libero_setup)
 

@@ -274,7 +274,7 @@ class FitConfig:
     batch_size: int = field(default=32, metadata=flag("Batch size per process."))
     lr: float = field(default=3e-4, metadata=flag("Peak AdamW learning rate."))
     weight_decay: float = 1e-4
-    warmup_steps: int = 100
+    warmup_steps: int = 100  # linear LR warm-up, at most a tenth of schedule_steps (trainer.lr_factor)
     # Length of the cosine LR decay; 0 = `steps`, fixed when the run starts. A resumed run with a larger
     # --steps keeps it, so the extension trains at the decay's final LR and the schedule of the steps
     # already taken never changes (gaze_train/resume.py).

@@ -163,7 +163,11 @@ def item_spec(cfg: FitConfig, episodes: list[int], gaze: GazeSpec | str | None =
 
 
 def lr_factor(step: int, warmup: int, total: int) -> float:
-    """Linear warm-up, then cosine decay to 10 % of the peak."""
+    """Linear warm-up, then cosine decay to 10 % of the peak. The warm-up is at most a tenth of the
+    schedule: a short run (a smoke test, a few hundred steps) is not spent warming up (the default 100
+    steps were two thirds of a measured 150-step run; README, "Does the KL move a lerobot VLA's
+    attention?")."""
+    warmup = min(warmup, total // 10)
     if step < warmup:
         return (step + 1) / warmup
     progress = min(1.0, (step - warmup) / max(1, total - warmup))

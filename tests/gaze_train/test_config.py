@@ -137,6 +137,21 @@ def test_lambda_warms_up_linearly_and_is_zero_without_gaze():
     assert FitConfig(gaze="none", lambda_=0.4).lambda_at(10) == 0.0
 
 
+def test_the_lr_warms_up_then_decays_to_a_tenth_of_its_peak():
+    from gaze_train.trainer import lr_factor
+
+    assert [lr_factor(s, 4, 1000) for s in range(4)] == pytest.approx([0.25, 0.5, 0.75, 1.0])
+    assert lr_factor(4, 4, 1000) == pytest.approx(1.0) and lr_factor(1000, 4, 1000) == pytest.approx(0.1)
+
+
+def test_a_short_run_warms_up_for_at_most_a_tenth_of_its_steps():
+    from gaze_train.trainer import lr_factor
+
+    assert lr_factor(5, 100, 60) == pytest.approx(1.0, abs=1e-3)  # 6 warm-up steps, not 100
+    assert lr_factor(2, 100, 60) == pytest.approx(0.5)
+    assert lr_factor(0, 100, 5) > 0.9  # under 10 steps: no warm-up at all
+
+
 # --- --config FILE and flags (`gaze-train fit`; refused by the config check, before any data is read) ----
 
 
