@@ -3,6 +3,7 @@
 - `tiny_dataset`: a private copy of the tiny four-episode, two-camera dataset.
 - `lingzu`: a writable copy of ../shared/datasets/lingzu-teleop-5ep.
 - `pick_recording`: two scripted `pick` episodes, only read (modules annotate copies of it).
+- `libero_recording`: two scripted LIBERO-Spatial task-1 demonstrations, only read.
 
 The two read-only ones are built once per test run, also under `make test`'s two xdist workers
 (`built_once`). With `--dist loadgroup` (pyproject.toml) the hook below decides which tests share a
@@ -129,6 +130,40 @@ def pick_recording(tmp_path_factory) -> Path:
         assert result.exit_code == 0, result.output
 
     return built_once(tmp_path_factory, "pick", record)
+
+
+@pytest.fixture(scope="session")
+def libero_recording(tmp_path_factory) -> Path:
+    """Two scripted LIBERO-Spatial task-1 demonstrations at 64 px in sampled scenes, rendered fast (what
+    `make libero` records on CPU), from seed 1: the expert fails seed 0's scene after all its steps and
+    solves seeds 1 and 2 (234 frames). Read only: a module that annotates it works on its own copy."""
+    require_gl()
+    os.environ.setdefault("LIBERO_CONFIG_PATH", str(tmp_path_factory.getbasetemp() / "libero-config"))
+    from typer.testing import CliRunner
+
+    from gaze_train.cli import app
+
+    def record(out: Path) -> None:
+        args = [
+            "sim",
+            "record",
+            "--task",
+            "libero_spatial:1",
+            "--episodes",
+            "2",
+            "--seed",
+            "1",
+            "--size",
+            "64",
+        ]
+        result = CliRunner().invoke(
+            app, [*args, "--render-quality", "fast", "--out", str(out), "--no-progress"]
+        )
+        assert result.exit_code == 0, result.stdout + result.stderr
+        assert "Svt[info]" not in result.stdout + result.stderr  # the encoder's banners go to record.log
+        assert "using task orders" not in result.stdout  # hf-libero's print on building a suite
+
+    return built_once(tmp_path_factory, "libero-spatial-1", record)
 
 
 @pytest.fixture

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -131,22 +132,10 @@ def test_split_check_finds_benchmark_scenes_in_training_data():
 
 
 @pytest.fixture(scope="module")
-def spatial_demo(libero_config, tmp_path_factory):
-    """A scripted LIBERO-Spatial task-1 demonstration at 64 px, in a sampled scene, rendered fast (what
-    `make libero` records on CPU). From seed 1: the expert fails seed 0's scene after all 300 steps and
-    solves seed 1's in 116, so starting there records 116 steps instead of 416."""
-    from typer.testing import CliRunner
-
-    from gaze_train.cli import app
-
-    out = tmp_path_factory.mktemp("libero") / "spatial1"
-    args = ["sim", "record", "--task", "libero_spatial:1", "--episodes", "1", "--seed", "1"]
-    args += ["--out", str(out), "--size", "64", "--render-quality", "fast", "--no-progress"]
-    result = CliRunner().invoke(app, args)
-    assert result.exit_code == 0, result.stdout + result.stderr
-    assert "Svt[info]" not in result.stdout + result.stderr
-    assert "using task orders" not in result.stdout  # hf-libero's print on building a suite
-    return out
+def spatial_demo(libero_config, libero_recording, tmp_path_factory):
+    """This module's copy of the session's LIBERO-Spatial task-1 recording (conftest), which its tests
+    annotate."""
+    return shutil.copytree(libero_recording, tmp_path_factory.mktemp("libero") / "spatial1")
 
 
 @pytest.mark.slow
@@ -157,7 +146,7 @@ def test_libero_spatial_demonstration_records_and_replays(spatial_demo):
     from gaze_train.sim.libero_env import benchmark_init_states, same_scene
 
     meta = json.loads((spatial_demo / "meta" / "sim.json").read_text())
-    assert meta["scenes"] == "sampled" and len(meta["episodes"]) == 1 and meta["render_quality"] == "fast"
+    assert meta["scenes"] == "sampled" and len(meta["episodes"]) == 2 and meta["render_quality"] == "fast"
     bench = benchmark_init_states("libero_spatial:1")
     for e in meta["episodes"]:
         assert e["instruction"] == "pick up the black bowl next to the ramekin and place it on the plate"
@@ -166,7 +155,7 @@ def test_libero_spatial_demonstration_records_and_replays(spatial_demo):
     # the encoder's banners went to the dataset's log, not the terminal
     assert (spatial_demo / "meta" / "record.log").is_file()
     replay = CliRunner().invoke(app, ["sim", "replay", str(spatial_demo)])
-    assert replay.stdout.strip().splitlines()[-1] == "success rate: 100.0% (1/1)"
+    assert replay.stdout.strip().splitlines()[-1] == "success rate: 100.0% (2/2)"
 
 
 def test_libero_record_fit_eval_on_benchmark_scenes(spatial_demo, tmp_path):

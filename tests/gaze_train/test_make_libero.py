@@ -1,9 +1,9 @@
 """`make libero-gpu`: the LIBERO loop with the gpu profile (`make libero LIBERO_PROFILE=gpu`). Its full size
-needs a GPU machine; here the same target runs end to end at a CPU size (one task, two demonstrations, two
-steps per arm, one benchmark init state, a few evaluation steps), and its full-size commands are checked
-as `make -n` prints them.
+needs a GPU machine; here the same target runs end to end at a CPU size (one task, the session's two
+recorded demonstrations, two steps per arm, one benchmark init state, a few evaluation steps), and its
+full-size commands, recording included, are checked as `make -n` prints them.
 
-Slow: recording two LIBERO demonstrations, three trainings, three evaluations in their own processes.
+Slow: three trainings, overlaps and evaluations, each in its own process.
 `-o install` keeps make from reinstalling the package under the running suite.
 """
 
@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 from pathlib import Path
 
@@ -51,16 +52,20 @@ def test_the_gpu_profile_records_trains_and_evaluates_at_gpu_size(tmp_path):
 
 @needs_gl
 @pytest.mark.slow
-def test_make_libero_gpu_runs_end_to_end_at_a_cpu_size(tmp_path):
+def test_make_libero_gpu_runs_end_to_end_at_a_cpu_size(libero_recording, tmp_path):
+    """Annotate, three fits, overlaps, paired evals and the report, on the session's LIBERO recording (a
+    data folder that exists is not recorded again: the record command is the dry run's above)."""
     data, runs = tmp_path / "data", tmp_path / "runs"
+    shutil.copytree(libero_recording, data)
     small = [
-        "LIBERO_TASKS=libero_spatial:1", "LIBERO_K=2", "LIBERO_N=1", "LIBERO_SIZE=64", "LIBERO_GRID=8",
-        "LIBERO_STEPS=2", "LIBERO_RENDER=fast", "LIBERO_WORKERS=1", "LIBERO_EVAL_STEPS=3",
-        "LIBERO_FIT_ARGS=--workers 0 --batch-size 8", f"LIBERO_DATA={data}", f"LIBERO_RUNS={runs}",
+        "LIBERO_TASKS=libero_spatial:1", "LIBERO_N=1", "LIBERO_GRID=8", "LIBERO_STEPS=2", "LIBERO_RENDER=fast",
+        "LIBERO_WORKERS=1", "LIBERO_EVAL_STEPS=3", "LIBERO_FIT_ARGS=--workers 0 --batch-size 8",
+        f"LIBERO_DATA={data}", f"LIBERO_RUNS={runs}",
     ]  # fmt: skip
     # libero-gpu's own sub-make would reinstall (make does not pass -o on); the profile is the same call
     run = make("libero", "LIBERO_PROFILE=gpu", *small, env={"LIBERO_CONFIG_PATH": str(tmp_path / "config")})
     assert run.returncode == 0, (run.stdout + run.stderr)[-4000:]
+    assert "sim record" not in run.stdout
     report = (runs / "report" / "report.md").read_text()
     assert "Paired comparison" in report
     for arm in ("baseline", "gaze", "uniform"):

@@ -7,7 +7,7 @@ through `lerobot-train --policy.type=gaze_pi0`.
 
 Settings a tiny model trained from scratch for a few dozen steps needs, and nothing else: lr 1e-3 (lerobot's
 presets, 1e-4 / 2.5e-5, are fine-tuning rates for pretrained VLMs; gaze-train fit's 3e-4 decays to 10 % in
-a short run) with a short warm-up, and a SmolVLM whose SigLIP takes the 64 px frames as they are (4 px
+a short run; fit's warm-up is its default, capped at a tenth of the run), and a SmolVLM whose SigLIP takes the 64 px frames as they are (4 px
 patches, pixel shuffle 2: still 8 x 8 tokens per camera, pad-bottomright), which makes a step about ten
 times cheaper than the 512 px tiny SmolVLM.
 """
@@ -27,6 +27,7 @@ from tests.support.rendering import require_gl
 pytest.importorskip("num2words", reason="lerobot[smolvla] (num2words) is not installed: run make install")
 
 EPISODES = 4  # gaze-train fit holds the last one out (val_episodes=1)
+FIT_STEPS = 60
 BATCH = 8
 LR = 1e-3
 # overlap(lambda = 0.1) - overlap(lambda = 0): top-10 of 64 (SmolVLA) or 256 (Pi0) tokens per camera.
@@ -34,7 +35,10 @@ MARGIN = 0.08
 KL_MARGIN = 0.1  # KL(G || S) of the lambda = 0 run minus that of the lambda = 0.1 run
 # Each backbone's default gaze_layer (SmolVLA's penultimate: lerobot freezes its last VLM layer whole,
 # whose random q / k projections keep S nearly flat; docs/results.md), as a user who sets none gets.
-GRIDS = {"smolvla": (8, "pad-bottomright"), "pi0": (16, "pad-center")}
+# Pi0 at 112 px (`image_resolution`): 8 x 8 SigLIP tokens per camera instead of 16 x 16 at 224 px, the
+# same layers at a quarter of the image tokens.
+PI0_RESOLUTION = 112
+GRIDS = {"smolvla": (8, "pad-bottomright"), "pi0": (PI0_RESOLUTION // 14, "pad-center")}
 
 
 @pytest.fixture(scope="module")
@@ -102,7 +106,6 @@ def fit_metrics(pick, out, lam: float, steps: int) -> dict[str, float]:
         steps=steps,
         batch_size=BATCH,
         lr=LR,
-        warmup_steps=4,
         seed=0,
         val_episodes=1,
         eval_every=steps,
@@ -126,6 +129,7 @@ def lerobot_args(kind: str, vlm, tokenizer) -> list[str]:
         "--policy.type=gaze_pi0",
         f"--policy.gaze_tokenizer={tokenizer}",
         "--policy.tokenizer_max_length=16",
+        f"--policy.image_resolution=[{PI0_RESOLUTION},{PI0_RESOLUTION}]",
     ]
 
 
@@ -161,19 +165,22 @@ def lerobot_metrics(
 
 @pytest.mark.slow
 def test_gaze_train_fit_moves_held_out_smolvla_attention_toward_gaze(pick, tmp_path, reset_accelerate):
-    with_kl = fit_metrics(pick, tmp_path / "kl", 0.1, steps=60)
-    without = fit_metrics(pick, tmp_path / "none", 0.0, steps=60)
+    with_kl = fit_metrics(pick, tmp_path / "kl", 0.1, steps=FIT_STEPS)
+    without = fit_metrics(pick, tmp_path / "none", 0.0, steps=FIT_STEPS)
+    print("fit smolvla", with_kl, without)  # the measured arms, shown by pytest -rP
     assert with_kl["overlap"] - without["overlap"] >= MARGIN, (with_kl, without)
     assert without["kl"] - with_kl["kl"] >= KL_MARGIN, (with_kl, without)
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(("kind", "steps", "batch"), [("smolvla", 40, BATCH), ("pi0", 32, 4)])
+@pytest.mark.parametrize(("kind", "steps", "batch"), [("smolvla", 24, BATCH), ("pi0", 32, 4)])
 def test_lerobot_train_moves_attention_toward_gaze(
     pick, tmp_path, monkeypatch, capsys, reset_accelerate, kind, steps, batch
 ):
     """Pi0 through this door only: at batch 4 a step still costs about four SmolVLA steps."""
     with_kl = lerobot_metrics(pick, tmp_path / "kl", monkeypatch, capsys, kind, 0.1, steps, batch)
     without = lerobot_metrics(pick, tmp_path / "none", monkeypatch, capsys, kind, 0.0, steps, batch)
+    with capsys.disabled():
+        print("lerobot-train", kind, with_kl, without)
     assert with_kl["overlap"] - without["overlap"] >= MARGIN, (with_kl, without)
     assert without["kl"] - with_kl["kl"] >= KL_MARGIN, (with_kl, without)
