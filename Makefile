@@ -76,7 +76,7 @@ LIBERO_RUNS   ?= runs/libero$(if $(gpu),-gpu)$(if $(filter-out lean,$(POLICY)),-
 LIBERO_FIT    = $(GT) fit $(LIBERO_DATA) --config $(LIBERO_CONFIG) --steps $(LIBERO_STEPS) --grid $(LIBERO_GRID) \
 	--seed 0 --overwrite $(if $(filter-out lean,$(POLICY)),--policy $(POLICY)) $(if $(VLM),--vlm $(VLM)) $(LIBERO_FIT_ARGS)
 
-.PHONY: help install system-deps test test-quick test-fullsize test-cluster lint bench prep fit eval demo-data demo demo-both libero libero-gpu
+.PHONY: help install system-deps test test-e2e test-quick test-fullsize test-cluster lint bench prep fit eval demo-data demo demo-both libero libero-gpu
 
 help:  ## list targets
 	@grep -E '^[a-z-]+:.*##' $(MAKEFILE_LIST) | sed 's/:.*## /\t/' | column -t -s $$'\t'
@@ -109,12 +109,15 @@ install: system-deps  ## .venv with Python 3.12 and an editable install (EXTRAS=
 	@# stock lerobot's LIBERO env reads the assets from hf-libero's package and ~/.libero/config.yaml
 	$(if $(findstring libero,$(EXTRAS)),$(BIN)/python -m gaze_train.sim.libero_setup)
 
-test: install  ## run the test suite (472 tests; 37 min here on 2 cores shared with other jobs), then the Ray and Slurm cluster tests (about 2 minutes)
-	HF_HUB_OFFLINE=1 $(BIN)/python -m pytest -n 2 -q --durations=15 -m "not cluster and not fullsize" tests
+test: install  ## run the test suite (MEASURE), then the Ray and Slurm cluster tests (about 2 minutes)
+	HF_HUB_OFFLINE=1 $(BIN)/python -m pytest -n 2 -q --durations=15 -m "not cluster and not fullsize and not e2e" tests
 	$(MAKE) --no-print-directory test-cluster
 
+test-e2e: install  ## end-to-end proofs (make libero-gpu at a CPU size, the KL moving lerobot VLAs' attention, lerobot-eval on LIBERO; MEASURE_E2E)
+	HF_HUB_OFFLINE=1 $(BIN)/python -m pytest -n 2 -q --durations=10 -m e2e tests
+
 test-quick: install  ## while developing: everything but the slow (subprocess, simulator) and cluster tests (~4 min)
-	HF_HUB_OFFLINE=1 $(BIN)/python -m pytest -n 2 -q -m "not slow and not cluster" tests
+	HF_HUB_OFFLINE=1 $(BIN)/python -m pytest -n 2 -q -m "not slow and not cluster and not e2e and not fullsize" tests
 
 test-fullsize: install  ## SmolVLA at its full published size on CPU (450 M parameters, 10 GB; minutes per step on 2 cores)
 	HF_HUB_OFFLINE=1 $(BIN)/python -m pytest -q --durations=5 -m fullsize tests

@@ -35,7 +35,6 @@ the batch in `config.image_features` order, then the missing ones). Frames are l
 from __future__ import annotations
 
 import contextlib
-import functools
 import json
 import os
 from collections.abc import Iterator, Sequence
@@ -55,11 +54,11 @@ from gaze_train.backbones.base import (
 )
 from gaze_train.backbones.registry import BACKBONES, Backbone
 from gaze_train.backbones.task_text import task_rows
+from gaze_train.backbones.trainable import LerobotTrainable
 from gaze_train.choices import GazeLayer, GazeRows
 from gaze_train.errors import ConfigError, GazeTrainError
 
 if TYPE_CHECKING:
-    from gaze_train.backbones.smolvla import SmolVLATrainable
     from gaze_train.config import PolicyConfig
 
 # The facts of the backbone (gaze_train.backbones.registry); Pi0.5's are the same.
@@ -327,84 +326,44 @@ def prepare_config(p: PolicyConfig) -> None:
     p.grid, p.patch_px, p.geometry = GRID, CANVAS // GRID, GEOMETRY
 
 
-@functools.cache
-def _build_trainable_class() -> type[SmolVLATrainable]:
-    from gaze_train.backbones.smolvla import SmolVLATrainable, _stat
+class PiTrainable(LerobotTrainable):
+    """lerobot's PI0Policy / PI05Policy behind the trainer's policy contract (`trainable.LerobotTrainable`).
+    Batches go through lerobot's own Pi0 / Pi0.5 pre-processor (`make_pi_processors`: PaliGemma tokenizer
+    from `--vlm`, default google/paligemma-3b-pt-224 from the local cache) and chunks back through its
+    post-processor (Pi0.5 unnormalises by quantiles)."""
 
-    class PiTrainable(SmolVLATrainable):
-        """lerobot's PI0Policy / PI05Policy behind the trainer's policy contract (`base.TrainablePolicy`),
-        with forward / encode / select_action shared with SmolVLA's. Batches go through lerobot's own Pi0 /
-        Pi0.5 pre-processor (`make_pi_processors`: PaliGemma tokenizer from `--vlm`, default
-        google/paligemma-3b-pt-224 from the local cache) and chunks back through its post-processor. The
-        dataset's stats live in buffers, so a checkpoint is self-contained."""
+    STAT_KEYS = STAT_KEYS
 
-        def __init__(self, cfg: PolicyConfig, stats: Stats | None = None) -> None:
-            torch.nn.Module.__init__(self)
-            from lerobot.configs.types import FeatureType, PolicyFeature
-            from lerobot.policies.pi0.configuration_pi0 import PI0Config
-            from lerobot.policies.pi0.modeling_pi0 import PI0Policy
-            from lerobot.policies.pi05.configuration_pi05 import PI05Config
-            from lerobot.policies.pi05.modeling_pi05 import PI05Policy
+    def lerobot_classes(self) -> tuple[Any, Any]:
+        from lerobot.policies.pi0.configuration_pi0 import PI0Config
+        from lerobot.policies.pi0.modeling_pi0 import PI0Policy
+        from lerobot.policies.pi05.configuration_pi05 import PI05Config
+        from lerobot.policies.pi05.modeling_pi05 import PI05Policy
 
-            self.cfg = cfg
-            size = cfg.grid * cfg.patch_px
-            config_cls, policy_cls = {"pi0": (PI0Config, PI0Policy), "pi05": (PI05Config, PI05Policy)}[
-                cfg.backbone
-            ]
-            fields = dict(
-                train_expert_only=cfg.train_expert_only,
-                freeze_vision_encoder=cfg.freeze_vision_encoder,
-                chunk_size=cfg.chunk,
-                n_action_steps=cfg.n_action_steps,
-                image_resolution=(size, size),
-                device="cpu",
-            )
-            config = config_cls(**{**fields, **cfg.lerobot})
-            config.input_features = {
-                k: PolicyFeature(FeatureType.VISUAL, (3, size, size)) for k in cfg.cameras
-            }
-            config.input_features["observation.state"] = PolicyFeature(FeatureType.STATE, (cfg.state_dim,))
-            config.output_features = {"action": PolicyFeature(FeatureType.ACTION, (cfg.action_dim,))}
-            if cfg.pretrained:
-                self.policy = policy_cls.from_pretrained(cfg.pretrained, config=config)
-            else:
-                self.policy = policy_cls(config)
-            self.adapter = PiAttention(self.policy, cfg.cameras, cfg.attention_layer, cfg.per_head)
-            for name, dim in (("state", cfg.state_dim), ("action", cfg.action_dim)):
-                s = (stats or {}).get("observation.state" if name == "state" else "action", {})
-                # Pi0.5 normalises by the 1st/99th percentiles; a dataset without them falls back to its range.
-                fallback = {q: s[m] for q, m in (("q01", "min"), ("q99", "max")) if m in s and q not in s}
-                s = {**s, **fallback}
-                for key, default in zip(STAT_KEYS, (0.0, 1.0, -1.0, 1.0), strict=True):
-                    self.register_buffer(f"{name}_{key}", _stat(s, key, dim, default))
-            self._processors = None
-            self._queue: list[torch.Tensor] = []
+        return {"pi0": (PI0Config, PI0Policy), "pi05": (PI05Config, PI05Policy)}[self.cfg.backbone]
 
-        def _stats(self) -> dict:
-            return {
-                feature: {key: getattr(self, f"{name}_{key}").cpu() for key in STAT_KEYS}
-                for name, feature in (("state", "observation.state"), ("action", "action"))
-            }
+    def config_fields(self, size: int) -> dict[str, Any]:
+        return dict(image_resolution=(size, size))
 
-        def _build_processors(self) -> tuple[Processor, Processor]:
-            return make_pi_processors(self.policy.config, self._stats(), self.cfg.vlm or PALIGEMMA_TOKENIZER)
+    def make_adapter(self) -> PiAttention:
+        return PiAttention(self.policy, self.cfg.cameras, self.cfg.attention_layer, self.cfg.per_head)
 
-        @torch.no_grad()
-        def predict_chunk(
-            self, images: torch.Tensor, state: torch.Tensor, tasks: list[str]
-        ) -> tuple[torch.Tensor, torch.Tensor]:
-            batch = self._preprocess(images, state, tasks)
-            self.adapter.capture.close()
-            actions = self.policy.predict_action_chunk(batch)  # normalised units
-            actions = self.processors()[1](actions).to(state.device).float()  # lerobot's own unnormalise
-            return actions, self.encode(images, state, tasks)[1]
+    def stats_of(self, s: dict[str, Any]) -> dict[str, Any]:
+        # Pi0.5 normalises by the 1st/99th percentiles; a dataset without them falls back to its range.
+        fallback = {q: s[m] for q, m in (("q01", "min"), ("q99", "max")) if m in s and q not in s}
+        return {**s, **fallback}
 
-    return PiTrainable
+    def _build_processors(self) -> tuple[Processor, Processor]:
+        tokenizer = self.cfg.vlm or PALIGEMMA_TOKENIZER
+        return make_pi_processors(self.policy.config, self.buffered_stats(), tokenizer)
+
+    def unnormalise(self, actions: torch.Tensor) -> torch.Tensor:
+        return self.processors()[1](actions).float()  # lerobot's own unnormaliser
 
 
-def build_policy(cfg: PolicyConfig, stats: Stats | None = None) -> SmolVLATrainable:
+def build_policy(cfg: PolicyConfig, stats: Stats | None = None) -> PiTrainable:
     """`gaze-train fit --policy pi0 | pi05`: lerobot's policy behind the trainer contract."""
-    return _build_trainable_class()(cfg, stats)
+    return PiTrainable(cfg, stats)
 
 
 # --- what the plugin's gaze_pi0 / gaze_pi05 configs add, and their stock form (`gaze-train export`) -----

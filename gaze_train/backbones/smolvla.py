@@ -32,13 +32,11 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import TYPE_CHECKING, Any
 
-import numpy as np
 import torch
 
 from gaze_prep.patches import Geometry
 from gaze_train.backbones.base import (
     AttentionCapture,
-    CameraAdapter,
     Processor,
     Stats,
     TokenLayout,
@@ -47,6 +45,7 @@ from gaze_train.backbones.base import (
 )
 from gaze_train.backbones.registry import BACKBONES, Backbone
 from gaze_train.backbones.task_text import task_rows
+from gaze_train.backbones.trainable import LerobotTrainable
 from gaze_train.choices import GazeLayer, GazeRows
 from gaze_train.errors import ConfigError
 
@@ -322,149 +321,28 @@ def prepare_config(p: PolicyConfig) -> None:
     p.geometry = GEOMETRY
 
 
-class SmolVLATrainable(torch.nn.Module):
-    """lerobot's SmolVLAPolicy behind the trainer's policy contract (`base.TrainablePolicy`).
+class SmolVLATrainable(LerobotTrainable):
+    """lerobot's SmolVLAPolicy behind the trainer's policy contract (`trainable.LerobotTrainable`), its
+    batches through SmolVLA's own preprocessor (tokeniser, mean/std normaliser)."""
 
-    Batches are the trainer's (canvases in [0, 1], raw state / action, task strings); SmolVLA's own
-    preprocessor (tokeniser, mean/std normaliser) turns them into its batch. The dataset's stats live in
-    buffers, so a checkpoint is self-contained.
-    """
-
-    adapter: CameraAdapter  # SmolVLAAttention here, PiAttention in Pi0's subclass
-    state_mean: torch.Tensor  # buffers (registered by name below)
-    state_std: torch.Tensor
-    action_mean: torch.Tensor
-    action_std: torch.Tensor
-
-    def __init__(self, cfg: PolicyConfig, stats: Stats | None = None) -> None:
-        super().__init__()
-        from lerobot.configs.types import FeatureType, PolicyFeature
+    def lerobot_classes(self) -> tuple[Any, Any]:
         from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
         from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
 
-        self.cfg = cfg
-        size = cfg.grid * cfg.patch_px
-        fields = dict(
-            vlm_model_name=cfg.vlm,
-            load_vlm_weights=False,
-            train_expert_only=cfg.train_expert_only,
-            freeze_vision_encoder=cfg.freeze_vision_encoder,
-            chunk_size=cfg.chunk,
-            n_action_steps=cfg.n_action_steps,
-            resize_imgs_with_padding=(size, size),
-            device="cpu",
-        )
-        config = SmolVLAConfig(**{**fields, **cfg.lerobot})
-        config.input_features = {k: PolicyFeature(FeatureType.VISUAL, (3, size, size)) for k in cfg.cameras}
-        config.input_features["observation.state"] = PolicyFeature(FeatureType.STATE, (cfg.state_dim,))
-        config.output_features = {"action": PolicyFeature(FeatureType.ACTION, (cfg.action_dim,))}
-        if cfg.pretrained:
-            self.policy = SmolVLAPolicy.from_pretrained(cfg.pretrained, config=config)
-        else:
-            self.policy = SmolVLAPolicy(config)
-        self.adapter = SmolVLAAttention(self.policy, cfg.cameras, cfg.attention_layer, cfg.per_head)
-        for name, dim in (("state", cfg.state_dim), ("action", cfg.action_dim)):
-            s = (stats or {}).get("observation.state" if name == "state" else "action", {})
-            self.register_buffer(f"{name}_mean", _stat(s, "mean", dim, 0.0))
-            self.register_buffer(f"{name}_std", _stat(s, "std", dim, 1.0))
-        self._processors: tuple[Processor, Processor] | None = None
-        self._queue: list[torch.Tensor] = []
+        return SmolVLAConfig, SmolVLAPolicy
 
-    def processors(self) -> tuple[Processor, Processor]:
-        """lerobot's (pre, post) processors, built on first use: after a checkpoint's buffers are loaded."""
-        if self._processors is None:
-            self._processors = self._build_processors()
-        return self._processors
+    def config_fields(self, size: int) -> dict[str, Any]:
+        return dict(
+            vlm_model_name=self.cfg.vlm, load_vlm_weights=False, resize_imgs_with_padding=(size, size)
+        )
+
+    def make_adapter(self) -> SmolVLAAttention:
+        return SmolVLAAttention(self.policy, self.cfg.cameras, self.cfg.attention_layer, self.cfg.per_head)
 
     def _build_processors(self) -> tuple[Processor, Processor]:
-        """lerobot's own pre/post-processors with the stats kept in this module's buffers."""
         from lerobot.policies.smolvla.processor_smolvla import make_smolvla_pre_post_processors
 
-        stats = {
-            "observation.state": {"mean": self.state_mean.cpu(), "std": self.state_std.cpu()},
-            "action": {"mean": self.action_mean.cpu(), "std": self.action_std.cpu()},
-        }
-        return make_smolvla_pre_post_processors(self.policy.config, dataset_stats=stats)
-
-    def _preprocess(
-        self,
-        images: torch.Tensor,
-        state: torch.Tensor,
-        tasks: list[str],
-        action: torch.Tensor | None = None,
-    ) -> dict[str, Any]:
-        raw: dict = {key: images[:, i].float() for i, key in enumerate(self.cfg.cameras)}
-        raw["observation.state"] = state.float()
-        raw["action"] = (
-            action.float()
-            if action is not None
-            else torch.zeros(state.shape[0], self.cfg.chunk, self.cfg.action_dim, device=state.device)
-        )
-        raw["task"] = list(tasks)
-        batch = self.processors()[0](raw)
-        return {k: v.to(state.device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
-
-    def forward(
-        self,
-        images: torch.Tensor,
-        state: torch.Tensor,
-        tasks: list[str],
-        action: torch.Tensor,
-        action_is_pad: torch.Tensor,
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        batch = self._preprocess(images, state, tasks, action)
-        batch["action_is_pad"] = action_is_pad
-        with self.adapter.capturing(batch):
-            loss, _ = self.policy.forward(batch)
-        return loss, self.adapter.attention()
-
-    @torch.no_grad()
-    def encode(
-        self, images: torch.Tensor, state: torch.Tensor, tasks: list[str]
-    ) -> tuple[None, torch.Tensor]:
-        """(None, S): S from a training-style forward (the VLM layers' S does not depend on the actions)."""
-        batch = self._preprocess(images, state, tasks)
-        with self.adapter.capturing(batch):
-            self.policy.forward(batch)
-        s = self.adapter.attention()
-        return None, s.mean(2) if s.dim() == 4 else s
-
-    @torch.no_grad()
-    def predict_chunk(
-        self, images: torch.Tensor, state: torch.Tensor, tasks: list[str]
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        batch = self._preprocess(images, state, tasks)
-        self.adapter.capture.close()
-        actions = self.policy.predict_action_chunk(batch)  # normalised units
-        actions = actions.float() * self.action_std + self.action_mean
-        return actions, self.encode(images, state, tasks)[1]
-
-    def reset(self) -> None:
-        self._queue.clear()
-        self.policy.reset()
-
-    @torch.no_grad()
-    def select_action(self, observation: dict[str, Any]) -> np.ndarray:
-        from gaze_train.model.policy import image_tensor
-        from gaze_train.model.vision import to_canvas
-
-        if not self._queue:
-            device = self.state_mean.device
-            size = self.cfg.grid * self.cfg.patch_px
-            views = [
-                to_canvas(image_tensor(observation[k]).to(device), size, self.cfg.geometry, antialias=False)
-                for k in self.cfg.cameras
-            ]
-            state = torch.as_tensor(observation["observation.state"], dtype=torch.float32, device=device)
-            actions, _ = self.predict_chunk(torch.stack(views)[None], state[None], [observation["task"]])
-            self._queue.extend(actions[0, : self.cfg.n_action_steps].cpu())
-        return self._queue.pop(0).numpy()
-
-
-def _stat(s: dict[str, Any], key: str, dim: int, default: float) -> torch.Tensor:
-    value = np.asarray(s.get(key, np.full(dim, default)), np.float32).reshape(dim)
-    t = torch.as_tensor(value)
-    return t.clamp_min(1e-3) if key == "std" else t
+        return make_smolvla_pre_post_processors(self.policy.config, dataset_stats=self.buffered_stats())
 
 
 def build_policy(cfg: PolicyConfig, stats: Stats | None = None) -> SmolVLATrainable:

@@ -195,6 +195,7 @@ def test_libero_record_fit_eval_on_benchmark_scenes(spatial_demo, tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.e2e
 @pytest.mark.usefixtures("reset_accelerate")
 def test_lerobot_eval_runs_a_gaze_trained_smolvla_export_on_libero(spatial_demo, tmp_path, monkeypatch):
     """lerobot's own evaluation of a gaze-trained policy: `lerobot-train --policy.type=gaze_smolvla` on

@@ -52,6 +52,7 @@ def test_the_gpu_profile_records_trains_and_evaluates_at_gpu_size(tmp_path):
 
 @needs_gl
 @pytest.mark.slow
+@pytest.mark.e2e
 def test_make_libero_gpu_runs_end_to_end_at_a_cpu_size(libero_recording, tmp_path):
     """Annotate, three fits, overlaps, paired evals and the report, on the session's LIBERO recording (a
     data folder that exists is not recorded again: the record command is the dry run's above)."""

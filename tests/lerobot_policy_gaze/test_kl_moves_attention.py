@@ -164,6 +164,7 @@ def lerobot_metrics(
 
 
 @pytest.mark.slow
+@pytest.mark.e2e
 def test_gaze_train_fit_moves_held_out_smolvla_attention_toward_gaze(pick, tmp_path, reset_accelerate):
     with_kl = fit_metrics(pick, tmp_path / "kl", 0.1, steps=FIT_STEPS)
     without = fit_metrics(pick, tmp_path / "none", 0.0, steps=FIT_STEPS)
@@ -173,6 +174,7 @@ def test_gaze_train_fit_moves_held_out_smolvla_attention_toward_gaze(pick, tmp_p
 
 
 @pytest.mark.slow
+@pytest.mark.e2e
 @pytest.mark.parametrize(("kind", "steps", "batch"), [("smolvla", 24, BATCH), ("pi0", 32, 4)])
 def test_lerobot_train_moves_attention_toward_gaze(
     pick, tmp_path, monkeypatch, capsys, reset_accelerate, kind, steps, batch
