@@ -3,7 +3,7 @@
 - `tiny_dataset`: a private copy of the tiny four-episode, two-camera dataset.
 - `lingzu`: a writable copy of ../shared/datasets/lingzu-teleop-5ep.
 - `pick_recording`: two scripted `pick` episodes, only read (modules annotate copies of it).
-- `libero_recording`: two scripted LIBERO-Spatial task-1 demonstrations, only read.
+- `libero_recording`: a scripted LIBERO-Spatial task-1 demonstration, only read.
 
 The two read-only ones are built once per test run, also under `make test`'s two xdist workers
 (`built_once`). With `--dist loadgroup` (pyproject.toml) the hook below decides which tests share a
@@ -23,7 +23,7 @@ import pytest
 
 from gaze_common.hub import stay_offline
 from gaze_common.process import normal_scheduling
-from tests.support.datasets import LINGZU, build_tiny_dataset
+from tests.support.datasets import LINGZU, build_tiny_dataset, record_libero_args
 from tests.support.rendering import require_gl
 
 stay_offline()  # no test may download weights or data
@@ -134,9 +134,9 @@ def pick_recording(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def libero_recording(tmp_path_factory) -> Path:
-    """Two scripted LIBERO-Spatial task-1 demonstrations at 64 px in sampled scenes, rendered fast (what
+    """A scripted LIBERO-Spatial task-1 demonstration at 64 px in a sampled scene, rendered fast (what
     `make libero` records on CPU), from seed 1: the expert fails seed 0's scene after all its steps and
-    solves seeds 1 and 2 (234 frames). Read only: a module that annotates it works on its own copy."""
+    solves seed 1's in 116. Read only: a module that annotates it works on its own copy."""
     require_gl()
     os.environ.setdefault("LIBERO_CONFIG_PATH", str(tmp_path_factory.getbasetemp() / "libero-config"))
     from typer.testing import CliRunner
@@ -144,21 +144,7 @@ def libero_recording(tmp_path_factory) -> Path:
     from gaze_train.cli import app
 
     def record(out: Path) -> None:
-        args = [
-            "sim",
-            "record",
-            "--task",
-            "libero_spatial:1",
-            "--episodes",
-            "2",
-            "--seed",
-            "1",
-            "--size",
-            "64",
-        ]
-        result = CliRunner().invoke(
-            app, [*args, "--render-quality", "fast", "--out", str(out), "--no-progress"]
-        )
+        result = CliRunner().invoke(app, [*record_libero_args(out, episodes=1), "--no-progress"])
         assert result.exit_code == 0, result.stdout + result.stderr
         assert "Svt[info]" not in result.stdout + result.stderr  # the encoder's banners go to record.log
         assert "using task orders" not in result.stdout  # hf-libero's print on building a suite

@@ -146,7 +146,7 @@ def test_libero_spatial_demonstration_records_and_replays(spatial_demo):
     from gaze_train.sim.libero_env import benchmark_init_states, same_scene
 
     meta = json.loads((spatial_demo / "meta" / "sim.json").read_text())
-    assert meta["scenes"] == "sampled" and len(meta["episodes"]) == 2 and meta["render_quality"] == "fast"
+    assert meta["scenes"] == "sampled" and len(meta["episodes"]) == 1 and meta["render_quality"] == "fast"
     bench = benchmark_init_states("libero_spatial:1")
     for e in meta["episodes"]:
         assert e["instruction"] == "pick up the black bowl next to the ramekin and place it on the plate"
@@ -155,7 +155,7 @@ def test_libero_spatial_demonstration_records_and_replays(spatial_demo):
     # the encoder's banners went to the dataset's log, not the terminal
     assert (spatial_demo / "meta" / "record.log").is_file()
     replay = CliRunner().invoke(app, ["sim", "replay", str(spatial_demo)])
-    assert replay.stdout.strip().splitlines()[-1] == "success rate: 100.0% (2/2)"
+    assert replay.stdout.strip().splitlines()[-1] == "success rate: 100.0% (1/1)"
 
 
 def test_libero_record_fit_eval_on_benchmark_scenes(spatial_demo, tmp_path):

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import subprocess
 from pathlib import Path
 
@@ -53,11 +52,19 @@ def test_the_gpu_profile_records_trains_and_evaluates_at_gpu_size(tmp_path):
 @needs_gl
 @pytest.mark.slow
 @pytest.mark.e2e
-def test_make_libero_gpu_runs_end_to_end_at_a_cpu_size(libero_recording, tmp_path):
-    """Annotate, three fits, overlaps, paired evals and the report, on the session's LIBERO recording (a
-    data folder that exists is not recorded again: the record command is the dry run's above)."""
+def test_make_libero_gpu_runs_end_to_end_at_a_cpu_size(tmp_path):
+    """Annotate, three fits, overlaps, paired evals and the report on two LIBERO demonstrations recorded
+    from seed 1 (`make libero` would record from seed 0, whose scene the expert fails after all its steps;
+    a data folder that exists is not recorded again, and the record command is the dry run's above)."""
+    from typer.testing import CliRunner
+
+    from gaze_train.cli import app
+    from tests.support.datasets import record_libero_args
+
     data, runs = tmp_path / "data", tmp_path / "runs"
-    shutil.copytree(libero_recording, data)
+    os.environ.setdefault("LIBERO_CONFIG_PATH", str(tmp_path / "config"))
+    recorded = CliRunner().invoke(app, [*record_libero_args(data, episodes=2), "--no-progress"])
+    assert recorded.exit_code == 0, recorded.stdout + recorded.stderr
     small = [
         "LIBERO_TASKS=libero_spatial:1", "LIBERO_N=1", "LIBERO_GRID=8", "LIBERO_STEPS=2", "LIBERO_RENDER=fast",
         "LIBERO_WORKERS=1", "LIBERO_EVAL_STEPS=3", "LIBERO_FIT_ARGS=--workers 0 --batch-size 8",

@@ -4,6 +4,7 @@
   that share one mp4 per camera (so per-episode time offsets matter), frames whose content encodes the
   global index (a bright square that moves with it), actions = the square's next position, a constant
   state (so a policy can only learn the actions through its vision).
+- `record_libero_args`: the `gaze-train sim record` of the tests' LIBERO demonstrations.
 - `LINGZU`: ../shared/datasets/lingzu-teleop-5ep, a dataset from the wild (one 640x480 camera called
   `image`, one episode per file, MPEG-4 video).
 """
@@ -70,3 +71,10 @@ def build_tiny_dataset(root: Path) -> Path:
         ds.save_episode()
     ds.finalize()
     return root
+
+
+def record_libero_args(out: Path, episodes: int) -> list[str]:
+    """`gaze-train sim record` of `libero_recording`'s kind: task 1 from seed 1 (seed 2's scene is solved
+    too), 64 px, fast rendering."""
+    args = ["sim", "record", "--task", "libero_spatial:1", "--episodes", str(episodes), "--seed", "1"]
+    return [*args, "--size", "64", "--render-quality", "fast", "--out", str(out)]
