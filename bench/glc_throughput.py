@@ -13,7 +13,8 @@ repeats with the range. Sections:
   CPU fp32 under `torch.inference_mode`: max |difference| of the logits and the speed ratio per batch.
   `--official DIR` adds the official code (a checkout of github.com/BolinLai/GLC whose dependencies
   import: fvcore, iopath, simplejson, ipdb, fairscale), built with its own `build_model` from its
-  `configs/Ego4d/MVIT_B_16x4_CONV.yaml` and loaded strictly with the same weights.
+  `configs/Ego4d/MVIT_B_16x4_CONV.yaml` and loaded strictly with the same weights. `--compile` adds
+  today's network under `torch.compile` (inductor; compiled in the untimed warm-up call).
 - precision: fp32 / bf16 / int8 speed, and against fp32 the per-frame heatmap KL and top-1 peak
   agreement, on clips of real frames from `--dataset`.
 - annotate: `gaze-prep annotate --source glc` on episodes of `--dataset` (a temporary copy), end to end,
@@ -102,13 +103,19 @@ def network(args: argparse.Namespace, model: GLC) -> None:
     arms: dict[str, Net] = {"b8d8fd8": reference_glc(model), "today": model}
     if args.official:
         arms["official"] = official_glc(Path(args.official), model)
+    if args.compile:  # compiled during its untimed warm-up call, per batch shape
+        arms["compiled"] = torch.compile(model)
     for batch in args.batch_list:
         x = torch.randn(batch, 3, 8, 256, 256, generator=torch.Generator().manual_seed(batch))
+        start = time.perf_counter()
         with torch.inference_mode():
             logits, times = interleaved(
                 {name: lambda net=net, x=x: net(x) for name, net in arms.items()}, args.repeats
             )
-        print(f"batch {batch} ({args.repeats} repeats, {load()}):")
+        warm = time.perf_counter() - start - sum(sum(t) for t in times.values())
+        print(
+            f"batch {batch} ({args.repeats} repeats, {load()}; warm-up calls {warm:.0f} s, compiling included):"
+        )
         for name, seconds in times.items():
             diff = (logits[name] - logits["today"]).abs().max().item()
             ratio = statistics.median(seconds) / statistics.median(times["today"])
@@ -257,6 +264,9 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--batches", default="1,4")
     parser.add_argument("--official", help="a checkout of the official GLC repository to compare with")
+    parser.add_argument(
+        "--compile", action="store_true", help="network: add today's network under torch.compile"
+    )
     parser.add_argument("--dataset", default=str(ROOT.parent / "shared/datasets/lingzu-teleop-5ep"))
     parser.add_argument("--precision-clips", type=int, default=4)
     parser.add_argument("--episodes", default="2", help="annotate: the episodes to annotate")
