@@ -79,7 +79,7 @@ LIBERO_FIT    = $(GT) fit $(LIBERO_DATA) --config $(LIBERO_CONFIG) --steps $(LIB
 .PHONY: help install system-deps test test-e2e test-quick test-fullsize test-cluster lint bench prep fit eval demo-data demo demo-both libero libero-gpu
 
 help:  ## list targets
-	@grep -E '^[a-z-]+:.*##' $(MAKEFILE_LIST) | sed 's/:.*## /\t/' | column -t -s $$'\t'
+	@grep -E '^[a-z0-9-]+:.*##' $(MAKEFILE_LIST) | sed 's/:.*## /\t/' | column -t -s $$'\t'
 
 system-deps:  ## FFmpeg shared libraries for torchcodec; Slurm + munge for the Slurm test (Debian, root only)
 	@if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
