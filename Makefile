@@ -70,13 +70,17 @@ LIBERO_RENDER ?= $(if $(gpu),full,fast)
 LIBERO_WORKERS ?= $(if $(gpu),16,$(WORKERS))
 LIBERO_TASKS  ?= libero_spatial
 LIBERO_FIT_ARGS  ?=
+# Training seeds: one keeps the arm names (baseline, gaze, uniform); several name the runs ARM-sSEED, all
+# evaluated on the same episodes, and the report pools each arm's seeds for the paired tables.
+LIBERO_SEEDS  ?= 0
 LIBERO_DATA   ?= demo_data/$(subst :,-,$(subst $(comma),_,$(LIBERO_TASKS)))-k$(LIBERO_K)-$(LIBERO_SIZE)px$(if $(filter fast,$(LIBERO_RENDER)),-fast)
 LIBERO_GAZE   := $(LIBERO_DATA)/gaze/kinematic-$(LIBERO_GEOMETRY)-$(LIBERO_GRID)
 LIBERO_RUNS   ?= runs/libero$(if $(gpu),-gpu)$(if $(filter-out lean,$(POLICY)),-$(POLICY))
+LIBERO_ARMS   := $(foreach s,$(LIBERO_SEEDS),$(addsuffix $(if $(word 2,$(LIBERO_SEEDS)),-s$(s)),baseline gaze uniform))
 LIBERO_FIT    = $(GT) fit $(LIBERO_DATA) --config $(LIBERO_CONFIG) --steps $(LIBERO_STEPS) --grid $(LIBERO_GRID) \
-	--seed 0 --overwrite $(if $(filter-out lean,$(POLICY)),--policy $(POLICY)) $(if $(VLM),--vlm $(VLM)) $(LIBERO_FIT_ARGS)
+	--seed $$seed --overwrite $(if $(filter-out lean,$(POLICY)),--policy $(POLICY)) $(if $(VLM),--vlm $(VLM)) $(LIBERO_FIT_ARGS)
 
-.PHONY: help install system-deps test test-e2e test-quick test-fullsize test-cluster lint bench prep fit eval demo-data demo demo-both libero libero-gpu
+.PHONY: help install system-deps test test-e2e test-quick test-fullsize test-cluster lint bench prep fit eval demo-data demo demo-both libero libero-cpu libero-gpu
 
 help:  ## list targets
 	@grep -E '^[a-z0-9-]+:.*##' $(MAKEFILE_LIST) | sed 's/:.*## /\t/' | column -t -s $$'\t'
@@ -193,15 +197,20 @@ libero: install $(LIBERO_DATA)  ## LIBERO-Spatial end to end: record, gaze, 3 tr
 	@test -d $(LIBERO_GAZE) || HF_HUB_OFFLINE=1 $(BIN)/gaze-prep annotate $(LIBERO_DATA) --source kinematic \
 	  -o objects=observation.object_pos --patch-grid $(LIBERO_GRID) --geometry $(LIBERO_GEOMETRY) \
 	  --workers $(LIBERO_WORKERS) --output $(LIBERO_GAZE)
-	$(LIBERO_FIT) --gaze $(LIBERO_GAZE) --lambda 0 --output $(LIBERO_RUNS)/baseline
-	$(LIBERO_FIT) --gaze $(LIBERO_GAZE) --lambda 0.1 --output $(LIBERO_RUNS)/gaze
-	$(LIBERO_FIT) --gaze uniform --lambda 0.1 --output $(LIBERO_RUNS)/uniform
-	for run in baseline gaze uniform; do \
+	for seed in $(LIBERO_SEEDS); do s=$(if $(word 2,$(LIBERO_SEEDS)),-s$$seed); \
+	  $(LIBERO_FIT) --gaze $(LIBERO_GAZE) --lambda 0 --output $(LIBERO_RUNS)/baseline$$s && \
+	  $(LIBERO_FIT) --gaze $(LIBERO_GAZE) --lambda 0.1 --output $(LIBERO_RUNS)/gaze$$s && \
+	  $(LIBERO_FIT) --gaze uniform --lambda 0.1 --output $(LIBERO_RUNS)/uniform$$s || exit 1; done
+	for run in $(LIBERO_ARMS); do \
 	  $(GT) overlap $(LIBERO_RUNS)/$$run --dataset $(LIBERO_DATA) --gaze $(LIBERO_GAZE) || exit 1; done
-	for run in baseline gaze uniform; do \
+	for run in $(LIBERO_ARMS); do \
 	  $(GT) eval $(LIBERO_RUNS)/$$run --suite $(LIBERO_TASKS) --episodes-per-task $(LIBERO_N) \
 	    --max-steps $(LIBERO_EVAL_STEPS) --workers $(LIBERO_WORKERS) --resume || exit 1; done
-	$(GT) report $(LIBERO_RUNS)/baseline $(LIBERO_RUNS)/gaze $(LIBERO_RUNS)/uniform --out $(LIBERO_RUNS)/report
+	$(GT) report $(addprefix $(LIBERO_RUNS)/,$(LIBERO_ARMS)) --out $(LIBERO_RUNS)/report
+
+libero-cpu:  ## the README's CPU protocol, about 2 h here: LIBERO-Spatial tasks 0-2 x 5 demos at 64 px, 300 steps, 3 arms x 2 seeds, 10 init states per task
+	$(MAKE) --no-print-directory libero LIBERO_TASKS=libero_spatial:0,libero_spatial:1,libero_spatial:2 \
+	  LIBERO_K=5 LIBERO_N=10 LIBERO_SEEDS="0 1"
 
 libero-gpu:  ## make libero sized for one GPU and 16 CPU cores: 10 tasks x 20 demos at 128 px, 5000 steps per arm, 10 init states per task
 	$(MAKE) --no-print-directory libero LIBERO_PROFILE=gpu
