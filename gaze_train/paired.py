@@ -11,13 +11,21 @@ solve, or both fail, says nothing about which arm is better. For each pair of ar
   unlike the normal approximation it stays inside [-1, 1] and is sensible at 0 and n of n).
 
 Runs whose episode lists differ are refused: a difference between them could come from the episodes.
+
+Runs of one recipe trained with different seeds (`make libero LIBERO_SEEDS="0 1"`) are pooled into one
+arm: arm A's seed-s run is paired with arm B's seed-s run, and the tables of the seeds are added, so each
+(training seed, episode) is one pair.
 """
 
 from __future__ import annotations
 
+import json
 import math
+import os
+import re
 from dataclasses import dataclass
 from itertools import combinations
+from typing import Any
 
 from gaze_train.errors import RunError
 from gaze_train.evaluation.results import Episode, EvalResult
@@ -41,6 +49,14 @@ class PairedTable:
     def difference(self) -> float:
         """rate(A) - rate(B)."""
         return (self.a_only - self.b_only) / self.n if self.n else 0.0
+
+    def __add__(self, other: PairedTable) -> PairedTable:
+        return PairedTable(
+            self.both + other.both,
+            self.a_only + other.a_only,
+            self.b_only + other.b_only,
+            self.neither + other.neither,
+        )
 
 
 def mcnemar_exact(a_only: int, b_only: int) -> float:
@@ -91,29 +107,99 @@ def pair(a: dict[Episode, bool], b: dict[Episode, bool], names: tuple[str, str])
     )
 
 
+_NOTE = (
+    "Only the discordant episodes (A only, B only) inform the p-value: under no difference each is a fair "
+    "coin. Interval: Newcombe's score interval for paired proportions."
+)
+
+
+def _row(label: str, t: PairedTable) -> str:
+    lo, hi = paired_difference_ci(t)
+    p = mcnemar_exact(t.a_only, t.b_only)
+    return (
+        f"| {label} | {t.n} | {t.both} | {t.a_only} | {t.b_only} | {t.neither} | "
+        f"{100 * t.difference:+.1f} pp [{100 * lo:+.1f}, {100 * hi:+.1f}] | {p:.3g} |"
+    )
+
+
+def _header(first: str) -> list[str]:
+    return [
+        f"| {first} | episodes | both succeed | A only | B only | neither | rate(A) - rate(B) [95 %] | "
+        "McNemar p (exact) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+
+
 def paired_markdown(columns: dict[str, EvalResult]) -> str:
     """A table of every pair of runs evaluated under one key: the 2x2 counts, the paired difference
     with its interval and the McNemar p-value. Refuses (RunError) runs with different episode lists."""
     if len(columns) < 2:
         return ""
     runs = {name: outcomes(result) for name, result in columns.items()}
-    lines = [
-        "| A vs B | episodes | both succeed | A only | B only | neither | rate(A) - rate(B) [95 %] | "
-        "McNemar p (exact) |",
-        "|---|---|---|---|---|---|---|---|",
-    ]
+    lines = _header("A vs B")
     for a, b in combinations(runs, 2):
-        t = pair(runs[a], runs[b], (a, b))
-        lo, hi = paired_difference_ci(t)
-        p = mcnemar_exact(t.a_only, t.b_only)
-        lines.append(
-            f"| {a} vs {b} | {t.n} | {t.both} | {t.a_only} | {t.b_only} | {t.neither} | "
-            f"{100 * t.difference:+.1f} pp [{100 * lo:+.1f}, {100 * hi:+.1f}] | {p:.3g} |"
-        )
+        lines.append(_row(f"{a} vs {b}", pair(runs[a], runs[b], (a, b))))
+    lines += ["", f"Paired on the same (task, seed) episodes. {_NOTE}"]
+    return "\n".join(lines) + "\n"
+
+
+# What a run's config.json may differ in from another seed of the same recipe.
+_SEED_FIELDS = frozenset({"seed", "output", "train_episodes_list", "val_episodes_list"})
+
+
+@dataclass(frozen=True)
+class SeededRun:
+    """One run's name, config.json and evaluation result under one key."""
+
+    name: str
+    config: dict[str, Any]
+    result: EvalResult
+
+
+def _arm_name(names: list[str]) -> str:
+    """baseline-s0, baseline-s1 -> baseline; names without a common stem are joined with +."""
+    stem = re.sub(r"[-_](s|seed)?\d*$", "", os.path.commonprefix(names))
+    return stem or "+".join(names)
+
+
+def arms(runs: list[SeededRun]) -> dict[str, dict[int, dict[Episode, bool]]]:
+    """Runs grouped by recipe (config.json but the seed fields): arm -> training seed -> outcomes.
+
+    Empty when there is nothing to pool: no recipe trained with two seeds, or a recipe with one seed twice.
+    """
+    groups: dict[str, list[SeededRun]] = {}
+    for run in runs:
+        recipe = json.dumps({k: v for k, v in run.config.items() if k not in _SEED_FIELDS}, sort_keys=True)
+        groups.setdefault(recipe, []).append(run)
+    seeds = [[r.config.get("seed") for r in group] for group in groups.values()]
+    if all(len(s) < 2 for s in seeds) or any(len(set(s)) != len(s) for s in seeds):
+        return {}
+    names = [_arm_name([r.name for r in group]) for group in groups.values()]
+    if len(set(names)) != len(names):  # two recipes whose runs share a stem: name each arm by its runs
+        names = ["+".join(r.name for r in group) for group in groups.values()]
+    return {
+        name: {int(r.config["seed"]): outcomes(r.result) for r in group}
+        for name, group in zip(names, groups.values(), strict=True)
+    }
+
+
+def pooled_markdown(runs: list[SeededRun]) -> str:
+    """Every pair of arms pooled over the training seeds both have; "" when there is nothing to pool.
+    Refuses (RunError) a seed whose two runs were evaluated on different episodes."""
+    pooled = arms(runs)
+    if len(pooled) < 2:
+        return ""
+    lines = _header("A vs B (training seeds)")
+    for a, b in combinations(pooled, 2):
+        common = sorted(pooled[a].keys() & pooled[b].keys())
+        if not common:
+            continue
+        tables = [pair(pooled[a][s], pooled[b][s], (f"{a} seed {s}", f"{b} seed {s}")) for s in common]
+        seeds = ", ".join(map(str, common))
+        lines.append(_row(f"{a} vs {b} ({seeds})", sum(tables[1:], tables[0])))
     lines += [
         "",
-        "Paired on the same (task, seed) episodes. Only the discordant episodes (A only, B only) inform "
-        "the p-value: under no difference each is a fair coin. Interval: Newcombe's score interval for "
-        "paired proportions.",
+        "Runs of one recipe with different training seeds pooled into one arm; each arm's seed-s run is "
+        f"paired with the other's seed-s run on the same (task, seed) episodes. {_NOTE}",
     ]
     return "\n".join(lines) + "\n"

@@ -21,7 +21,7 @@ from gaze_train.config import GazeSpec
 from gaze_train.errors import RunError
 from gaze_train.evaluation.markdown import markdown_table, split_note
 from gaze_train.evaluation.results import EvalResult
-from gaze_train.paired import paired_markdown
+from gaze_train.paired import SeededRun, paired_markdown, pooled_markdown
 from gaze_train.sim.tasks import LiberoSuite
 
 
@@ -269,6 +269,11 @@ def write_report(runs: list[Path], out: Path) -> Path:
         paired = paired_markdown(columns)  # refuses runs evaluated on different episodes
         if paired:
             lines += [f"### Paired comparison: {first.suite}, {first.protocol}", "", paired]
+        pooled = pooled_markdown(
+            [SeededRun(r["name"], r["config"], r["evals"][key]) for r in loaded if key in r["evals"]]
+        )
+        if pooled:
+            lines += [f"### Paired comparison, seeds pooled: {first.suite}, {first.protocol}", "", pooled]
         if first.suite == LiberoSuite.spatial and first.protocol == "standard":
             lines += [paper_reference({n: r for n, r in zip(names, loaded, strict=True) if n in columns})]
         tasks = sorted({t for c in summaries.values() for t in c.tasks})

@@ -65,10 +65,10 @@ def test_pair_refuses_runs_on_different_episodes():
         pair(a, b, ("a", "b"))
 
 
-def _run(root: Path, name: str, outcomes: dict[tuple[str, int], bool]) -> Path:
+def _run(root: Path, name: str, outcomes: dict[tuple[str, int], bool], **config) -> Path:
     run = root / name
     (run / "eval").mkdir(parents=True)
-    (run / "config.json").write_text(json.dumps({"foveate": False, "gaze": "none", "lambda": 0.0}))
+    (run / "config.json").write_text(json.dumps({"foveate": False, "gaze": "none", "lambda": 0.0} | config))
     (run / "eval" / "eval-libero-spatial-standard.json").write_text(json.dumps(_result(outcomes)))
     return run
 
@@ -88,3 +88,68 @@ def test_report_shows_the_paired_table_and_refuses_unpaired_runs(tmp_path):
     fewer = _run(tmp_path, "fewer", dict(list(gaze.items())[:-1]))
     with pytest.raises(RunError, match="cannot pair baseline with fewer"):
         write_report([runs[0], fewer], tmp_path / "report2")
+
+
+def _seeded(name: str, seed: int, gaze: str, successes: dict[tuple[str, int], bool]):
+    from gaze_train.evaluation.results import EvalResult
+    from gaze_train.paired import SeededRun
+
+    config = {
+        "gaze": gaze,
+        "lambda": 0.1,
+        "seed": seed,
+        "output": f"runs/{name}",
+        "val_episodes_list": [seed],
+    }
+    return SeededRun(name, config, EvalResult.from_json(_result(successes)))
+
+
+def test_seeds_of_one_recipe_pool_into_one_arm_paired_seed_by_seed():
+    from gaze_train.paired import arms, pooled_markdown
+
+    episodes = [("t0", 0), ("t0", 1), ("t1", 0)]
+    runs = [
+        _seeded("baseline-s0", 0, "none", dict(zip(episodes, [True, False, False], strict=True))),
+        _seeded("baseline-s1", 1, "none", dict(zip(episodes, [False, False, True], strict=True))),
+        _seeded("gaze-s0", 0, "g", dict(zip(episodes, [True, True, False], strict=True))),
+        _seeded("gaze-s1", 1, "g", dict(zip(episodes, [True, True, True], strict=True))),
+    ]
+    pooled = arms(runs)
+    assert set(pooled) == {"baseline", "gaze"} and set(pooled["gaze"]) == {0, 1}
+    # seed 0: both 1, gaze only 1, neither 1; seed 1: both 1, gaze only 2; summed: 2 both, 0, 3, 1 neither
+    text = pooled_markdown(runs)
+    p = mcnemar_exact(0, 3)
+    assert "| baseline vs gaze (0, 1) | 6 | 2 | 0 | 3 | 1 | -50.0 pp [" in text and f"| {p:.3g} |" in text
+    # a seed only one arm has is left out of that pair, not paired with another seed
+    text = pooled_markdown(runs[:3])
+    assert "| baseline vs gaze (0) | 3 | 1 | 0 | 1 | 1 |" in text
+
+
+def test_nothing_is_pooled_without_two_seeds_of_a_recipe():
+    from gaze_train.paired import arms, pooled_markdown
+
+    ok = {("t0", 0): True}
+    one_each = [_seeded("baseline", 0, "none", ok), _seeded("gaze", 0, "g", ok)]
+    assert arms(one_each) == {} and pooled_markdown(one_each) == ""
+    same_seed_twice = [_seeded("a", 0, "none", ok), _seeded("b", 0, "none", ok), _seeded("c", 1, "g", ok)]
+    assert arms(same_seed_twice) == {}
+
+
+def test_report_pools_the_seeds_of_each_arm(tmp_path):
+    from gaze_train.report import write_report
+
+    episodes = [(f"libero_spatial:{t}", s) for t in range(2) for s in range(3)]
+    runs = [
+        _run(
+            tmp_path,
+            f"{arm}-s{seed}",
+            {e: (i + seed) % k == 0 for i, e in enumerate(episodes)},
+            seed=seed,
+            gaze=g,
+        )
+        for arm, g, k in (("baseline", "none", 3), ("uniform", "uniform", 2))
+        for seed in (0, 1)
+    ]
+    text = write_report(runs, tmp_path / "report").read_text()
+    assert "### Paired comparison, seeds pooled: libero_spatial, standard" in text
+    assert "| baseline vs uniform (0, 1) | 12 |" in text
