@@ -32,11 +32,13 @@ DEMO_EPISODES ?= 30
 DEMO_SIZE     ?= 64
 DEMO_GRID     ?= 8
 DEMO_EVAL     ?= 5
-DEMO_DATA     := demo_data/sim-$(DEMO_TASK)
+DEMO_RENDER   ?= full
+DEMO_DATA     := demo_data/sim-$(DEMO_TASK)$(if $(filter fast,$(DEMO_RENDER)),-fast)
 DEMO_GAZE     := $(DEMO_DATA)/gaze/kinematic
 DEMO_ATTENTION ?= readout
 DEMO_RUNS     ?= runs/demo$(if $(filter self,$(DEMO_ATTENTION)),-self)
-DEMO_FIT      := --config configs/demo.json --attention $(DEMO_ATTENTION)
+DEMO_FIT_ARGS ?=
+DEMO_FIT      := --config configs/demo.json --attention $(DEMO_ATTENTION) $(DEMO_FIT_ARGS)
 DEMO_INDEPENDENT := --independent $(DEMO_DATA)/gaze/saliency --independent $(DEMO_DATA)/gaze/center
 DEMO_SUITE    ?= robosuite:pick:red,pick:green
 GT            := HF_HUB_OFFLINE=1 $(BIN)/gaze-train
@@ -163,7 +165,8 @@ eval: install  ## evaluate RUN in SUITE (EVAL_ARGS, e.g. --episodes-per-task 50 
 	$(GT) eval $(RUN) --suite $(SUITE) $(EVAL_ARGS)
 
 $(DEMO_DATA):
-	$(GT) sim record --task $(DEMO_TASK) --episodes $(DEMO_EPISODES) --size $(DEMO_SIZE) --out $@
+	$(GT) sim record --task $(DEMO_TASK) --episodes $(DEMO_EPISODES) --size $(DEMO_SIZE) \
+	  --render-quality $(DEMO_RENDER) --out $@
 
 # DEMO_ATTENTION=self trains the paper's form (the final block's own language->view attention) into
 # runs/demo-self; `make demo-both` runs both forms. Overlap is also measured against saliency and
