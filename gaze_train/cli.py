@@ -297,7 +297,12 @@ def report(
     runs: Annotated[list[Path], typer.Argument(help="Run directories to compare.")],
     out: Annotated[Path, typer.Option(help="Folder for report.md and its PNG plots.")] = Path("report"),
 ) -> None:
-    """Markdown + PNG comparison of runs: learning curves, success per task, attention-gaze overlap."""
+    """Markdown + PNG comparison of runs: learning curves, success per task, attention-gaze overlap.
+
+    Runs evaluated on the same episodes are paired episode by episode (2x2 table, exact McNemar p, the
+    difference with a 95 % interval); runs of one recipe trained with different --seed are also pooled
+    into one arm, seed paired with seed.
+    """
     from gaze_train.errors import ConfigError
     from gaze_train.report import write_report
 
