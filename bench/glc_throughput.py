@@ -11,6 +11,8 @@ repeats with the range. Sections:
 
 - network: the GLC network as it was at commit b8d8fd8 (tests/support/glc_reference.py) and today's,
   CPU fp32 under `torch.inference_mode`: max |difference| of the logits and the speed ratio per batch.
+  `whole` is today's network without its CPU micro-batching (`GLC.cpu_micro_batch`), the batch in one
+  pass, timed at batches above the micro-batch.
   `--official DIR` adds the official code (a checkout of github.com/BolinLai/GLC whose dependencies
   import: fvcore, iopath, simplejson, ipdb, fairscale), built with its own `build_model` from its
   `configs/Ego4d/MVIT_B_16x4_CONV.yaml` and loaded strictly with the same weights. `--compile` adds
@@ -99,18 +101,34 @@ def official_glc(repo: Path, model: GLC) -> Net:
     return lambda x: official([x])
 
 
+def whole_batch(model: GLC) -> Net:
+    """Today's network without its CPU micro-batching: the batch in one pass."""
+
+    def run(x: torch.Tensor) -> torch.Tensor:
+        micro, model.cpu_micro_batch = model.cpu_micro_batch, x.shape[0]
+        try:
+            return model(x)
+        finally:
+            model.cpu_micro_batch = micro
+
+    return run
+
+
 def network(args: argparse.Namespace, model: GLC) -> None:
-    arms: dict[str, Net] = {"b8d8fd8": reference_glc(model), "today": model}
+    arms: dict[str, Net] = {"b8d8fd8": reference_glc(model), "today": model, "whole": whole_batch(model)}
     if args.official:
         arms["official"] = official_glc(Path(args.official), model)
     if args.compile:  # compiled during its untimed warm-up call, per batch shape
         arms["compiled"] = torch.compile(model)
+    print(f"today's network runs CPU batches in micro-batches of {model.cpu_micro_batch} clip(s); "
+          "'whole' is the same network with the batch in one pass")  # fmt: skip
     for batch in args.batch_list:
         x = torch.randn(batch, 3, 8, 256, 256, generator=torch.Generator().manual_seed(batch))
         start = time.perf_counter()
+        timed = {name: net for name, net in arms.items() if name != "whole" or batch > model.cpu_micro_batch}
         with torch.inference_mode():
             logits, times = interleaved(
-                {name: lambda net=net, x=x: net(x) for name, net in arms.items()}, args.repeats
+                {name: lambda net=net, x=x: net(x) for name, net in timed.items()}, args.repeats
             )
         warm = time.perf_counter() - start - sum(sum(t) for t in times.values())
         print(

@@ -140,6 +140,19 @@ def test_network_equals_the_b8d8fd8_network_in_inference_and_training():
     assert all((grads[k].grad - p.grad).abs().max() <= 1e-4 * scale for k, p in reference.named_parameters())
 
 
+def test_cpu_micro_batches_give_the_whole_batch_output():
+    """The CPU runs a batch in micro-batches of clips (GLC.cpu_micro_batch); the logits must not change."""
+    model = filled_glc(GLCConfig.small()).eval()
+    x = torch.randn(3, 3, 8, 64, 64, generator=torch.Generator().manual_seed(5))
+    with torch.inference_mode():
+        outputs = {}
+        for micro in (1, 2, 3):
+            model.cpu_micro_batch = micro
+            outputs[micro] = model(x)
+    assert all((outputs[m] - outputs[3]).abs().max() <= 1e-5 for m in (1, 2))
+    assert outputs[3].shape == (3, 1, 8, 16, 16)
+
+
 def precision_maps(model: GLC, x: torch.Tensor, precision: GLCPrecision) -> torch.Tensor:
     with torch.inference_mode(), autocast(x.device, precision):
         return heatmaps_from_logits(for_precision(model, precision)(x)).flatten(2)
