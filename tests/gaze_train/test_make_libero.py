@@ -33,6 +33,18 @@ def test_libero_gpu_is_make_libero_with_the_gpu_profile():
     assert "libero LIBERO_PROFILE=gpu" in dry.stdout
 
 
+def test_the_cpu_protocol_trains_every_arm_per_seed_and_reports_them_together(tmp_path):
+    dry = make("libero-cpu", dry=True)
+    assert dry.returncode == 0, dry.stderr
+    assert 'LIBERO_K=5 LIBERO_N=10 LIBERO_SEEDS="0 1"' in dry.stdout.replace("\\\n", "")
+    dry = make("libero", "LIBERO_SEEDS=0 1", f"LIBERO_DATA={tmp_path}/data", dry=True)
+    assert dry.returncode == 0, dry.stderr
+    assert "for seed in 0 1; do s=-s$seed;" in dry.stdout and "--seed $seed" in dry.stdout
+    arms = [f"runs/libero/{arm}-s{seed}" for seed in (0, 1) for arm in ("baseline", "gaze", "uniform")]
+    (report,) = [line for line in dry.stdout.splitlines() if " report " in line]
+    assert report.split(" report ")[1].startswith(" ".join(arms))
+
+
 def test_the_gpu_profile_records_trains_and_evaluates_at_gpu_size(tmp_path):
     dry = make("libero", "LIBERO_PROFILE=gpu", f"LIBERO_DATA={tmp_path}/data", dry=True)
     assert dry.returncode == 0, dry.stderr
