@@ -290,7 +290,10 @@ def main() -> None:
     parser.add_argument("--episodes", default="2", help="annotate: the episodes to annotate")
     parser.add_argument("--annotate-batch", type=int, default=4)
     parser.add_argument(
-        "--model-batches", type=int, default=1, help="annotate: batches timed for the model alone"
+        "--model-batches",
+        type=int,
+        default=3,
+        help="annotate: batches timed for the model alone, before and after (one batch moved by 20 %%)",
     )
     parser.add_argument("--cuda-batches", default="1,8,32")
     args = parser.parse_args()
