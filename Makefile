@@ -196,7 +196,7 @@ $(LIBERO_DATA):
 	$(GT) sim record --task $(LIBERO_TASKS) --episodes $(LIBERO_K) --size $(LIBERO_SIZE) \
 	  --max-steps $(LIBERO_MAX_STEPS) --render-quality $(LIBERO_RENDER) --workers $(LIBERO_WORKERS) --out $@
 
-libero: install $(LIBERO_DATA)  ## LIBERO-Spatial end to end: record, gaze, 3 trainings, overlap, benchmark eval, report (LIBERO_K LIBERO_N LIBERO_STEPS LIBERO_SIZE LIBERO_TASKS POLICY)
+libero: install $(LIBERO_DATA)  ## LIBERO-Spatial end to end: record, gaze, 3 trainings, overlap, benchmark eval, report (LIBERO_K LIBERO_N LIBERO_STEPS LIBERO_SIZE LIBERO_TASKS LIBERO_SEEDS POLICY)
 	@test -d $(LIBERO_GAZE) || HF_HUB_OFFLINE=1 $(BIN)/gaze-prep annotate $(LIBERO_DATA) --source kinematic \
 	  -o objects=observation.object_pos --patch-grid $(LIBERO_GRID) --geometry $(LIBERO_GEOMETRY) \
 	  --workers $(LIBERO_WORKERS) --output $(LIBERO_GAZE)
