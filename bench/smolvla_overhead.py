@@ -33,7 +33,10 @@ def main() -> None:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--bf16", action="store_true")
     ap.add_argument("--num-vlm-layers", type=int, default=16)
+    ap.add_argument("--flush-denormal", action="store_true", help="torch.set_flush_denormal(True) first")
     args = ap.parse_args()
+    if args.flush_denormal:
+        torch.set_flush_denormal(True)
 
     from lerobot.configs.types import FeatureType, PolicyFeature
     from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
@@ -73,7 +76,12 @@ def main() -> None:
     opt = torch.optim.AdamW([p for p in policy.parameters() if p.requires_grad], lr=1e-5)
     cuda = args.device.startswith("cuda")
 
-    def step(lam: float) -> tuple[float, int]:
+    def phase(marks: list[float]) -> None:
+        if cuda:
+            torch.cuda.synchronize()
+        marks.append(time.perf_counter())
+
+    def step(lam: float) -> tuple[list[float], int]:
         saved = [0]
 
         def pack(t):
@@ -83,7 +91,7 @@ def main() -> None:
         if cuda:
             torch.cuda.synchronize()
             torch.cuda.reset_peak_memory_stats()
-        t0 = time.perf_counter()
+        marks = [time.perf_counter()]
         with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
             if lam > 0:
                 with adapter.capturing(batch):
@@ -92,28 +100,39 @@ def main() -> None:
             else:
                 adapter.capture.close()
                 loss, _ = policy.forward(batch)
+        phase(marks)
         opt.zero_grad(set_to_none=True)
         loss.backward()
+        phase(marks)
         opt.step()
-        if cuda:
-            torch.cuda.synchronize()
+        phase(marks)
         memory = torch.cuda.max_memory_allocated() if cuda else saved[0]
-        return time.perf_counter() - t0, memory
+        return [b - a for a, b in zip(marks, marks[1:])], memory  # forward, backward, optimizer
 
     for _ in range(2):
         step(0.0), step(0.1)
-    times: dict[float, list[float]] = {0.0: [], 0.1: []}
+    times: dict[float, list[list[float]]] = {0.0: [], 0.1: []}
     memory: dict[float, int] = {0.0: 0, 0.1: 0}
     for k in range(args.steps):
         for lam in (0.0, 0.1) if k % 2 == 0 else (0.1, 0.0):  # neither arm always runs first
             dt, mem = step(lam)
             times[lam].append(dt)
             memory[lam] = max(memory[lam], mem)
-    base, gz = statistics.median(times[0.0]), statistics.median(times[0.1])
+    def median(lam: float, part: int | None = None) -> float:
+        return statistics.median(sum(t) if part is None else t[part] for t in times[lam])
+
+    base, gz = median(0.0), median(0.1)
     kind = "peak CUDA memory" if cuda else "autograd-saved bytes"
     params = sum(p.numel() for p in policy.parameters())
     print(f"SmolVLA {params / 1e6:.1f} M parameters, batch {b}, 2 cameras, layer {args.layer}, {args.device}")
+    # each round runs both arms back to back, so a round's ratio sees the same machine state twice
+    rounds = sorted(sum(g) / sum(a) for a, g in zip(times[0.0], times[0.1]))
     print(f"step lambda=0: {base * 1e3:.1f} ms   lambda=0.1: {gz * 1e3:.1f} ms   ratio {gz / base:.3f}")
+    print(f"  per round (both arms back to back): median ratio {statistics.median(rounds):.3f}, "
+          f"range {rounds[0]:.3f}-{rounds[-1]:.3f} over {len(rounds)} rounds")
+    for part, name in enumerate(["forward", "backward", "optimizer"]):
+        a, g = median(0.0, part), median(0.1, part)
+        print(f"  {name:9s} lambda=0: {a * 1e3:8.1f} ms   lambda=0.1: {g * 1e3:8.1f} ms   ratio {g / a:.3f}")
     print(f"{kind}: lambda=0 {memory[0.0] / 2**20:.1f} MiB   lambda=0.1 {memory[0.1] / 2**20:.1f} MiB   "
           f"ratio {memory[0.1] / max(memory[0.0], 1):.3f}")  # fmt: skip
 
