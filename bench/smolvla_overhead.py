@@ -14,6 +14,7 @@ per step (activation memory, the part the KL can add to).
 from __future__ import annotations
 
 import argparse
+import itertools
 import statistics
 import tempfile
 import time
@@ -107,7 +108,7 @@ def main() -> None:
         opt.step()
         phase(marks)
         memory = torch.cuda.max_memory_allocated() if cuda else saved[0]
-        return [b - a for a, b in zip(marks, marks[1:])], memory  # forward, backward, optimizer
+        return [b - a for a, b in itertools.pairwise(marks)], memory  # forward, backward, optimizer
 
     for _ in range(2):
         step(0.0), step(0.1)
@@ -118,6 +119,7 @@ def main() -> None:
             dt, mem = step(lam)
             times[lam].append(dt)
             memory[lam] = max(memory[lam], mem)
+
     def median(lam: float, part: int | None = None) -> float:
         return statistics.median(sum(t) if part is None else t[part] for t in times[lam])
 
@@ -126,10 +128,12 @@ def main() -> None:
     params = sum(p.numel() for p in policy.parameters())
     print(f"SmolVLA {params / 1e6:.1f} M parameters, batch {b}, 2 cameras, layer {args.layer}, {args.device}")
     # each round runs both arms back to back, so a round's ratio sees the same machine state twice
-    rounds = sorted(sum(g) / sum(a) for a, g in zip(times[0.0], times[0.1]))
+    rounds = sorted(sum(g) / sum(a) for a, g in zip(times[0.0], times[0.1], strict=True))
     print(f"step lambda=0: {base * 1e3:.1f} ms   lambda=0.1: {gz * 1e3:.1f} ms   ratio {gz / base:.3f}")
-    print(f"  per round (both arms back to back): median ratio {statistics.median(rounds):.3f}, "
-          f"range {rounds[0]:.3f}-{rounds[-1]:.3f} over {len(rounds)} rounds")
+    print(
+        f"  per round (both arms back to back): median ratio {statistics.median(rounds):.3f}, "
+        f"range {rounds[0]:.3f}-{rounds[-1]:.3f} over {len(rounds)} rounds"
+    )
     for part, name in enumerate(["forward", "backward", "optimizer"]):
         a, g = median(0.0, part), median(0.1, part)
         print(f"  {name:9s} lambda=0: {a * 1e3:8.1f} ms   lambda=0.1: {g * 1e3:8.1f} ms   ratio {g / a:.3f}")
