@@ -62,7 +62,8 @@ gpu           := $(filter gpu,$(LIBERO_PROFILE))
 LIBERO_K      ?= $(if $(gpu),20,2)
 LIBERO_N      ?= $(if $(gpu),10,1)
 LIBERO_SIZE   ?= $(if $(gpu),128,64)
-LIBERO_GRID   ?= $(if $(or $(gpu),$(filter pi0 pi05,$(POLICY))),16,8)
+# a lerobot VLA's grid is its own (SmolVLA 8 x 8, Pi0 16 x 16); the lean policy's grows on a GPU
+LIBERO_GRID   ?= $(if $(filter smolvla,$(POLICY)),8,$(if $(or $(gpu),$(filter pi0 pi05,$(POLICY))),16,8))
 LIBERO_GEOMETRY := $(or $(if $(filter smolvla,$(POLICY)),pad-bottomright),$(if $(filter pi0 pi05,$(POLICY)),pad-center),stretch)
 LIBERO_STEPS  ?= $(if $(gpu),5000,300)
 LIBERO_CONFIG ?= configs/libero$(if $(gpu),-gpu).json
@@ -115,7 +116,7 @@ install: system-deps  ## .venv with Python 3.12 and an editable install (EXTRAS=
 	@# stock lerobot's LIBERO env reads the assets from hf-libero's package and ~/.libero/config.yaml
 	$(if $(findstring libero,$(EXTRAS)),$(BIN)/python -m gaze_train.sim.libero_setup)
 
-test: install  ## run the test suite (495 tests, 14 min here on 2 cores), then the Ray and Slurm cluster tests (2 tests, under 2 min)
+test: install  ## run the test suite (496 tests, 14 min here on 2 cores), then the Ray and Slurm cluster tests (2 tests, under 2 min)
 	HF_HUB_OFFLINE=1 $(BIN)/python -m pytest -n 2 -q --durations=15 -m "not cluster and not fullsize and not e2e" tests
 	$(MAKE) --no-print-directory test-cluster
 
@@ -125,7 +126,7 @@ test-e2e: install  ## 5 end-to-end proofs, 9 min here (make libero-gpu at a CPU 
 test-quick: install  ## while developing: everything but the slow (subprocess, simulator) and cluster tests (~4 min)
 	HF_HUB_OFFLINE=1 $(BIN)/python -m pytest -n 2 -q -m "not slow and not cluster and not e2e and not fullsize" tests
 
-test-fullsize: install  ## SmolVLA at its full published size on CPU (450 M parameters, 10 GB; minutes per step on 2 cores)
+test-fullsize: install  ## SmolVLA at its full published size on CPU (450 M parameters, 10 GB; 7-11 s a step on 2 quiet cores, 5 tests of minutes each)
 	HF_HUB_OFFLINE=1 $(BIN)/python -m pytest -q --durations=5 -m fullsize tests
 
 test-cluster: install  ## only the tests that start a real local Ray cluster and a single-node Slurm
@@ -171,7 +172,7 @@ $(DEMO_DATA):
 # DEMO_ATTENTION=self trains the paper's form (the final block's own language->view attention) into
 # runs/demo-self; `make demo-both` runs both forms. Overlap is also measured against saliency and
 # center sidecars: gaze the runs were not trained on.
-demo: install $(DEMO_DATA)  ## record, annotate, train (lambda 0 / 0.1 / uniform), overlap, evaluate, report (~20 min on 2 cores)
+demo: install $(DEMO_DATA)  ## record, annotate, train (lambda 0 / 0.1 / uniform), overlap, evaluate, report (~17 min on 2 cores)
 	HF_HUB_OFFLINE=1 $(BIN)/gaze-prep annotate $(DEMO_DATA) --source kinematic \
 	  -o objects=observation.object_pos --patch-grid $(DEMO_GRID) --workers $(WORKERS)
 	for source in saliency center; do HF_HUB_OFFLINE=1 $(BIN)/gaze-prep annotate $(DEMO_DATA) --source $$source \

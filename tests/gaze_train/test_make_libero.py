@@ -61,6 +61,20 @@ def test_the_gpu_profile_records_trains_and_evaluates_at_gpu_size(tmp_path):
     assert (ROOT / "configs" / "libero-gpu.json").is_file()
 
 
+def test_a_lerobot_vla_keeps_its_own_grid_under_the_gpu_profile(tmp_path):
+    """SmolVLA's grid is 8 x 8 at any size (a 16 x 16 sidecar would be refused by its fit); Pi0's 16 x 16."""
+    for policy, grid, geometry in (("smolvla", 8, "pad-bottomright"), ("pi0", 16, "pad-center")):
+        dry = make(
+            "libero", "LIBERO_PROFILE=gpu", f"POLICY={policy}", f"LIBERO_DATA={tmp_path}/data", dry=True
+        )
+        assert dry.returncode == 0, dry.stderr
+        lines = dry.stdout.replace("\\\n", " ").splitlines()  # the recipe's continued lines joined
+        (annotate,) = [line for line in lines if "gaze-prep annotate" in line]
+        assert f"--patch-grid {grid} --geometry {geometry}" in annotate
+        fits = dry.stdout.split("gaze-train fit ")[1:]  # the three arms share one shell loop
+        assert len(fits) == 3 and all(f"--grid {grid} " in f and f"--policy {policy} " in f for f in fits)
+
+
 @needs_gl
 @pytest.mark.slow
 @pytest.mark.e2e
