@@ -32,7 +32,9 @@ DEMO_EPISODES ?= 30
 DEMO_SIZE     ?= 64
 DEMO_GRID     ?= 8
 DEMO_EVAL     ?= 5
-DEMO_RENDER   ?= full
+# fast rendering (no multisampling or reflections) kept make demo's result and records 2.7x faster;
+# DEMO_RENDER=full records and evaluates with the scene's own rendering (demo_data/sim-pick)
+DEMO_RENDER   ?= fast
 DEMO_DATA     := demo_data/sim-$(DEMO_TASK)$(if $(filter fast,$(DEMO_RENDER)),-fast)
 DEMO_GAZE     := $(DEMO_DATA)/gaze/kinematic
 DEMO_ATTENTION ?= readout
@@ -172,7 +174,7 @@ $(DEMO_DATA):
 # DEMO_ATTENTION=self trains the paper's form (the final block's own language->view attention) into
 # runs/demo-self; `make demo-both` runs both forms. Overlap is also measured against saliency and
 # center sidecars: gaze the runs were not trained on.
-demo: install $(DEMO_DATA)  ## record, annotate, train (lambda 0 / 0.1 / uniform), overlap, evaluate, report (~17 min on 2 cores)
+demo: install $(DEMO_DATA)  ## record, annotate, train (lambda 0 / 0.1 / uniform), overlap, evaluate, report (~15 min on 2 cores)
 	HF_HUB_OFFLINE=1 $(BIN)/gaze-prep annotate $(DEMO_DATA) --source kinematic \
 	  -o objects=observation.object_pos --patch-grid $(DEMO_GRID) --workers $(WORKERS)
 	for source in saliency center; do HF_HUB_OFFLINE=1 $(BIN)/gaze-prep annotate $(DEMO_DATA) --source $$source \

@@ -1,6 +1,6 @@
 """What the gaze prior costs the trainer, as ratios measured in one run on one machine.
 
-    python bench/train_overhead.py [--dataset demo_data/sim-pick] [--gaze DATASET/gaze/kinematic]
+    python bench/train_overhead.py [--dataset demo_data/sim-pick-fast] [--gaze DATASET/gaze/kinematic]
 
 1. step time with lambda > 0 / step time of a run with `--gaze none` (same batches without their gaze
    rows, same policy: no KL, no top-k, no gaze work at all; target <= 1.05);
@@ -53,7 +53,7 @@ def glc_gaze(glc: GLC, clips: torch.Tensor, grid: int) -> torch.Tensor:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--dataset", default="demo_data/sim-pick")
+    ap.add_argument("--dataset", default="demo_data/sim-pick-fast")
     ap.add_argument("--gaze", default=None, help="sidecar [default: DATASET/gaze/kinematic]")
     ap.add_argument("--batch-size", type=int, default=16)
     ap.add_argument("--steps", type=int, default=6, help="timed steps per block")
