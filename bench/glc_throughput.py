@@ -290,7 +290,7 @@ def main() -> None:
     parser.add_argument(
         "--episodes",
         default="0,1,2,3,4",
-        help="annotate: the episodes to annotate (default: all 5 of the shared dataset, 12 min on 2 cores; "
+        help="annotate: the episodes to annotate (default: all 5 of the shared dataset, 14 min on 2 cores; "
         "on one or two the fixed process start weighs on the ratio)",
     )
     parser.add_argument("--annotate-batch", type=int, default=4)
