@@ -65,7 +65,7 @@ LIBERO_K      ?= $(if $(gpu),20,2)
 LIBERO_N      ?= $(if $(gpu),10,1)
 LIBERO_SIZE   ?= $(if $(gpu),128,64)
 # a lerobot VLA's grid is its own (SmolVLA 8 x 8, Pi0 16 x 16); the lean policy's grows on a GPU
-LIBERO_GRID   ?= $(if $(filter smolvla,$(POLICY)),8,$(if $(or $(gpu),$(filter pi0 pi05,$(POLICY))),16,8))
+LIBERO_GRID   ?= $(or $(if $(filter smolvla,$(POLICY)),8),$(if $(filter pi0 pi05,$(POLICY)),16),$(if $(gpu),16,8))
 LIBERO_GEOMETRY := $(or $(if $(filter smolvla,$(POLICY)),pad-bottomright),$(if $(filter pi0 pi05,$(POLICY)),pad-center),stretch)
 LIBERO_STEPS  ?= $(if $(gpu),5000,300)
 LIBERO_CONFIG ?= configs/libero$(if $(gpu),-gpu).json
