@@ -8,7 +8,7 @@ BIN     := $(VENV)/bin
 PYTHON312 ?= $(shell for p in python3.12 "$$(pyenv root 2>/dev/null)/versions/3.12.1/bin/python3.12" \
 	$$(ls -d "$$(pyenv root 2>/dev/null)"/versions/3.12*/bin/python3.12 2>/dev/null); do \
 	"$$p" -c 'import sys; assert sys.version_info[:2] == (3, 12)' 2>/dev/null && { command -v "$$p" || echo "$$p"; } && break; done)
-EXTRAS  ?= dev,libero,minilm,ray
+EXTRAS  ?= dev,libero,minilm,ray,collect,view
 export UV_PYTHON_DOWNLOADS := never
 
 # make prep knobs
@@ -43,6 +43,11 @@ DEMO_FIT_ARGS ?=
 DEMO_FIT      := --config configs/demo.json --attention $(DEMO_ATTENTION) $(DEMO_FIT_ARGS)
 DEMO_INDEPENDENT := --independent $(DEMO_DATA)/gaze/saliency --independent $(DEMO_DATA)/gaze/center
 DEMO_SUITE    ?= robosuite:pick:red,pick:green
+# make demo-seeds: make demo's three recipes trained with each of DEMO_SEEDS on the same recording and
+# split, every run evaluated on the same 10 episodes, then the report's seed-level analysis (the training
+# seed is the replicate of a recipe). An arm whose evaluation is written is kept: a killed run resumes.
+DEMO_SEEDS    ?= 0 1 2 3 4 5 6 7
+DEMO_SEED_RUNS ?= runs/demo-seeds
 GT            := HF_HUB_OFFLINE=1 $(BIN)/gaze-train
 comma         := ,
 
@@ -85,20 +90,23 @@ LIBERO_ARMS   := $(foreach s,$(LIBERO_SEEDS),$(addsuffix $(if $(word 2,$(LIBERO_
 LIBERO_FIT    = $(GT) fit $(LIBERO_DATA) --config $(LIBERO_CONFIG) --steps $(LIBERO_STEPS) --grid $(LIBERO_GRID) \
 	--seed $$seed --overwrite $(if $(filter-out lean,$(POLICY)),--policy $(POLICY)) $(if $(VLM),--vlm $(VLM)) $(LIBERO_FIT_ARGS)
 
-.PHONY: help install system-deps test test-e2e test-quick test-fullsize test-cluster lint bench prep fit eval demo-data demo demo-both libero libero-cpu libero-gpu
+.PHONY: help install system-deps test test-e2e test-quick test-fullsize test-cluster lint bench prep fit eval demo-data demo demo-seeds demo-both libero libero-cpu libero-gpu
 
 help:  ## list targets
 	@grep -E '^[a-z0-9-]+:.*##' $(MAKEFILE_LIST) | sed 's/:.*## /\t/' | column -t -s $$'\t'
 
-system-deps:  ## FFmpeg shared libraries for torchcodec; Slurm + munge for the Slurm test (Debian, root only)
+system-deps:  ## FFmpeg shared libraries for torchcodec; Slurm + munge for the Slurm test; Chromium + chromedriver for the collect page's browser test (Debian, root only)
 	@if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
 	  dpkg -s libavformat59 >/dev/null 2>&1 || { apt-get update -qq && apt-get install -y -qq --no-install-recommends \
 	    libavcodec59 libavformat59 libavutil57 libswscale6 libswresample4 libavdevice59 libavfilter8 \
 	    libegl1 libegl-mesa0 libgl1-mesa-dri >/dev/null; }; \
 	  dpkg -s slurm-wlm munge >/dev/null 2>&1 || { apt-get update -qq && DEBIAN_FRONTEND=noninteractive \
 	    apt-get install -y -qq --no-install-recommends slurm-wlm munge >/dev/null; }; \
+	  dpkg -s chromium chromium-driver >/dev/null 2>&1 || { apt-get update -qq && DEBIAN_FRONTEND=noninteractive \
+	    apt-get install -y -qq --no-install-recommends chromium chromium-driver fonts-dejavu-core >/dev/null; }; \
 	else echo "system-deps: not root on Debian; install FFmpeg shared libraries yourself for torchcodec" \
-	  "(and slurm-wlm + munge for the Slurm test, which skips without them)"; fi
+	  "(and slurm-wlm + munge for the Slurm test, chromium + chromium-driver for the collect browser test;" \
+	  "those tests skip without them)"; fi
 
 install: system-deps  ## .venv with Python 3.12 and an editable install (EXTRAS=dev for no simulation)
 	@test -n "$(PYTHON312)" || { echo "error: no Python 3.12 found; set PYTHON312=/path/to/python3.12"; exit 1; }
@@ -190,6 +198,19 @@ demo: install $(DEMO_DATA)  ## record, annotate, train (lambda 0 / 0.1 / uniform
 	  $(GT) eval $(DEMO_RUNS)/$$run --suite $(DEMO_SUITE) --episodes-per-task $(DEMO_EVAL) --max-steps 150 \
 	    --workers $(WORKERS) --video-dir $(DEMO_RUNS)/$$run/videos || exit 1; done
 	$(GT) report $(DEMO_RUNS)/baseline $(DEMO_RUNS)/gaze $(DEMO_RUNS)/uniform --out $(DEMO_RUNS)/report
+
+demo-seeds: install $(DEMO_DATA)  ## make demo's 3 recipes x DEMO_SEEDS training seeds (8: ~110 min on 2 cores), seed-level report
+	HF_HUB_OFFLINE=1 $(BIN)/gaze-prep annotate $(DEMO_DATA) --source kinematic \
+	  -o objects=observation.object_pos --patch-grid $(DEMO_GRID) --workers $(WORKERS)
+	for seed in $(DEMO_SEEDS); do for arm in baseline gaze uniform; do run=$(DEMO_SEED_RUNS)/$$arm-s$$seed; \
+	  ls $$run/eval/eval-*.json >/dev/null 2>&1 && continue; \
+	  case $$arm in baseline) g="--gaze $(DEMO_GAZE) --lambda 0";; gaze) g="--gaze $(DEMO_GAZE) --lambda 0.1";; \
+	    uniform) g="--gaze uniform --lambda 0.1";; esac; \
+	  $(GT) fit $(DEMO_DATA) $(DEMO_FIT) $$g --seed $$seed --output $$run --overwrite && \
+	  $(GT) eval $$run --suite $(DEMO_SUITE) --episodes-per-task $(DEMO_EVAL) --max-steps 150 \
+	    --workers $(WORKERS) || exit 1; done; done
+	$(GT) report $(foreach s,$(DEMO_SEEDS),$(addprefix $(DEMO_SEED_RUNS)/,$(addsuffix -s$(s),baseline gaze uniform))) \
+	  --out $(DEMO_SEED_RUNS)/report
 
 demo-both: install $(DEMO_DATA)  ## make demo with the readout attention (runs/demo), then with self attention (runs/demo-self)
 	$(MAKE) demo DEMO_ATTENTION=readout

@@ -249,6 +249,9 @@ class FitConfig:
     """One training run of `gaze-train fit`."""
 
     dataset: str = ""
+    # Dataset feature -> the name gaze-train reads it by (lerobot's --rename_map), for datasets whose
+    # state and action are not called "observation.state" and "action", e.g. {"state": "observation.state"}.
+    rename_map: dict[str, str] = field(default_factory=dict)
     # None, uniform or a gaze-prep sidecar (GazeSpec; JSON: "none", "uniform" or the sidecar's path).
     # With a sidecar and lambda 0 the KL and overlap are still logged.
     gaze: GazeSpec = NO_GAZE
@@ -280,10 +283,15 @@ class FitConfig:
     # already taken never changes (gaze_train/resume.py).
     schedule_steps: int = 0
     grad_clip: float = 1.0
-    seed: int = field(default=0, metadata=flag("Seed of weights, batches and the episode split."))
+    seed: int = field(default=0, metadata=flag("Seed of the weights and the batch order."))
     # 0 reads in the training process
     num_workers: int = field(default=0, metadata=flag("DataLoader worker processes, spawned.", "--workers"))
     val_episodes: int = -1  # held-out episodes; -1 = about 10 % (at least 1 when there are 2+)
+    # The held-out split has its own seed, so that training seeds and arms train on the same episodes
+    # (data.split_episodes; before, the split followed --seed, and such runs keep their saved lists).
+    split_seed: int = field(
+        default=0, metadata=flag("Seed of the task-stratified held-out split, the same for every --seed.")
+    )
     train_episodes_list: list[int] = field(default_factory=list)  # resolved at start
     val_episodes_list: list[int] = field(default_factory=list)
     overlap_k: int = GAZE_DEFAULT.overlap_k  # k of the logged top-k attention-gaze overlap
@@ -341,6 +349,7 @@ class FitConfig:
         _choose_all(self, _FIT_CHOICES, "")
         self.gaze = GazeSpec.parse(self.gaze)  # a field set after construction
         _check_ranges(self, _FIT_RANGES, "")
+        check_rename_map(self.rename_map)
         if self.foveate and self.gaze.is_none:
             raise ConfigError("--foveate needs gaze to foveate around: pass --gaze SIDECAR")
         if self.foveate and self.gaze.is_uniform:
@@ -380,6 +389,32 @@ class FitConfig:
         except json.JSONDecodeError as exc:
             raise ConfigError(f"{path}: invalid JSON ({exc})")
         return cls.from_dict(data, str(path))
+
+
+# The features gaze-train reads state and action by; `--rename-map` maps a dataset's own names to them.
+STATE_KEY, ACTION_KEY = "observation.state", "action"
+
+
+def check_rename_map(rename_map: object) -> None:
+    """`--rename-map`: dataset feature -> "observation.state" or "action", each target at most once."""
+    example = '\'{"state": "observation.state", "actions": "action"}\''
+    if not isinstance(rename_map, dict) or not all(
+        isinstance(k, str) and isinstance(v, str) for k, v in rename_map.items()
+    ):
+        raise ConfigError(
+            f"--rename-map {json.dumps(rename_map, default=str)}: expected a JSON object of dataset feature -> "
+            f"{STATE_KEY} or {ACTION_KEY}, e.g. {example}"
+        )
+    for key, target in rename_map.items():
+        if target not in (STATE_KEY, ACTION_KEY):
+            raise ConfigError(
+                f"--rename-map: {key!r} -> {target!r}: only {STATE_KEY} and {ACTION_KEY} can be renamed "
+                f"(cameras keep the dataset's keys), e.g. {example}"
+            )
+    targets = list(rename_map.values())
+    twice = sorted({t for t in targets if targets.count(t) > 1})
+    if twice:
+        raise ConfigError(f"--rename-map: two dataset features renamed to {twice[0]}; name one")
 
 
 _POLICY_CHOICES: dict[str, type[StrEnum]] = {
@@ -444,6 +479,7 @@ _FIT_RANGES: dict[str, Range] = {
     "seed": _int(0),
     "num_workers": _int(0),
     "val_episodes": _int(-1),
+    "split_seed": _int(0),
     "overlap_k": _int(1),
     "log_every": _int(1),
     "eval_every": _int(1),

@@ -78,14 +78,45 @@ def read_dataset(root: str | Path) -> DatasetInfo:
     )
 
 
-def split_episodes(episodes: list[int], n_val: int, seed: int) -> tuple[list[int], list[int]]:
-    """(train, held-out) episodes; n_val < 0 holds out about 10 % (at least 1 of 2+ episodes)."""
+def split_episodes(
+    episodes: list[int], n_val: int, seed: int, tasks: dict[int, tuple[str, ...]] | None = None
+) -> tuple[list[int], list[int]]:
+    """(train, held-out) episodes, stratified by task; n_val < 0 holds out about 10 % (at least 1 of 2+).
+
+    `seed` is the split's own seed (`--split-seed`), not the training seed: every training seed and every
+    arm of a comparison then trains on the same demonstrations, so the seed-to-seed spread of a recipe is
+    the training's alone. The held-out count is shared out over the tasks (`tasks`: episode -> its
+    instructions) in proportion to their sizes, the remainders by the seed, and a task never gives up its
+    last demonstration.
+    """
     if n_val < 0:
         n_val = max(1, round(0.1 * len(episodes))) if len(episodes) >= 2 else 0
     if n_val >= len(episodes):
         raise ConfigError(f"cannot hold out {n_val} of {len(episodes)} episodes and still train")
-    order = np.random.default_rng(seed).permutation(len(episodes))
-    val = sorted(episodes[i] for i in order[:n_val])
+    rng = np.random.default_rng(seed)
+    strata: dict[tuple[str, ...], list[int]] = {}
+    for e in episodes:
+        strata.setdefault((tasks or {}).get(e, ()), []).append(e)
+    groups = list(strata.values())
+    room = [len(g) - 1 for g in groups]  # each task keeps at least one training demonstration
+    if n_val > sum(room):
+        raise ConfigError(
+            f"cannot hold out {n_val} of {len(episodes)} episodes and keep a training demonstration of "
+            f"each of the {len(groups)} tasks"
+        )
+    share = [n_val * len(g) / len(episodes) for g in groups]
+    counts = [min(int(x), r) for x, r in zip(share, room, strict=True)]
+    # the rest, one at a time: largest remainder first, ties in the seed's order
+    order = sorted(range(len(groups)), key=lambda i: (-(share[i] - int(share[i])), rng.random()))
+    while sum(counts) < n_val:
+        for i in order:
+            if sum(counts) < n_val and counts[i] < room[i]:
+                counts[i] += 1
+    val = sorted(
+        e
+        for group, k in zip(groups, counts, strict=True)
+        for e in (group[i] for i in rng.permutation(len(group))[:k])
+    )
     return [e for e in episodes if e not in val], val
 
 

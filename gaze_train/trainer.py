@@ -95,7 +95,10 @@ def resolve(cfg: FitConfig) -> Run:
         p.cameras = [c for c in sidecar.cameras if c in known] if sidecar else known
     if not cfg.train_episodes_list:
         cfg.train_episodes_list, cfg.val_episodes_list = split_episodes(
-            info.episodes, cfg.val_episodes, cfg.seed
+            info.episodes,
+            cfg.val_episodes,
+            cfg.split_seed,
+            {ep.index: ep.tasks for ep in info.reader.episodes},
         )
     if sidecar is not None:  # the one sidecar contract (also overlap's and the plugin's)
         episodes = [info.reader.episode(e) for e in cfg.train_episodes_list]
