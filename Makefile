@@ -21,6 +21,10 @@ PREP_ARGS ?=
 # make fit / make eval knobs
 GAZE      ?= $(DATASET)/gaze/$(SOURCE)
 FIT_ARGS  ?=
+# The built-in dataset calls its features state / actions (recorded outside lerobot's scripts); gaze-train
+# reads them as observation.state / action through --rename-map (fit's refusal names the map to pass).
+BUILTIN_RENAME := {"state": "observation.state", "actions": "action"}
+RENAME_MAP ?= $(if $(filter demo_data/lingzu,$(DATASET)),$(BUILTIN_RENAME))
 RUN       ?= runs/$(notdir $(DATASET))-$(SOURCE)
 SUITE     ?= libero_spatial
 EVAL_ARGS ?=
@@ -169,8 +173,8 @@ prep: install $(if $(filter demo_data/lingzu,$(DATASET)),demo_data/lingzu)  ## a
 	  --window $(WINDOW) --workers $(WORKERS) $(PREP_ARGS)
 	HF_HUB_OFFLINE=1 $(BIN)/gaze-prep inspect $(DATASET)/gaze/$(SOURCE)
 
-fit: install  ## train a policy on DATASET with GAZE (FIT_ARGS, e.g. --steps 20000 --batch-size 64)
-	$(GT) fit $(DATASET) --gaze $(GAZE) --output $(RUN) $(FIT_ARGS)
+fit: install  ## train a policy on DATASET with GAZE (RENAME_MAP FIT_ARGS, e.g. --steps 20000 --batch-size 64)
+	$(GT) fit $(DATASET) --gaze $(GAZE) --output $(RUN) $(if $(RENAME_MAP),--rename-map '$(RENAME_MAP)') $(FIT_ARGS)
 
 eval: install  ## evaluate RUN in SUITE (EVAL_ARGS, e.g. --episodes-per-task 50 --workers 8)
 	$(GT) eval $(RUN) --suite $(SUITE) $(EVAL_ARGS)

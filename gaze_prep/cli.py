@@ -293,6 +293,31 @@ def finetune_glc(
         typer.echo(f"nothing to do: {out} has already run {steps} steps")
 
 
+@app.command()
+@friendly
+def collect(
+    dataset: Annotated[Path, typer.Argument(help="LeRobot v3.0 dataset whose episode videos the page plays.")],
+    out: Annotated[
+        Path | None,
+        typer.Option(help="Recordings and their merged fixations.parquet (default: DATASET/gaze/collected)."),
+    ] = None,
+    episodes: Annotated[str | None, typer.Option(help="Episodes, e.g. 0:10 or 1,4,7 (default: all).")] = None,
+    cameras: Annotated[
+        str | None, typer.Option(help="Comma-separated camera keys (default: every video camera).")
+    ] = None,
+    host: Annotated[str, typer.Option(help="Address to listen on (0.0.0.0 opens it to the network).")] = "127.0.0.1",
+    port: Annotated[int, typer.Option(help="Port to listen on (0: any free one).")] = 8765,
+    transcode: Annotated[
+        bool, typer.Option(help="Re-encode videos a browser cannot play (MPEG-4 Part 2) to AV1 under --out.")
+    ] = True,
+) -> None:
+    """Serve a local page that records where people point while episodes play (a fixation table for
+    annotate --source fixations). Start it again to resume: recorded clips are kept per participant."""
+    from gaze_prep.collect.server import run
+
+    run(dataset, out, episodes, cameras.split(",") if cameras else None, host, port, transcode, typer.echo)
+
+
 def main() -> None:
     app(prog_name="gaze-prep")
 
