@@ -20,6 +20,14 @@ class GLCPrecision(StrEnum):
     int8 = "int8"  # dynamic quantisation of the linear layers; CPU only
 
 
+class GLCBatchShape(StrEnum):
+    """`annotate --source glc -o batch_shape`: how a CPU batch runs (sources/glc/batch_shape.py)."""
+
+    auto = "auto"  # timed on the job's first batches (and now and then after), the faster kept
+    micro = "micro"  # micro-batches of GLC.cpu_micro_batch clips (one)
+    whole = "whole"  # the batch in one pass
+
+
 @dataclass
 class AnnotateSettings:
     """Everything that decides what an annotation job computes.

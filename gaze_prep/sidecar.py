@@ -27,7 +27,7 @@ if TYPE_CHECKING:
 
     from gaze_prep.lerobot_io import LeRobotReader
 
-SPEC_VERSION = "1.2"
+SPEC_VERSION = "1.3"
 MANIFEST = "manifest.json"
 ZARR = "gaze.zarr"
 FRAMES = "frames.parquet"

@@ -2,7 +2,7 @@
 
 Every manifest field is set here: `job_manifest` is what a job will produce (its identity: a rerun with
 the same one resumes or finds the work done), `published_manifest` adds the outcome (`episodes` counts,
-`created`) that consolidation writes. `identity` compares the two forms, so resuming never depends on
+`created`, `runtime`) that consolidation writes. `identity` compares the two forms, so resuming never depends on
 fields that only the outcome has.
 """
 
@@ -73,7 +73,7 @@ def published_manifest(manifest: dict[str, Any], annotated: int) -> dict[str, An
 
 def identity(manifest: dict[str, Any]) -> str:
     """The job part of a job or published manifest, as a string that compares equal for the same job."""
-    job = {k: v for k, v in manifest.items() if k not in ("created", "checksums")}  # outcome fields
+    job = {k: v for k, v in manifest.items() if k not in ("created", "checksums", "runtime")}  # outcome
     job["episodes"] = {"selected": manifest["episodes"]["selected"]}
     return json.dumps(job, sort_keys=True)
 

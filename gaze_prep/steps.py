@@ -7,6 +7,10 @@ a relaunch skips it.
 
 from __future__ import annotations
 
+import json
+import os
+import socket
+import uuid
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -45,7 +49,13 @@ def failed_episodes(out: Path) -> list[Path]:
     return sorted(_error_files(out))
 
 
-_WORKER_STATE: dict[str, tuple[LeRobotReader, GazeSource]] = {}
+_WORKER_STATE: dict[str, tuple[LeRobotReader, GazeSource, Path]] = {}
+RUNTIME = "runtime"  # .work/runtime/: one record per worker process (GazeSource.runtime_record)
+
+
+def runtime_records(out: Path) -> list[dict[str, Any]]:
+    """The worker processes' run-time records of a job, for its manifest's `runtime`."""
+    return [json.loads(p.read_text()) for p in sorted((out / WORK / RUNTIME).glob("*.json"))]
 
 
 class _JobStep(PipelineStep):
@@ -83,14 +93,20 @@ class AnnotateShard(_JobStep):
         if self.job_file not in _WORKER_STATE:  # once per process: pool workers serve many tasks
             source = build_source(job.settings.source, job.settings.source_options)
             source.prepare(job.reader, job.cameras)
-            _WORKER_STATE[self.job_file] = (job.reader, source)
-        reader, source = _WORKER_STATE[self.job_file]
+            record = (
+                job.out / WORK / RUNTIME / f"{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:8]}.json"
+            )
+            _WORKER_STATE[self.job_file] = (job.reader, source, record)
+        reader, source, record = _WORKER_STATE[self.job_file]
         todo = [i for i in shard_episodes(job.todo, rank, world_size) if not staged_path(job.out, i).exists()]
         group = max(1, source.episodes_per_call)
         for g in range(0, len(todo), group):
             if not job.settings.skip_errors and any(_error_files(job.out)):  # stops at the first
                 return  # another task failed and the user asked to stop: leave the rest for a relaunch
             self._annotate_group(job, reader, source, todo[g : g + group])
+            if runtime := source.runtime_record():
+                record.parent.mkdir(exist_ok=True)
+                write_text_atomic(record, json.dumps({"host": socket.gethostname(), **runtime}) + "\n")
 
     def _annotate_group(
         self, job: JobFile, reader: LeRobotReader, source: GazeSource, indices: list[int]
@@ -199,6 +215,8 @@ def consolidate_job(job: JobFile) -> dict[str, Any]:
     )
     selected = set(job.manifest["episodes"]["selected"])
     manifest = published_manifest(job.manifest, sum(staged_path(out, i).exists() for i in selected))
+    if runtime := runtime_records(out):
+        manifest["runtime"] = runtime
     episodes = [
         {
             "index": e.index,

@@ -137,6 +137,11 @@ class GazeSource(ABC):
         """Lines about the inputs worth telling the user after `prepare` (e.g. rows dropped)."""
         return []
 
+    def runtime_record(self) -> dict[str, Any]:
+        """What this process chose while running that changes speed, not results (GLC's CPU batch
+        shape): the manifest's `runtime` lists one such record per worker process. Empty: none."""
+        return {}
+
     # How many episodes the runner hands to `predict_many` at once (a source that batches across
     # episodes raises it; results do not depend on it).
     episodes_per_call: int = 1

@@ -140,7 +140,7 @@ def test_relaid_episodes_are_refused_also_for_1_0_sidecars(tiny_dataset):
     cli("annotate", tiny_dataset, "--source", "center", "--no-progress")
     out = tiny_dataset / "gaze" / "center"
     manifest = json.loads((out / "manifest.json").read_text())
-    assert manifest["spec_version"] == "1.2" and manifest["dataset"]["episode_ranges"][1] == [12, 19]
+    assert manifest["spec_version"] == "1.3" and manifest["dataset"]["episode_ranges"][1] == [12, 19]
     # the same sidecar as a 1.0 writer made it: no ranges in the manifest or its digest
     old = {**manifest, "spec_version": "1.0", "dataset": dict(manifest["dataset"])}
     del old["dataset"]["episode_ranges"]

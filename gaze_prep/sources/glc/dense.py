@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 import queue
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import numpy as np
@@ -141,9 +141,11 @@ def dense_gaze_streams(
     batch_size: int = 4,
     temperature: float = 2.0,
     precision: GLCPrecision = GLCPrecision.fp32,
+    forward: Callable[[torch.Tensor], torch.Tensor] | None = None,
 ) -> list[np.ndarray]:
     """Dense heatmaps for several streams (episodes x cameras) at once: their clips share forward batches,
-    so short episodes and several cameras still fill a GPU batch.
+    so short episodes and several cameras still fill a GPU batch. `forward` runs the network on a batch
+    (default: `model` itself; the source passes its `BatchShapePicker`).
 
     Each stream is `(frame batches in order, frame count)`. Clips run in order of the last frame they
     need, so all streams advance together and each keeps only the frames a pending clip still needs:
@@ -182,7 +184,7 @@ def dense_gaze_streams(
             rows.append(torch.stack([frames[s][int(i)] for i in clamped], dim=1))
         x = (to_device(torch.stack(rows), device).float() - mean) / std
         with autocast(device, precision):
-            maps = heatmaps_from_logits(model(x), temperature)
+            maps = heatmaps_from_logits((forward or model)(x), temperature)
         if pending is not None:
             accumulate(pending, streams, acc, counts)
         pending = (chunk, *to_host(maps))

@@ -328,11 +328,13 @@ class PatchEmbed(nn.Module):
 class GLC(nn.Module):
     """`forward(x)` with x `(B, 3, T, S, S)` normalised frames returns logits `(B, 1, T, S/4, S/4)`.
 
-    In eval mode on the CPU a batch runs as micro-batches of `cpu_micro_batch` clips. There the speed per
-    clip falls as the batch grows (2 cores: 2.73 frames/s at batch 1, 2.25 at batch 4): a clip's
-    activations (16,384 tokens x 96 channels at the first stage) already fill the caches. Each clip is
-    computed on its own in eval mode (batch norm uses its running statistics), so the output is the same;
-    on a GPU, and while training, the batch runs whole.
+    In eval mode on the CPU a batch runs as micro-batches of `cpu_micro_batch` clips (0: the batch in
+    one pass). Which is faster depends on the CPU and its load: a clip's activations (16,384 tokens x 96
+    channels at the first stage) already fill the caches, so on a quiet Xeon micro-batches of one clip
+    were 1.23x faster at batch 4, while on a loaded EPYC the whole batch was. `annotate --source glc`
+    therefore times both on the job's first batches and keeps the faster (`batch_shape.BatchShapePicker`).
+    Each clip is computed on its own in eval mode (batch norm uses its running statistics), so the
+    output is the same either way; on a GPU, and while training, the batch runs whole.
     """
 
     cpu_micro_batch: int = 1
@@ -381,8 +383,9 @@ class GLC(nn.Module):
         self.classifier = nn.Conv3d(c.embed_dim, 1, kernel_size=1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if not self.training and x.device.type == "cpu" and x.shape[0] > self.cpu_micro_batch:
-            return torch.cat([self._forward(part) for part in x.split(self.cpu_micro_batch)])
+        micro = self.cpu_micro_batch
+        if micro and not self.training and x.device.type == "cpu" and x.shape[0] > micro:
+            return torch.cat([self._forward(part) for part in x.split(micro)])
         return self._forward(x)
 
     def _forward(self, x: torch.Tensor) -> torch.Tensor:

@@ -10,7 +10,7 @@ import numpy as np
 
 from gaze_prep.errors import SourceConfigError
 from gaze_prep.lerobot_io import CameraInfo, LeRobotReader
-from gaze_prep.settings import GLCPrecision
+from gaze_prep.settings import GLCBatchShape, GLCPrecision
 from gaze_prep.sources.base import (
     AT_LEAST_ONE,
     NON_NEGATIVE,
@@ -22,6 +22,7 @@ from gaze_prep.sources.base import (
 )
 
 if TYPE_CHECKING:
+    from gaze_prep.sources.glc.batch_shape import BatchShapePicker
     from gaze_prep.sources.glc.model import GLC
 
 
@@ -44,6 +45,7 @@ class GLCSource(GazeSource):
         "compile",
         "episode_batch",
         "threads",
+        "batch_shape",
     )
 
     @dataclass
@@ -61,6 +63,9 @@ class GLCSource(GazeSource):
         compile: torch.compile the network (compiles once per process).
         episode_batch: episodes whose clips (all cameras) share forward batches.
         threads: torch threads of each worker process (0 = torch's default: one per core).
+        batch_shape: how the CPU runs a batch: auto (default: both shapes timed on the job's first
+            batches and now and then after, the faster kept; recorded in the manifest's `runtime`),
+            micro (micro-batches of one clip) or whole (the batch in one pass). Same maps either way.
         """
 
         checkpoint: Path | None = None
@@ -73,6 +78,7 @@ class GLCSource(GazeSource):
         compile: bool = False
         episode_batch: int = 4
         threads: int = 0
+        batch_shape: str = "auto"
 
     config: Config
 
@@ -83,7 +89,9 @@ class GLCSource(GazeSource):
         self.checkpoint: Path = Path(config.checkpoint)
         self.precision = check_precision(config.precision, config.device)
         config.precision = self.precision.value  # the manifest records what ran, never "auto"
+        self.batch_shape = check_batch_shape(config.batch_shape)
         self.model: GLC | None = None  # loaded by prepare(), in each worker process
+        self.picker: BatchShapePicker | None = None  # runs the model in the chosen batch shape
         self.episodes_per_call = max(1, config.episode_batch)
 
     def input_digests(self) -> dict[str, str]:
@@ -106,9 +114,17 @@ class GLCSource(GazeSource):
             )
         if self.config.threads:
             torch.set_num_threads(self.config.threads)
+        from gaze_prep.sources.glc.batch_shape import BatchShapePicker
+
         model = for_precision(load_glc(self.checkpoint, self.config.device), self.precision)
         # torch.compile wraps the module and keeps its interface (stubs type the result as a callable).
         self.model = cast("GLC", torch.compile(model)) if self.config.compile else model
+        self.picker = BatchShapePicker(
+            model, self.batch_shape, forward=self.model, compiled=self.config.compile
+        )
+
+    def runtime_record(self) -> dict[str, Any]:
+        return {"batch_shape": self.picker.record()} if self.picker is not None else {}
 
     def predict(self, ctx: EpisodeContext, camera: CameraInfo) -> CameraGaze:
         return self.predict_many([(ctx, camera)])[0]
@@ -117,8 +133,8 @@ class GLCSource(GazeSource):
         """All cameras of several episodes through one stream of forward batches."""
         from gaze_prep.sources.glc.dense import crop_to_frame, dense_gaze_streams, sample_step
 
-        model = self.model
-        if model is None:
+        model, picker = self.model, self.picker
+        if model is None or picker is None:
             raise RuntimeError("GLCSource.predict_many before prepare()")  # a bug, not a user error
         cfg = getattr(model, "_orig_mod", model).config
         step = sample_step(items[0][0].reader.fps, self.config.span, cfg.frames)
@@ -131,6 +147,7 @@ class GLCSource(GazeSource):
             self.config.batch_size,
             self.config.temperature,
             precision=self.precision,
+            forward=picker,
         )
         out = []
         for (_, camera), m in zip(items, maps, strict=True):
@@ -154,3 +171,12 @@ def check_precision(precision: str, device: str) -> GLCPrecision:
             "use --precision bf16"
         )
     return choice
+
+
+def check_batch_shape(value: str) -> GLCBatchShape:
+    """The `-o batch_shape` value as a choice, refused in one line otherwise."""
+    try:
+        return GLCBatchShape(value)
+    except ValueError:
+        known = ", ".join(s.value for s in GLCBatchShape)
+        raise SourceConfigError(f"glc: -o batch_shape={value!r} is not one of {known}") from None
