@@ -78,6 +78,7 @@ async function watch() {
   const item = state.item;
   const v = video();
   Object.assign(state, { samples: [], frame: -1, mediaTime: null, started: false, finished: false });
+  if (document.activeElement instanceof HTMLElement) document.activeElement.blur(); // Space must not press a button
   // The element keeps the camera's aspect ratio, so its box is the picture (no letterbox to subtract).
   const scale = Math.min((window.innerWidth - 40) / item.width, (window.innerHeight - 220) / item.height, 12);
   v.style.width = `${Math.round(item.width * scale)}px`;
