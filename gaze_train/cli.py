@@ -244,6 +244,13 @@ def eval_(
             help="Evaluate even scenes the policy was trained on (refused otherwise; the result is marked)."
         ),
     ] = False,
+    render_every_step: Annotated[
+        bool,
+        typer.Option(
+            help="Render the cameras on every step, also the frames the policy does not read (by default "
+            "only the steps whose images it reads are rendered; the results are the same, only slower)."
+        ),
+    ] = False,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
     stop_after: Annotated[int | None, typer.Option(hidden=True)] = None,
 ) -> None:
@@ -274,6 +281,7 @@ def eval_(
         video_dir=None if video_dir is None else str(video_dir),
         videos_per_task=videos_per_task,
         allow_overlap=allow_overlap,
+        render_every_step=render_every_step,
     ).checked()
     if output is None:
         output = (

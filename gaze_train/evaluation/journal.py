@@ -27,8 +27,9 @@ def journal_path(out: Path, s: EvalSettings) -> Path:
 
 
 def fingerprint(s: EvalSettings) -> dict[str, Any]:
-    """The settings that decide the episodes' outcomes (a resumed run may use other worker counts)."""
-    return {k: v for k, v in asdict(s).items() if k != "workers"}
+    """The settings that decide the episodes' outcomes (a resumed run may use other worker counts, and
+    render every step or on demand: the episodes are the same)."""
+    return {k: v for k, v in asdict(s).items() if k not in ("workers", "render_every_step")}
 
 
 def header(s: EvalSettings, weights: Weights | None) -> dict[str, Any]:

@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from gaze_train.choices import EvalPolicy, Perturbation, RenderQuality
-from gaze_train.errors import ConfigError
+from gaze_train.errors import ConfigError, RunError
 from gaze_train.evaluation.protocols import LIGHT_SCALE, paraphrase, perturb_observation
 from gaze_train.evaluation.results import EpisodeJob, EpisodeResult
 from gaze_train.evaluation.settings import DEFAULT_SIZE, EvalSettings
@@ -24,6 +24,19 @@ if TYPE_CHECKING:
     from gaze_train.sim.env import SimEnv
 
 Actor = Callable[[dict], np.ndarray]
+Reads = Callable[[], bool]
+
+
+def never() -> bool:
+    return False
+
+
+def reads_next_observation(policy: Any) -> bool:
+    """Whether `policy.select_action` will read its next observation's images: a chunking policy (the lean
+    `GazePolicy`, lerobot's VLAs through `gaze_train.backbones.trainable`) reads them only when its queue
+    of predicted actions is empty. A policy without such a queue reads every observation."""
+    queue = getattr(policy, "_queue", None)
+    return queue is None or len(queue) == 0
 
 
 class Worker:
@@ -84,47 +97,57 @@ class Worker:
         if s.perturb is Perturbation.lighting:
             obs = env.scale_lights(LIGHT_SCALE)
         instruction = paraphrase(env.instruction, job.seed) if s.paraphrase else env.instruction
-        act = self._actor(env, job, instruction)
+        act, reads_next = self._actor(env, job, instruction)
+        video = bool(job.video and s.video_dir and env.render)
+        # Render on demand: a step's images only when the policy reads them. Videos show every frame, and
+        # sensor noise draws from the episode's generator on every frame, so both keep every frame.
+        every_step = s.render_every_step or video or s.perturb is Perturbation.noise
         frames: list[np.ndarray] = []
         success = False
         while env.steps < env.max_steps:
             seen = perturb_observation(obs, s, list(env.cameras), rng)
             action = act(seen)
-            if job.video and s.video_dir and env.render:
+            if video:
                 frames.append(self._video_frame(seen, list(env.cameras)))
-            obs = env.step(action)
+            last = env.steps + 1 >= env.max_steps  # nothing reads the observation after the last step
+            obs = env.step(action, render=every_step or (reads_next() and not last))
             if env.success():
                 success = True
                 break
-        video = None
+        path = None
         if frames and s.video_dir:
-            video = str(self._write_video(Path(s.video_dir), job, frames, env.control_freq))
+            path = str(self._write_video(Path(s.video_dir), job, frames, env.control_freq))
         return EpisodeResult(
-            job.task, job.seed, job.video, instruction, success, env.steps, job.episode_index, video
+            job.task, job.seed, job.video, instruction, success, env.steps, job.episode_index, path
         )
 
-    def _actor(self, env: SimEnv, job: EpisodeJob, instruction: str) -> Actor:
+    def _actor(self, env: SimEnv, job: EpisodeJob, instruction: str) -> tuple[Actor, Reads]:
+        """The episode's actor, and whether it will read the images of the next observation (asked after
+        each action, before the step that makes that observation)."""
         if self.s.policy is EvalPolicy.scripted:
             from gaze_train.sim.experts import ScriptedExpert
 
-            return ScriptedExpert(env).act
+            return ScriptedExpert(env).act, never  # the experts act on state and object positions
         if self.s.policy is EvalPolicy.replay:
             if job.episode_index is None:
                 raise ConfigError(f"{job.task} seed {job.seed}: a replay job names no recorded episode")
             actions = self.actions_of(job.episode_index)
             zero = np.zeros(actions.shape[1], np.float32)
-            return lambda obs: actions[env.steps] if env.steps < len(actions) else zero
+            return (lambda obs: actions[env.steps] if env.steps < len(actions) else zero), never
         policy = self.policy
         if policy is None:
             raise ConfigError(f"--policy {self.s.policy}: no policy to act with")
         policy.reset()
 
         def act(obs: dict) -> np.ndarray:
-            observation = {k: obs[k] for k in policy.cfg.cameras}
+            missing = [k for k in policy.cfg.cameras if k not in obs]
+            if missing and reads_next_observation(policy):  # a wrong skip fails here, never goes stale
+                raise RunError(f"step {env.steps}: the policy reads {missing}, which were not rendered")
+            observation = {k: obs[k] for k in policy.cfg.cameras if k in obs}
             observation |= {"observation.state": obs["state"], "task": instruction}
             return np.clip(policy.select_action(observation), -1.0, 1.0)
 
-        return act
+        return act, lambda: reads_next_observation(policy)
 
     def _video_frame(self, obs: dict, cameras: list[str]) -> np.ndarray:
         from gaze_prep.render import overlay, patches_to_frame

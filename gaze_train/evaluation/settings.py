@@ -37,6 +37,7 @@ class EvalSettings:
     videos_per_task: int = 1
     device: str = "cpu"
     allow_overlap: bool = False  # evaluate scenes a training episode started from (the result is marked)
+    render_every_step: bool = False  # render frames the policy does not read too (same results, slower)
 
     def __post_init__(self) -> None:  # settings rebuilt from a dict (workers) or given as strings
         self.policy = choose(EvalPolicy, self.policy, "--policy")

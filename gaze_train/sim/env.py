@@ -15,6 +15,8 @@ Importing this module sets no environment variable: `MUJOCO_GL` is chosen when a
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -138,6 +140,11 @@ class SimEnv:
             fast_rendering(self.sim)
         self.steps = 0
         self.obs: dict = {}
+        self._draw = True  # whether the cameras render during the next simulator call (`_drawing`)
+        self.frames_fresh = False  # whether `obs` holds images rendered by the last simulator call
+        if self.render:
+            with self._drawing(False):  # robosuite calls a new sensor once to learn its shape
+                self._gate_cameras()
 
     # ------------------------------------------------------------------------- what subclasses give
     def _resolve(self, seed: int) -> TaskSpec:
@@ -179,8 +186,44 @@ class SimEnv:
         for robot in self.robosuite_env.robots:
             robot.gripper.current_action = np.zeros(robot.gripper.dof)
 
-    def step(self, action: np.ndarray) -> dict:
-        self.obs, _, _, _ = self.env.step(np.asarray(action, np.float64))
+    def _gate_cameras(self) -> None:
+        """Let `_drawing` decide whether the camera observables render, without touching their clocks.
+
+        robosuite samples every observable once per step, at the first physics substep (and on forced
+        updates at reset), so a step's images show the scene as the previous step left it. Switching an
+        observable off and on resets its sampling clock, and rendering explicitly after the step's physics
+        shows a later instant: either would give other images than the scene's own. So the observables stay
+        on and only their sensor is wrapped: while drawing is off it returns a black placeholder instead of
+        rendering, and `observation()` leaves the images out, so a placeholder never reaches a caller.
+        """
+        from robosuite.utils.observables import sensor
+
+        env = self.robosuite_env
+        for cam in self.cameras.values():
+            name = f"{cam}_image"
+            draw = env._observables[name]._sensor
+            blank = np.zeros((self.size, self.size, 3), np.uint8)
+
+            def gated(obs_cache: dict, draw: Any = draw, blank: np.ndarray = blank) -> np.ndarray:
+                return draw(obs_cache) if self._draw else blank
+
+            env.modify_observable(name, "sensor", sensor(modality=draw.__modality__)(gated))
+
+    @contextmanager
+    def _drawing(self, on: bool) -> Iterator[None]:
+        """Simulator calls inside render their cameras only when `on` (and the scene renders at all)."""
+        before, self._draw = self._draw, on
+        try:
+            yield
+        finally:
+            self._draw = before
+        self.frames_fresh = on and self.render
+
+    def step(self, action: np.ndarray, render: bool = True) -> dict:
+        """One control step; `render=False` runs its physics without rendering the cameras, and the
+        observation then carries no images (state, objects and success are the same either way)."""
+        with self._drawing(render):
+            self.obs, _, _, _ = self.env.step(np.asarray(action, np.float64))
         self.steps += 1
         return self.observation()
 
@@ -191,7 +234,7 @@ class SimEnv:
             [eef, axis_angle(self.obs["robot0_eef_quat"]), self.obs["robot0_gripper_qpos"]]
         )
         out = {"state": state.astype(np.float32), "eef_pos": eef, "objects": self.object_positions()}
-        if self.render:
+        if self.frames_fresh:
             for key, cam in self.cameras.items():
                 out[key] = self.frame(self.obs[f"{cam}_image"])
         return out
@@ -204,7 +247,8 @@ class SimEnv:
             self._lights = model.light_diffuse.copy()
         model.light_diffuse[:] = self._lights * np.asarray(rgb)
         if self.render:  # changed lights show only in a new render of the same state
-            self.obs = self.robosuite_env._get_observations(force_update=True)
+            with self._drawing(True):
+                self.obs = self.robosuite_env._get_observations(force_update=True)
         return self.observation()
 
     def frame(self, raw: np.ndarray) -> np.ndarray:

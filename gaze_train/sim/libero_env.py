@@ -148,18 +148,22 @@ class LiberoEnv(SimEnv):
         the fixtures follow the seed either way, as in LIBERO's own evaluation."""
         self._restore_fixtures()
         self.env.seed(seed)
-        self.env.reset()
-        self._clear_gripper_command()
-        if init_state is not None:
-            self.env.set_init_state(np.asarray(init_state, np.float64))
-        elif self.scenes == SceneSource.benchmark:  # `scenes` may be reassigned a plain string: ==, not is
-            self.env.set_init_state(self.init_states[seed % len(self.init_states)])
+        # Only the last settling step's images are the episode's first observation: the reset, the init
+        # state and the other settling steps sample the cameras too (11 renders), but nothing reads them.
+        with self._drawing(False):
+            self.env.reset()
+            self._clear_gripper_command()
+            if init_state is not None:
+                self.env.set_init_state(np.asarray(init_state, np.float64))
+            elif self.scenes == SceneSource.benchmark:  # `scenes` may be reassigned a string: ==, not is
+                self.env.set_init_state(self.init_states[seed % len(self.init_states)])
         self.initial_state = self.env.get_sim_state().copy()
         self.overlaps_benchmark = bool(same_scene(self.initial_state, self.init_states).any())
         # Objects are placed slightly above their supports; let them settle, as LIBERO's own evaluation
         # does, before the episode's first observation (these steps are not part of the episode).
-        for _ in range(SETTLE_STEPS):
-            self.obs, _, _, _ = self.env.step(np.array([0, 0, 0, 0, 0, 0, -1.0]))
+        for i in range(SETTLE_STEPS):
+            with self._drawing(i == SETTLE_STEPS - 1):
+                self.obs, _, _, _ = self.env.step(np.array([0, 0, 0, 0, 0, 0, -1.0]))
         self.steps = 0
         return self.observation()
 

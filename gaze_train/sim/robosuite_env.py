@@ -69,7 +69,8 @@ class RobosuiteEnv(SimEnv):
         is for LIBERO scenes; robosuite ones are their seed)."""
         self.spec = self._resolve(seed)  # pickplace: the seed picks the object to move
         np.random.seed(seed)
-        self.obs = self.env.reset()
+        with self._drawing(True):
+            self.obs = self.env.reset()
         self._clear_gripper_command()
         self.steps = 0
         return self.observation()
