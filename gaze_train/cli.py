@@ -78,6 +78,14 @@ def fit(
         Path | None,
         typer.Option(help="JSON file with any FitConfig fields (policy nested); flags override it."),
     ] = None,
+    rename_map: Annotated[
+        str | None,
+        typer.Option(
+            help="JSON object of dataset feature -> observation.state or action, for a dataset that "
+            'names them otherwise, e.g. \'{"state": "observation.state", "actions": "action"}\' '
+            "(lerobot's --rename_map)."
+        ),
+    ] = None,
     resume: Annotated[
         bool,
         typer.Option(
@@ -109,11 +117,24 @@ def fit(
         cfg.dataset = str(dataset)
     if not resume or (gaze is not None and not cfg.gaze.same_as(GazeSpec.parse(gaze))):
         cfg.gaze = GazeSpec.parse(gaze or "none")
+    if rename_map is not None:
+        cfg.rename_map = _json_option("--rename-map", rename_map)
     # Flags given on the command line override the config file; flags left out keep its values.
     flags.apply(cfg, settings)
     flags.apply(cfg.policy, settings, POLICY_FLAG)
     run = run_fit(cfg, resume=resume, overwrite=overwrite, progress=progress, stop_after=stop_after)
     typer.echo(f"run: {run}")
+
+
+def _json_option(option: str, text: str) -> Any:
+    import json
+
+    from gaze_train.errors import ConfigError
+
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ConfigError(f'{option} {text!r}: not JSON ({exc.msg}); quote it, e.g. \'{{"a": "b"}}\'')
 
 
 def _fit_signature() -> inspect.Signature:

@@ -21,6 +21,7 @@ fork. `TrainSet` therefore pickles as plain data and opens the dataset and sidec
 
 from __future__ import annotations
 
+import json
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,7 +37,7 @@ from gaze_prep.lerobot_io import EpisodeInfo, LeRobotReader
 from gaze_prep.patches import Geometry, uniform_patches
 from gaze_prep.sidecar import GazeSidecar
 from gaze_train.backbones.registry import BACKBONES
-from gaze_train.config import NO_GAZE, GazeSpec, PolicyConfig
+from gaze_train.config import ACTION_KEY, NO_GAZE, STATE_KEY, GazeSpec, PolicyConfig
 from gaze_train.errors import ConfigError
 from gaze_train.model.vision import to_canvas
 
@@ -50,6 +51,7 @@ class DatasetInfo:
     stats: dict[str, dict[str, np.ndarray]]
     state_dim: int
     action_dim: int
+    keys: FeatureKeys
 
     @property
     def episodes(self) -> list[int]:
@@ -61,20 +63,78 @@ def task_table(meta: Any) -> dict[int, str]:
     return {int(meta.tasks.loc[t, "task_index"]): str(t) for t in meta.tasks.index}
 
 
-def read_dataset(root: str | Path) -> DatasetInfo:
+@dataclass(frozen=True)
+class FeatureKeys:
+    """The dataset's own names of the state and action features (`FitConfig.rename_map` applied)."""
+
+    state: str = STATE_KEY
+    action: str = ACTION_KEY
+
+    @classmethod
+    def of(cls, rename_map: dict[str, str]) -> FeatureKeys:
+        source = {target: key for key, target in rename_map.items()}
+        return cls(source.get(STATE_KEY, STATE_KEY), source.get(ACTION_KEY, ACTION_KEY))
+
+
+# Other names recorders give state and action (LeRobot datasets converted from elsewhere), most common
+# first; a dataset that uses one is refused with the --rename-map that reads it.
+ALTERNATIVE_NAMES = {
+    STATE_KEY: ("state", "observation.states", "states", "observation.joint_state", "observation.qpos",
+                "qpos", "observation.proprio", "proprio", "robot_state", "observation.robot_state"),
+    ACTION_KEY: ("actions", "action.joints", "joint_actions", "commands"),
+}  # fmt: skip
+_BOOKKEEPING = ("timestamp", "frame_index", "episode_index", "index", "task_index")
+
+
+def feature_keys(root: str | Path, features: dict[str, Any], rename_map: dict[str, str]) -> FeatureKeys:
+    """Where the dataset keeps state and action; a dataset without them is refused in one line that
+    names the `--rename-map` to pass (or the dataset's features, when no common name is there)."""
+    keys = FeatureKeys.of(rename_map)
+    wanted = {STATE_KEY: keys.state, ACTION_KEY: keys.action}
+    for target, key in wanted.items():
+        if key != target and key not in features:
+            raise ConfigError(f"--rename-map {key!r}: {root} has no such feature ({_own_features(features)})")
+    missing = [t for t, key in wanted.items() if key not in features]
+    if not missing:
+        return keys
+    names = " or ".join(repr(t) for t in missing)
+    found = {t: next((a for a in ALTERNATIVE_NAMES[t] if a in features), None) for t in missing}
+    if all(found.values()):
+        fix = json.dumps({**rename_map, **{found[t]: t for t in missing}})
+        theirs = " and ".join(repr(found[t]) for t in missing)
+        raise ConfigError(
+            f"{root}: the dataset has no {names} feature (it calls {'them' if len(missing) > 1 else 'it'} "
+            f"{theirs}): pass --rename-map '{fix}'"
+        )
+    raise ConfigError(
+        f"{root}: the dataset has no {names} feature ({_own_features(features)}); name its "
+        f'own with --rename-map \'{{"DATASET_KEY": "{missing[0]}"}}\''
+    )
+
+
+def _own_features(features: dict[str, Any]) -> str:
+    """The features a user could mean: not videos or images, not lerobot's bookkeeping columns."""
+    own = [
+        k for k, f in features.items() if k not in _BOOKKEEPING and f.get("dtype") not in ("video", "image")
+    ]
+    return f"its features: {', '.join(own)}" if own else "it has no feature but videos and indices"
+
+
+def read_dataset(root: str | Path, rename_map: dict[str, str] | None = None) -> DatasetInfo:
     reader = LeRobotReader.open(root)
     meta = reader.meta
-    for key in ("observation.state", "action"):
-        if key not in meta.features:
-            raise ConfigError(
-                f"{root}: the dataset has no {key!r} feature; gaze-train needs state and action"
-            )
+    keys = feature_keys(root, meta.features, rename_map or {})
+    stats = {k: {s: np.asarray(v) for s, v in d.items()} for k, d in (meta.stats or {}).items()}
+    for target, key in ((STATE_KEY, keys.state), (ACTION_KEY, keys.action)):
+        if key in stats:  # the policy normalises by gaze-train's names
+            stats[target] = stats[key]
     return DatasetInfo(
         reader=reader,
         tasks=task_table(meta),
-        stats={k: {s: np.asarray(v) for s, v in d.items()} for k, d in (meta.stats or {}).items()},
-        state_dim=int(np.prod(meta.features["observation.state"]["shape"])),
-        action_dim=int(np.prod(meta.features["action"]["shape"])),
+        stats=stats,
+        state_dim=int(np.prod(meta.features[keys.state]["shape"])),
+        action_dim=int(np.prod(meta.features[keys.action]["shape"])),
+        keys=keys,
     )
 
 
@@ -134,6 +194,7 @@ class ItemSpec:
     gaze: GazeSpec = NO_GAZE
     video_backend: str = "pyav"
     antialias: bool = True  # the backbone's resize filter (registry.BackboneEntry.antialias)
+    keys: FeatureKeys = FeatureKeys()  # the dataset's names of state and action
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "gaze", GazeSpec.parse(self.gaze))  # frozen; a string is parsed once
@@ -146,6 +207,7 @@ class ItemSpec:
         episodes: list[int],
         gaze: GazeSpec | str | Path = NO_GAZE,
         video_backend: str = "pyav",
+        keys: FeatureKeys = FeatureKeys(),
     ) -> ItemSpec:
         """The items `policy` trains on or is measured on: its cameras, chunk and token grid."""
         return cls(
@@ -159,6 +221,7 @@ class ItemSpec:
             gaze=GazeSpec.parse(gaze),
             video_backend=video_backend,
             antialias=BACKBONES[policy.backbone].antialias,
+            keys=keys,
         )
 
 
@@ -211,9 +274,9 @@ class TrainSet(Dataset):
             "images": torch.stack(
                 [to_canvas(raw[c], size, geometry, self.spec.antialias) for c in self.spec.cameras]
             ),
-            "state": raw["observation.state"].float(),
-            "action": raw["action"].float(),
-            "action_is_pad": raw["action_is_pad"],
+            "state": raw[self.spec.keys.state].float(),
+            "action": raw[self.spec.keys.action].float(),
+            "action_is_pad": raw[f"{self.spec.keys.action}_is_pad"],
             "task": raw["task"],
             "index": int(raw["index"]),
         }
@@ -244,7 +307,7 @@ class TrainSet(Dataset):
                 f"local/{root.name}",
                 root=root,
                 episodes=sorted(self.spec.episodes),
-                delta_timestamps={"action": [k / self.fps for k in range(self.spec.chunk)]},
+                delta_timestamps={self.spec.keys.action: [k / self.fps for k in range(self.spec.chunk)]},
                 video_backend=self.spec.video_backend,
             )
         return self._lerobot
@@ -269,9 +332,10 @@ class TrainSet(Dataset):
         for ep in eps:
             table = reader.episode_table(ep)
             state.append(
-                np.stack(table["observation.state"].to_numpy(zero_copy_only=False)).astype(np.float32)
+                np.stack(table[self.spec.keys.state].to_numpy(zero_copy_only=False)).astype(np.float32)
             )
-            action.append(np.stack(table["action"].to_numpy(zero_copy_only=False)).astype(np.float32))
+            actions = table[self.spec.keys.action].to_numpy(zero_copy_only=False)
+            action.append(np.stack(actions).astype(np.float32))
             task_index.append(table["task_index"].to_numpy())
             views = []
             for cam in self.spec.cameras:

@@ -174,15 +174,18 @@ def measure_overlap(
     cfg = policy.cfg
     if not 1 <= k <= cfg.tokens_per_view:
         raise ConfigError(f"--k {k}: must be in 1..{cfg.tokens_per_view} (the policy's tokens per view)")
-    info = read_dataset(dataset)
-    chosen = select_episodes(episodes, info.episodes, run_config_of(Path(run)), Path(dataset))
+    run_cfg = run_config_of(Path(run))
+    rename_map = run_cfg.rename_map if run_cfg is not None else {}  # the names the run trained with
+    info = read_dataset(dataset, rename_map)
+    chosen = select_episodes(episodes, info.episodes, run_cfg, Path(dataset))
     frames = [info.reader.episode(e) for e in chosen]
     # The one sidecar contract (fit's and the plugin's): with no valid frame among those measured every
     # overlap would be NaN, "nan +- nan" instead of saying why.
     sidecar = GazeSidecar(gaze)
     ranges = [(ep.from_index, ep.to_index) for ep in frames]
     sidecar.check_fits(info.reader, cfg.cameras, cfg.grid, cfg.geometry, ranges)
-    items = TrainSet(ItemSpec.of(cfg, dataset, chosen, GazeSpec.sidecar(gaze)), info.reader)
+    spec = ItemSpec.of(cfg, dataset, chosen, GazeSpec.sidecar(gaze), keys=info.keys)
+    items = TrainSet(spec, info.reader)
     out: dict[str, list[np.ndarray]] = {"index": [], "overlap": [], "attention": [], "gaze": []}
     for start in range(0, len(items), batch_size):
         batch = torch.utils.data.default_collate(

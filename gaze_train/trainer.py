@@ -41,6 +41,7 @@ from gaze_train.choices import LanguageEncoder, MixedPrecision
 from gaze_train.config import FitConfig, GazeSpec
 from gaze_train.data import (
     DatasetInfo,
+    FeatureKeys,
     ItemSpec,
     StreamBatches,
     TrainSet,
@@ -86,7 +87,7 @@ def resolve(cfg: FitConfig) -> Run:
     cfg.gaze = cfg.gaze.absolute()
     if cfg.schedule_steps <= 0:  # fixed now, so that extending the run later keeps the same schedule
         cfg.schedule_steps = cfg.steps
-    info = read_dataset(cfg.dataset)
+    info = read_dataset(cfg.dataset, cfg.rename_map)
     settle_policy(cfg)
     p = cfg.policy
     sidecar = None if cfg.gaze.sidecar_path is None else GazeSidecar(cfg.gaze.sidecar_path)
@@ -160,9 +161,9 @@ def write_run(run: Run, resume: bool, overwrite: bool) -> None:
 
 
 def item_spec(cfg: FitConfig, episodes: list[int], gaze: GazeSpec | str | None = None) -> ItemSpec:
-    return ItemSpec.of(
-        cfg.policy, cfg.dataset, episodes, cfg.gaze if gaze is None else gaze, cfg.video_backend
-    )
+    gaze = cfg.gaze if gaze is None else gaze
+    keys = FeatureKeys.of(cfg.rename_map)
+    return ItemSpec.of(cfg.policy, cfg.dataset, episodes, gaze, cfg.video_backend, keys)
 
 
 def lr_factor(step: int, warmup: int, total: int) -> float:

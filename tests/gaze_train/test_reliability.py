@@ -380,3 +380,51 @@ def test_export_refuses_a_truncated_checkpoint(tmp_path):
         export_base(src, unrelated, overwrite=True)
     assert (unrelated / "holiday.jpg").is_file()
     export_base(src, tmp_path / "out", overwrite=True)  # an earlier export is replaced
+
+
+# --- issue 35 ------------------------------------------------------------------------------------------
+# A run on the shared real dataset: its features are `state` / `actions` and its camera `image`.
+LINGZU_MAP = '{"state": "observation.state", "actions": "action"}'
+LINGZU_TINY = TINY | {"batch_size": 2, "eval_batches": 1, "cache_frames": False}
+
+
+def _lingzu_fit(lingzu: Path, sidecar: Path, out: Path, *extra) -> list:
+    config = out.parent / "lingzu-tiny.json"
+    config.write_text(json.dumps(LINGZU_TINY))
+    common = ["--gaze", sidecar, "--config", config, "--steps", 1, "--output", out, "--no-progress"]
+    return ["fit", lingzu, *common, *extra]
+
+
+# --- item 12: the quick start trains on its own dataset ----------------------------------------------------
+
+
+def test_a_dataset_naming_state_and_action_otherwise_trains_with_the_map_the_refusal_names(lingzu, tmp_path):
+    from tests.support.prep import cli as prep_cli
+
+    prep_cli("annotate", lingzu, "--source", "center", "--patch-grid", TINY_GRID)
+    sidecar = lingzu / "gaze" / "center"
+    out = tmp_path / "run"
+    line = one_line(train_cli(*_lingzu_fit(lingzu, sidecar, out), expect=2))
+    assert line == (
+        f"error: {lingzu}: the dataset has no 'observation.state' or 'action' feature (it calls them "
+        f"'state' and 'actions'): pass --rename-map '{LINGZU_MAP}'"
+    )
+    assert not out.exists()
+    train_cli(*_lingzu_fit(lingzu, sidecar, out, "--rename-map", line.split("--rename-map ")[1].strip("'")))
+    saved = json.loads((out / "config.json").read_text())
+    assert saved["rename_map"] == json.loads(LINGZU_MAP) and saved["policy"]["state_dim"] == 34
+    assert resolve_checkpoint(out).name == "step-000001"
+    # overlap reads the dataset by the names the run trained with
+    measured = train_cli("overlap", out, "--dataset", lingzu, "--gaze", sidecar, "--k", 3)
+    assert "chance level" in measured.stdout
+    # a map that names nothing, renames a camera, or is not JSON: one line, nothing written
+    bad = {
+        '{"joints": "observation.state", "actions": "action"}': "--rename-map 'joints': ",
+        '{"image": "observation.images.top"}': "only observation.state and action can be renamed",
+        "{state: observation.state}": "--rename-map '{state: observation.state}': not JSON",
+        '["state"]': "expected a JSON object of dataset feature",
+    }
+    for given, says in bad.items():
+        other = tmp_path / "other"
+        line = one_line(train_cli(*_lingzu_fit(lingzu, sidecar, other, "--rename-map", given), expect=2))
+        assert says in line and not other.exists(), line
