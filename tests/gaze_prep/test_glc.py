@@ -141,7 +141,8 @@ def test_network_equals_the_b8d8fd8_network_in_inference_and_training():
 
 
 def test_cpu_micro_batches_give_the_whole_batch_output():
-    """The CPU runs a batch in micro-batches of clips (GLC.cpu_micro_batch); the logits must not change."""
+    """The CPU runs a batch in micro-batches of clips (GLC.cpu_micro_batch; 0: the whole batch in one
+    pass); the logits must not change."""
     model = filled_glc(GLCConfig.small()).eval()
     x = torch.randn(3, 3, 8, 64, 64, generator=torch.Generator().manual_seed(5))
     passes: list[int] = []  # clips per pass of the network
@@ -149,11 +150,12 @@ def test_cpu_micro_batches_give_the_whole_batch_output():
     model._forward = lambda part: passes.append(len(part)) or whole(part)  # type: ignore[method-assign]
     with torch.inference_mode():
         outputs = {}
-        for micro in (1, 2, 3):
+        for micro in (0, 1, 2, 3):
             model.cpu_micro_batch = micro
             outputs[micro] = model(x)
-    assert passes == [1, 1, 1, 2, 1, 3]  # the batch really was split
+    assert passes == [3, 1, 1, 1, 2, 1, 3]  # the batch really was split
     assert all((outputs[m] - outputs[3]).abs().max() <= 1e-5 for m in (1, 2))
+    assert torch.equal(outputs[0], outputs[3])
     assert outputs[3].shape == (3, 1, 8, 16, 16)
 
 
