@@ -51,6 +51,7 @@ DEMO_SUITE    ?= robosuite:pick:red,pick:green
 # split, every run evaluated on the same 10 episodes, then the report's seed-level analysis (the training
 # seed is the replicate of a recipe). An arm whose evaluation is written is kept: a killed run resumes.
 DEMO_SEEDS    ?= 0 1 2 3 4 5 6 7
+DEMO_SEED_ARMS ?= baseline gaze uniform
 DEMO_SEED_RUNS ?= runs/demo-seeds
 GT            := HF_HUB_OFFLINE=1 $(BIN)/gaze-train
 comma         := ,
@@ -206,14 +207,14 @@ demo: install $(DEMO_DATA)  ## record, annotate, train (lambda 0 / 0.1 / uniform
 demo-seeds: install $(DEMO_DATA)  ## make demo's 3 recipes x DEMO_SEEDS training seeds (8: ~110 min on 2 cores), seed-level report
 	HF_HUB_OFFLINE=1 $(BIN)/gaze-prep annotate $(DEMO_DATA) --source kinematic \
 	  -o objects=observation.object_pos --patch-grid $(DEMO_GRID) --workers $(WORKERS)
-	for seed in $(DEMO_SEEDS); do for arm in baseline gaze uniform; do run=$(DEMO_SEED_RUNS)/$$arm-s$$seed; \
+	for seed in $(DEMO_SEEDS); do for arm in $(DEMO_SEED_ARMS); do run=$(DEMO_SEED_RUNS)/$$arm-s$$seed; \
 	  ls $$run/eval/eval-*.json >/dev/null 2>&1 && continue; \
 	  case $$arm in baseline) g="--gaze $(DEMO_GAZE) --lambda 0";; gaze) g="--gaze $(DEMO_GAZE) --lambda 0.1";; \
 	    uniform) g="--gaze uniform --lambda 0.1";; esac; \
 	  $(GT) fit $(DEMO_DATA) $(DEMO_FIT) $$g --seed $$seed --output $$run --overwrite && \
 	  $(GT) eval $$run --suite $(DEMO_SUITE) --episodes-per-task $(DEMO_EVAL) --max-steps 150 \
 	    --workers $(WORKERS) || exit 1; done; done
-	$(GT) report $(foreach s,$(DEMO_SEEDS),$(addprefix $(DEMO_SEED_RUNS)/,$(addsuffix -s$(s),baseline gaze uniform))) \
+	$(GT) report $(foreach s,$(DEMO_SEEDS),$(addprefix $(DEMO_SEED_RUNS)/,$(addsuffix -s$(s),$(DEMO_SEED_ARMS)))) \
 	  --out $(DEMO_SEED_RUNS)/report
 
 demo-both: install $(DEMO_DATA)  ## make demo with the readout attention (runs/demo), then with self attention (runs/demo-self)

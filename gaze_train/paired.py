@@ -12,9 +12,15 @@ solve, or both fail, says nothing about which arm is better. For each pair of ar
 
 Runs whose episode lists differ are refused: a difference between them could come from the episodes.
 
+Runs are paired only when like is compared with like: the same episodes, evaluated with the same
+settings that change an episode's outcome (`OUTCOME_SETTINGS`), by policies trained on the same split of
+the same dataset (`check_same_training_data`). Anything else is refused, naming what differs.
+
 Runs of one recipe trained with different seeds (`make libero LIBERO_SEEDS="0 1"`) are pooled into one
 arm: arm A's seed-s run is paired with arm B's seed-s run, and the tables of the seeds are added, so each
-(training seed, episode) is one pair.
+(training seed, episode) is one pair. That pooled table answers the checkpoint question (these trained
+policies on these episodes); whether a recipe is better is `seed_level`'s question, with the seed as the
+unit.
 """
 
 from __future__ import annotations
@@ -97,7 +103,8 @@ def pair(a: dict[Episode, bool], b: dict[Episode, bool], names: tuple[str, str])
         raise RunError(
             f"cannot pair {names[0]} with {names[1]}: their episode lists differ "
             f"({len(only_a)} episodes only in {names[0]}, {len(only_b)} only in {names[1]}, e.g. "
-            f"task {first[0]} seed {first[1]}); evaluate both with the same --suite, --episodes and --seed"
+            f"task {first[0]} seed {first[1]}); evaluate both with the same --suite, --episodes-per-task "
+            "and --seed"
         )
     counts = {(True, True): 0, (True, False): 0, (False, True): 0, (False, False): 0}
     for episode, success in a.items():
@@ -105,6 +112,52 @@ def pair(a: dict[Episode, bool], b: dict[Episode, bool], names: tuple[str, str])
     return PairedTable(
         counts[(True, True)], counts[(True, False)], counts[(False, True)], counts[(False, False)]
     )
+
+
+# The evaluation settings that change what happens in an episode: two runs evaluated with different values
+# are not compared on the same episodes, whatever their (task, seed) lists say.
+OUTCOME_SETTINGS = (
+    "max_steps",
+    "size",
+    "render_quality",
+    "control_freq",
+    "cameras",
+    "missing_view",
+    "paraphrase",
+    "perturb",
+)
+
+
+def check_same_settings(columns: dict[str, EvalResult]) -> None:
+    """Refuses (RunError) results evaluated with different outcome settings, naming the setting."""
+    named = [(name, r.settings) for name, r in columns.items() if r.settings is not None]
+    for (a, sa), (b, sb) in combinations(named, 2):
+        for setting in OUTCOME_SETTINGS:
+            va, vb = getattr(sa, setting, None), getattr(sb, setting, None)
+            if va != vb:
+                flag = "--" + setting.replace("_", "-")
+                raise RunError(
+                    f"cannot pair {a} with {b}: they were evaluated with different {flag} ({va!r} and "
+                    f"{vb!r}); evaluate both with the same settings"
+                )
+
+
+# config.json fields that say what a run trained on: runs compared episode by episode must share them,
+# or a difference between them could come from their data.
+TRAINING_DATA_FIELDS = ("dataset", "train_episodes_list", "val_episodes_list")
+
+
+def check_same_training_data(configs: dict[str, dict[str, Any]]) -> None:
+    """Refuses (RunError) runs trained on different datasets or splits, naming both runs."""
+    for (a, ca), (b, cb) in combinations(configs.items(), 2):
+        for name in TRAINING_DATA_FIELDS:
+            if ca.get(name) != cb.get(name):
+                what = "dataset" if name == "dataset" else "held-out split"
+                raise RunError(
+                    f"cannot pair {a} with {b}: they were trained on different {what}s ({name} "
+                    f"{ca.get(name)!r} and {cb.get(name)!r}); train both on the same data (gaze-train fit "
+                    "--split-seed fixes the split whatever --seed is)"
+                )
 
 
 _NOTE = (
@@ -132,9 +185,11 @@ def _header(first: str) -> list[str]:
 
 def paired_markdown(columns: dict[str, EvalResult]) -> str:
     """A table of every pair of runs evaluated under one key: the 2x2 counts, the paired difference
-    with its interval and the McNemar p-value. Refuses (RunError) runs with different episode lists."""
+    with its interval and the McNemar p-value. Refuses (RunError) runs with different episode lists or
+    outcome settings."""
     if len(columns) < 2:
         return ""
+    check_same_settings(columns)
     runs = {name: outcomes(result) for name, result in columns.items()}
     lines = _header("A vs B")
     for a, b in combinations(runs, 2):
@@ -183,6 +238,23 @@ def arms(runs: list[SeededRun]) -> dict[str, dict[int, dict[Episode, bool]]]:
     }
 
 
+def arm_pairs(pooled: dict[str, dict[int, dict[Episode, bool]]]) -> list[tuple[str, str, list[int]]]:
+    """Every pair of arms with the training seeds both have (pairs with none left out)."""
+    out = []
+    for a, b in combinations(pooled, 2):
+        common = sorted(pooled[a].keys() & pooled[b].keys())
+        if common:
+            out.append((a, b, common))
+    return out
+
+
+def seed_tables(
+    pooled: dict[str, dict[int, dict[Episode, bool]]], a: str, b: str, seeds: list[int]
+) -> list[PairedTable]:
+    """Arm a's seed-s run against arm b's, per seed; refuses a seed evaluated on other episodes."""
+    return [pair(pooled[a][s], pooled[b][s], (f"{a} seed {s}", f"{b} seed {s}")) for s in seeds]
+
+
 def pooled_markdown(runs: list[SeededRun]) -> str:
     """Every pair of arms pooled over the training seeds both have; "" when there is nothing to pool.
     Refuses (RunError) a seed whose two runs were evaluated on different episodes."""
@@ -190,16 +262,16 @@ def pooled_markdown(runs: list[SeededRun]) -> str:
     if len(pooled) < 2:
         return ""
     lines = _header("A vs B (training seeds)")
-    for a, b in combinations(pooled, 2):
-        common = sorted(pooled[a].keys() & pooled[b].keys())
-        if not common:
-            continue
-        tables = [pair(pooled[a][s], pooled[b][s], (f"{a} seed {s}", f"{b} seed {s}")) for s in common]
+    for a, b, common in arm_pairs(pooled):
+        tables = seed_tables(pooled, a, b, common)
         seeds = ", ".join(map(str, common))
         lines.append(_row(f"{a} vs {b} ({seeds})", sum(tables[1:], tables[0])))
     lines += [
         "",
-        "Runs of one recipe with different training seeds pooled into one arm; each arm's seed-s run is "
-        f"paired with the other's seed-s run on the same (task, seed) episodes. {_NOTE}",
+        "The checkpoint question: do these trained policies differ on these episodes? Runs of one recipe "
+        "with different training seeds pooled into one arm; each arm's seed-s run is paired with the "
+        f"other's seed-s run on the same (task, seed) episodes. {_NOTE} The p-value counts (seed, episode) "
+        "pairs as independent: it leaves out how much the training seed moves a recipe, so it says nothing "
+        "on whether a recipe is better (the seed-level table does).",
     ]
     return "\n".join(lines) + "\n"

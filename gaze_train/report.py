@@ -5,6 +5,9 @@
 - `write_report`: learning curves, success per task (from each run's `eval/eval-*.json`), overlap (from
   each run's `overlap-k*.json`), as PNG plots and one `report.md` with the tables in the paper's layout
   (rows = tasks, columns = runs), and every pair of runs compared episode by episode (`paired`).
+
+Each evaluation's section opens with the recipe question (`seed_level`: the training seed as the unit),
+then the success table, then the checkpoint-level paired tables (per run pair, and seeds pooled).
 """
 
 from __future__ import annotations
@@ -21,7 +24,8 @@ from gaze_train.config import GazeSpec
 from gaze_train.errors import RunError
 from gaze_train.evaluation.markdown import markdown_table, split_note
 from gaze_train.evaluation.results import EvalResult
-from gaze_train.paired import SeededRun, paired_markdown, pooled_markdown
+from gaze_train.paired import SeededRun, check_same_training_data, paired_markdown, pooled_markdown
+from gaze_train.seed_level import seed_level_markdown
 from gaze_train.sim.tasks import LiberoSuite
 
 
@@ -264,16 +268,21 @@ def write_report(runs: list[Path], out: Path) -> Path:
         columns: dict[str, EvalResult] = {r["name"]: r["evals"][key] for r in loaded if key in r["evals"]}
         first = next(iter(columns.values()))
         summaries = {name: c.summary for name, c in columns.items()}
+        seeded = [SeededRun(r["name"], r["config"], r["evals"][key]) for r in loaded if key in r["evals"]]
+        if len(columns) > 1:
+            check_same_training_data({r.name: r.config for r in seeded})
+        recipe = seed_level_markdown(seeded)
+        if recipe:
+            title = f"## Does recipe A beat recipe B? (training seed as the unit): {first.suite}, {first.protocol}"
+            lines += [title, "", recipe]
         lines += [f"## Success per task: {first.suite}, {first.protocol}", "", markdown_table(summaries)]
         lines += [split_note(columns)]
-        paired = paired_markdown(columns)  # refuses runs evaluated on different episodes
+        paired = paired_markdown(columns)  # refuses runs evaluated on different episodes or settings
         if paired:
-            lines += [f"### Paired comparison: {first.suite}, {first.protocol}", "", paired]
-        pooled = pooled_markdown(
-            [SeededRun(r["name"], r["config"], r["evals"][key]) for r in loaded if key in r["evals"]]
-        )
+            lines += [f"### Checkpoints paired: {first.suite}, {first.protocol}", "", paired]
+        pooled = pooled_markdown(seeded)
         if pooled:
-            lines += [f"### Paired comparison, seeds pooled: {first.suite}, {first.protocol}", "", pooled]
+            lines += [f"### Checkpoints paired, seeds pooled: {first.suite}, {first.protocol}", "", pooled]
         if first.suite == LiberoSuite.spatial and first.protocol == "standard":
             lines += [paper_reference({n: r for n, r in zip(names, loaded, strict=True) if n in columns})]
         tasks = sorted({t for c in summaries.values() for t in c.tasks})

@@ -101,7 +101,7 @@ def test_make_libero_gpu_runs_end_to_end_at_a_cpu_size(tmp_path):
     assert run.returncode == 0, (run.stdout + run.stderr)[-4000:]
     assert "sim record" not in run.stdout
     report = (runs / "report" / "report.md").read_text()
-    assert "Paired comparison" in report
+    assert "Checkpoints paired" in report
     for arm in ("baseline", "gaze", "uniform"):
         config = json.loads((runs / arm / "config.json").read_text())
         assert config["steps"] == 2 and config["policy"]["dim"] == 256  # configs/libero-gpu.json's policy

@@ -81,7 +81,7 @@ def test_report_shows_the_paired_table_and_refuses_unpaired_runs(tmp_path):
     gaze = {e: i % 3 != 2 for i, e in enumerate(episodes)}  # 8 of 12, every baseline success kept
     runs = [_run(tmp_path, "baseline", base), _run(tmp_path, "gaze", gaze)]
     text = write_report(runs, tmp_path / "report").read_text()
-    assert "### Paired comparison: libero_spatial, standard" in text
+    assert "### Checkpoints paired: libero_spatial, standard" in text
     p = mcnemar_exact(0, 4)
     assert "| baseline vs gaze | 12 | 4 | 0 | 4 | 4 | -33.3 pp [" in text and f"| {p:.3g} |" in text
 
@@ -151,5 +151,5 @@ def test_report_pools_the_seeds_of_each_arm(tmp_path):
         for seed in (0, 1)
     ]
     text = write_report(runs, tmp_path / "report").read_text()
-    assert "### Paired comparison, seeds pooled: libero_spatial, standard" in text
+    assert "### Checkpoints paired, seeds pooled: libero_spatial, standard" in text
     assert "| baseline vs uniform (0, 1) | 12 |" in text

@@ -146,8 +146,8 @@ def test_episodes_run_in_training_scenes_are_marked_in_bold(report):
 
 
 def test_a_table_of_one_run_has_no_paired_comparison(report):
-    assert "### Paired comparison: libero_spatial, standard" in report
-    assert "### Paired comparison: pick:red" not in report
+    assert "### Checkpoints paired: libero_spatial, standard" in report
+    assert "### Checkpoints paired: pick:red" not in report
 
 
 def test_the_papers_libero_spatial_numbers_appear_once_for_each_runs_variant(report):
