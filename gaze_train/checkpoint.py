@@ -106,12 +106,17 @@ def load_policy(path: str | Path, device: str | torch.device = "cpu") -> GazePol
     from gaze_train.backbones.loader import backbone_module
 
     policy = backbone_module(cfg.backbone).build_policy(cfg)
+    load_weights(policy, ckpt, f"the policy in {POLICY}")
+    return policy.to(device).eval()
+
+
+def load_weights(policy: torch.nn.Module, ckpt: Path, what: str) -> None:
+    """`ckpt`'s weights into `policy`, all of them; refused in one line when they do not fit."""
     try:
         policy.load_state_dict(read_weights(ckpt), strict=True)
     except RuntimeError as exc:  # keys or shapes of another architecture (or another gaze-vla version)
         first = str(exc).strip().splitlines()[1:2] or [str(exc)]
-        raise RunError(f"{ckpt / WEIGHTS}: weights do not fit the policy in {POLICY} ({first[0].strip()})")
-    return policy.to(device).eval()
+        raise RunError(f"{ckpt / WEIGHTS}: weights do not fit {what} ({first[0].strip()})")
 
 
 def read_weights(ckpt: Path) -> dict[str, torch.Tensor]:

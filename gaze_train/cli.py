@@ -237,6 +237,13 @@ def eval_(
     seed: Annotated[
         int | None, typer.Option(help="First seed (LIBERO: 0 = init state 0; robosuite: 100000).")
     ] = None,
+    rotate: Annotated[
+        bool,
+        typer.Option(
+            help="Each training seed gets its own block of scenes: the first seed moves by the run's "
+            "--seed x --episodes-per-task, so a recipe's seeds together cover more init states."
+        ),
+    ] = False,
     max_steps: Annotated[int | None, typer.Option(help="Step limit (scene default).")] = None,
     size: Annotated[int | None, typer.Option(help="Image size (the training dataset's).")] = None,
     render_quality: Annotated[
@@ -293,6 +300,7 @@ def eval_(
         episodes_per_task=episodes_per_task,
         workers=workers,
         seed=seed,
+        rotate=rotate,
         size=size,
         render_quality=render_quality,
         max_steps=max_steps,

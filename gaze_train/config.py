@@ -255,6 +255,9 @@ class FitConfig:
     # None, uniform or a gaze-prep sidecar (GazeSpec; JSON: "none", "uniform" or the sidecar's path).
     # With a sidecar and lambda 0 the KL and overlap are still logged.
     gaze: GazeSpec = NO_GAZE
+    # The sidecar's identity (GazeSidecar.identity: a digest of its arrays' checksums), recorded when the run
+    # starts; resume, overlap and export refuse a sidecar whose gaze is not this one. "" without a sidecar.
+    gaze_identity: str = ""
     # JSON key "lambda"
     lambda_: float = field(
         default=GAZE_DEFAULT.weight, metadata=flag("Weight of mean_views KL(G || S).", "--lambda")
@@ -278,6 +281,27 @@ class FitConfig:
     lr: float = field(default=3e-4, metadata=flag("Peak AdamW learning rate."))
     weight_decay: float = 1e-4
     warmup_steps: int = 100  # linear LR warm-up, at most a tenth of schedule_steps (trainer.lr_factor)
+    lr_floor: float = field(
+        default=0.1, metadata=flag("The cosine decay's final LR as a fraction of the peak (0: to zero).")
+    )
+    ema_decay: float = field(
+        default=0.0,
+        metadata=flag(
+            "Checkpoints hold an exponential moving average of the weights with this decay per step "
+            "(0: the last weights; 0.999 spans about 1000 steps)."
+        ),
+    )
+    # The forked design: start from another run's weights (its last checkpoint, or a checkpoint directory),
+    # so that the arms of a comparison share one warm-up and stay coupled (the paper fine-tunes a trained
+    # policy too). The source's policy must have this run's architecture.
+    init_from: str = field(
+        default="",
+        metadata=flag(
+            "Start from the weights of this run (its last checkpoint) or checkpoint directory.",
+            path=True,
+            show_default=False,
+        ),
+    )
     # Length of the cosine LR decay; 0 = `steps`, fixed when the run starts. A resumed run with a larger
     # --steps keeps it, so the extension trains at the decay's final LR and the schedule of the steps
     # already taken never changes (gaze_train/resume.py).
@@ -474,6 +498,8 @@ _FIT_RANGES: dict[str, Range] = {
     "lr": Range(0, above=True),
     "weight_decay": Range(0),
     "warmup_steps": _int(0),
+    "lr_floor": Range(0, high=1),
+    "ema_decay": Range(0, high=1),
     "schedule_steps": _int(0),
     "grad_clip": Range(0),  # 0 = no clipping
     "seed": _int(0),

@@ -27,7 +27,18 @@ from gaze_train.errors import RunError
 RESOLVED = ("train_episodes_list", "val_episodes_list")
 RESOLVED_POLICY = ("cameras", "state_dim", "action_dim", "vocab")
 # What the checkpoint fixes: changing it on resume is refused.
-FROZEN = ("lr", "weight_decay", "warmup_steps", "schedule_steps", "val_episodes", "split_seed", *RESOLVED)
+FROZEN = (
+    "lr",
+    "weight_decay",
+    "warmup_steps",
+    "schedule_steps",
+    "lr_floor",
+    "ema_decay",
+    "init_from",
+    "val_episodes",
+    "split_seed",
+    *RESOLVED,
+)
 
 
 def resumed_config(saved: FitConfig, wanted: FitConfig, run_dir: Path) -> tuple[FitConfig, list[str]]:

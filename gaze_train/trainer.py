@@ -22,6 +22,7 @@ import torch
 
 from gaze_prep.sidecar import GazeSidecar
 from gaze_train.attention import head_mean
+from gaze_train.averaging import TRAINED_WEIGHTS, WeightAverage
 from gaze_train.backbones.base import check_kl_reaches, gaze_loss, gaze_overlap
 from gaze_train.backbones.loader import backbone_module
 from gaze_train.backbones.registry import BACKBONES
@@ -33,7 +34,9 @@ from gaze_train.checkpoint import (
     last_checkpoint,
     load_run_config,
     load_training_state,
+    load_weights,
     read_weights,
+    resolve_checkpoint,
     run_writer,
     save_checkpoint,
 )
@@ -87,6 +90,8 @@ def resolve(cfg: FitConfig) -> Run:
     cfg.gaze = cfg.gaze.absolute()
     if cfg.schedule_steps <= 0:  # fixed now, so that extending the run later keeps the same schedule
         cfg.schedule_steps = cfg.steps
+    if cfg.init_from:  # a run or checkpoint that exists, named absolutely for resume and eval
+        cfg.init_from = str(resolve_checkpoint(cfg.init_from).absolute())
     info = read_dataset(cfg.dataset, cfg.rename_map)
     settle_policy(cfg)
     p = cfg.policy
@@ -108,6 +113,10 @@ def resolve(cfg: FitConfig) -> Run:
             instead = f"or train with --grid {sidecar.grid} --geometry {sidecar.geometry}"
         frames = [(ep.from_index, ep.to_index) for ep in episodes]
         sidecar.check_fits(info.reader, p.cameras, p.grid, p.geometry, frames, instead)
+        # The gaze itself, checksums verified: a resumed run must train on the gaze it started with.
+        cfg.gaze_identity = sidecar.check_identity(cfg.gaze_identity, Path(cfg.output) / CONFIG)
+    else:
+        cfg.gaze_identity = ""
     unknown = [c for c in p.cameras if c not in known]
     if unknown or not p.cameras:
         raise ConfigError(f"{cfg.dataset}: no camera(s) {unknown or p.cameras} (cameras: {', '.join(known)})")
@@ -143,6 +152,7 @@ def open_run(cfg: FitConfig, resume: bool, overwrite: bool = False) -> Run:
         run = resolve(merged)
         run.changes = changes
         return run
+    cfg.gaze_identity = ""  # a new run records the gaze it finds (a --config copied from a run has one)
     run = resolve(cfg)
     check_output(run.dir, Path(cfg.dataset), overwrite)
     if (run.dir / CONFIG).exists() and not overwrite:
@@ -166,8 +176,8 @@ def item_spec(cfg: FitConfig, episodes: list[int], gaze: GazeSpec | str | None =
     return ItemSpec.of(cfg.policy, cfg.dataset, episodes, gaze, cfg.video_backend, keys)
 
 
-def lr_factor(step: int, warmup: int, total: int) -> float:
-    """Linear warm-up, then cosine decay to 10 % of the peak. The warm-up is at most a tenth of the
+def lr_factor(step: int, warmup: int, total: int, floor: float = 0.1) -> float:
+    """Linear warm-up, then cosine decay to `floor` of the peak (`--lr-floor`). The warm-up is at most a tenth of the
     schedule: a short run (a smoke test, a few hundred steps) is not spent warming up (the default 100
     steps were two thirds of a measured 150-step run; README, "Does the KL move a lerobot VLA's
     attention?")."""
@@ -175,7 +185,7 @@ def lr_factor(step: int, warmup: int, total: int) -> float:
     if step < warmup:
         return (step + 1) / warmup
     progress = min(1.0, (step - warmup) / max(1, total - warmup))
-    return 0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * progress))
+    return floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * progress))
 
 
 def build_optimizer(policy: GazePolicy, cfg: FitConfig) -> torch.optim.Optimizer:
@@ -277,14 +287,19 @@ def _train(run: Run, resume: bool, overwrite: bool, progress: bool, stop_after: 
     kl_fix = BACKBONES[cfg.policy.backbone].fit_fix  # None: every parameter trains, nothing to check
     optimizer = build_optimizer(policy, cfg)
     scheduler = torch.optim.lr_scheduler.LambdaLR(
-        optimizer, lambda s: lr_factor(s, cfg.warmup_steps, cfg.schedule_steps)
+        optimizer, lambda s: lr_factor(s, cfg.warmup_steps, cfg.schedule_steps, cfg.lr_floor)
     )
     start = 0
     ckpt = last_checkpoint(run.dir) if resume else None
     state = None
+    if ckpt is None and cfg.init_from:  # the forked design: this run starts where another stopped
+        source = resolve_checkpoint(cfg.init_from)
+        load_weights(policy, source, f"this run's policy (--init-from {cfg.init_from})")
+    saved = None
     if ckpt is not None:
-        policy.load_state_dict(read_weights(ckpt))
         state = load_training_state(ckpt)
+        saved = read_weights(ckpt)  # the average when the run keeps one: the optimiser's are in the state
+        policy.load_state_dict(state.get(TRAINED_WEIGHTS, saved))
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
         start = int(state["step"])
@@ -298,6 +313,10 @@ def _train(run: Run, resume: bool, overwrite: bool, progress: bool, stop_after: 
         accelerator.print(f"resume: {run.dir} from step {start}; {changed}")
     policy, optimizer = accelerator.prepare(policy, optimizer)
     model = accelerator.unwrap_model(policy)
+    average = WeightAverage(model, cfg.ema_decay) if cfg.ema_decay > 0 else None
+    if average is not None and saved is not None:
+        average.policy.load_state_dict(saved)
+    evaluated = model if average is None else average.policy  # what checkpoints hold and val measures
 
     train_set = TrainSet(item_spec(cfg, cfg.train_episodes_list), run.info.reader, cfg.cache_frames)
     val_set = None
@@ -332,6 +351,8 @@ def _train(run: Run, resume: bool, overwrite: bool, progress: bool, stop_after: 
                 accelerator.clip_grad_norm_(policy.parameters(), cfg.grad_clip)
             optimizer.step()
             scheduler.step()
+            if average is not None:
+                average.update(model)
 
             done = step + 1
             if done % cfg.log_every == 0 or done == end:
@@ -354,7 +375,7 @@ def _train(run: Run, resume: bool, overwrite: bool, progress: bool, stop_after: 
                     metrics_file,
                     done,
                     "val",
-                    held_out_metrics(model, val_set, cfg, accelerator.device, accelerator.autocast),
+                    held_out_metrics(evaluated, val_set, cfg, accelerator.device, accelerator.autocast),
                 )
             if done % cfg.save_every == 0 or done == end:
                 accelerator.wait_for_everyone()
@@ -367,7 +388,11 @@ def _train(run: Run, resume: bool, overwrite: bool, progress: bool, stop_after: 
                     }
                     if torch.cuda.is_available():
                         training_state["cuda_rng"] = torch.cuda.get_rng_state()
-                    save_checkpoint(run.dir, done, model, training_state, cfg.keep_checkpoints)
+                    if average is not None:
+                        training_state[TRAINED_WEIGHTS] = {
+                            k: v.detach().cpu() for k, v in model.state_dict().items()
+                        }
+                    save_checkpoint(run.dir, done, evaluated, training_state, cfg.keep_checkpoints)
                     if resume and not config_saved:  # its settings are now those of a checkpoint
                         cfg.save(run.dir / CONFIG)
                         config_saved = True

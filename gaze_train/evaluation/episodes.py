@@ -3,6 +3,8 @@ policy was trained on (`gaze_train.splits`)."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from gaze_train.choices import EvalPolicy
 from gaze_train.errors import ConfigError
 from gaze_train.evaluation.results import EpisodeJob, SplitCheck
@@ -31,11 +33,27 @@ def episode_jobs(s: EvalSettings) -> list[EpisodeJob]:
             EpisodeJob(e.task, e.seed, i < s.videos_per_task, e.episode_index, e.init_state)
             for i, e in enumerate(episodes)
         ]
+    offset = rotation(s)
     return [
-        EpisodeJob(task, first_seed(task, s.seed) + k, k < s.videos_per_task)
+        EpisodeJob(task, first_seed(task, s.seed) + offset + k, k < s.videos_per_task)
         for task in s.tasks
         for k in range(s.episodes_per_task)
     ]
+
+
+def rotation(s: EvalSettings) -> int:
+    """`--rotate`: the training seed's block of scenes, training seed x episodes per task (LIBERO wraps
+    around its 50 init states per task); 0 without --rotate."""
+    if not s.rotate:
+        return 0
+    if s.policy is not EvalPolicy.checkpoint:
+        raise ConfigError("--rotate moves the scenes by a trained run's --seed: give a run directory")
+    from gaze_train.checkpoint import run_config_of
+
+    cfg = run_config_of(Path(s.checkpoint_dir))
+    if cfg is None:
+        raise ConfigError(f"--rotate: {s.checkpoint_dir} has no run config.json to read its --seed from")
+    return cfg.seed * s.episodes_per_task
 
 
 def check_split(s: EvalSettings, jobs: list[EpisodeJob]) -> SplitCheck:

@@ -25,6 +25,7 @@ class EvalSettings:
     episodes_per_task: int = 5
     workers: int = 1
     seed: int | None = None
+    rotate: bool = False  # the first seed moves by the run's training seed x episodes_per_task
     size: int | None = None  # image size [default: the training dataset's, else 128]
     render_quality: RenderQuality | None = None  # [default: the training dataset's, else full]
     cameras: dict[str, str] | None = None  # dataset key -> scene camera
