@@ -95,7 +95,7 @@ LIBERO_ARMS   := $(foreach s,$(LIBERO_SEEDS),$(addsuffix $(if $(word 2,$(LIBERO_
 LIBERO_FIT    = $(GT) fit $(LIBERO_DATA) --config $(LIBERO_CONFIG) --steps $(LIBERO_STEPS) --grid $(LIBERO_GRID) \
 	--seed $$seed --overwrite $(if $(filter-out lean,$(POLICY)),--policy $(POLICY)) $(if $(VLM),--vlm $(VLM)) $(LIBERO_FIT_ARGS)
 
-.PHONY: help install system-deps test test-e2e test-quick test-fullsize test-cluster lint bench prep fit eval demo-data demo demo-seeds demo-both libero libero-cpu libero-gpu
+.PHONY: help install system-deps test test-e2e test-quick test-fullsize test-cluster lint bench prep fit eval demo-data demo demo-seeds demo-both libero libero-cpu libero-gpu libero-pilot libero-pilot-runs
 
 help:  ## list targets
 	@grep -E '^[a-z0-9-]+:.*##' $(MAKEFILE_LIST) | sed 's/:.*## /\t/' | column -t -s $$'\t'
@@ -243,6 +243,31 @@ libero: install $(LIBERO_DATA)  ## LIBERO-Spatial end to end: record, gaze, 3 tr
 libero-cpu:  ## the README's CPU protocol, about 2 h here: LIBERO-Spatial tasks 0-2 x 5 demos at 64 px, 300 steps, 3 arms x 2 seeds, 10 init states per task
 	$(MAKE) --no-print-directory libero LIBERO_TASKS=libero_spatial:0,libero_spatial:1,libero_spatial:2 \
 	  LIBERO_K=5 LIBERO_N=10 LIBERO_SEEDS="0 1"
+
+# make libero-pilot: the seed-variance pilot (issue 31). lambda 0 against kinematic gaze on make libero-cpu's
+# tasks and demonstrations, PILOT_SEEDS training seeds, each run on its own block of PILOT_N benchmark init
+# states per task (eval --rotate), the split fixed. Its report gives tau (the seed SD of the effect) that
+# sizes a decisive study. An arm whose evaluation is written is kept: a killed pilot resumes.
+PILOT_SEEDS    ?= 0 1 2 3 4 5 6 7 8 9 10 11
+PILOT_N        ?= 3
+PILOT_FIT_ARGS ?=
+PILOT_RUNS     ?= runs/libero-pilot
+PILOT_TASKS    := libero_spatial:0,libero_spatial:1,libero_spatial:2
+
+libero-pilot:  ## the LIBERO seed-variance pilot: tasks 0-2 x 5 demos, lambda 0 vs kinematic, 12 seeds, 3 rotated init states per task and run
+	$(MAKE) --no-print-directory libero-pilot-runs LIBERO_TASKS=$(PILOT_TASKS) LIBERO_K=5
+
+libero-pilot-runs: install $(LIBERO_DATA)
+	@test -d $(LIBERO_GAZE) || HF_HUB_OFFLINE=1 $(BIN)/gaze-prep annotate $(LIBERO_DATA) --source kinematic \
+	  -o objects=observation.object_pos --patch-grid $(LIBERO_GRID) --geometry $(LIBERO_GEOMETRY) \
+	  --workers $(LIBERO_WORKERS) --output $(LIBERO_GAZE)
+	for seed in $(PILOT_SEEDS); do for arm in baseline gaze; do run=$(PILOT_RUNS)/$$arm-s$$seed; \
+	  ls $$run/eval/eval-*.json >/dev/null 2>&1 && continue; \
+	  lam=$$([ $$arm = gaze ] && echo 0.1 || echo 0); \
+	  $(LIBERO_FIT) --gaze $(LIBERO_GAZE) --lambda $$lam --output $$run $(PILOT_FIT_ARGS) && \
+	  $(GT) eval $$run --suite $(LIBERO_TASKS) --episodes-per-task $(PILOT_N) --rotate \
+	    --max-steps $(LIBERO_EVAL_STEPS) --workers $(LIBERO_WORKERS) --resume || exit 1; done; done
+	$(GT) report $(foreach s,$(PILOT_SEEDS),$(PILOT_RUNS)/baseline-s$(s) $(PILOT_RUNS)/gaze-s$(s)) --out $(PILOT_RUNS)/report
 
 libero-gpu:  ## make libero sized for one GPU and 16 CPU cores: 10 tasks x 20 demos at 128 px, 5000 steps per arm, 10 init states per task
 	$(MAKE) --no-print-directory libero LIBERO_PROFILE=gpu

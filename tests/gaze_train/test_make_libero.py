@@ -108,3 +108,32 @@ def test_make_libero_gpu_runs_end_to_end_at_a_cpu_size(tmp_path):
         (result,) = (runs / arm / "eval").glob("eval-*.json")
         episodes = json.loads(result.read_text())["episodes"]
         assert [(e["task"], e["seed"]) for e in episodes] == [("libero_spatial:1", 0)]
+
+
+def test_the_pilot_trains_two_arms_per_seed_on_rotated_scenes(tmp_path):
+    dry = make("libero-pilot", dry=True)
+    assert dry.returncode == 0, dry.stderr
+    assert (
+        "libero-pilot-runs LIBERO_TASKS=libero_spatial:0,libero_spatial:1,libero_spatial:2 LIBERO_K=5"
+        in dry.stdout
+    )
+    dry = make(
+        "libero-pilot-runs", "PILOT_SEEDS=0 1 2", f"LIBERO_DATA={tmp_path}/data", "LIBERO_TASKS=libero_spatial:0",
+        dry=True,
+    )  # fmt: skip
+    assert dry.returncode == 0, dry.stderr
+    assert "for seed in 0 1 2; do for arm in baseline gaze;" in dry.stdout
+    assert "--seed $seed" in dry.stdout and "--episodes-per-task 3 --rotate" in dry.stdout
+    (report,) = [line for line in dry.stdout.splitlines() if " report " in line]
+    runs = [f"runs/libero-pilot/{arm}-s{seed}" for seed in (0, 1, 2) for arm in ("baseline", "gaze")]
+    assert report.split(" report ")[1].startswith(" ".join(runs))
+
+
+def test_demo_seeds_trains_each_recipe_per_seed_and_reports_them_together():
+    dry = make("demo-seeds", "DEMO_SEEDS=0 1", dry=True)
+    assert dry.returncode == 0, dry.stderr
+    assert "for seed in 0 1; do for arm in baseline gaze uniform;" in dry.stdout
+    assert "--seed $seed --output $run --overwrite" in dry.stdout
+    (report,) = [line for line in dry.stdout.splitlines() if " report " in line]
+    runs = [f"runs/demo-seeds/{arm}-s{seed}" for seed in (0, 1) for arm in ("baseline", "gaze", "uniform")]
+    assert report.split(" report ")[1].startswith(" ".join(runs))
