@@ -171,7 +171,10 @@ def serve(plan: CollectPlan, store: SampleStore, host: str, port: int, ready: Ca
     app = build_app(plan, store, allowed_hosts(host))
     config = uvicorn.Config(app, log_level="warning", access_log=False, lifespan="off")
     ready(f"http://{shown}:{bound}/")
-    uvicorn.Server(config).run(sockets=[sock])
+    try:
+        uvicorn.Server(config).run(sockets=[sock])
+    except KeyboardInterrupt:  # uvicorn shuts down on Ctrl-C, then raises it again for the caller
+        pass
 
 
 def run(
