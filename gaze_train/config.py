@@ -168,6 +168,11 @@ class PolicyConfig:
             raise ConfigError(f"policy.dim={self.dim} must be divisible by policy.heads={self.heads}")
         if not 1 <= self.n_action_steps <= self.chunk:
             raise ConfigError(f"policy.n_action_steps must be in 1..chunk ({self.chunk})")
+        if self.vision_weights is not None and not Path(self.vision_weights).is_file():
+            raise ConfigError(
+                f"policy.vision_weights (config field) {self.vision_weights}: no such file (a ResNet-18 "
+                "state dict for vision=resnet18)"
+            )
 
     # --- JSON (RUN_DIR/config.json's "policy", a checkpoint's policy.json) -----------------------------
 
@@ -374,6 +379,12 @@ class FitConfig:
         self.gaze = GazeSpec.parse(self.gaze)  # a field set after construction
         _check_ranges(self, _FIT_RANGES, "")
         check_rename_map(self.rename_map)
+        for name in ("train_episodes_list", "val_episodes_list"):
+            value = getattr(self, name)
+            if not isinstance(value, list) or not all(_is_int(e) and e >= 0 for e in value):
+                raise ConfigError(
+                    f"{name} (config field) {_short_repr(value)}: must be a list of episode indices"
+                )
         if self.foveate and self.gaze.is_none:
             raise ConfigError("--foveate needs gaze to foveate around: pass --gaze SIDECAR")
         if self.foveate and self.gaze.is_uniform:
@@ -393,6 +404,8 @@ class FitConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any], where: str = "config") -> FitConfig:
+        if not isinstance(d, dict):
+            raise ConfigError(f"{where}: expected a JSON object of fields, got {type(d).__name__}")
         d = dict(d)
         if "lambda" in d:
             d["lambda_"] = d.pop("lambda")
@@ -406,13 +419,29 @@ class FitConfig:
 
     @classmethod
     def load(cls, path: Path) -> FitConfig:
-        try:
-            data = json.loads(Path(path).read_text())
-        except FileNotFoundError:
-            raise ConfigError(f"{path}: no such config file")
-        except json.JSONDecodeError as exc:
-            raise ConfigError(f"{path}: invalid JSON ({exc})")
-        return cls.from_dict(data, str(path))
+        return cls.from_dict(read_json_file(path, "config file"), str(path))
+
+
+def read_json_file(path: str | Path, what: str) -> Any:
+    """A JSON file's value, or one line saying why not: missing, a directory, a link loop or another OS
+    error, not UTF-8, not JSON, or a number of more digits than Python reads."""
+    try:
+        text = Path(path).read_bytes().decode("utf-8")
+        return json.loads(text)
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such {what}")
+    except IsADirectoryError:
+        raise ConfigError(f"{path}: a directory, not a {what} (a JSON file)")
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read the {what} ({exc.strerror or exc})")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not a {what}: byte {exc.start} is not UTF-8 text")
+    except json.JSONDecodeError as exc:
+        raise ConfigError(f"{path}: invalid JSON ({exc})")
+    except ValueError as exc:  # an integer of more digits than int() reads (4300)
+        raise ConfigError(f"{path}: invalid JSON ({exc})")
+    except RecursionError:
+        raise ConfigError(f"{path}: invalid JSON (nested too deeply)")
 
 
 # The features gaze-train reads state and action by; `--rename-map` maps a dataset's own names to them.
@@ -469,22 +498,27 @@ class Range:
     def describe(self) -> str:
         kind = "an integer" if self.integer else "a finite number"
         bound = f"{'>' if self.above else '>='} {self.low:g}"
-        return f"{kind} {bound}" + (f" and < {self.high:g}" if self.high is not None else "")
+        high = f"{self.high}" if isinstance(self.high, int) else f"{self.high:g}"
+        return f"{kind} {bound}" + (f" and < {high}" if self.high is not None else "")
 
     def accepts(self, value: object) -> bool:
         if isinstance(value, bool) or not isinstance(value, int | float):
             return False
         if self.integer and not isinstance(value, int):
             return False
-        if not math.isfinite(value):
-            return False
+        if isinstance(value, float) and not math.isfinite(value):  # an int is finite (and may not fit
+            return False  # a float: math.isfinite(10**400) overflows)
         if value < self.low or (self.above and value == self.low):
             return False
         return self.high is None or value < self.high
 
 
-def _int(low: int) -> Range:
-    return Range(low, integer=True)
+def _int(low: int, high: int = 2**63) -> Range:
+    """A whole number from `low`; below int64's limit (what torch and numpy hold), or `high`."""
+    return Range(low, high=high, integer=True)
+
+
+SEED_LIMIT = 2**32  # numpy's legacy seeding (accelerate's set_seed) takes seeds below 2**32
 
 
 # Every number a run divides by, loops over or hands to the optimiser, checked before anything is written
@@ -502,10 +536,10 @@ _FIT_RANGES: dict[str, Range] = {
     "ema_decay": Range(0, high=1),
     "schedule_steps": _int(0),
     "grad_clip": Range(0),  # 0 = no clipping
-    "seed": _int(0),
+    "seed": _int(0, SEED_LIMIT),
     "num_workers": _int(0),
     "val_episodes": _int(-1),
-    "split_seed": _int(0),
+    "split_seed": _int(0, SEED_LIMIT),
     "overlap_k": _int(1),
     "log_every": _int(1),
     "eval_every": _int(1),
@@ -547,7 +581,19 @@ def _check_ranges(cfg: object, ranges: dict[str, Range], prefix: str) -> None:
         if not allowed.accepts(value):
             key = prefix + name
             where = FLAGS.get(key, f"{key.removesuffix('_')} (config field)")
-            raise ConfigError(f"{where} {value!r}: must be {allowed.describe()}")
+            shown = repr(value)
+            if len(shown) > 40:  # a number of hundreds of digits
+                shown = f"{shown[:12]}... ({len(shown)} characters)"
+            raise ConfigError(f"{where} {shown}: must be {allowed.describe()}")
+
+
+def _is_int(value: object) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _short_repr(value: object) -> str:
+    text = json.dumps(value, default=str)
+    return text if len(text) <= 40 else text[:37] + "..."
 
 
 def _choose_all(cfg: object, choices: dict[str, type[StrEnum]], prefix: str) -> None:

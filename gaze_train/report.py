@@ -13,6 +13,7 @@ then the success table, then the checkpoint-level paired tables (per run pair, a
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -20,8 +21,9 @@ import numpy as np
 
 from gaze_common.io import read_jsonl, write_text_atomic
 from gaze_prep.render import patches_to_frame
-from gaze_train.config import GazeSpec
-from gaze_train.errors import RunError
+from gaze_train.checkpoint import CONFIG, METRICS, load_run_config
+from gaze_train.config import FitConfig
+from gaze_train.errors import ConfigError, RunError
 from gaze_train.evaluation.markdown import markdown_table, split_note
 from gaze_train.evaluation.results import EvalResult
 from gaze_train.paired import SeededRun, check_same_training_data, paired_markdown, pooled_markdown
@@ -104,19 +106,37 @@ def overlap_figures(result, out: Path, grid: int, baseline=None, n_frames: int =
 # --- report ------------------------------------------------------------------------------------------------
 
 
-def _read_jsonl(path: Path) -> list[dict]:
+@dataclass(frozen=True)
+class ReportRun:
+    """One run as the report reads it: its config (through `FitConfig`, as every command reads it), the
+    logged metrics, its evaluation results by key and its overlap summaries (its own sidecar's first)."""
+
+    name: str
+    config: FitConfig
+    metrics: list[dict[str, Any]]
+    evals: dict[str, EvalResult]
+    overlap: list[dict[str, Any]]
+
+    def seeded(self, key: str) -> SeededRun:
+        return SeededRun(self.name, self.config.to_dict(), self.evals[key])
+
+
+def _read_jsonl(path: Path) -> list[dict[str, Any]]:
     return read_jsonl(path) if path.is_file() else []  # a last line torn by a kill is left out
 
 
-def _overlaps(run: Path, cfg: dict) -> list[dict[str, Any]]:
+def _overlaps(run: Path, cfg: FitConfig) -> list[dict[str, Any]]:
     """The run's overlap summaries, the one that `report` shows first: against the sidecar the run was
     trained on if there is one, else the most recently measured."""
     found = []
     for path in sorted(run.glob("overlap-*k*.json"), key=lambda p: p.stat().st_mtime, reverse=True):
-        summary = json.loads(path.read_text())
+        try:
+            summary = json.loads(path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise RunError(f"{path}: not an overlap summary of `gaze-train overlap` ({exc}); remove it")
         summary["file"] = path.name
         found.append(summary)
-    trained = GazeSpec.parse(cfg.get("gaze", "none")).sidecar_path
+    trained = cfg.gaze.sidecar_path
 
     def own(summary: dict[str, Any]) -> bool:
         gaze = summary.get("gaze")
@@ -129,29 +149,30 @@ def _overlaps(run: Path, cfg: dict) -> list[dict[str, Any]]:
     return sorted(found, key=lambda s: not own(s))  # stable: newest first within each group
 
 
-def load_run(run: Path) -> dict[str, Any]:
-    if not (run / "config.json").is_file():
-        raise RunError(f"{run}: not a gaze-train run directory (no config.json)")
-    cfg = json.loads((run / "config.json").read_text())
-    return {
-        "name": run.name,
-        "config": cfg,
-        "metrics": _read_jsonl(run / "metrics.jsonl"),
-        "evals": {
+def load_run(run: Path) -> ReportRun:
+    """Refuses (RunError, one line) a folder that is not a run or whose config.json cannot be read."""
+    try:
+        cfg = load_run_config(run)
+    except (ConfigError, UnicodeDecodeError, OSError) as exc:
+        raise RunError(f"{run / CONFIG}: cannot read the run's config ({exc}); is the run complete?")
+    return ReportRun(
+        name=run.name,
+        config=cfg,
+        metrics=_read_jsonl(run / METRICS),
+        evals={
             result.key: result
             for result in (EvalResult.read(p) for p in sorted((run / "eval").glob("eval-*.json")))
         },
-        "overlap": _overlaps(run, cfg),
-    }
+        overlap=_overlaps(run, cfg),
+    )
 
 
-def _variant(cfg: dict) -> str:
-    if cfg["foveate"]:
+def _variant(cfg: FitConfig) -> str:
+    if cfg.foveate:
         return "foveated"
-    gaze = GazeSpec.parse(cfg["gaze"])
-    if gaze.is_none:
+    if cfg.gaze.is_none:
         return "no gaze"
-    return f"{gaze.name}, lambda {cfg['lambda']}"  # "uniform" or the sidecar's name
+    return f"{cfg.gaze.name}, lambda {cfg.lambda_}"  # "uniform" or the sidecar's name
 
 
 # The paper's Table 8 (LIBERO-Spatial, mean success over its 10 tasks). Its policy, data and budget are
@@ -159,23 +180,22 @@ def _variant(cfg: dict) -> str:
 PAPER_LIBERO_SPATIAL = {"no gaze": 85.9, "gaze": 95.5, "uniform": 57.1}
 
 
-def _paper_variant(cfg: dict) -> str | None:
-    if cfg["foveate"]:
+def _paper_variant(cfg: FitConfig) -> str | None:
+    if cfg.foveate:
         return None
-    gaze = GazeSpec.parse(cfg["gaze"])
-    if gaze.is_none or not cfg["lambda"]:
+    if cfg.gaze.is_none or not cfg.lambda_:
         return "no gaze"
-    return "uniform" if gaze.is_uniform else "gaze"
+    return "uniform" if cfg.gaze.is_uniform else "gaze"
 
 
-def paper_reference(runs: dict[str, dict[str, Any]]) -> str:
+def paper_reference(configs: dict[str, FitConfig]) -> str:
     """A row under a LIBERO-Spatial table: the paper's number for each run's variant."""
     cells = []
-    for r in runs.values():
-        variant = _paper_variant(r["config"])
+    for cfg in configs.values():
+        variant = _paper_variant(cfg)
         cells.append(f"{PAPER_LIBERO_SPATIAL[variant]:.1f} % ({variant})" if variant else "-")
     return (
-        "| reference | " + " | ".join(runs) + " |\n"
+        "| reference | " + " | ".join(configs) + " |\n"
         "|---|" + "---|" * len(cells) + "\n"
         "| the paper's Table 8 (other policy, data and budget) | " + " | ".join(cells) + " |\n\n"
         "The paper's numbers are its own VLA trained on 50 demonstrations per task and evaluated on 50 "
@@ -184,23 +204,52 @@ def paper_reference(runs: dict[str, dict[str, Any]]) -> str:
     )
 
 
+@dataclass(frozen=True)
+class Comparisons:
+    """The text of one evaluation key's comparisons, computed (and refused) before anything is written."""
+
+    recipe: str  # the seed-level table, or why no recipe-level claim can be made
+    paired: str  # every pair of runs (the checkpoint question)
+    pooled: str  # seeds pooled (the checkpoint question)
+
+
+def compare(loaded: list[ReportRun], key: str) -> Comparisons:
+    """Refuses (RunError) runs that cannot be paired: other training data, episodes or settings."""
+    runs = [r for r in loaded if key in r.evals]
+    seeded = [r.seeded(key) for r in runs]
+    if len(runs) > 1:
+        check_same_training_data({r.name: r.config.to_dict() for r in runs})
+    return Comparisons(
+        recipe=seed_level_markdown(seeded),
+        paired=paired_markdown({r.name: r.evals[key] for r in runs}),
+        pooled=pooled_markdown(seeded),
+    )
+
+
 def write_report(runs: list[Path], out: Path) -> Path:
-    plt = _pyplot()
-    out.mkdir(parents=True, exist_ok=True)
+    """report.md and its figures in `out`. Every run is read and every comparison checked first, so a
+    refusal leaves nothing behind."""
     loaded = [load_run(Path(r)) for r in runs]
-    names = [r["name"] for r in loaded]
+    names = [r.name for r in loaded]
     if len(set(names)) != len(names):
         raise RunError(f"runs need distinct directory names to be told apart: {', '.join(names)}")
+    same = [r for r in runs if sum(Path(o).resolve() == Path(r).resolve() for o in runs) > 1]
+    if same:
+        raise RunError(f"{same[0]} is given twice (or through a link): a run is not compared with itself")
+    keys = sorted({k for r in loaded for k in r.evals}, key=lambda k: (not k.endswith("-standard"), k))
+    comparisons = {key: compare(loaded, key) for key in keys}
+    plt = _pyplot()
+    out.mkdir(parents=True, exist_ok=True)
 
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.4))
     for i, r in enumerate(loaded):
         colour = f"C{i}"  # one colour per run; train as a line, held-out as dashed with markers
         for split, style in (("train", "-"), ("val", "--o")):
-            rows = [m for m in r["metrics"] if m["split"] == split]
+            rows = [m for m in r.metrics if m.get("split") == split]
             if not rows:
                 continue
             steps = [m["step"] for m in rows]
-            kw = {"color": colour, "label": f"{r['name']} {split}", "markersize": 3}
+            kw = {"color": colour, "label": f"{r.name} {split}", "markersize": 3}
             axes[0].plot(steps, [m["action_loss"] for m in rows], style, **kw)
             if "overlap" in rows[0]:
                 axes[1].plot(steps, [m["overlap"] for m in rows], style, **kw)
@@ -223,18 +272,18 @@ def write_report(runs: list[Path], out: Path) -> Path:
         "|---|---|---|---|---|---|",
     ]
     for r in loaded:
-        train = [m for m in r["metrics"] if m["split"] == "train"]
-        val = [m for m in r["metrics"] if m["split"] == "val"]
-        ov = r["overlap"][0] if r["overlap"] else None
+        train = [m for m in r.metrics if m.get("split") == "train"]
+        val = [m for m in r.metrics if m.get("split") == "val"]
+        ov = r.overlap[0] if r.overlap else None
         against = Path(ov["gaze"]).name if ov and ov.get("gaze") else "?"
         ov_text = f"{ov['mean']:.3f} vs {against} (k={ov['k']}, chance {ov['chance']:.3f})" if ov else "-"
         if ov and ov.get("independent"):
             ov_text += "; vs " + ", ".join(f"{n} {v['mean']:.3f}" for n, v in ov["independent"].items())
         lines.append(
-            f"| {r['name']} | {_variant(r['config'])} | {train[-1]['step'] if train else 0} | "
+            f"| {r.name} | {_variant(r.config)} | {train[-1]['step'] if train else 0} | "
             f"{train[-1]['action_loss']:.4f} | {val[-1]['action_loss']:.4f} | {ov_text} |"
             if train and val
-            else f"| {r['name']} | {_variant(r['config'])} | - | - | - | {ov_text} |"
+            else f"| {r.name} | {_variant(r.config)} | - | - | - | {ov_text} |"
         )
     lines += [
         "",
@@ -248,43 +297,41 @@ def write_report(runs: list[Path], out: Path) -> Path:
         "",
     ]
 
-    with_overlap = [r for r in loaded if r["overlap"]]
+    with_overlap = [r for r in loaded if r.overlap]
     if with_overlap:
         fig, ax = plt.subplots(figsize=(2 + 1.3 * len(with_overlap), 3))
-        means = [r["overlap"][0]["mean"] for r in with_overlap]
-        labels = [f"{r['name']}\nvs {Path(r['overlap'][0].get('gaze') or '?').name}" for r in with_overlap]
+        means = [r.overlap[0]["mean"] for r in with_overlap]
+        labels = [f"{r.name}\nvs {Path(r.overlap[0].get('gaze') or '?').name}" for r in with_overlap]
         ax.bar(labels, means, color="tab:blue")
-        ax.axhline(with_overlap[0]["overlap"][0]["chance"], color="grey", ls="--", lw=1, label="chance (k/N)")
+        ax.axhline(with_overlap[0].overlap[0]["chance"], color="grey", ls="--", lw=1, label="chance (k/N)")
         ax.set_ylim(0, 1)
-        ax.set_ylabel(f"top-{with_overlap[0]['overlap'][0]['k']} overlap")
+        ax.set_ylabel(f"top-{with_overlap[0].overlap[0]['k']} overlap")
         ax.legend(fontsize=7)
         fig.tight_layout()
         fig.savefig(out / "overlap.png", dpi=110)
         plt.close(fig)
         lines += ["## Attention-gaze overlap (held-out episodes)", "", "![overlap](overlap.png)", ""]
 
-    keys = sorted({k for r in loaded for k in r["evals"]}, key=lambda k: (not k.endswith("-standard"), k))
     for key in keys:
-        columns: dict[str, EvalResult] = {r["name"]: r["evals"][key] for r in loaded if key in r["evals"]}
+        columns: dict[str, EvalResult] = {r.name: r.evals[key] for r in loaded if key in r.evals}
         first = next(iter(columns.values()))
         summaries = {name: c.summary for name, c in columns.items()}
-        seeded = [SeededRun(r["name"], r["config"], r["evals"][key]) for r in loaded if key in r["evals"]]
-        if len(columns) > 1:
-            check_same_training_data({r.name: r.config for r in seeded})
-        recipe = seed_level_markdown(seeded)
-        if recipe:
+        found = comparisons[key]
+        if found.recipe:
             title = f"## Does recipe A beat recipe B? (training seed as the unit): {first.suite}, {first.protocol}"
-            lines += [title, "", recipe]
+            lines += [title, "", found.recipe]
         lines += [f"## Success per task: {first.suite}, {first.protocol}", "", markdown_table(summaries)]
         lines += [split_note(columns)]
-        paired = paired_markdown(columns)  # refuses runs evaluated on different episodes or settings
-        if paired:
-            lines += [f"### Checkpoints paired: {first.suite}, {first.protocol}", "", paired]
-        pooled = pooled_markdown(seeded)
-        if pooled:
-            lines += [f"### Checkpoints paired, seeds pooled: {first.suite}, {first.protocol}", "", pooled]
+        if found.paired:
+            lines += [f"### Checkpoints paired: {first.suite}, {first.protocol}", "", found.paired]
+        if found.pooled:
+            lines += [
+                f"### Checkpoints paired, seeds pooled: {first.suite}, {first.protocol}",
+                "",
+                found.pooled,
+            ]
         if first.suite == LiberoSuite.spatial and first.protocol == "standard":
-            lines += [paper_reference({n: r for n, r in zip(names, loaded, strict=True) if n in columns})]
+            lines += [paper_reference({r.name: r.config for r in loaded if r.name in columns})]
         tasks = sorted({t for c in summaries.values() for t in c.tasks})
         fig, ax = plt.subplots(figsize=(2 + 1.2 * len(tasks) * len(columns) / 2, 3))
         width = 0.8 / len(columns)

@@ -335,11 +335,12 @@ def test_pool_workers_exit_when_their_parent_is_killed():
 def test_libero_spatial_report_row_labels_the_papers_numbers():
     from gaze_train.report import paper_reference
 
-    base = {"foveate": False, "lambda": 0.1}
+    from gaze_train.config import FitConfig
+
     runs = {
-        "baseline": {"config": base | {"gaze": "kin", "lambda": 0.0}},
-        "gaze": {"config": base | {"gaze": "data/gaze/kinematic"}},
-        "uniform": {"config": base | {"gaze": "uniform"}},
+        "baseline": FitConfig(gaze="kin", lambda_=0.0),
+        "gaze": FitConfig(gaze="data/gaze/kinematic", lambda_=0.1),
+        "uniform": FitConfig(gaze="uniform", lambda_=0.1),
     }
     text = paper_reference(runs)
     assert "| reference | baseline | gaze | uniform |" in text

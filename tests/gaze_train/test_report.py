@@ -180,3 +180,35 @@ def test_a_damaged_result_file_is_refused_naming_it(tmp_path):
         f"{run / 'eval' / 'eval-x-standard.json'}: not a result file of `gaze-train eval`"
     )
     assert message.endswith("; remove it") and "\n" not in message
+
+
+@pytest.mark.parametrize(
+    "content",
+    [b'{"gaze": "none", "lam', b"\xff\xfe not utf-8", b"[1, 2]", b'{"gaze": "none", "no_such_field": 1}'],
+    ids=["torn", "not-utf8", "a-list", "unknown-field"],
+)
+def test_an_unreadable_config_is_one_line_and_leaves_no_output(tmp_path, content):
+    run = _run(tmp_path, "run", "none", 0.0)
+    (run / "config.json").write_bytes(content)
+    with pytest.raises(RunError) as refused:
+        write_report([run], tmp_path / "out")
+    assert str(refused.value).startswith(f"{run / 'config.json'}: cannot read the run's config (")
+    assert "\n" not in str(refused.value) and not (tmp_path / "out").exists()
+
+
+def test_a_config_missing_fields_reads_with_their_defaults(tmp_path):
+    run = _run(tmp_path, "run", "none", 0.0)
+    (run / "config.json").write_text(json.dumps({"gaze": "none"}))  # no "foveate", no "lambda"
+    assert "| run | no gaze |" in write_report([run], tmp_path / "out").read_text()
+
+
+def test_a_refused_pairing_leaves_no_output_and_a_link_is_not_a_second_run(tmp_path):
+    a, b = _run(tmp_path, "a", "none", 0.0), _run(tmp_path, "b", "none", 0.1)
+    _result(a, "k-standard", "s", [(SPATIAL, 0, True, 5)], CHECKED)
+    _result(b, "k-standard", "s", [(SPATIAL, 1, True, 5)], CHECKED)
+    with pytest.raises(RunError, match="cannot pair a with b: their episode lists differ"):
+        write_report([a, b], tmp_path / "out")
+    assert not (tmp_path / "out").exists()
+    (tmp_path / "a-again").symlink_to(a)
+    with pytest.raises(RunError, match="is given twice"):
+        write_report([a, tmp_path / "a-again"], tmp_path / "out")
