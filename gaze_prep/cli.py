@@ -296,7 +296,9 @@ def finetune_glc(
 @app.command()
 @friendly
 def collect(
-    dataset: Annotated[Path, typer.Argument(help="LeRobot v3.0 dataset whose episode videos the page plays.")],
+    dataset: Annotated[
+        Path, typer.Argument(help="LeRobot v3.0 dataset whose episode videos the page plays.")
+    ],
     out: Annotated[
         Path | None,
         typer.Option(help="Recordings and their merged fixations.parquet (default: DATASET/gaze/collected)."),
@@ -305,7 +307,9 @@ def collect(
     cameras: Annotated[
         str | None, typer.Option(help="Comma-separated camera keys (default: every video camera).")
     ] = None,
-    host: Annotated[str, typer.Option(help="Address to listen on (0.0.0.0 opens it to the network).")] = "127.0.0.1",
+    host: Annotated[
+        str, typer.Option(help="Address to listen on (0.0.0.0 opens it to the network).")
+    ] = "127.0.0.1",
     port: Annotated[int, typer.Option(help="Port to listen on (0: any free one).")] = 8765,
     transcode: Annotated[
         bool, typer.Option(help="Re-encode videos a browser cannot play (MPEG-4 Part 2) to AV1 under --out.")
@@ -316,6 +320,35 @@ def collect(
     from gaze_prep.collect.server import run
 
     run(dataset, out, episodes, cameras.split(",") if cameras else None, host, port, transcode, typer.echo)
+
+
+@app.command()
+@friendly
+def view(
+    sidecar: Annotated[Path, typer.Argument(help="Sidecar directory.")],
+    episodes: Annotated[str | None, typer.Option(help="Episodes, e.g. 0:10 or 1,4,7 (default: all).")] = None,
+    dataset: Annotated[
+        Path | None, typer.Option(help="Dataset directory (default: the sidecar's grandparent).")
+    ] = None,
+    run: Annotated[
+        Path | None,
+        typer.Option(
+            help="A gaze-train run (or checkpoint): also its attention and per-frame top-k overlap."
+        ),
+    ] = None,
+    k: Annotated[int, typer.Option(help="k of the top-k overlap (as gaze-train overlap).")] = 10,
+    out: Annotated[Path | None, typer.Option(help="Recording to write (default: SIDECAR/view.rrd).")] = None,
+    device: Annotated[str, typer.Option(help="Device for the run's policy: cpu, cuda, ...")] = "cpu",
+    spawn: Annotated[bool, typer.Option(help="Open rerun's viewer on the recording.")] = False,
+) -> None:
+    """Write a rerun recording (.rrd) of episodes: frames with the sidecar's gaze over them, and a run's
+    attention and overlap, with the instruction, state and actions on one timeline."""
+    from gaze_prep.view import spawn_viewer, write_recording
+
+    path = write_recording(sidecar, episodes, dataset, run, k, out, device)
+    typer.echo(f"wrote {path} (open it with: rerun {path})")
+    if spawn:
+        spawn_viewer(path)
 
 
 def main() -> None:
