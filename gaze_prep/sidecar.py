@@ -291,6 +291,58 @@ class GazeSidecar:
             "every bad row)"
         )
 
+    def identity(self) -> str:
+        """The gaze this sidecar holds, as one digest (`"sha256:..."` of its `patches` and `valid`
+        checksums), checked first against the arrays (`verify_checksums`). A run records it and refuses
+        to resume, measure or export against a sidecar with another (the path alone says nothing: a
+        sidecar can be re-annotated in place)."""
+        checksums = self.verify_checksums()
+        text = ";".join(f"{name}={checksums[name]}" for name in IDENTITY_ARRAYS)
+        return "sha256:" + hashlib.sha256(text.encode()).hexdigest()
+
+    def check_identity(self, recorded: str | None, where: str | Path) -> str:
+        """This sidecar's identity, refused if a run recorded another one (`recorded`, from `where`):
+        the one line of resume, overlap, export and the plugin for gaze that is not what a run trained
+        on. An empty `recorded` (a run from before identities were recorded) accepts any."""
+        found = self.identity()
+        if recorded and recorded != found:
+            raise SidecarMismatchError(
+                f"{self.path}: not the gaze the run trained on (gaze identity {_short(recorded)} in "
+                f"{where}, this sidecar's {_short(found)}: re-annotated or edited since); use the sidecar "
+                "it trained on, or train a new run on this one"
+            )
+        return found
+
+    def verify_checksums(self) -> dict[str, str]:
+        """The checksums of `patches` and `valid`, recomputed and compared with the manifest's (spec 1.2;
+        a sidecar from before records none and gets the recomputed ones). A mismatch (rows reordered or
+        rolled, cameras swapped, values edited) is refused in one line. Verified once per process: the
+        result is cached keyed on the size and mtime of the manifest and every file of the arrays."""
+        key = self._files_key()
+        cached = _VERIFIED.get(key)
+        if cached is not None:
+            return cached
+        digests = ArrayDigests(list(IDENTITY_ARRAYS))
+        for start in range(0, len(self), ROWS_PER_CHUNK):
+            for name in IDENTITY_ARRAYS:
+                digests.update(name, self.read(name, slice(start, start + ROWS_PER_CHUNK)))
+        computed = digests.as_dict()
+        recorded = self.manifest.get("checksums") or {}
+        changed = [n for n in IDENTITY_ARRAYS if n in recorded and recorded[n] != computed[n]]
+        if changed:
+            raise SidecarError(
+                f"{self.path}: {' and '.join(changed)} differ from the checksums in {MANIFEST} (rows "
+                "reordered, cameras swapped or values changed since annotation); re-run gaze-prep "
+                "annotate --overwrite (gaze-prep validate says more)"
+            )
+        _VERIFIED[key] = computed
+        return computed
+
+    def _files_key(self) -> tuple[Any, ...]:
+        files = [self.path / MANIFEST, *sorted(p for p in (self.path / ZARR).rglob("*") if p.is_file())]
+        stats = [(str(p.relative_to(self.path)), *_size_mtime(p)) for p in files]
+        return (str(self.path.resolve()), tuple(stats))
+
     def heatmaps(self, indices: slice) -> np.ndarray | None:
         if "heatmaps" not in self._group:
             return None
@@ -301,6 +353,21 @@ class GazeSidecar:
 
     def episodes(self) -> pa.Table:
         return pq.read_table(self.path / EPISODES)
+
+
+# The arrays a trainer reads, whose checksums make a sidecar's identity (heatmaps are for figures only).
+IDENTITY_ARRAYS = ("patches", "valid")
+# sidecar files' (path, sizes, mtimes) -> verified checksums, for this process (GazeSidecar.verify_checksums)
+_VERIFIED: dict[tuple[Any, ...], dict[str, str]] = {}
+
+
+def _short(identity: str) -> str:
+    return identity.removeprefix("sha256:")[:12]
+
+
+def _size_mtime(path: Path) -> tuple[int, int]:
+    st = path.stat()
+    return st.st_size, st.st_mtime_ns
 
 
 def _open_array(group: zarr.Group, name: str) -> zarr.Array:

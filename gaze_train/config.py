@@ -498,8 +498,9 @@ class Range:
     def describe(self) -> str:
         kind = "an integer" if self.integer else "a finite number"
         bound = f"{'>' if self.above else '>='} {self.low:g}"
-        high = f"{self.high}" if isinstance(self.high, int) else f"{self.high:g}"
-        return f"{kind} {bound}" + (f" and < {high}" if self.high is not None else "")
+        if self.high is None:
+            return f"{kind} {bound}"
+        return f"{kind} {bound} and < {self.high if isinstance(self.high, int) else f'{self.high:g}'}"
 
     def accepts(self, value: object) -> bool:
         if isinstance(value, bool) or not isinstance(value, int | float):
@@ -508,14 +509,18 @@ class Range:
             return False
         if isinstance(value, float) and not math.isfinite(value):  # an int is finite (and may not fit
             return False  # a float: math.isfinite(10**400) overflows)
+        if isinstance(value, int) and abs(value) >= INT_LIMIT:
+            return False
         if value < self.low or (self.above and value == self.low):
             return False
         return self.high is None or value < self.high
 
 
-def _int(low: int, high: int = 2**63) -> Range:
-    """A whole number from `low`; below int64's limit (what torch and numpy hold), or `high`."""
+def _int(low: int, high: int | None = None) -> Range:
     return Range(low, high=high, integer=True)
+
+
+INT_LIMIT = 2**63  # every integer field is below int64's limit, what torch and numpy hold
 
 
 SEED_LIMIT = 2**32  # numpy's legacy seeding (accelerate's set_seed) takes seeds below 2**32
@@ -584,7 +589,8 @@ def _check_ranges(cfg: object, ranges: dict[str, Range], prefix: str) -> None:
             shown = repr(value)
             if len(shown) > 40:  # a number of hundreds of digits
                 shown = f"{shown[:12]}... ({len(shown)} characters)"
-            raise ConfigError(f"{where} {shown}: must be {allowed.describe()}")
+            limit = " below 2**63" if isinstance(value, int) and abs(value) >= INT_LIMIT else ""
+            raise ConfigError(f"{where} {shown}: must be {allowed.describe()}{limit}")
 
 
 def _is_int(value: object) -> bool:

@@ -21,7 +21,10 @@ from gaze_train.gaze_loss import GAZE_FIELDS
 
 # The plugin's `--policy.type` of each lerobot backbone -> the backbone's own lerobot type.
 BASE_TYPES = {e.plugin: str(name) for name, e in BACKBONES.items() if e.plugin}
-SKIP = {"train_config.json"}
+# An export says it is one: `--overwrite` replaces a directory holding this file and nothing else
+# (never a checkpoint, a run or the export's own source). It names the source and the gaze it trained on.
+MARKER = "gaze_export.json"
+SKIP = {"train_config.json", MARKER}
 
 
 def pretrained_dir(path: Path) -> Path:
@@ -54,10 +57,11 @@ def export_base(checkpoint: Path, out: Path, overwrite: bool = False) -> Path:
             f"{src / 'config.json'}: type {kind!r} is not a gaze policy ({', '.join(BASE_TYPES)})"
         )
     out = Path(out)
-    check_out(out, overwrite)
+    check_out(out, overwrite, src)
     check_weights(src)
     with atomic_path(out) as tmp:
         tmp.mkdir(parents=True)
+        write_marker(tmp, src, config.get("gaze_identity"))
         for f in src.iterdir():
             if f.is_file() and f.name not in SKIP and f.name != "config.json":
                 shutil.copy2(f, tmp / f.name)
@@ -77,24 +81,47 @@ def export_base(checkpoint: Path, out: Path, overwrite: bool = False) -> Path:
     return out
 
 
-def check_out(out: Path, overwrite: bool) -> None:
-    """--out may be new, or (with --overwrite) an earlier export: never a link, a file or a folder of
-    other files, which the replacement would delete."""
+def check_out(out: Path, overwrite: bool, src: Path) -> None:
+    """--out may be new, or (with --overwrite) an earlier export, known by its marker: never the export's
+    own source (nor a folder holding it or inside it), a checkpoint, a link, a file or a folder of other
+    files, which the replacement would delete."""
+    where, source = out.resolve(), src.resolve()
+    if where == source or where in source.parents or source in where.parents:
+        raise ConfigError(
+            f"--out {out}: is the checkpoint being exported ({src}) or holds it or lies inside it; "
+            "choose an --out outside it"
+        )
     if not out.exists() and not out.is_symlink():
         return
     if not overwrite:
         raise ConfigError(f"{out} exists; pass --overwrite to replace it")
-    export = out.is_dir() and (out / "config.json").is_file() and (out / "model.safetensors").is_file()
-    if out.is_symlink() or not (export or (out.is_dir() and not any(out.iterdir()))):
+    if out.is_symlink() or not out.is_dir():
+        raise ConfigError(f"--out {out}: is a file or a link; --overwrite replaces only an export")
+    if not any(out.iterdir()):
+        return
+    if not (out / MARKER).is_file() or (out / "train_config.json").exists() or (out / "policy.json").exists():
         raise ConfigError(
-            f"--out {out}: not an exported checkpoint (config.json + model.safetensors); --overwrite "
+            f"--out {out}: not an earlier export (no {MARKER}; a checkpoint or other files); --overwrite "
             "replaces only an export: choose another --out"
         )
 
 
+def write_marker(directory: Path, src: Path, gaze_identity: str | None) -> None:
+    """What makes an export recognisable (check_out), with where it came from and the gaze it trained on."""
+    marker = {
+        "exported_by": "gaze-train export",
+        "source": str(src.resolve()),
+        "gaze_identity": gaze_identity,
+    }
+    (directory / MARKER).write_text(json.dumps(marker, indent=2) + "\n")
+
+
 def check_weights(src: Path) -> None:
     """Refuse to export damaged weights: each safetensors file must be complete (its header covers the
-    whole file; a truncated copy does not), and match the sha256 that a checksums.json records."""
+    whole file; a truncated copy does not), match the sha256 that a checksums.json records, and hold
+    only finite floating-point values (NaN bytes or a bit flip to infinity would export a broken policy).
+    Tensors are read one at a time, so the check needs one tensor's memory."""
+    import torch
     from safetensors import SafetensorError, safe_open
 
     from gaze_train.checkpoint import CHECKSUMS, verify_checksum
@@ -103,8 +130,14 @@ def check_weights(src: Path) -> None:
         if (src / CHECKSUMS).is_file():
             verify_checksum(src, f.name)
         try:
-            with safe_open(str(f), "pt"):
-                pass
+            with safe_open(str(f), "pt") as weights:
+                for name in weights.keys():  # noqa: SIM118 (safe_open is not a mapping)
+                    value = weights.get_tensor(name)
+                    if value.is_floating_point() and not bool(torch.isfinite(value).all()):
+                        raise ConfigError(
+                            f"{f}: weight {name} holds NaN or infinite values; the checkpoint is "
+                            "damaged, nothing was exported: export another checkpoint"
+                        )
         except (SafetensorError, OSError) as exc:
             raise ConfigError(
                 f"{f}: not a complete safetensors file ({exc}); the checkpoint is damaged, nothing was "
@@ -120,12 +153,13 @@ def export_gaze_train_run(run: Path, out: Path, overwrite: bool = False) -> Path
     inner = getattr(policy, "policy", None)
     if inner is None or not hasattr(inner, "save_pretrained"):
         raise ConfigError(f"{run}: a lean-policy run; only lerobot backbones (--policy smolvla) export")
-    check_out(out, overwrite)
+    check_out(out, overwrite, run)
     # The processors the run trained with, stats from its buffers: SmolVLA's mean/std, and for Pi0 / Pi0.5
     # also the q01/q99 Pi0.5's quantile normaliser reads, with the run's PaliGemma tokenizer.
     pre, post = policy.processors()
     with atomic_path(out) as tmp:
         inner.save_pretrained(tmp)
+        write_marker(tmp, run, _run_gaze_identity(run))
         pre.save_pretrained(tmp)
         post.save_pretrained(tmp)
         if inner.config.type in ("pi0", "pi05"):
@@ -135,3 +169,10 @@ def export_gaze_train_run(run: Path, out: Path, overwrite: bool = False) -> Path
                 stock_pipeline_file(f)
         shutil.rmtree(out, ignore_errors=True)  # a directory is replaced only once it is gone
     return out
+
+
+def _run_gaze_identity(run: Path) -> str | None:
+    from gaze_train.checkpoint import run_config_of
+
+    cfg = run_config_of(run)
+    return cfg.gaze_identity if cfg is not None and cfg.gaze_identity else None

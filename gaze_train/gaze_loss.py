@@ -16,7 +16,9 @@ Both give their `gaze_loss` property (docs/design-notes.md, "One vocabulary for 
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass, fields
+from pathlib import Path
 
 from gaze_train.choices import GazeLayer, GazeRows, choose
 from gaze_train.errors import ConfigError
@@ -63,6 +65,9 @@ class GazeFields:
         gaze_overlap_k: `GazeLoss.overlap_k`.
         gaze_rows: `GazeLoss.rows`: the instruction's own tokens (not the newline lerobot appends, nor
             Pi0.5's state part), or every real token of the prompt.
+        gaze_identity: the sidecar's identity (`GazeSidecar.identity`, a digest of its arrays'
+            checksums), written by the first training step and saved with every checkpoint; a resumed
+            run refuses a sidecar whose gaze is another. Not set by hand.
     """
 
     gaze_sidecar: str | None = None
@@ -71,6 +76,7 @@ class GazeFields:
     gaze_per_head: bool = DEFAULT.per_head
     gaze_overlap_k: int = DEFAULT.overlap_k
     gaze_rows: GazeRows = DEFAULT.rows
+    gaze_identity: str | None = None
 
     @property
     def gaze_loss(self) -> GazeLoss:
@@ -86,6 +92,8 @@ class GazeFields:
             raise ConfigError(f"--policy.gaze_overlap_k={self.gaze_overlap_k} must be >= 1")
         self.gaze_layer = choose(GazeLayer, self.gaze_layer, "--policy.gaze_layer")
         self.gaze_rows = choose(GazeRows, self.gaze_rows, "--policy.gaze_rows")
+        if self.gaze_sidecar:  # absolute, so that a resume from another directory finds it
+            self.gaze_sidecar = str(Path(os.path.expanduser(self.gaze_sidecar)).absolute())
 
 
 # What `gaze-train export` drops from a gaze_* checkpoint's config to make it its base type's.

@@ -123,6 +123,10 @@ class RunSplit(StrEnum):
     val = "val"  # the run's held-out episodes
 
 
+def _config_path(run: Path) -> Path:
+    return run / "config.json" if (run / "config.json").is_file() else run.parent.parent / "config.json"
+
+
 def select_episodes(
     which: str, all_episodes: list[int], cfg: FitConfig | None, dataset: Path | None = None
 ) -> list[int]:
@@ -184,6 +188,11 @@ def measure_overlap(
     sidecar = GazeSidecar(gaze)
     ranges = [(ep.from_index, ep.to_index) for ep in frames]
     sidecar.check_fits(info.reader, cfg.cameras, cfg.grid, cfg.geometry, ranges)
+    # Checksums verified; the run's own sidecar (its path) must still hold the gaze the run trained on.
+    recorded = ""
+    if run_cfg is not None and run_cfg.uses_sidecar and GazeSpec.sidecar(gaze).same_as(run_cfg.gaze):
+        recorded = run_cfg.gaze_identity
+    sidecar.check_identity(recorded, _config_path(Path(run)))
     spec = ItemSpec.of(cfg, dataset, chosen, GazeSpec.sidecar(gaze), keys=info.keys)
     items = TrainSet(spec, info.reader)
     out: dict[str, list[np.ndarray]] = {"index": [], "overlap": [], "attention": [], "gaze": []}

@@ -99,7 +99,9 @@ def resolve(cfg: FitConfig) -> Run:
     known = [c.key for c in info.reader.cameras]
     if not p.cameras:
         p.cameras = [c for c in sidecar.cameras if c in known] if sidecar else known
-    if not cfg.train_episodes_list:
+    if cfg.train_episodes_list or cfg.val_episodes_list:  # given (a --config file, a resumed run)
+        check_episode_lists(cfg, info.episodes)
+    else:
         cfg.train_episodes_list, cfg.val_episodes_list = split_episodes(
             info.episodes,
             cfg.val_episodes,
@@ -128,6 +130,25 @@ def resolve(cfg: FitConfig) -> Run:
     out = Path(cfg.output or Path("runs") / f"{Path(cfg.dataset).name}-{cfg.gaze.name}")
     cfg.output = str(out)
     return Run(cfg, out, info)
+
+
+def check_episode_lists(cfg: FitConfig, episodes: list[int]) -> None:
+    """Episode lists a config gives: episodes of the dataset, none in both; a held-out list alone trains
+    on the other episodes (it was silently replaced by a fresh split)."""
+    for name in ("train_episodes_list", "val_episodes_list"):
+        unknown = sorted(set(getattr(cfg, name)) - set(episodes))
+        if unknown:
+            raise ConfigError(
+                f"{name} (config field): no episode {unknown[0]} in {cfg.dataset} (its episodes: "
+                f"{min(episodes)}..{max(episodes)})"
+            )
+    both = sorted(set(cfg.train_episodes_list) & set(cfg.val_episodes_list))
+    if both:
+        raise ConfigError(f"episode {both[0]} is in both train_episodes_list and val_episodes_list")
+    if not cfg.train_episodes_list:
+        cfg.train_episodes_list = [e for e in episodes if e not in cfg.val_episodes_list]
+        if not cfg.train_episodes_list:
+            raise ConfigError("val_episodes_list (config field) holds every episode: none left to train on")
 
 
 def open_run(cfg: FitConfig, resume: bool, overwrite: bool = False) -> Run:

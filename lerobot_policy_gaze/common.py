@@ -61,6 +61,7 @@ class RunContext:
 
     dataset_meta: Any = None  # lerobot's LeRobotDatasetMetadata; None outside make_policy(ds_meta=...)
     rename_map: dict[str, str] = field(default_factory=dict)
+    resume: bool = False  # lerobot-train --resume=true: the sidecar must hold the gaze it trained on
 
 
 def lerobot_train_config() -> Any:
@@ -114,7 +115,7 @@ def run_context(config: Any, dataset_meta: Any) -> RunContext:
         return RunContext(dataset_meta)
     if config.gaze_lambda > 0:
         refuse_geometric_transforms(train.dataset.image_transforms)
-    return RunContext(dataset_meta, dict(train.rename_map or {}))
+    return RunContext(dataset_meta, dict(train.rename_map or {}), bool(train.resume))
 
 
 class GazeTerm:
@@ -164,6 +165,11 @@ class GazeTerm:
             self.adapter.grid,
             str(self.adapter.geometry),
         )
+        # Checksums verified; a resumed run refuses other gaze than it trained on, and every checkpoint's
+        # config records the gaze it was trained with.
+        recorded = getattr(config, "gaze_identity", None) if context.resume else None
+        where = "the resumed checkpoint's config (gaze_identity)"
+        config.gaze_identity = self.sidecar.check_identity(recorded, where)
         self.columns = [self.sidecar.cameras.index(c) for c in sidecar_cameras]
 
     def gaze_of(self, index: torch.Tensor, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:

@@ -428,3 +428,166 @@ def test_a_dataset_naming_state_and_action_otherwise_trains_with_the_map_the_ref
         other = tmp_path / "other"
         line = one_line(train_cli(*_lingzu_fit(lingzu, sidecar, other, "--rename-map", given), expect=2))
         assert says in line and not other.exists(), line
+
+
+# --- items 1, 2: a run knows the gaze it trained on; checksums are checked where the sidecar is used -------
+
+
+def _roll_rows(sidecar: Path) -> None:
+    """Every row moved on by one frame: still distributions, no longer the gaze of their frames."""
+    group = zarr.open_group(str(sidecar / "gaze.zarr"), mode="r+")
+    group["patches"][:] = np.roll(group["patches"][:], 1, axis=0)
+
+
+def test_a_run_records_its_gaze_and_refuses_to_resume_or_measure_against_other_gaze(trained, tmp_path):
+    from gaze_prep.sidecar import GazeSidecar
+    from tests.support.prep import cli as prep_cli
+
+    saved = json.loads((trained.run / "config.json").read_text())
+    assert saved["gaze_identity"] == GazeSidecar(trained.sidecar).identity()
+    assert saved["gaze_identity"].startswith("sha256:")
+    # the run's sidecar re-annotated in place with another source, as `annotate --overwrite` under a fit
+    dataset = shutil.copytree(trained.dataset, tmp_path / "tiny")
+    sidecar = dataset / "gaze" / "fixations"
+    run = trained.copy_run(tmp_path / "run")
+    (run / "config.json").write_text(json.dumps(saved | {"gaze": str(sidecar), "dataset": str(dataset)}))
+    prep_cli(
+        "annotate", dataset, "--source", "center", "--patch-grid", TINY_GRID, "--output", sidecar,
+        "--overwrite", "--no-progress",
+    )  # fmt: skip
+    line = one_line(train_cli("fit", dataset, "--output", run, "--resume", "--steps", 4, expect=2))
+    assert f"{sidecar}: not the gaze the run trained on (gaze identity {saved['gaze_identity'][7:19]}" in line
+    assert resolve_checkpoint(run).name == "step-000002"  # nothing trained
+    line = one_line(train_cli("overlap", run, "--dataset", dataset, "--gaze", sidecar, expect=2))
+    assert "not the gaze the run trained on" in line
+    # the same gaze moved elsewhere is the same gaze: resume follows it
+    moved = shutil.copytree(trained.sidecar, tmp_path / "moved")
+    train_cli("fit", dataset, "--output", run, "--resume", "--steps", 4, "--gaze", moved, "--no-progress")
+    assert resolve_checkpoint(run).name == "step-000004"
+
+
+def test_an_edited_sidecar_is_refused_where_it_is_used(trained, tmp_path):
+    dataset = shutil.copytree(trained.dataset, tmp_path / "tiny")
+    sidecar = dataset / "gaze" / "fixations"
+    _roll_rows(sidecar)
+    out = tmp_path / "run"
+    args = ["--gaze", sidecar, "--config", trained.config, "--steps", 2, "--output", out, "--no-progress"]
+    line = one_line(train_cli("fit", dataset, *args, expect=2))
+    assert f"{sidecar}: patches differ from the checksums in manifest.json" in line and not out.exists()
+    ov = ["overlap", trained.run, "--dataset", dataset, "--k", 3]
+    assert "differ from the checksums" in one_line(train_cli(*ov, "--gaze", sidecar, expect=2))
+    line = one_line(train_cli(*ov, "--gaze", trained.sidecar, "--independent", sidecar, expect=2))
+    assert "differ from the checksums" in line
+
+
+def test_checksums_are_verified_once_per_process_until_the_files_change(trained, tmp_path):
+    from gaze_prep import sidecar as module
+
+    copy = shutil.copytree(trained.sidecar, tmp_path / "fixations")
+    reads = []
+    original = module.GazeSidecar.read
+
+    def counting(self, name, selection):
+        reads.append(name)
+        return original(self, name, selection)
+
+    module.GazeSidecar.read = counting
+    try:
+        first = module.GazeSidecar(copy).identity()
+        n = len(reads)
+        assert n > 0 and module.GazeSidecar(copy).identity() == first and len(reads) == n  # cached
+        _roll_rows(copy)  # new bytes, new mtime: verified again, and refused
+        with pytest.raises(module.SidecarError, match="patches differ from the checksums"):
+            module.GazeSidecar(copy).identity()
+    finally:
+        module.GazeSidecar.read = original
+
+
+# --- items 3, 5: export replaces only an export, and refuses weights that are not finite -------------------
+
+
+def _plugin_checkpoint(root: Path) -> Path:
+    src = root / "out" / "checkpoints" / "000002" / "pretrained_model"
+    src.mkdir(parents=True)
+    (src / "config.json").write_text(json.dumps({"type": "gaze_smolvla", "gaze_lambda": 0.1}))
+    (src / "train_config.json").write_text(json.dumps({"policy": {"type": "gaze_smolvla"}}))
+    save_file({"w": torch.arange(4096, dtype=torch.float32)}, src / "model.safetensors")
+    return src
+
+
+def test_export_overwrite_never_replaces_a_checkpoint_or_its_own_source(trained, tmp_path):
+    from gaze_train.export import MARKER, export_base
+
+    src = _plugin_checkpoint(tmp_path)
+    other = _plugin_checkpoint(tmp_path / "another")
+    before = sorted(p.name for p in src.iterdir())
+    for target, says in [
+        (src, "is the checkpoint being exported"),
+        (src.parent, "is the checkpoint being exported"),  # holds it
+        (tmp_path / "out", "is the checkpoint being exported"),  # lerobot-train's output dir
+        (src / "inside", "is the checkpoint being exported"),
+        (other, "not an earlier export"),  # another run's checkpoint
+        (trained.run, "not an earlier export"),  # a gaze-train run
+    ]:
+        line = one_line(train_cli("export", src, "--out", target, "--overwrite", expect=2))
+        assert says in line, line
+    assert sorted(p.name for p in src.iterdir()) == before and (other / "train_config.json").is_file()
+    out = export_base(src, tmp_path / "export")
+    marker = json.loads((out / MARKER).read_text())
+    assert marker["source"] == str(src.resolve()) and (out / "config.json").is_file()
+    export_base(src, out, overwrite=True)  # its own earlier export is replaced
+    (out / MARKER).unlink()  # an export without its marker is not known as one
+    assert "not an earlier export" in one_line(
+        train_cli("export", src, "--out", out, "--overwrite", expect=2)
+    )
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf")])
+def test_export_refuses_weights_that_are_not_finite(tmp_path, bad):
+    src = _plugin_checkpoint(tmp_path)
+    weights = torch.arange(4096, dtype=torch.float32)
+    weights[100] = bad
+    save_file({"w": weights}, src / "model.safetensors")
+    line = one_line(train_cli("export", src, "--out", tmp_path / "export", expect=2))
+    assert "model.safetensors: weight w holds NaN or infinite values" in line
+    assert not (tmp_path / "export").exists()
+
+
+# --- item 6: every field checked before anything is written; a config file that is not one -----------------
+
+
+def test_a_config_that_is_not_one_is_one_line_and_leaves_nothing(trained, tmp_path):
+    out = tmp_path / "run"
+    loop = tmp_path / "loop.json"
+    loop.symlink_to(loop)
+    latin = tmp_path / "latin.json"
+    latin.write_bytes(b'{"steps": 2, "note": "\xe9"}')
+    files = {
+        tmp_path: "a directory, not a config file",
+        loop: "cannot read the config file",
+        latin: "not UTF-8",
+    }
+    for text, says in [
+        ("[1, 2]", "expected a JSON object of fields, got list"),
+        ('{"steps": ' + "9" * 300 + "}", "(300 characters): must be an integer >= 1 below 2**63"),
+        ("null", "expected a JSON object of fields, got NoneType"),
+        ('"steps"', "expected a JSON object of fields, got str"),
+        (
+            '{"seed": ' + "9" * 500 + "}",
+            "--seed 999999999999... (500 characters): must be an integer >= 0 and < 4294967296",
+        ),
+        ('{"steps": ' + "9" * 5000 + "}", "invalid JSON"),
+        ('{"val_episodes_list": [99]}', "val_episodes_list (config field): no episode 99"),
+        ('{"train_episodes_list": "abc"}', 'train_episodes_list (config field) "abc": must be a list'),
+        ('{"policy": {"vision": "resnet18", "vision_weights": "nowhere.pt"}}', "nowhere.pt: no such file"),
+    ]:
+        path = tmp_path / f"config-{len(files)}.json"
+        path.write_text(text)
+        files[path] = says
+    for path, says in files.items():
+        line = one_line(train_cli("fit", trained.dataset, "--config", path, "--output", out, expect=2))
+        assert says in line and not out.exists(), (path.name, line)
+    args = ["fit", trained.dataset, "--config", trained.config, "--output", out, "--no-progress"]
+    line = one_line(train_cli(*args, "--seed", 10**20, expect=2))
+    assert "--seed 100000000000000000000: must be an integer >= 0 and < 4294967296" in line
+    assert not out.exists()

@@ -306,3 +306,40 @@ def test_gaze_train_fit_pretrained_starts_from_the_checkpoint(tiny_gaze, tmp_pat
     trained = load_policy(run).policy.state_dict()
     assert start.keys() <= trained.keys()
     assert max(float((trained[k] - start[k]).abs().max()) for k in start) < 1e-3
+
+
+def test_an_edited_sidecar_is_refused_and_a_resume_refuses_other_gaze(tiny_gaze, tmp_path, monkeypatch):
+    """Issue 35, items 1, 2 and 10: the plugin verifies the sidecar's checksums, records its gaze identity
+    in the policy config (saved with every checkpoint), refuses a resume against other gaze, and keeps
+    the sidecar's path absolute."""
+    import dataclasses
+
+    from gaze_prep.errors import SidecarMismatchError
+    from gaze_prep.sidecar import GazeSidecar
+    from lerobot_policy_gaze import GazeSmolVLAConfig
+
+    ds, sidecar, vlm = tiny_gaze
+
+    def rolled(group) -> None:  # every row moved on by one frame: still distributions
+        group["patches"][:] = np.roll(group["patches"][:], 1, axis=0)
+
+    edited = copy_sidecar(sidecar, tmp_path / "rolled", rolled)
+    with pytest.raises(SidecarError, match="patches differ from the checksums in manifest.json"):
+        gaze_policy(vlm, ds, edited)
+    term = gaze_policy(vlm, ds, sidecar)
+    assert term.sidecar.path == sidecar
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+    from lerobot.policies.factory import make_policy
+
+    assert term.adapter.policy.config.gaze_identity == GazeSidecar(sidecar).identity()
+    cfg = GazeSmolVLAConfig(
+        vlm_model_name=str(vlm), gaze_sidecar=str(sidecar), train_expert_only=False, device="cpu"
+    )
+    cfg.gaze_identity = "sha256:" + "0" * 64  # the checkpoint being resumed trained on other gaze
+    policy = make_policy(cfg, ds_meta=LeRobotDatasetMetadata("local/x", root=ds))
+    policy._gaze_context = dataclasses.replace(policy._gaze_context, resume=True)
+    with pytest.raises(SidecarMismatchError, match="not the gaze the run trained on .gaze identity 0000000"):
+        policy._gaze_term()
+    monkeypatch.chdir(sidecar.parent)
+    relative = GazeSmolVLAConfig(vlm_model_name=str(vlm), gaze_sidecar=sidecar.name, device="cpu")
+    assert relative.gaze_sidecar == str(sidecar)
