@@ -13,7 +13,8 @@ headless; `--spawn` opens the viewer on it) with, per episode:
 - `episode_EEEEEE/CAMERA/gaze_peak`: the sidecar's peak, a point;
 - `episode_EEEEEE/overlap/CAMERA`: given a run, the per-frame top-k overlap (`gaze-train overlap`'s
   measure, the same function);
-- `episode_EEEEEE/state/NAME`, `episode_EEEEEE/action/NAME`: one scalar per dimension, as lerobot's viewer.
+- `episode_EEEEEE/FEATURE/NAME` (`observation.state/x`, `action/dx`...): one scalar per dimension of every
+  number feature, as lerobot's viewer plots them.
 """
 
 from __future__ import annotations
@@ -145,15 +146,13 @@ def log_episode(
         rec.set_time("frame_index", sequence=t)
         rec.set_time("timestamp", duration=t / reader.fps)
 
-    for key in ("observation.state", "action"):
-        if key not in table.column_names:
-            continue
+    for key in _numeric_features(reader, table.column_names):
         values = np.asarray(table[key].to_pylist(), np.float64).reshape(ep.length, -1)
         names = _names(reader, key, values.shape[1])
         for t in range(ep.length):
             at(t)
             for name, value in zip(names, values[t], strict=True):
-                rec.log(f"{base}/{key.split('.')[-1]}/{name}", rr.Scalars([value]))
+                rec.log(f"{base}/{key}/{name}", rr.Scalars([value]))
 
     for c, key in enumerate(sidecar.cameras):
         cam = reader.camera(key)
@@ -197,6 +196,21 @@ def log_episode(
 
 def _png_image(rr: Any, rgba: np.ndarray, order: float) -> Any:
     return rr.EncodedImage(contents=png(rgba), media_type="image/png", draw_order=order)
+
+
+INDEX_COLUMNS = {"index", "episode_index", "frame_index", "timestamp", "task_index"}
+
+
+def _numeric_features(reader: LeRobotReader, columns: list[str]) -> list[str]:
+    """The dataset's number features (state, actions, rewards...: what lerobot's viewer plots)."""
+    features = reader.meta.features if reader.meta is not None else {}
+    return [
+        key
+        for key, feature in features.items()
+        if key in columns
+        and key not in INDEX_COLUMNS
+        and str(feature.get("dtype", "")).startswith(("float", "int"))
+    ]
 
 
 def _names(reader: LeRobotReader, key: str, n: int) -> list[str]:

@@ -100,7 +100,7 @@ def test_recording_has_every_frame_with_gaze_attention_and_overlap(viewed):
             values = [rows[-1].get("Scalars:scalars") for t, rows in sorted(overlap.items())]
             measured = [v[0] for v in values if v]
             assert len(measured) == len(frames) - (ep == 0) and all(0 <= v <= 1 for v in measured)
-        for name in ("state/x", "state/y", "action/dx", "action/dy"):
+        for name in ("observation.state/x", "observation.state/y", "action/dx", "action/dy"):
             assert set(entities[f"{base}/{name}"]["frames"]) == frames, name
     assert not any(e.startswith("/episode_000001") for e in entities)  # only the episodes asked for
 
