@@ -119,7 +119,7 @@ def view(recording: Path, wait: float) -> None:
         text=True,
     )
     try:
-        url = wait_line(viewer, r"(http://\S+)", 120).group(1)
+        url = wait_line(viewer, r"connect at (http://\S+)", 120).group(1)
         with chromium(1400, 800) as driver:
             driver.get(url + ("&" if "?" in url else "?") + "renderer=webgl")
             time.sleep(wait)

@@ -122,6 +122,7 @@ def write_recording(
     rec = rr.RecordingStream("gaze-vla", recording_id=f"{reader.root.name}-{sidecar.path.name}")
     rec.save(str(tmp))
     try:
+        rec.send_blueprint(blueprint(rr, reader, sidecar, chosen, attention is not None))
         for index in chosen:
             log_episode(rr, rec, reader, sidecar, index, attention)
         rec.flush()
@@ -130,6 +131,28 @@ def write_recording(
     finally:
         tmp.unlink(missing_ok=True)
     return out
+
+
+def blueprint(rr: Any, reader: LeRobotReader, sidecar: GazeSidecar, episodes: list[int], run: bool) -> Any:
+    """One tab per episode: each camera with its layers, then the instruction, the overlap and the number
+    features (one plot per feature, all its dimensions in it)."""
+    import rerun.blueprint as rrb
+
+    table = reader.episode_table(reader.episode(episodes[0])).column_names
+    features = _numeric_features(reader, table)
+    tabs = []
+    for index in episodes:
+        base = episode_entity(index)
+        views = [rrb.Spatial2DView(origin=f"{base}/{key}", name=key) for key in sidecar.cameras]
+        side: list[Any] = [rrb.TextDocumentView(origin=f"{base}/task", name="task")]
+        if run:
+            side.append(rrb.TimeSeriesView(origin=f"{base}/overlap", name="top-k overlap"))
+        side += [rrb.TimeSeriesView(origin=f"{base}/{key}", name=key) for key in features]
+        tabs.append(
+            rrb.Horizontal(rrb.Vertical(*views), rrb.Vertical(*side), column_shares=[3, 2], name=base)
+        )
+    time = rrb.TimePanel(timeline="frame_index", fps=float(reader.fps))
+    return rrb.Blueprint(rrb.Tabs(*tabs), time, collapse_panels=True)
 
 
 def log_episode(

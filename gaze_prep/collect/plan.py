@@ -84,9 +84,10 @@ def video_codec(path: Path) -> str:
 
     try:
         with av.open(str(path)) as container:
-            return str(container.streams.video[0].codec_context.codec.canonical_name)
+            name = str(container.streams.video[0].codec_context.codec.canonical_name)
     except (av.FFmpegError, IndexError, OSError) as exc:
         raise DatasetError(f"{path}: cannot read the video ({exc}); copy the dataset again")
+    return name
 
 
 def build_plan(
@@ -147,6 +148,7 @@ def transcoded(reader: LeRobotReader, episode: int, camera: str, cache: Path) ->
     ep = reader.episode(episode)
     with atomic_path(out) as tmp, av.open(str(tmp), "w", format="mp4") as container:
         stream = container.add_stream(TRANSCODE_CODEC, rate=reader.fps)
+        assert isinstance(stream, av.VideoStream)
         cam = reader.camera(camera)
         stream.width, stream.height = cam.width // 2 * 2, cam.height // 2 * 2
         stream.pix_fmt = "yuv420p"

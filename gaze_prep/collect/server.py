@@ -14,6 +14,7 @@ cannot reach the server through DNS rebinding), and so are posts from another or
 
 from __future__ import annotations
 
+import contextlib
 import json
 import socket
 from collections.abc import Callable
@@ -169,12 +170,13 @@ def serve(plan: CollectPlan, store: SampleStore, host: str, port: int, ready: Ca
     bound = sock.getsockname()[1]
     shown = f"[{host}]" if family == socket.AF_INET6 else host
     app = build_app(plan, store, allowed_hosts(host))
-    config = uvicorn.Config(app, log_level="warning", access_log=False, lifespan="off")
+    # Ctrl-C: requests in flight get 5 s (a submission is written in well under that), then the server ends
+    config = uvicorn.Config(
+        app, log_level="warning", access_log=False, lifespan="off", timeout_graceful_shutdown=5
+    )
     ready(f"http://{shown}:{bound}/")
-    try:
+    with contextlib.suppress(KeyboardInterrupt):  # uvicorn shuts down on Ctrl-C, then raises it again
         uvicorn.Server(config).run(sockets=[sock])
-    except KeyboardInterrupt:  # uvicorn shuts down on Ctrl-C, then raises it again for the caller
-        pass
 
 
 def run(
