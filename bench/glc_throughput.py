@@ -11,8 +11,13 @@ repeats with the range. Sections:
 
 - network: the GLC network as it was at commit b8d8fd8 (tests/support/glc_reference.py) and today's,
   CPU fp32 under `torch.inference_mode`: max |difference| of the logits and the speed ratio per batch.
-  `whole` is today's network without its CPU micro-batching (`GLC.cpu_micro_batch`), the batch in one
-  pass, timed at batches above the micro-batch.
+  `today` runs a CPU batch in micro-batches of one clip (`GLC.cpu_micro_batch`), `whole` is the same
+  network with the batch in one pass (timed at batches above the micro-batch): the two shapes that
+  `annotate -o batch_shape=auto` times on a job's first batches, and the line says which it would keep.
+  Each arm's rate is also given against the machine's own: the network's FLOPs per clip (counted once
+  with `torch.utils.flop_counter` on today's network, the same for every arm) over its seconds, as a
+  fraction of the fp32 matmul rate measured in the same run on the same threads (`matmul`: 2048 x 2048
+  GEMMs, an arm alternating with the others, so it sees the same load).
   `--official DIR` adds the official code (a checkout of github.com/BolinLai/GLC whose dependencies
   import: fvcore, iopath, simplejson, ipdb, fairscale), built with its own `build_model` from its
   `configs/Ego4d/MVIT_B_16x4_CONV.yaml` and loaded strictly with the same weights. `--compile` adds
@@ -105,7 +110,7 @@ def whole_batch(model: GLC) -> Net:
     """Today's network without its CPU micro-batching: the batch in one pass."""
 
     def run(x: torch.Tensor) -> torch.Tensor:
-        micro, model.cpu_micro_batch = model.cpu_micro_batch, x.shape[0]
+        micro, model.cpu_micro_batch = model.cpu_micro_batch, 0
         try:
             return model(x)
         finally:
@@ -114,33 +119,76 @@ def whole_batch(model: GLC) -> Net:
     return run
 
 
+def gflop_per_clip(model: GLC) -> float:
+    """The network's floating-point operations on one clip (a multiply-add counts 2), in GFLOP."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    c = model.config
+    x = torch.randn(1, 3, c.frames, c.size, c.size)
+    with torch.inference_mode(), FlopCounterMode(display=False) as counter:
+        model(x)
+    return counter.get_total_flops() / 1e9
+
+
+MATMUL_N, MATMUL_CALLS = 2048, 8  # 8 GEMMs of 2048^3: 137 GFLOP, about 1 s at the peak seen here
+
+
+def matmul_arm() -> tuple[Callable[[], torch.Tensor], float]:
+    """An fp32 GEMM arm on torch's threads and the GFLOP one call of it does."""
+    g = torch.Generator().manual_seed(0)
+    a, b = (torch.randn(MATMUL_N, MATMUL_N, generator=g) for _ in range(2))
+    out = torch.empty(MATMUL_N, MATMUL_N)
+
+    def run() -> torch.Tensor:
+        for _ in range(MATMUL_CALLS):
+            torch.mm(a, b, out=out)
+        return out
+
+    return run, 2 * MATMUL_N**3 * MATMUL_CALLS / 1e9
+
+
 def network(args: argparse.Namespace, model: GLC) -> None:
+    from gaze_prep.settings import GLCBatchShape
+    from gaze_prep.sources.glc.batch_shape import fastest
+
     arms: dict[str, Net] = {"b8d8fd8": reference_glc(model), "today": model, "whole": whole_batch(model)}
     if args.official:
         arms["official"] = official_glc(Path(args.official), model)
     if args.compile:  # compiled during its untimed warm-up call, per batch shape
         arms["compiled"] = torch.compile(model)
+    gflop = gflop_per_clip(model)
+    matmul, matmul_gflop = matmul_arm()
+    c = model.config
     print(f"today's network runs CPU batches in micro-batches of {model.cpu_micro_batch} clip(s); "
-          "'whole' is the same network with the batch in one pass")  # fmt: skip
+          "'whole' is the same network with the batch in one pass; "
+          f"{gflop:.1f} GFLOP per {c.frames} x {c.size} x {c.size} clip (torch.utils.flop_counter)")  # fmt: skip
     for batch in args.batch_list:
         x = torch.randn(batch, 3, 8, 256, 256, generator=torch.Generator().manual_seed(batch))
         start = time.perf_counter()
         timed = {name: net for name, net in arms.items() if name != "whole" or batch > model.cpu_micro_batch}
         with torch.inference_mode():
-            logits, times = interleaved(
-                {name: lambda net=net, x=x: net(x) for name, net in timed.items()}, args.repeats
-            )
+            calls: dict[str, Callable[[], torch.Tensor]] = {
+                name: lambda net=net, x=x: net(x) for name, net in timed.items()
+            }
+            logits, times = interleaved({**calls, "matmul": matmul}, args.repeats)
         warm = time.perf_counter() - start - sum(sum(t) for t in times.values())
+        peak = matmul_gflop / statistics.median(times.pop("matmul"))
         print(
             f"batch {batch} ({args.repeats} repeats, {load()}; warm-up calls {warm:.0f} s, compiling included):"
         )
+        print(f"  fp32 matmul {peak:6.1f} GFLOP/s on {torch.get_num_threads()} threads (median)")
         for name, seconds in times.items():
             diff = (logits[name] - logits["today"]).abs().max().item()
             ratio = statistics.median(seconds) / statistics.median(times["today"])
+            rate = gflop * batch / statistics.median(seconds)
             print(
                 f"  {name:9s} {spread(seconds)} per forward, {8 * batch / statistics.median(seconds):5.2f} "
-                f"frames/s; today is {ratio:.2f}x faster; max |logits - today's| {diff:.1e}"
+                f"frames/s, {rate:5.1f} GFLOP/s = {rate / peak:.2f} of the matmul peak; "
+                f"today is {ratio:.2f}x faster; max |logits - today's| {diff:.1e}"
             )
+        if "whole" in times:
+            keep = fastest({GLCBatchShape.micro: times["today"], GLCBatchShape.whole: times["whole"]})
+            print(f"  annotate -o batch_shape=auto would keep {keep} here (the lower median)")
 
 
 def real_clips(dataset: Path, clips: int, size: int) -> torch.Tensor:

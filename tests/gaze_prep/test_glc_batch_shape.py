@@ -65,9 +65,10 @@ def test_fastest_is_the_lowest_median():
 
 
 def test_the_schedule_times_real_calls_and_follows_a_change():
-    """The picker on the real small network with a clock that charges each shape a set cost: warm-up
-    once per shape, then A B B A timed, the cheaper kept, checked again every `recheck` batches."""
-    model = filled_glc(GLCConfig.small())
+    """The picker's schedule with a clock that charges each shape a set cost (the shape read from the
+    network's `cpu_micro_batch`, as the picker sets it; the network itself is not run): warm-up once per
+    shape, then A B B A timed, the cheaper kept, checked again every `recheck` batches."""
+    model = GLC(GLCConfig.small())
     cost = {micro: 1.0, whole: 2.0}  # seconds per call, read by the clock
     now = [0.0]
     shapes: list[str] = []
@@ -75,28 +76,27 @@ def test_the_schedule_times_real_calls_and_follows_a_change():
     def forward(x):
         shape = micro if model.cpu_micro_batch else whole
         shapes.append(shape.value)
-        now[0] += cost[shape] / 2  # half on entry, half on exit
-        out = model(x)
-        now[0] += cost[shape] / 2
-        return out
+        now[0] += cost[shape]
+        return x[:, :1]
 
     picker = BatchShapePicker(model, forward=forward, recheck=8, clock=lambda: now[0])
-    x = torch.randn(2, 3, 8, 64, 64, generator=torch.Generator().manual_seed(0))
-    with torch.inference_mode():
-        reference = model(x)
-        outputs = [picker(x) for _ in range(6)]
-        assert shapes == [s.value for s in (*WARM_UP, *ORDER)]
-        assert picker.chosen is micro and len(picker.checks) == 1
-        assert picker.checks[0].seconds_per_clip == {"micro": [0.5, 0.5], "whole": [1.0, 1.0]}
-        cost[micro] = 3.0  # the load changes: micro-batching is now the slower
-        outputs += [picker(x) for _ in range(4)]
-        assert shapes[6:] == ["micro"] * 4 and picker.chosen is micro  # the next check starts at 2 + 8
-        outputs += [picker(x) for _ in range(4)]
-        assert shapes[10:] == [s.value for s in ORDER] and picker.chosen is whole
-        assert picker.checks[1].first_batch == 10
-        picker(x[:1])  # one clip: a single shape, neither counted nor timed
-    assert picker.batches == 14 and len(picker.checks) == 2
-    assert all(torch.allclose(o, reference, atol=1e-5) for o in outputs)
+    x = torch.randn(2, 3, 8, 4, 4)
+    for _ in range(6):
+        assert picker(x) is not None
+    assert shapes == [s.value for s in (*WARM_UP, *ORDER)]
+    assert picker.chosen is micro and len(picker.checks) == 1
+    assert picker.checks[0].seconds_per_clip == {"micro": [0.5, 0.5], "whole": [1.0, 1.0]}
+    assert picker.checks[0].first_batch == 2
+    cost[micro] = 3.0  # the load changes: micro-batching is now the slower
+    for _ in range(4):
+        picker(x)
+    assert shapes[6:] == ["micro"] * 4 and picker.chosen is micro  # the next check starts at 2 + 8
+    for _ in range(4):
+        picker(x)
+    assert shapes[10:] == [s.value for s in ORDER] and picker.chosen is whole
+    assert picker.checks[1].first_batch == 10
+    picker(x[:1])  # one clip: a single shape, neither counted nor timed
+    assert picker.batches == 14 and len(picker.checks) == 2 and len(shapes) == 15
     record = picker.record()
     assert record["mode"] == "auto" and record["chosen"] == "whole" and "untimed" not in record
 

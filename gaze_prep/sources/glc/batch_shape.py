@@ -34,9 +34,8 @@ from gaze_prep.sources.glc.model import GLC
 SHAPES = (GLCBatchShape.micro, GLCBatchShape.whole)
 WARM_UP = SHAPES  # one untimed batch of each shape first
 ORDER = (GLCBatchShape.micro, GLCBatchShape.whole, GLCBatchShape.whole, GLCBatchShape.micro)
-RECHECK = (
-    100  # batches from one check's start to the next's (about 17 min at 10 s a batch of 4 full-size clips)
-)
+# batches from one check's start to the next's: about 17 min at 10 s a batch of 4 full-size clips
+RECHECK = 100
 
 Forward = Callable[[torch.Tensor], torch.Tensor]
 
@@ -80,10 +79,10 @@ class BatchShapePicker:
     def __post_init__(self) -> None:
         self.micro = self.micro or max(1, self.model.cpu_micro_batch)
         device = next(self.model.parameters()).device
-        if self.mode is not GLCBatchShape.auto:
-            self.chosen, self.why_untimed = self.mode, "forced"
-        elif device.type != "cpu":
+        if device.type != "cpu":  # GLC.forward splits CPU batches only
             self.chosen, self.why_untimed = GLCBatchShape.whole, f"{device.type}: the batch runs whole"
+        elif self.mode is not GLCBatchShape.auto:
+            self.chosen, self.why_untimed = self.mode, "forced"
         elif self.compiled:
             self.why_untimed = "compiled: each shape would compile on its first call"
         self.forward = self.forward or self.model
