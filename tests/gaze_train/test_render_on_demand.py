@@ -89,6 +89,10 @@ def traced(worker: Worker, job: EpisodeJob) -> dict:
         return step(action, render)
 
     policy.select_action, env.step = select_action, env_step  # type: ignore[method-assign]
+    # SmolVLA samples its flow's noise from torch's generator: both runs start from the same state
+    import torch
+
+    torch.manual_seed(0)
     try:
         trace["result"] = worker.run(job)
     finally:
@@ -206,3 +210,61 @@ def test_render_every_step_flag_writes_the_same_result(pick_run, tmp_path):
     for d in (every, demand):
         d.pop("created", None)
     assert every == demand
+
+
+@pytest.mark.slow
+def test_smolvla_through_eval_gives_the_same_episodes_on_demand(pick_recording, tmp_path):
+    """lerobot's SmolVLA (a tiny random SmolVLM, two training steps) keeps its own action queue: it too
+    is rendered only when it reads, with the same actions."""
+    pytest.importorskip("num2words", reason="lerobot[smolvla] (num2words) is not installed: run make install")
+    from gaze_train.backbones.tiny_vlm import write_tiny_smolvlm
+    from gaze_train.trainer import fit
+
+    vlm = write_tiny_smolvlm(tmp_path / "vlm", ["pick up the red cube", "pick up the green cube"])
+    policy = {"backbone": "smolvla", "vlm": str(vlm), "chunk": 4, "n_action_steps": 2}
+    base = dict(steps=2, batch_size=2, log_every=1, eval_every=2, save_every=2, val_episodes=0, lr=1e-3)
+    run = fit(tiny_fit(pick_recording, tmp_path / "run", policy=policy, **base), progress=False)
+    pairs = both_ways(pick_settings(run, tasks=["pick:red"], max_steps=7), [EpisodeJob("pick:red", 7, False)])
+    assert_same_episodes(pairs, 2)
+
+
+@pytest.fixture(scope="module")
+def libero_run(libero_recording, tmp_path_factory):
+    """A 4-step lean policy on the session's LIBERO-Spatial task-1 demonstration (64 px, fast)."""
+    from gaze_train.trainer import fit
+
+    out = tmp_path_factory.mktemp("libero-run") / "run"
+    cfg = tiny_fit(libero_recording, out, steps=4, log_every=2, val_episodes=0, policy=CHUNK)
+    return fit(cfg, progress=False)
+
+
+@pytest.mark.slow
+def test_libero_policy_gives_the_same_episodes_on_demand_as_every_step(libero_run):
+    """LIBERO-Spatial task 1 from two benchmark init states: the same actions, steps and successes, and
+    the reset's first frame (only the last of its 12 camera samples is rendered now) is the one that
+    rendering every sample gives."""
+    from gaze_train.sim.libero_env import LiberoEnv
+
+    settings = EvalSettings(
+        suite="libero_spatial:1", checkpoint=str(libero_run), tasks=["libero_spatial:1"], max_steps=10
+    )
+    jobs = [EpisodeJob("libero_spatial:1", 0, False), EpisodeJob("libero_spatial:1", 1, False)]
+    worker = Worker(scene_defaults(settings))
+    try:
+        env = worker.env("libero_spatial:1")
+        assert isinstance(env, LiberoEnv) and env.quality == "fast"
+        env._drawing = lambda on: SimEnv._drawing(env, True)  # type: ignore[method-assign]
+        always = env.reset(1)
+        del env._drawing
+        now = env.reset(1)
+        for key in (AGENT, WRIST, "state", "objects"):
+            assert np.array_equal(always[key], now[key]), key
+        out = []
+        for job in jobs:
+            worker.s.render_every_step = True
+            every = traced(worker, job)
+            worker.s.render_every_step = False
+            out.append((every, traced(worker, job)))
+    finally:
+        worker.close()
+    assert_same_episodes(out, CHUNK["n_action_steps"])
