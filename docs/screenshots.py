@@ -102,31 +102,41 @@ def collect(dataset: Path, episode: int) -> None:
 
 
 def view(recording: Path, wait: float) -> None:
+    """rerun's web viewer (`rerun --serve-web`) loading the recording over HTTP, as a whole file."""
+    import functools
+    import http.server
+    import threading
+    from urllib.parse import quote
+
+    class Files(http.server.SimpleHTTPRequestHandler):
+        def end_headers(self) -> None:
+            self.send_header("Access-Control-Allow-Origin", "*")  # the viewer runs on another port
+            super().end_headers()
+
+        def log_message(self, *args: object) -> None:
+            pass
+
+    files = http.server.ThreadingHTTPServer(
+        ("127.0.0.1", 0), functools.partial(Files, directory=str(recording.resolve().parent))
+    )
+    threading.Thread(target=files.serve_forever, daemon=True).start()
+    rrd = f"http://127.0.0.1:{files.server_address[1]}/{recording.name}"
     viewer = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "rerun",
-            str(recording),
-            "--serve-web",
-            "--web-viewer-port",
-            "0",
-            "--port",
-            "0",
-        ],
+        [sys.executable, "-m", "rerun", "--serve-web", "--web-viewer-port", "0", "--port", "0"],
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
     )
     try:
-        url = wait_line(viewer, r"connect at (http://\S+)", 120).group(1)
+        base = wait_line(viewer, r"web-viewer at (http://[^\s,]+)", 120).group(1)
         with chromium(1400, 800) as driver:
-            driver.get(url + ("&" if "?" in url else "?") + "renderer=webgl")
+            driver.get(f"{base}/?url={quote(rrd, safe='')}&renderer=webgl")
             time.sleep(wait)
             picture = shot(driver)
     finally:
         viewer.terminate()
         viewer.wait(60)
+        files.shutdown()
     cv2.imwrite(
         str(DOCS / "view.png"), cv2.resize(picture, None, fx=0.75, fy=0.75, interpolation=cv2.INTER_AREA)
     )

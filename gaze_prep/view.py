@@ -169,14 +169,6 @@ def log_episode(
         rec.set_time("frame_index", sequence=t)
         rec.set_time("timestamp", duration=t / reader.fps)
 
-    for key in _numeric_features(reader, table.column_names):
-        values = np.asarray(table[key].to_pylist(), np.float64).reshape(ep.length, -1)
-        names = _names(reader, key, values.shape[1])
-        for t in range(ep.length):
-            at(t)
-            for name, value in zip(names, values[t], strict=True):
-                rec.log(f"{base}/{key}/{name}", rr.Scalars([value]))
-
     for c, key in enumerate(sidecar.cameras):
         cam = reader.camera(key)
         entity = f"{base}/{key}"
@@ -215,6 +207,14 @@ def log_episode(
                         else:
                             rec.log(f"{base}/overlap/{key}", rr.Clear(recursive=False))
                 t += 1
+
+    for key in _numeric_features(reader, table.column_names):
+        values = np.asarray(table[key].to_pylist(), np.float64).reshape(ep.length, -1)
+        names = _names(reader, key, values.shape[1])
+        for t in range(ep.length):
+            at(t)
+            for name, value in zip(names, values[t], strict=True):
+                rec.log(f"{base}/{key}/{name}", rr.Scalars([value]))
 
 
 def _png_image(rr: Any, rgba: np.ndarray, order: float) -> Any:
