@@ -135,7 +135,7 @@ test: install  ## run the test suite (496 tests, 7-14 min on 2 cores), then the 
 	HF_HUB_OFFLINE=1 $(BIN)/python -m pytest -n 2 -q --durations=15 -m "not cluster and not fullsize and not e2e" tests
 	$(MAKE) --no-print-directory test-cluster
 
-test-e2e: install  ## 5 end-to-end proofs, 9 min here (make libero-gpu at a CPU size, the KL moving lerobot VLAs' attention, lerobot-eval on LIBERO)
+test-e2e: install  ## 7 end-to-end proofs (make libero-gpu at a CPU size, the KL moving lerobot VLAs' attention, lerobot-eval on LIBERO, the collect page in headless Chromium, the D.5 collect -> GLC -> fit loop)
 	HF_HUB_OFFLINE=1 $(BIN)/python -m pytest -n 2 -q --durations=10 -m e2e tests
 
 test-quick: install  ## while developing: everything but the slow (subprocess, simulator) and cluster tests (~4 min)
