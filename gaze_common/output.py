@@ -27,6 +27,8 @@ HINTS = {
     errno.EPERM: "no permission to write there; pass --output to a writable directory",
     errno.ENOTDIR: "a file stands where a directory is expected; move it or pass another --output",
     errno.EEXIST: "a file stands where a directory is expected; move it or pass another --output",
+    errno.ENAMETOOLONG: "a name in the path is longer than the file system allows (255 bytes); pass a "
+    "shorter --output",
 }
 FULL_OR_READ_ONLY = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS)
 AGAIN = "rerun the same command to resume"

@@ -119,6 +119,12 @@ def check_output_outside_dataset(out: Path, root: Path) -> None:
     """Refuse an output inside the dataset's own folders (through symlinks too): LeRobot would read the
     sidecar's Parquet files as dataset files, and the dataset would no longer load."""
     target = Path(os.path.realpath(out))
+    if target == Path(os.path.realpath(root)):
+        raise GazePrepError(
+            f"--output {out}: the dataset's own root, where the sidecar's files would land beside data/ "
+            "and meta/; nothing was written; choose a folder of its own (the default is "
+            "DATASET/gaze/NAME)"
+        )
     for folder in DATASET_FOLDERS:
         inside = Path(os.path.realpath(root / folder))
         if target == inside or target.is_relative_to(inside):

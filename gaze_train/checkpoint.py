@@ -27,7 +27,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
 from gaze_common.io import atomic_path, write_text_atomic
-from gaze_common.output import exclusive_dir, output_errors
+from gaze_common.output import describe_os_error, exclusive_dir, output_errors
 from gaze_prep.sources.base import sha256_file
 from gaze_train.config import FitConfig, PolicyConfig
 from gaze_train.errors import ConfigError, RunError
@@ -64,7 +64,11 @@ def save_checkpoint(run: Path, step: int, policy: GazePolicy, state: dict, keep:
         except SafetensorError as exc:  # its own type for an I/O error such as a full disk
             raise RunError(f"{final}: cannot write {WEIGHTS} ({exc}); free space and {RESUME_HINT}")
         (tmp / POLICY).write_text(json.dumps(policy.cfg.to_dict(), indent=2) + "\n")
-        torch.save(state, tmp / STATE)
+        try:
+            torch.save(state, tmp / STATE)
+        except RuntimeError as exc:  # torch's zip writer says "failed writing file" for a full disk
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise RunError(f"{final}: cannot write {STATE} ({first}); free space and {RESUME_HINT}")
         sums = {name: sha256_file(tmp / name) for name in (WEIGHTS, POLICY, STATE)}
         (tmp / CHECKSUMS).write_text(json.dumps(sums, indent=2) + "\n")
         shutil.rmtree(final, ignore_errors=True)  # a directory is replaced only once it is gone
@@ -190,6 +194,12 @@ def foreign_entries(path: Path) -> list[str]:
 def check_output(out: Path, dataset: Path, overwrite: bool) -> None:
     """Refuse an --output that a new run would damage: the dataset, a file, a folder that is not a run
     (with or without --overwrite: only a run is ever replaced), a link that --overwrite would follow."""
+    try:
+        out.lstat()  # a name too long, a file in the path: one line, as writing there would give
+    except FileNotFoundError:
+        pass
+    except OSError as exc:
+        raise RunError(describe_os_error(out, exc, "rerun"))
     data = Path(dataset).resolve()
     target = out.resolve()
     inside = any(target.is_relative_to(data / part) for part in ("data", "videos", "meta"))

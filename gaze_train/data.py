@@ -38,7 +38,7 @@ from gaze_prep.patches import Geometry, uniform_patches
 from gaze_prep.sidecar import GazeSidecar
 from gaze_train.backbones.registry import BACKBONES
 from gaze_train.config import ACTION_KEY, NO_GAZE, STATE_KEY, GazeSpec, PolicyConfig
-from gaze_train.errors import ConfigError
+from gaze_train.errors import ConfigError, RunError
 from gaze_train.model.vision import to_canvas
 
 
@@ -232,6 +232,11 @@ class TrainSet(Dataset):
         self.fps = reader.fps
         eps = [reader.episode(e) for e in sorted(spec.episodes)]
         self.indices = np.concatenate([np.arange(ep.from_index, ep.to_index) for ep in eps])
+        # (first item, episode, its video files): what a decoding failure names
+        self._episode_files = [
+            (int(start), ep.index, [ep.video_files[c] for c in spec.cameras if c in ep.video_files])
+            for start, ep in zip(np.cumsum([0] + [ep.length for ep in eps[:-1]]), eps, strict=True)
+        ]
         self._uniform = None
         if spec.gaze.is_uniform:
             self._uniform = np.stack(
@@ -268,7 +273,17 @@ class TrainSet(Dataset):
         return item
 
     def _streamed_item(self, i: int) -> dict[str, Any]:
-        raw = self.lerobot[i]
+        try:
+            raw = self.lerobot[i]
+        except Exception as exc:  # lerobot's decoders raise av / torchcodec / FrameTimestampError types
+            start, episode, files = next(e for e in reversed(self._episode_files) if e[0] <= i)
+            detail = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+            raise RunError(
+                f"episode {episode} (frame {i - start}) cannot be read from {', '.join(files) or 'its data'}"
+                f" ({type(exc).__name__}: {detail[:200]}); the file is damaged or truncated: re-encode or "
+                "restore it (gaze-prep annotate decodes every frame and names the episodes it cannot), "
+                "then continue with --resume"
+            ) from exc
         size, geometry = self.spec.image_size, self.spec.geometry
         return {
             "images": torch.stack(

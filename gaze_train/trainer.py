@@ -360,7 +360,10 @@ def _train(run: Run, resume: bool, overwrite: bool, progress: bool, stop_after: 
     policy.train()
     with bar:
         for step in range(start, end):
-            batch = to_device(next(batches), accelerator.device)
+            try:
+                batch = to_device(next(batches), accelerator.device)
+            except RunError as exc:  # from a DataLoader worker, its line comes after the worker's traceback
+                raise RunError(str(exc).strip().splitlines()[-1].split("RunError: ", 1)[-1]) from None
             lam = cfg.lambda_at(step)
             losses = step_losses(policy, batch, cfg, lam, accelerator.autocast)
             check_finite(losses, step, batch, accelerator, run.dir)

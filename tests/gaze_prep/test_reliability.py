@@ -241,3 +241,14 @@ def test_feature_rows_with_nulls_or_the_wrong_length(tiny_dataset):
         SourceConfigError, match="episode 2: feature 'observation.state' has 2 values at frame 1"
     ):
         column(table, "observation.state[0:3]", 3)
+
+
+def test_an_output_at_the_datasets_own_root_is_refused(tiny_dataset, tmp_path):
+    """Issue 35, item 14: the sidecar's files would land beside data/ and meta/."""
+    before = sorted(p.name for p in tiny_dataset.iterdir())
+    (tmp_path / "link").symlink_to(tiny_dataset, target_is_directory=True)
+    for out in (tiny_dataset, tmp_path / "link", tiny_dataset / "meta" / ".."):
+        for extra in ((), ("--overwrite",)):
+            line = one_line(center(tiny_dataset, "--output", out, *extra, expect=2))
+            assert f"--output {out}: the dataset's own root" in line and "nothing was written" in line
+    assert sorted(p.name for p in tiny_dataset.iterdir()) == before

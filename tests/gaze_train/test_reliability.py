@@ -591,3 +591,60 @@ def test_a_config_that_is_not_one_is_one_line_and_leaves_nothing(trained, tmp_pa
     line = one_line(train_cli(*args, "--seed", 10**20, expect=2))
     assert "--seed 100000000000000000000: must be an integer >= 0 and < 4294967296" in line
     assert not out.exists()
+
+
+# --- items 7, 8: a full disk under the optimiser state, a long name, a truncated video: one line each -----
+
+
+@pytest.mark.slow
+def test_a_full_disk_while_saving_the_optimiser_state_is_one_line(trained, tmp_path):
+    from gaze_train.checkpoint import STATE, WEIGHTS
+
+    ckpt = resolve_checkpoint(trained.run)
+    weights, state = (ckpt / WEIGHTS).stat().st_size, (ckpt / STATE).stat().st_size
+    assert state > weights + 2000
+    limit = (weights + state) // 2  # the weights fit, the optimiser state does not
+
+    def no_room() -> None:
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+
+    out = tmp_path / "run"
+    cmd = [
+        sys.executable,
+        "-m",
+        "gaze_train.cli",
+        "fit",
+        str(trained.dataset),
+        "--config",
+        str(trained.config),
+    ]
+    cmd += ["--gaze", str(trained.sidecar), "--steps", "2", "--output", str(out), "--no-progress"]
+    done = subprocess.run(cmd, capture_output=True, text=True, preexec_fn=no_room, timeout=300)
+    assert done.returncode == 2, done.stderr
+    lines = done.stderr.strip().splitlines()
+    assert lines[-1].startswith("error: ") and "Traceback" not in done.stderr, done.stderr
+    assert f"cannot write {STATE}" in lines[-1] and "rerun with --resume" in lines[-1]
+    assert not list((out / "checkpoints").glob(".step-*"))
+
+
+def test_an_output_name_too_long_is_one_line(trained, tmp_path):
+    out = tmp_path / ("x" * 300)
+    args = ["--config", trained.config, "--steps", 2, "--output", out, "--no-progress"]
+    line = one_line(train_cli("fit", trained.dataset, *args, expect=2))
+    assert "File name too long" in line and "pass a shorter --output" in line
+
+
+def test_a_truncated_video_stops_fit_in_one_line_naming_the_episode_and_file(trained, tmp_path):
+    dataset = shutil.copytree(trained.dataset, tmp_path / "tiny")
+    video = next((dataset / "videos").rglob("*.mp4"))
+    whole = video.read_bytes()
+    video.write_bytes(whole[: len(whole) // 2])
+    config = tmp_path / "streamed.json"
+    config.write_text(json.dumps(TINY | {"cache_frames": False}))
+    for workers in (0, 1):
+        out = tmp_path / f"run-{workers}"
+        args = ["--config", config, "--steps", 8, "--output", out, "--no-progress", "--workers", workers]
+        line = one_line(train_cli("fit", dataset, *args, expect=2))
+        assert line.startswith("error: episode ") and str(video.relative_to(dataset)) in line, line
+        assert "then continue with --resume" in line
