@@ -146,8 +146,8 @@ def split_episodes(
     `seed` is the split's own seed (`--split-seed`), not the training seed: every training seed and every
     arm of a comparison then trains on the same demonstrations, so the seed-to-seed spread of a recipe is
     the training's alone. The held-out count is shared out over the tasks (`tasks`: episode -> its
-    instructions) in proportion to their sizes, the remainders by the seed, and a task never gives up its
-    last demonstration.
+    instructions) in proportion to their sizes, the remainders by the seed; a task gives up its last
+    demonstration only when more are asked to be held out than there are tasks with two or more.
     """
     if n_val < 0:
         n_val = max(1, round(0.1 * len(episodes))) if len(episodes) >= 2 else 0
@@ -158,20 +158,17 @@ def split_episodes(
     for e in episodes:
         strata.setdefault((tasks or {}).get(e, ()), []).append(e)
     groups = list(strata.values())
-    room = [len(g) - 1 for g in groups]  # each task keeps at least one training demonstration
-    if n_val > sum(room):
-        raise ConfigError(
-            f"cannot hold out {n_val} of {len(episodes)} episodes and keep a training demonstration of "
-            f"each of the {len(groups)} tasks"
-        )
     share = [n_val * len(g) / len(episodes) for g in groups]
-    counts = [min(int(x), r) for x, r in zip(share, room, strict=True)]
-    # the rest, one at a time: largest remainder first, ties in the seed's order
+    # the remainders one at a time: largest first, ties in the seed's order
     order = sorted(range(len(groups)), key=lambda i: (-(share[i] - int(share[i])), rng.random()))
-    while sum(counts) < n_val:
-        for i in order:
-            if sum(counts) < n_val and counts[i] < room[i]:
-                counts[i] += 1
+    # Each task keeps at least one training demonstration; only when more are asked to be held out than
+    # that allows (one demonstration per task, say) does the rest come from any task.
+    counts = [min(int(x), len(g) - 1) for x, g in zip(share, groups, strict=True)]
+    for keep in (1, 0):
+        while sum(counts) < n_val and any(c < len(g) - keep for c, g in zip(counts, groups, strict=True)):
+            for i in order:
+                if sum(counts) < n_val and counts[i] < len(groups[i]) - keep:
+                    counts[i] += 1
     val = sorted(
         e
         for group, k in zip(groups, counts, strict=True)

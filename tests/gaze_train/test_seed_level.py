@@ -124,10 +124,15 @@ def test_the_stratified_split_holds_out_in_proportion_and_never_a_tasks_last_dem
         assert len({e // 5 for e in val}) == 2  # never two of one task's five
     train, val = split_episodes(episodes, 12, 0, tasks)
     assert sorted({e // 5 for e in train}) == [0, 1, 2]  # 4 of each task held out, one kept
-    from gaze_train.errors import ConfigError
-
-    with pytest.raises(ConfigError, match="keep a training demonstration of each of the 3 tasks"):
-        split_episodes(episodes, 13, 0, tasks)
+    # asked for more than that allows: the 13th comes from one task's last demonstration
+    train, val = split_episodes(episodes, 13, 0, tasks)
+    assert len(train) == 2 and len({e // 5 for e in train}) == 2
+    # one demonstration per task (make demo's pick:red / pick:green at 2 episodes): one is still held out
+    assert split_episodes([0, 1], -1, 0, {0: ("red",), 1: ("green",)})[1] in ([0], [1])
+    # sizes 5, 1, 1 and 5 held out: four from the big task first, one task's only demo last
+    big = {e: ("a",) if e < 5 else (f"t{e}",) for e in range(7)}
+    train, val = split_episodes(list(range(7)), 5, 0, big)
+    assert sum(e < 5 for e in val) == 4 and len(val) == 5
 
 
 # --- report ------------------------------------------------------------------------------------------------
