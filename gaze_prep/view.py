@@ -9,7 +9,7 @@ headless; `--spawn` opens the viewer on it) with, per episode:
   `CAMERA/gaze` (the sidecar's patch distribution, the one the policy is pulled toward, mapped back
   through the sidecar's geometry onto the frame as `render` draws it) and, given a run,
   `CAMERA/attention` (the policy's attention S on the same patches); both RGBA PNGs, jet colours with
-  the mass as opacity, cleared on frames without valid gaze;
+  the mass above chance as opacity, cleared on frames without valid gaze;
 - `episode_EEEEEE/CAMERA/gaze_peak`: the sidecar's peak, a point;
 - `episode_EEEEEE/overlap/CAMERA`: given a run, the per-frame top-k overlap (`gaze-train overlap`'s
   measure, the same function);
@@ -35,7 +35,7 @@ from gaze_prep.render import patches_to_frame
 from gaze_prep.sidecar import GazeSidecar
 
 GAZE_ORDER, ATTENTION_ORDER, PEAK_ORDER = 1.0, 2.0, 3.0  # drawn over the frame (draw order 0)
-MAX_ALPHA = 200  # opacity of a layer's most likely patch (of 255): the frame stays visible beneath it
+MAX_ALPHA = 170  # opacity of a layer's most likely patch (of 255): the frame stays visible beneath it
 
 
 @dataclass(frozen=True)
@@ -64,11 +64,13 @@ def episode_entity(index: int) -> str:
     return f"episode_{index:06d}"
 
 
-def layer(dist_on_frame: np.ndarray) -> np.ndarray:
-    """A distribution drawn over a frame -> RGBA: jet colour, opacity proportional to the mass (a cell
-    with none is fully transparent, so the overlay's footprint is the distribution's support)."""
-    peak = float(dist_on_frame.max())
-    h = dist_on_frame / peak if peak > 0 else np.zeros_like(dist_on_frame)
+def layer(dist_on_frame: np.ndarray, uniform: float) -> np.ndarray:
+    """A distribution drawn over a frame -> RGBA: jet colour, opacity proportional to the mass above
+    `uniform` (1 / tokens), so a cell at or below chance is transparent and a flat attention shows no
+    focus rather than a coloured veil; the overlay's footprint is where the mass concentrates."""
+    above = np.clip(dist_on_frame - uniform, 0, None)
+    peak = float(above.max())
+    h = above / peak if peak > 0 else np.zeros_like(above)
     rgb = cv2.applyColorMap((h * 255).astype(np.uint8), cv2.COLORMAP_JET)[..., ::-1]
     alpha = np.round(h * MAX_ALPHA).astype(np.uint8)
     return np.concatenate([rgb, alpha[..., None]], axis=-1)
@@ -162,6 +164,7 @@ def log_episode(
     base = episode_entity(index)
     rec.log(f"{base}/task", rr.TextDocument("\n".join(ep.tasks) or "(no instruction)"), static=True)
     patches, valid = sidecar.rows(slice(ep.from_index, ep.to_index))
+    chance = 1.0 / sidecar.grid**2
     frames_table = sidecar.frames().slice(ep.from_index, ep.length)
     table = reader.episode_table(ep)
 
@@ -185,7 +188,7 @@ def log_episode(
                     heat = patches_to_frame(
                         patches[t, c], sidecar.grid, (cam.height, cam.width), sidecar.geometry
                     )
-                    rec.log(f"{entity}/gaze", _png_image(rr, layer(heat), GAZE_ORDER))
+                    rec.log(f"{entity}/gaze", _png_image(rr, layer(heat, chance), GAZE_ORDER))
                     if np.isfinite(peaks[t]).all():
                         point = [peaks[t, 0] * cam.width, peaks[t, 1] * cam.height]
                         rec.log(
@@ -200,7 +203,7 @@ def log_episode(
                         s = patches_to_frame(
                             run.attention[row, v], sidecar.grid, (cam.height, cam.width), sidecar.geometry
                         )
-                        rec.log(f"{entity}/attention", _png_image(rr, layer(s), ATTENTION_ORDER))
+                        rec.log(f"{entity}/attention", _png_image(rr, layer(s, chance), ATTENTION_ORDER))
                         overlap = float(run.overlap[row, v])
                         if np.isfinite(overlap):
                             rec.log(f"{base}/overlap/{key}", rr.Scalars([overlap]))
