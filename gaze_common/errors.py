@@ -8,3 +8,22 @@ keeps its traceback.
 
 class GazeVlaError(Exception):
     """A problem with the user's input or environment, explained in one line: which file, what to do."""
+
+
+def load_refusal(exc: BaseException) -> str:
+    """Why `torch.load(..., weights_only=True)` refused a file, in one line, without torch's advice:
+    it suggests re-running with `weights_only=False` or allow-listing the file's globals, either of which
+    runs whatever code a malicious file holds. Never pass that advice on."""
+    lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+    for line in lines:
+        if line.startswith("WeightsUnpickler error:"):  # what the file holds that is not plain data
+            reason = line.removeprefix("WeightsUnpickler error:").strip().split(". ")[0].rstrip(".")
+            return f"it holds more than tensors and plain containers ({reason}); it is not loaded"
+    kept = [
+        line
+        for line in lines
+        if "weights_only" not in line
+        and "Weights only load failed" not in line
+        and "safe_globals" not in line
+    ]
+    return (kept[0] if kept else type(exc).__name__)[:300]

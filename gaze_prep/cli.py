@@ -113,6 +113,7 @@ def annotate(
 ) -> None:
     """Run a gaze source over every episode and write the sidecar. Rerun the same command to resume."""
     from gaze_prep.bounds import check_workers
+    from gaze_prep.errors import SourceConfigError
     from gaze_prep.plan import describe_plan, plan
     from gaze_prep.runner import run_job
 
@@ -126,6 +127,8 @@ def annotate(
     if device is not None:
         options["device"] = device
     if precision is not None:
+        if source.value != "glc":
+            raise SourceConfigError(f"--precision {precision.value}: applies to --source glc only")
         options["precision"] = precision.value
     settings = AnnotateSettings(
         dataset=dataset,

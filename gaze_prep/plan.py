@@ -73,6 +73,7 @@ def parse_episodes(spec: str | None, available: list[int]) -> list[int]:
 
 def plan(settings: AnnotateSettings) -> Job:
     """Resolve and check a job without writing anything."""
+    check_name(settings.name)
     check_settings(settings)
     # Built before the dataset is read: a bad source option is reported at once.
     source = build_source(settings.source, settings.source_options)
@@ -110,6 +111,16 @@ def plan(settings: AnnotateSettings) -> Job:
     check_output_outside_dataset(out, reader.root)
     manifest = job_manifest(settings, reader, source.describe(), cameras, selected)
     return Job(settings, reader, source, out, cameras, selected, manifest, preflight)
+
+
+def check_name(name: str | None) -> None:
+    """`--name` is a plain name under DATASET/gaze/ (`../x` or `a/b` would write elsewhere: --output is
+    for that)."""
+    if name is not None and (not name or name in (".", "..") or "/" in name or "\\" in name or "\0" in name):
+        raise GazePrepError(
+            f"--name {name!r}: a sidecar name is a plain folder name under DATASET/gaze/ (no '/' or '..'); "
+            "pass --output DIR to write the sidecar elsewhere"
+        )
 
 
 DATASET_FOLDERS = ("data", "videos", "meta")  # what LeRobot reads: a sidecar there breaks the dataset

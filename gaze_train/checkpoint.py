@@ -26,6 +26,7 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
+from gaze_common.errors import load_refusal
 from gaze_common.io import atomic_path, write_text_atomic
 from gaze_common.output import describe_os_error, exclusive_dir, output_errors
 from gaze_prep.sources.base import sha256_file
@@ -144,9 +145,10 @@ def load_training_state(ckpt: Path) -> dict:
     try:
         return torch.load(ckpt / STATE, map_location="cpu", weights_only=True)
     except Exception as exc:  # a truncated or foreign file: torch raises several types
-        # torch's own text spans lines (its weights_only advice); its first line says what was wrong
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-        raise RunError(f"{ckpt / STATE}: cannot read the training state ({type(exc).__name__}); {first}")
+        # torch's own text spans lines and advises weights_only=False: never passed on
+        raise RunError(
+            f"{ckpt / STATE}: cannot read the training state ({type(exc).__name__}); {load_refusal(exc)}"
+        )
 
 
 def verify_checksum(ckpt: Path, name: str) -> None:

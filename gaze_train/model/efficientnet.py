@@ -24,6 +24,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from gaze_common.errors import load_refusal
 from gaze_train.errors import ConfigError
 
 STAGE_DEPTHS = (1, 2, 2, 3, 3, 4, 1)  # blocks per stage of EfficientNet-Lite0
@@ -81,7 +82,10 @@ def pretrained_lite0(path: str | None = None) -> nn.Module:
 
     net = timm.create_model("tf_efficientnet_lite0", pretrained=False)
     path = path or weights_file()
-    state = torch.load(path, map_location="cpu", weights_only=True)
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # unpickling errors come in many types
+        raise ConfigError(f"{path}: not loadable EfficientNet-Lite0 weights: {load_refusal(exc)}")
     try:
         net.load_state_dict({timm_name(k): v for k, v in state.items()}, strict=True)
     except (KeyError, RuntimeError) as e:

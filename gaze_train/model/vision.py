@@ -14,6 +14,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from gaze_common.errors import load_refusal
 from gaze_prep.patches import Geometry, canvas_box
 from gaze_train.choices import VisionTrunk
 from gaze_train.errors import ConfigError
@@ -84,7 +85,11 @@ class ResNetTrunk(nn.Module):
             path = Path(weights)
             if not path.is_file():
                 raise ConfigError(f"{path}: no such ResNet-18 weights file")
-            net.load_state_dict(torch.load(path, map_location="cpu", weights_only=True))
+            try:
+                state = torch.load(path, map_location="cpu", weights_only=True)
+            except Exception as exc:  # unpickling errors come in many types
+                raise ConfigError(f"{path}: not loadable ResNet-18 weights: {load_refusal(exc)}")
+            net.load_state_dict(state)
         self.body = nn.Sequential(
             net.conv1, net.bn1, net.relu, net.maxpool, net.layer1, net.layer2, net.layer3
         )

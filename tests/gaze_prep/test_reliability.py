@@ -4,6 +4,7 @@ valid frame, damaged files, and checksums that catch reordered rows."""
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -252,3 +253,47 @@ def test_an_output_at_the_datasets_own_root_is_refused(tiny_dataset, tmp_path):
             line = one_line(center(tiny_dataset, "--output", out, *extra, expect=2))
             assert f"--output {out}: the dataset's own root" in line and "nothing was written" in line
     assert sorted(p.name for p in tiny_dataset.iterdir()) == before
+
+
+class _Runs:  # a pickle that would run a command when loaded without weights_only
+    def __reduce__(self):
+        return (os.system, ("echo pwned",))
+
+
+def test_refused_checkpoints_never_pass_on_torchs_weights_only_false_advice(tmp_path):
+    """Issue 35, item 11: the GLC loader (and gaze-train's, through the same helper) says why a file was
+    refused, never 'set weights_only to False' nor 'allowlist this global'."""
+    import pickle
+
+    import torch
+
+    from gaze_prep.sources.glc.checkpoint import read_state_dict
+    from gaze_train.checkpoint import load_training_state
+    from gaze_train.errors import RunError
+
+    malicious, garbage = tmp_path / "evil.pyth", tmp_path / "garbage.pyth"
+    torch.save({"model_state": _Runs()}, malicious)
+    garbage.write_bytes(pickle.dumps([1, 2]) + b"\x00not a checkpoint")
+    for path in (malicious, garbage):
+        with pytest.raises(SourceConfigError) as refused:
+            read_state_dict(path)
+        message = str(refused.value)
+        assert "\n" not in message and "weights_only" not in message and "safe_globals" not in message
+    with pytest.raises(SourceConfigError, match="system"):  # names what the file would have run
+        read_state_dict(malicious)
+    ckpt = tmp_path / "step-000001"
+    ckpt.mkdir()
+    shutil.copy(malicious, ckpt / "training_state.pt")
+    with pytest.raises(RunError) as refused:
+        load_training_state(ckpt)
+    assert "weights_only" not in str(refused.value) and "system" in str(refused.value)
+
+
+def test_a_name_is_a_plain_name_and_precision_is_glc_only(tiny_dataset):
+    """Issue 35, item 11: `--name ../../x` wrote the sidecar outside DATASET/gaze/."""
+    for name in ("../../x", "a/b", "..", ""):
+        line = one_line(center(tiny_dataset, "--name", name, expect=2))
+        assert f"--name {name!r}: a sidecar name is a plain folder name" in line
+    assert not (tiny_dataset.parent / "x").exists() and not (tiny_dataset / "gaze").exists()
+    line = one_line(center(tiny_dataset, "--precision", "int8", expect=2))
+    assert line == "error: --precision int8: applies to --source glc only"

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import torch
 
+from gaze_common.errors import load_refusal
 from gaze_common.io import atomic_path
 from gaze_prep.errors import SourceConfigError
 from gaze_prep.sources.glc.model import GLC, GLCConfig
@@ -38,7 +39,7 @@ def read_state_dict(path: str | Path) -> tuple[dict[str, torch.Tensor], GLCConfi
         try:
             blob = torch.load(path, map_location="cpu", weights_only=True)
         except Exception as exc:  # unpickling errors come in many types
-            raise SourceConfigError(f"{path}: not a loadable checkpoint with weights_only=True ({exc})")
+            raise SourceConfigError(f"{path}: not a loadable checkpoint: {load_refusal(exc)}")
         state = blob
         if isinstance(blob, dict):
             for key in ("model_state", "state_dict", "model"):
