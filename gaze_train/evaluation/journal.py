@@ -29,7 +29,14 @@ def journal_path(out: Path, s: EvalSettings) -> Path:
 def fingerprint(s: EvalSettings) -> dict[str, Any]:
     """The settings that decide the episodes' outcomes (a resumed run may use other worker counts, and
     render every step or on demand: the episodes are the same)."""
-    return {k: v for k, v in asdict(s).items() if k not in ("workers", "render_every_step")}
+    settings = {k: v for k, v in asdict(s).items() if k not in ("workers", "render_every_step")}
+    for key in PATHS:  # a run given as runs/x and as /abs/runs/x is one run
+        if settings.get(key):
+            settings[key] = str(Path(settings[key]).resolve())
+    return settings
+
+
+PATHS = ("checkpoint", "dataset", "video_dir")  # the settings that name a file or folder
 
 
 def header(s: EvalSettings, weights: Weights | None) -> dict[str, Any]:
@@ -46,10 +53,17 @@ def read_journal(path: Path, s: EvalSettings, weights: Weights | None) -> list[E
     if not lines:  # killed before its header was written: nothing to keep, start again
         return []
     first = lines[0] if isinstance(lines[0], dict) else {}
-    if first.get("settings") != json.loads(json.dumps(fingerprint(s))):
+    saved, now = first.get("settings"), json.loads(json.dumps(fingerprint(s)))
+    if saved != now:
+        differ = [k for k in now if not isinstance(saved, dict) or saved.get(k) != now[k]]
+        which = (
+            f" ({differ[0]} {saved.get(differ[0])!r}, now {now[differ[0]]!r})"
+            if differ and isinstance(saved, dict)
+            else ""
+        )
         raise ConfigError(
-            f"{path} holds episodes of an evaluation with other settings; rerun those settings with "
-            "--resume, or drop --resume to start again"
+            f"{path} holds episodes of an evaluation with other settings{which}; rerun those settings "
+            "with --resume, or drop --resume to start again"
         )
     before = first.get("checkpoint_used")
     if before != weights:

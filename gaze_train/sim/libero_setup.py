@@ -36,6 +36,7 @@ class LiberoSetup:
     config: Path
     linked: bool  # the link was made or repointed now
     wrote_config: bool
+    kept_other: str | None = None  # the other environment's LIBERO an existing config.yaml points at, kept
 
 
 def libero_root() -> Path:
@@ -89,14 +90,19 @@ def link_assets(root: Path, source: Path) -> tuple[Path, bool]:
     return source, True
 
 
-def write_config(root: Path, directory: Path) -> tuple[Path, bool]:
+def write_config(root: Path, directory: Path, rewrite: bool = False) -> tuple[Path, bool]:
     """LIBERO's config.yaml pointing at the installed package; (path, written?).
 
-    Rewritten when it points elsewhere (a deleted or other environment); a `datasets` folder already
-    chosen there is kept, since it is the one value hf-libero asks the user for.
+    Rewritten when it points at a LIBERO that is gone (a deleted environment) or when `rewrite` asks; one
+    that points at another environment's LIBERO that still exists is that environment's (two checkouts
+    on one machine share `~/.libero`) and is left alone. A `datasets` folder already chosen there is
+    kept, since it is the one value hf-libero asks the user for.
     """
     path = directory / "config.yaml"
     old = _read_config(path)
+    other = str(old.get("benchmark_root") or "")
+    if not rewrite and other and Path(other) != root and Path(other, "bddl_files").is_dir():
+        return path, False
     config = {
         "benchmark_root": str(root),
         "bddl_files": str(root / "bddl_files"),
@@ -121,9 +127,10 @@ def _read_config(path: Path) -> dict:
     return loaded if isinstance(loaded, dict) else {}
 
 
-def install(root: Path | None = None) -> LiberoSetup:
+def install(root: Path | None = None, rewrite_config: bool = False) -> LiberoSetup:
     """Link the assets and write the config (idempotent: a second call changes nothing). `root`: an
-    hf-libero `libero/libero` folder other than the installed one."""
+    hf-libero `libero/libero` folder other than the installed one; `rewrite_config` points a config of
+    another environment that still exists here too."""
     root = root or libero_root()
     link = root / "assets"
     if link.is_dir() and not link.is_symlink():  # hf-libero's own download, or a LIBERO checkout's
@@ -132,15 +139,25 @@ def install(root: Path | None = None) -> LiberoSetup:
         assets, linked = link, False
     else:
         assets, linked = link_assets(root, asset_source())  # the source is checked before any write
-    config, wrote = write_config(root, config_dir())
-    return LiberoSetup(assets, link, config, linked, wrote)
+    config, wrote = write_config(root, config_dir(), rewrite_config)
+    other = None
+    if not wrote:
+        pointed = str(_read_config(config).get("benchmark_root") or "")
+        other = pointed if pointed and Path(pointed) != root else None
+    return LiberoSetup(assets, link, config, linked, wrote, other)
 
 
-def _main() -> None:
-    done = install()
+def _main(rewrite_config: bool = False) -> None:
+    done = install(rewrite_config=rewrite_config)
+    kept = ""
+    if done.kept_other:
+        kept = (
+            f" (kept: it points at another environment's LIBERO, {done.kept_other}; rerun with "
+            "--rewrite-config to point it here, or give each environment its own LIBERO_CONFIG_PATH)"
+        )
     print(
         f"LIBERO: assets {done.link} -> {done.assets}{' (linked now)' if done.linked else ''}; "
-        f"config {done.config}{' (written now)' if done.wrote_config else ''}"
+        f"config {done.config}{' (written now)' if done.wrote_config else ''}{kept}"
     )
 
 

@@ -130,3 +130,21 @@ def test_env_module_sets_no_environment_variable_and_the_config_goes_where_hf_li
     assert result.stdout.split() == ["None", "None"]
     config = yaml.safe_load((tmp_path / "home" / ".libero" / "config.yaml").read_text())
     assert config["benchmark_root"] == str(fresh_libero / "libero" / "libero")
+
+
+def test_a_config_of_another_environment_that_exists_is_left_alone_unless_asked(fresh_libero, tmp_path):
+    """Issue 35, item 13: two checkouts on one machine share ~/.libero/config.yaml; `make install` of
+    one no longer repoints the other's, unless asked (--rewrite-config)."""
+    from gaze_train.sim.libero_setup import config_dir, install
+
+    root = fresh_libero / "libero" / "libero"
+    other = tmp_path / "other-venv" / "libero" / "libero"
+    (other / "bddl_files").mkdir(parents=True)
+    config_dir().mkdir(parents=True, exist_ok=True)
+    theirs = {"benchmark_root": str(other), "bddl_files": str(other / "bddl_files"), "datasets": "/d"}
+    (config_dir() / "config.yaml").write_text(yaml.safe_dump(theirs))
+    done = install(root)
+    assert not done.wrote_config and done.kept_other == str(other)
+    assert yaml.safe_load(done.config.read_text()) == theirs
+    done = install(root, rewrite_config=True)
+    assert done.wrote_config and yaml.safe_load(done.config.read_text())["benchmark_root"] == str(root)

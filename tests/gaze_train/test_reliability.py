@@ -648,3 +648,22 @@ def test_a_truncated_video_stops_fit_in_one_line_naming_the_episode_and_file(tra
         line = one_line(train_cli("fit", dataset, *args, expect=2))
         assert line.startswith("error: episode ") and str(video.relative_to(dataset)) in line, line
         assert "then continue with --resume" in line
+
+
+# --- item 10: an evaluation resumed with the run named another way is the same evaluation -------------------
+
+
+def test_an_eval_journal_resumes_with_the_run_given_by_another_path(tmp_path, monkeypatch):
+    from gaze_train.evaluation.journal import header, read_journal
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "runs" / "a").mkdir(parents=True)
+    relative = EvalSettings(suite="robosuite:lift", checkpoint="runs/a", tasks=["lift"])
+    absolute = EvalSettings(suite="robosuite:lift", checkpoint=str(tmp_path / "runs" / "a"), tasks=["lift"])
+    journal = tmp_path / "eval-lift.partial.jsonl"
+    episode = {"task": "lift", "seed": 100000, "success": True, "steps": 5, "instruction": "lift"}
+    journal.write_text(json.dumps(header(relative, None)) + "\n" + json.dumps(episode) + "\n")
+    assert read_journal(journal, absolute, None) == [EpisodeResult.from_json(episode)]
+    other = EvalSettings(suite="robosuite:lift", checkpoint="runs/a", tasks=["lift"], max_steps=40)
+    with pytest.raises(ConfigError, match=r"other settings \(max_steps None, now 40\)"):
+        read_journal(journal, other, None)
