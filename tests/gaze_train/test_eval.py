@@ -170,7 +170,8 @@ MISSING_WRIST = ["--missing-view", "robot0_eye_in_hand"]
 @pytest.fixture(scope="module")
 def trained(picked, tmp_path_factory) -> dict:
     """{"baseline": run, "gaze": run, "videos": dir}, both runs evaluated on PICK_SUITE without the wrist
-    camera (the gaze run with 2 workers and videos) and measured by `overlap` on all episodes at k = 2."""
+    camera with the same step limit, so that report pairs them (the gaze run with 2 workers and videos)
+    and measured by `overlap` on all episodes at k = 2."""
     root = tmp_path_factory.mktemp("trained")
     gaze = picked / "gaze" / "kinematic"
     runs = {}
@@ -183,7 +184,7 @@ def trained(picked, tmp_path_factory) -> dict:
         "--max-steps", 6, *MISSING_WRIST, "--video-dir", videos, "--no-progress",
     ).stdout  # fmt: skip
     train_cli(
-        "eval", runs["baseline"], "--suite", PICK_SUITE, "--episodes-per-task", 1, "--max-steps", 4,
+        "eval", runs["baseline"], "--suite", PICK_SUITE, "--episodes-per-task", 1, "--max-steps", 6,
         *MISSING_WRIST, "--no-progress",
     )  # fmt: skip
     for name in ("baseline", "gaze"):
