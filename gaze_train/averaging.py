@@ -21,14 +21,14 @@ from torch import nn
 TRAINED_WEIGHTS = "trained_weights"
 
 
-class WeightAverage:
+class WeightAverage[M: nn.Module]:
     """The average of `policy`'s parameters and floating buffers; other buffers follow the policy."""
 
-    def __init__(self, policy: nn.Module, decay: float) -> None:
+    def __init__(self, policy: M, decay: float) -> None:
         if not 0 < decay < 1:
             raise ValueError(f"decay must be in (0, 1), got {decay}")
         self.decay = decay
-        self.policy = copy.deepcopy(policy).eval()
+        self.policy: M = copy.deepcopy(policy).eval()
         for p in self.policy.parameters():
             p.requires_grad_(False)
 

@@ -21,6 +21,7 @@ import os
 import shutil
 from collections.abc import Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
 from safetensors import SafetensorError
@@ -33,6 +34,9 @@ from gaze_prep.sources.base import sha256_file
 from gaze_train.config import FitConfig, PolicyConfig
 from gaze_train.errors import ConfigError, RunError
 from gaze_train.model.policy import GazePolicy
+
+if TYPE_CHECKING:
+    from gaze_train.backbones.base import TrainablePolicy
 
 CONFIG = "config.json"
 CHECKPOINTS = "checkpoints"
@@ -115,7 +119,7 @@ def load_policy(path: str | Path, device: str | torch.device = "cpu") -> GazePol
     return policy.to(device).eval()
 
 
-def load_weights(policy: torch.nn.Module, ckpt: Path, what: str) -> None:
+def load_weights(policy: TrainablePolicy | torch.nn.Module, ckpt: Path, what: str) -> None:
     """`ckpt`'s weights into `policy`, all of them; refused in one line when they do not fit."""
     try:
         policy.load_state_dict(read_weights(ckpt), strict=True)

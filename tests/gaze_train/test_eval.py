@@ -334,9 +334,8 @@ def test_pool_workers_exit_when_their_parent_is_killed():
 
 
 def test_libero_spatial_report_row_labels_the_papers_numbers():
-    from gaze_train.report import paper_reference
-
     from gaze_train.config import FitConfig
+    from gaze_train.report import paper_reference
 
     runs = {
         "baseline": FitConfig(gaze="kin", lambda_=0.0),
