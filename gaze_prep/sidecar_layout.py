@@ -75,6 +75,8 @@ def identity(manifest: dict[str, Any]) -> str:
     """The job part of a job or published manifest, as a string that compares equal for the same job."""
     job = {k: v for k, v in manifest.items() if k not in ("created", "checksums", "runtime")}  # outcome
     job["episodes"] = {"selected": manifest["episodes"]["selected"]}
+    # A minor spec version adds optional fields only (1.3: `runtime`): a sidecar of 1.2 is the same job.
+    job["spec_version"] = str(manifest.get("spec_version", "")).split(".")[0]
     return json.dumps(job, sort_keys=True)
 
 

@@ -165,6 +165,20 @@ def test_relaid_episodes_are_refused_also_for_1_0_sidecars(tiny_dataset):
     assert "episode index ranges differ" in result.stderr and "made for another dataset" in result.stderr
 
 
+def test_a_sidecar_of_an_older_minor_spec_is_the_same_job(tiny_dataset):
+    """1.3 only added an optional manifest field: re-running the job that wrote a 1.2 sidecar finds it
+    done instead of asking for --overwrite (make demo re-runs its annotate commands every time)."""
+    cli("annotate", tiny_dataset, "--source", "center", "--no-progress")
+    path = tiny_dataset / "gaze" / "center" / "manifest.json"
+    path.write_text(json.dumps({**json.loads(path.read_text()), "spec_version": "1.2"}))
+    before = path.read_text()
+    cli("annotate", tiny_dataset, "--source", "center", "--no-progress")
+    assert path.read_text() == before  # found complete, not rewritten
+    path.write_text(json.dumps({**json.loads(before), "spec_version": "2.0"}))
+    refused = cli("annotate", tiny_dataset, "--source", "center", "--no-progress", expect=2)
+    assert "written by another gaze-prep (spec 2.0" in refused.stderr
+
+
 # --- item 9: one writer per output ---------------------------------------------------------------------
 
 
