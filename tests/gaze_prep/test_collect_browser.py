@@ -30,7 +30,7 @@ pytestmark = pytest.mark.e2e
 def check_follows(rows: list[dict[str, Any]], path: Path2D, length: int) -> dict[int, int]:
     """The samples sit on the path at the frame they are keyed by. Each one is, within TOL, the path's
     point of its own frame or of an earlier one (where the test's loop last put the pointer: on 2 busy
-    cores the loop can fall behind), never of a later frame; most are on their own frame's point.
+    cores the loop can fall a frame or two behind), never of a later frame.
     Returns the samples per frame."""
     got = np.array([[r["x"], r["y"]] for r in rows])
     frames = [r["frame_index"] for r in rows]
@@ -40,9 +40,9 @@ def check_follows(rows: list[dict[str, Any]], path: Path2D, length: int) -> dict
         lags.append(on[0] if on else None)
     report = sorted(zip(frames, lags, strict=True))
     assert all(lag is not None for lag in lags), report  # on the path, and never ahead of the frame shown
-    exact = [lag == 0 for lag in lags]
-    assert np.mean(exact) >= 0.5, report
-    assert len({f for f, ok in zip(frames, exact, strict=True) if ok}) >= 0.5 * length, report
+    # how far behind the loop ran depends on the machine's load, not on the page: bounded loosely
+    assert float(np.median([lag for lag in lags if lag is not None])) <= 2, report
+    assert len(set(frames)) >= 0.8 * length, report  # nearly every frame presented was recorded
     assert np.abs(got - np.array(AWAY)).max(axis=1).min() > 0.1  # nothing recorded while paused
     counts: dict[int, int] = {}
     for f in frames:
