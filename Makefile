@@ -49,7 +49,8 @@ DEMO_INDEPENDENT := --independent $(DEMO_DATA)/gaze/saliency --independent $(DEM
 DEMO_SUITE    ?= robosuite:pick:red,pick:green
 # make demo-seeds: make demo's three recipes trained with each of DEMO_SEEDS on the same recording and
 # split, every run evaluated on the same 10 episodes, then the report's seed-level analysis (the training
-# seed is the replicate of a recipe). An arm whose evaluation is written is kept: a killed run resumes.
+# seed is the replicate of a recipe). A killed run resumes: an arm whose evaluation is written is kept, a
+# started fit continues from its last checkpoint and an evaluation from its journal.
 DEMO_SEEDS    ?= 0 1 2 3 4 5 6 7
 DEMO_SEED_ARMS ?= baseline gaze uniform
 DEMO_SEED_RUNS ?= runs/demo-seeds
@@ -211,9 +212,10 @@ demo-seeds: install $(DEMO_DATA)  ## make demo's 3 recipes x DEMO_SEEDS training
 	  ls $$run/eval/eval-*.json >/dev/null 2>&1 && continue; \
 	  case $$arm in baseline) g="--gaze $(DEMO_GAZE) --lambda 0";; gaze) g="--gaze $(DEMO_GAZE) --lambda 0.1";; \
 	    uniform) g="--gaze uniform --lambda 0.1";; esac; \
-	  $(GT) fit $(DEMO_DATA) $(DEMO_FIT) $$g --seed $$seed --output $$run --overwrite && \
+	  again=$$([ -f $$run/config.json ] && echo --resume || echo --overwrite); \
+	  $(GT) fit $(DEMO_DATA) $(DEMO_FIT) $$g --seed $$seed --output $$run $$again && \
 	  $(GT) eval $$run --suite $(DEMO_SUITE) --episodes-per-task $(DEMO_EVAL) --max-steps 150 \
-	    --workers $(WORKERS) || exit 1; done; done
+	    --workers $(WORKERS) --resume || exit 1; done; done
 	$(GT) report $(foreach s,$(DEMO_SEEDS),$(addprefix $(DEMO_SEED_RUNS)/,$(addsuffix -s$(s),$(DEMO_SEED_ARMS)))) \
 	  --out $(DEMO_SEED_RUNS)/report
 
@@ -247,7 +249,7 @@ libero-cpu:  ## the README's CPU protocol, about 2 h here: LIBERO-Spatial tasks 
 # make libero-pilot: the seed-variance pilot (issue 31). lambda 0 against kinematic gaze on make libero-cpu's
 # tasks and demonstrations, PILOT_SEEDS training seeds, each run on its own block of PILOT_N benchmark init
 # states per task (eval --rotate), the split fixed. Its report gives tau (the seed SD of the effect) that
-# sizes a decisive study. An arm whose evaluation is written is kept: a killed pilot resumes.
+# sizes a decisive study. A killed pilot resumes as make demo-seeds does.
 PILOT_SEEDS    ?= 0 1 2 3 4 5 6 7 8 9 10 11
 PILOT_N        ?= 3
 PILOT_FIT_ARGS ?=
@@ -264,7 +266,8 @@ libero-pilot-runs: install $(LIBERO_DATA)
 	for seed in $(PILOT_SEEDS); do for arm in baseline gaze; do run=$(PILOT_RUNS)/$$arm-s$$seed; \
 	  ls $$run/eval/eval-*.json >/dev/null 2>&1 && continue; \
 	  lam=$$([ $$arm = gaze ] && echo 0.1 || echo 0); \
-	  $(LIBERO_FIT) --gaze $(LIBERO_GAZE) --lambda $$lam --output $$run $(PILOT_FIT_ARGS) && \
+	  again=$$([ -f $$run/config.json ] && echo --resume); \
+	  $(LIBERO_FIT) --gaze $(LIBERO_GAZE) --lambda $$lam --output $$run $(PILOT_FIT_ARGS) $$again && \
 	  $(GT) eval $$run --suite $(LIBERO_TASKS) --episodes-per-task $(PILOT_N) --rotate \
 	    --max-steps $(LIBERO_EVAL_STEPS) --workers $(LIBERO_WORKERS) --resume || exit 1; done; done
 	$(GT) report $(foreach s,$(PILOT_SEEDS),$(PILOT_RUNS)/baseline-s$(s) $(PILOT_RUNS)/gaze-s$(s)) --out $(PILOT_RUNS)/report

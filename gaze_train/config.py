@@ -494,13 +494,15 @@ class Range:
     above: bool = False
     high: float | None = None
     integer: bool = False
+    up_to: bool = False  # `value <= high` instead of `value < high`
 
     def describe(self) -> str:
         kind = "an integer" if self.integer else "a finite number"
         bound = f"{'>' if self.above else '>='} {self.low:g}"
         if self.high is None:
             return f"{kind} {bound}"
-        return f"{kind} {bound} and < {self.high if isinstance(self.high, int) else f'{self.high:g}'}"
+        high = self.high if isinstance(self.high, int) else f"{self.high:g}"
+        return f"{kind} {bound} and {'<=' if self.up_to else '<'} {high}"
 
     def accepts(self, value: object) -> bool:
         if isinstance(value, bool) or not isinstance(value, int | float):
@@ -513,7 +515,7 @@ class Range:
             return False
         if value < self.low or (self.above and value == self.low):
             return False
-        return self.high is None or value < self.high
+        return self.high is None or value < self.high or (self.up_to and value == self.high)
 
 
 def _int(low: int, high: int | None = None) -> Range:
@@ -537,7 +539,7 @@ _FIT_RANGES: dict[str, Range] = {
     "lr": Range(0, above=True),
     "weight_decay": Range(0),
     "warmup_steps": _int(0),
-    "lr_floor": Range(0, high=1),
+    "lr_floor": Range(0, high=1, up_to=True),
     "ema_decay": Range(0, high=1),
     "schedule_steps": _int(0),
     "grad_clip": Range(0),  # 0 = no clipping
@@ -589,8 +591,10 @@ def _check_ranges(cfg: object, ranges: dict[str, Range], prefix: str) -> None:
             shown = repr(value)
             if len(shown) > 40:  # a number of hundreds of digits
                 shown = f"{shown[:12]}... ({len(shown)} characters)"
-            limit = " below 2**63" if isinstance(value, int) and abs(value) >= INT_LIMIT else ""
-            raise ConfigError(f"{where} {shown}: must be {allowed.describe()}{limit}")
+            huge = allowed.high is None and isinstance(value, int) and abs(value) >= INT_LIMIT
+            raise ConfigError(
+                f"{where} {shown}: must be {allowed.describe()}{' below 2**63' if huge else ''}"
+            )
 
 
 def _is_int(value: object) -> bool:

@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import re
 from dataclasses import dataclass
 from itertools import combinations
@@ -183,19 +182,38 @@ def _header(first: str) -> list[str]:
     ]
 
 
-def paired_markdown(columns: dict[str, EvalResult]) -> str:
+def cell(text: str) -> str:
+    """`text` inside a Markdown table cell (a `|` in a run's name would start another cell)."""
+    return text.replace("|", "\\|")
+
+
+def paired_markdown(columns: dict[str, EvalResult], seeds: dict[str, Any] | None = None) -> str:
     """A table of every pair of runs evaluated under one key: the 2x2 counts, the paired difference
-    with its interval and the McNemar p-value. Refuses (RunError) runs with different episode lists or
-    outcome settings."""
+    with its interval and the McNemar p-value. Refuses (RunError) runs with different outcome settings,
+    and runs of one training seed (`seeds`: run -> its seed) with different episode lists; runs of
+    different seeds on different episodes (`eval --rotate`) are left unpaired, and said so."""
     if len(columns) < 2:
         return ""
     check_same_settings(columns)
+    seeds = seeds or {}
     runs = {name: outcomes(result) for name, result in columns.items()}
     lines = _header("A vs B")
+    apart = []
     for a, b in combinations(runs, 2):
-        lines.append(_row(f"{a} vs {b}", pair(runs[a], runs[b], (a, b))))
+        if runs[a].keys() != runs[b].keys() and seeds.get(a) != seeds.get(b):
+            apart.append(f"{cell(a)} and {cell(b)}")
+            continue
+        lines.append(_row(f"{cell(a)} vs {cell(b)}", pair(runs[a], runs[b], (a, b))))
+    if len(lines) == 2:
+        lines = []
     lines += ["", f"Paired on the same (task, seed) episodes. {_NOTE}"]
-    return "\n".join(lines) + "\n"
+    if apart:
+        lines += [
+            "",
+            f"Not paired, being runs of different training seeds evaluated on their own episodes (eval "
+            f"--rotate): {'; '.join(apart)}.",
+        ]
+    return "\n".join(lines).strip() + "\n"
 
 
 # What a run's config.json may differ in from another seed of the same recipe.
@@ -212,9 +230,11 @@ class SeededRun:
 
 
 def _arm_name(names: list[str]) -> str:
-    """baseline-s0, baseline-s1 -> baseline; names without a common stem are joined with +."""
-    stem = re.sub(r"[-_](s|seed)?\d*$", "", os.path.commonprefix(names))
-    return stem or "+".join(names)
+    """baseline-s0, baseline-s1 -> baseline (a -, _ then s, seed or nothing, then digits, ends each name);
+    names that do not share such a stem are joined with +."""
+    stems = {re.sub(r"[-_](s|seed)?\d+$", "", name) for name in names}
+    (stem,) = stems if len(stems) == 1 else ("",)
+    return stem if stem and stem not in names else "+".join(names)
 
 
 def arms(runs: list[SeededRun]) -> dict[str, dict[int, dict[Episode, bool]]]:
@@ -224,7 +244,10 @@ def arms(runs: list[SeededRun]) -> dict[str, dict[int, dict[Episode, bool]]]:
     """
     groups: dict[str, list[SeededRun]] = {}
     for run in runs:
-        recipe = json.dumps({k: v for k, v in run.config.items() if k not in _SEED_FIELDS}, sort_keys=True)
+        fields = {k: v for k, v in run.config.items() if k not in _SEED_FIELDS}
+        # the forked design: each seed may fork from its own warm-up; forked or not is the recipe
+        fields["init_from"] = bool(fields.get("init_from"))
+        recipe = json.dumps(fields, sort_keys=True)
         groups.setdefault(recipe, []).append(run)
     seeds = [[r.config.get("seed") for r in group] for group in groups.values()]
     if all(len(s) < 2 for s in seeds) or any(len(set(s)) != len(s) for s in seeds):
@@ -265,7 +288,7 @@ def pooled_markdown(runs: list[SeededRun]) -> str:
     for a, b, common in arm_pairs(pooled):
         tables = seed_tables(pooled, a, b, common)
         seeds = ", ".join(map(str, common))
-        lines.append(_row(f"{a} vs {b} ({seeds})", sum(tables[1:], tables[0])))
+        lines.append(_row(f"{cell(a)} vs {cell(b)} ({seeds})", sum(tables[1:], tables[0])))
     lines += [
         "",
         "The checkpoint question: do these trained policies differ on these episodes? Runs of one recipe "

@@ -221,7 +221,7 @@ def compare(loaded: list[ReportRun], key: str) -> Comparisons:
         check_same_training_data({r.name: r.config.to_dict() for r in runs})
     return Comparisons(
         recipe=seed_level_markdown(seeded),
-        paired=paired_markdown({r.name: r.evals[key] for r in runs}),
+        paired=paired_markdown({r.name: r.evals[key] for r in runs}, {r.name: r.config.seed for r in runs}),
         pooled=pooled_markdown(seeded),
     )
 

@@ -31,7 +31,7 @@ from functools import cached_property
 
 import numpy as np
 
-from gaze_train.paired import PairedTable, SeededRun, arm_pairs, arms, seed_tables
+from gaze_train.paired import PairedTable, SeededRun, arm_pairs, arms, cell, seed_tables
 
 # More seeds than this are tested by random sign flips (a fixed seed) instead of all 2^S of them.
 EXACT_SIGN_FLIP_MAX_SEEDS = 20
@@ -98,7 +98,9 @@ def sign_flip_p(d: list[float] | np.ndarray) -> tuple[float, bool]:
             sums = np.concatenate([sums + value, sums - value])
         return float(np.mean(np.abs(sums) >= observed - tolerance)), True
     signs = np.random.default_rng(0).choice([-1.0, 1.0], size=(MONTE_CARLO_FLIPS, len(d)))
-    return float(np.mean(np.abs(signs @ d) >= observed - tolerance)), False
+    hits = int(np.sum(np.abs(signs @ d) >= observed - tolerance))
+    # the observed signs are one of the patterns: a Monte Carlo p is never 0, nor below the exact floor
+    return max((hits + 1) / (MONTE_CARLO_FLIPS + 1), 2.0 ** (1 - len(d))), False
 
 
 @dataclass(frozen=True)
@@ -255,21 +257,29 @@ def seed_level_markdown(runs: list[SeededRun]) -> str:
         "| A vs B | per-seed differences (pp) | P(A's run beats B's) across seeds | d-bar leaving one seed out |",
         "|---|---|---|---|",
     ]
+    left_out = []
     for a, b, seeds in pairs:
         r = SeedLevel(tuple(seeds), tuple(seed_tables(pooled, a, b, seeds)))
+        for arm, other in ((a, b), (b, a)):
+            alone = sorted(pooled[arm].keys() - pooled[other].keys())
+            if alone:
+                listed = ", ".join(map(str, alone))
+                left_out.append(f"{cell(arm)} seed(s) {listed} (no {cell(other)} run of that seed)")
         lo, hi = r.interval()
         exact = "" if r.sign_flip_exact else ", Monte Carlo"
         head.append(
-            f"| {a} vs {b} | {r.n_seeds} | {_pp(r.mean)} pp [{_pp(lo)}, {_pp(hi)}] | "
+            f"| {cell(a)} vs {cell(b)} | {r.n_seeds} ({', '.join(map(str, seeds))}) | {_pp(r.mean)} pp [{_pp(lo)}, {_pp(hi)}] | "
             f"{_p(r.sign_flip_p)} ({_p(r.smallest_p)}{exact}) | {100 * r.tau:.1f} pp | "
             f"{r.design_effect:.2f} | {r.effective_pairs:.1f} of {r.n_seeds * r.episodes_per_seed:.0f} | "
-            f"{verdict(r, a, b)} |"
+            f"{cell(verdict(r, a, b))} |"
         )
         lo1, hi1 = r.leave_one_out
         second.append(
-            f"| {a} vs {b} | {', '.join(f'{100 * d:+.0f}' for d in r.differences)} | "
+            f"| {cell(a)} vs {cell(b)} | {', '.join(f'{100 * d:+.0f}' for d in r.differences)} | "
             f"{r.probability_of_improvement:.2f} | {_pp(lo1)} to {_pp(hi1)} pp |"
         )
+    if left_out:
+        head += ["", "Left out (a seed pairs only with the same seed): " + "; ".join(left_out) + "."]
     return (
         "\n".join(
             [

@@ -183,7 +183,7 @@ def test_report_opens_with_the_seed_level_row(tmp_path):
     r = SeedLevel(tuple(range(6)), tuple(PairedTable(2, 0, 3 + s % 2, 5 - s % 2) for s in range(6)))
     lo, hi = r.interval()
     row = (
-        f"| baseline vs gaze | 6 | -35.0 pp [{100 * lo:+.1f}, {100 * hi:+.1f}] | 0.031 (0.031) | "
+        f"| baseline vs gaze | 6 (0, 1, 2, 3, 4, 5) | -35.0 pp [{100 * lo:+.1f}, {100 * hi:+.1f}] | 0.031 (0.031) | "
         f"{100 * r.tau:.1f} pp | {r.design_effect:.2f} |"
     )
     assert row in text and "| gaze better |" in text
@@ -218,3 +218,77 @@ def test_report_refuses_runs_evaluated_with_other_outcome_settings(tmp_path):
     (runs[1] / "eval" / "eval-libero-spatial-standard.json").write_text(json.dumps(result))
     with pytest.raises(RunError, match=r"cannot pair a with b: .* different --max-steps \(280 and 40\)"):
         write_report(runs, tmp_path / "report")
+
+
+# --- what a hostile probe found -------------------------------------------------------------------------
+
+
+def _rotated(root: Path, name: str, seed: int, gaze: str, outcomes: list[bool], **config) -> Path:
+    """A run evaluated on its seed's own block of init states (`eval --rotate`)."""
+    run = _run(root, name, seed, gaze, outcomes, **config)
+    path = run / "eval" / "eval-libero-spatial-standard.json"
+    result = json.loads(path.read_text())
+    for i, episode in enumerate(result["episodes"]):
+        episode["seed"] = len(outcomes) * seed + i
+    path.write_text(json.dumps(result))
+    return run
+
+
+def test_rotated_evaluations_pair_within_each_seed(tmp_path):
+    from gaze_train.report import write_report
+
+    runs = []
+    for s in range(6):
+        runs += [
+            _rotated(tmp_path, f"baseline-s{s}", s, "none", [i < 2 for i in range(10)]),
+            _rotated(tmp_path, f"gaze-s{s}", s, "g", [i < 6 for i in range(10)]),
+        ]
+    runs.append(_rotated(tmp_path, "gaze-s6", 6, "g", [True] * 10))  # a seed only one arm has
+    text = write_report(runs, tmp_path / "report").read_text()
+    assert "| baseline vs gaze | 6 (0, 1, 2, 3, 4, 5) | -40.0 pp [-40.0, -40.0] | 0.031 (0.031) |" in text
+    assert "Left out (a seed pairs only with the same seed): gaze seed(s) 6 (no baseline run of that" in text
+    assert "| baseline-s0 vs gaze-s0 | 10 |" in text  # the checkpoint table keeps each seed's pair
+    assert "Not paired, being runs of different training seeds evaluated on their own episodes" in text
+
+
+def test_a_monte_carlo_p_is_never_below_the_exact_floor():
+    p, exact = sign_flip_p([0.2] * 22)
+    assert not exact and p >= 2.0**-21 and p > 0
+
+
+def test_forked_runs_pool_into_their_recipes_and_arm_names_are_whole():
+    from gaze_train.paired import _arm_name, arms
+
+    runs = [
+        _seeded(f"{arm}-s{s}", s, gaze, {("t", 0): ok}, init_from=f"/w/warm-s{s}")
+        for s in range(3)
+        for arm, gaze, ok in (("baseline", "none", False), ("gaze", "g", True))
+    ]
+    assert set(arms(runs)) == {"baseline", "gaze"}
+    assert _arm_name(["run10", "run11"]) == "run10+run11"
+    assert _arm_name(["base_seed3", "base_seed12"]) == "base"
+
+
+def _seeded(name: str, seed: int, gaze: str, successes: dict, **config):
+    from gaze_train.evaluation.results import EpisodeResult, EvalResult
+    from gaze_train.evaluation.stats import summarise
+    from gaze_train.paired import SeededRun
+
+    episodes = [
+        {"task": t, "seed": s, "success": ok, "instruction": t, "steps": 1}
+        for (t, s), ok in successes.items()
+    ]
+    summary = summarise([EpisodeResult.from_json(e) for e in episodes]).to_json()
+    result = {"key": "k", "suite": "s", "protocol": "standard"} | summary | {"episodes": episodes}
+    config = {"gaze": gaze, "lambda": 0.1, "seed": seed, "output": name} | config
+    return SeededRun(name, config, EvalResult.from_json(result))
+
+
+def test_the_schedule_floor_takes_one_and_a_huge_seed_names_one_bound():
+    from gaze_train.config import FitConfig
+    from gaze_train.errors import ConfigError
+
+    FitConfig(lr_floor=1.0).check()
+    with pytest.raises(ConfigError) as refused:
+        FitConfig(split_seed=10**30).check()
+    assert str(refused.value).endswith("must be an integer >= 0 and < 4294967296")
