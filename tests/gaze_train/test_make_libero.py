@@ -133,7 +133,9 @@ def test_demo_seeds_trains_each_recipe_per_seed_and_reports_them_together():
     dry = make("demo-seeds", "DEMO_SEEDS=0 1", dry=True)
     assert dry.returncode == 0, dry.stderr
     assert "for seed in 0 1; do for arm in baseline gaze uniform;" in dry.stdout
-    assert "--seed $seed --output $run --overwrite" in dry.stdout
+    # a killed study resumes: a started fit continues, an evaluation keeps its finished episodes
+    assert "--seed $seed --output $run $again" in dry.stdout and "--resume || exit 1" in dry.stdout
+    assert "again=$([ -f $run/config.json ] && echo --resume || echo --overwrite)" in dry.stdout
     (report,) = [line for line in dry.stdout.splitlines() if " report " in line]
     runs = [f"runs/demo-seeds/{arm}-s{seed}" for seed in (0, 1) for arm in ("baseline", "gaze", "uniform")]
     assert report.split(" report ")[1].startswith(" ".join(runs))
