@@ -36,7 +36,7 @@ FINETUNE = FinetuneSettings(dataset=Path(), labels=Path(), out=Path())
 def annotate(
     dataset: Annotated[Path, typer.Argument(help="LeRobot v3.0 dataset directory (holds meta/info.json).")],
     source: Annotated[
-        SourceName, typer.Option(help="Gaze source (the README's Gaze sources section explains each).")
+        SourceName, typer.Option(help="Gaze source (docs/guide.md's Gaze sources section explains each).")
     ] = SourceName(ANNOTATE.source),
     output: Annotated[
         Path | None, typer.Option(help="Sidecar directory (default: DATASET/gaze/NAME).")
@@ -78,7 +78,7 @@ def annotate(
         typer.Option(
             help="Arithmetic for --source glc: auto (default: bf16 on CUDA, fp32 on the CPU), fp32, bf16 "
             "(autocast) or int8 (CPU: dynamically quantised linear layers). bf16 and int8 change the maps "
-            "slightly; see the README."
+            "slightly; see docs/guide.md."
         ),
     ] = None,
     option: Annotated[

@@ -60,7 +60,7 @@ class GazeFields:
         gaze_sidecar: a gaze-prep sidecar of the training dataset (anywhere: it is checked against the
             dataset lerobot trains on); None trains the base policy.
         gaze_lambda: `GazeLoss.weight`.
-        gaze_layer: `GazeLoss.layer` (see the README's "Your lerobot VLA").
+        gaze_layer: `GazeLoss.layer` (see docs/guide.md, "Your lerobot VLA").
         gaze_per_head: `GazeLoss.per_head`.
         gaze_overlap_k: `GazeLoss.overlap_k`.
         gaze_rows: `GazeLoss.rows`: the instruction's own tokens (not the newline lerobot appends, nor

@@ -200,7 +200,7 @@ def item_spec(cfg: FitConfig, episodes: list[int], gaze: GazeSpec | str | None =
 def lr_factor(step: int, warmup: int, total: int, floor: float = 0.1) -> float:
     """Linear warm-up, then cosine decay to `floor` of the peak (`--lr-floor`). The warm-up is at most a tenth of the
     schedule: a short run (a smoke test, a few hundred steps) is not spent warming up (the default 100
-    steps were two thirds of a measured 150-step run; README, "Does the KL move a lerobot VLA's
+    steps were two thirds of a measured 150-step run; docs/guide.md, "Does the KL move a lerobot VLA's
     attention?")."""
     warmup = min(warmup, total // 10)
     if step < warmup:

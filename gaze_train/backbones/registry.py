@@ -5,7 +5,7 @@ Light on purpose (no torch, no lerobot): the command line builds `--policy`'s ch
 `BACKBONES`, the adapters and the plugin read their grid, geometry and fixes from here, and a backbone's
 module is imported only when it is used (`loader.backbone_module`). It imports no backbone, so the
 adapters can read it without a cycle. A test ties the Makefile's `POLICY=` table
-and the README's backbone table to these entries.
+and the user guide's (docs/guide.md) backbone table to these entries.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Each backbone's facts live in `gaze_train.backbones.registry`; the Makefile and the README repeat
+"""Each backbone's facts live in `gaze_train.backbones.registry`; the Makefile and the user guide (docs/guide.md) repeat
 some of them for their readers, and these tests keep the copies equal to the registry."""
 
 from __future__ import annotations
@@ -47,9 +47,9 @@ def test_the_makefile_policy_table_is_the_registrys(policy):
 
 
 def readme_rows() -> dict[str, list[str]]:
-    """The README's backbone table: `--policy.type` -> its cells."""
+    """The user guide's backbone table: `--policy.type` -> its cells."""
     rows = {}
-    for line in (ROOT / "README.md").read_text().splitlines():
+    for line in (ROOT / "docs" / "guide.md").read_text().splitlines():
         if line.startswith("| `gaze_"):
             cells = [c.strip() for c in line.strip("|").split("|")]
             for plugin in re.findall(r"`(gaze_\w+)`", cells[0]):
@@ -57,7 +57,7 @@ def readme_rows() -> dict[str, list[str]]:
     return rows
 
 
-def test_the_readme_backbone_table_is_the_registrys():
+def test_the_guides_backbone_table_is_the_registrys():
     rows = readme_rows()
     assert sorted(rows) == sorted(str(BACKBONES[b].plugin) for b in LEROBOT)
     for name in LEROBOT:

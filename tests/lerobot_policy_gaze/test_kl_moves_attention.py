@@ -1,4 +1,4 @@
-"""The KL moves a lerobot VLA's attention (issue 20 item 4; README "Does the KL move a lerobot VLA's
+"""The KL moves a lerobot VLA's attention (issue 20 item 4; docs/guide.md "Does the KL move a lerobot VLA's
 attention?"): on a recorded sim `pick` dataset with kinematic gaze, a tiny SmolVLA trained with lambda 0.1
 ends with a top-10 overlap clearly above the lambda = 0 run of the same seed and steps, through both doors:
 `gaze-train fit` (its held-out episode) and `lerobot-train --policy.type=gaze_smolvla` (the
