@@ -83,14 +83,24 @@ def gaze_policy(vlm: Path, ds: Path, sidecar: Path):
     return policy._gaze_term()
 
 
-def copy_sidecar(sidecar: Path, into: Path, edit) -> Path:
+def copy_sidecar(sidecar: Path, into: Path, edit, reannotated: bool = True) -> Path:
     """A copy of the sidecar with `edit(group)` applied to its zarr arrays (in the dataset's gaze/ folder,
-    where the old plugin looked for its dataset)."""
+    where the old plugin looked for its dataset). `reannotated`: its manifest's checksums are those of
+    the edited arrays, as if annotate had written these rows; else the edit is one the checksums catch."""
     import zarr
+
+    from gaze_prep.sidecar import GazeSidecar
 
     shutil.rmtree(into, ignore_errors=True)
     shutil.copytree(sidecar, into)
     edit(zarr.open_group(str(into / "gaze.zarr"), mode="r+"))
+    if reannotated:
+        path = into / "manifest.json"
+        manifest = json.loads(path.read_text())
+        recorded = manifest.pop("checksums", {})
+        path.write_text(json.dumps(manifest))  # no checksums: the reader computes them
+        manifest["checksums"] = {**recorded, **GazeSidecar(into).verify_checksums()}
+        path.write_text(json.dumps(manifest))
     return into
 
 
@@ -323,7 +333,7 @@ def test_an_edited_sidecar_is_refused_and_a_resume_refuses_other_gaze(tiny_gaze,
     def rolled(group) -> None:  # every row moved on by one frame: still distributions
         group["patches"][:] = np.roll(group["patches"][:], 1, axis=0)
 
-    edited = copy_sidecar(sidecar, tmp_path / "rolled", rolled)
+    edited = copy_sidecar(sidecar, tmp_path / "rolled", rolled, reannotated=False)
     with pytest.raises(SidecarError, match="patches differ from the checksums in manifest.json"):
         gaze_policy(vlm, ds, edited)
     term = gaze_policy(vlm, ds, sidecar)
