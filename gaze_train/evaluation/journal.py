@@ -54,6 +54,9 @@ def read_journal(path: Path, s: EvalSettings, weights: Weights | None) -> list[E
         return []
     first = lines[0] if isinstance(lines[0], dict) else {}
     saved, now = first.get("settings"), json.loads(json.dumps(fingerprint(s)))
+    if isinstance(saved, dict):  # a journal from before a setting existed ran with its default
+        defaults = json.loads(json.dumps(fingerprint(EvalSettings())))
+        saved = {k: saved.get(k, defaults.get(k)) for k in now} | saved
     if saved != now:
         differ = [k for k in now if not isinstance(saved, dict) or saved.get(k) != now[k]]
         which = (

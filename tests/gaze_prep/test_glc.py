@@ -103,8 +103,9 @@ def test_mismatched_checkpoint_is_refused_with_the_keys(tmp_path, small_model):
 
 def test_pickled_code_is_not_loaded(tmp_path):
     torch.save({"model_state": {"x": torch.zeros(1)}, "hook": GLCConfig}, tmp_path / "evil.pyth")
-    with pytest.raises(SourceConfigError, match="weights_only"):
+    with pytest.raises(SourceConfigError, match="holds more than tensors and plain containers") as refused:
         load_glc(tmp_path / "evil.pyth")
+    assert "weights_only=False" not in str(refused.value)  # torch's advice to load it anyway is not passed on
 
 
 def test_glc_attention_equals_the_masked_softmax():

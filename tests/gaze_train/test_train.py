@@ -395,7 +395,7 @@ def test_resnet_trunk_loads_local_weights_and_keeps_the_grid(tmp_path):
     model = tiny_model(vision="resnet18", vision_weights=str(weights), patch_px=16)  # 64 px -> layer3 is 4x4
     _, attn = model.encode(torch.rand(2, 2, 3, 64, 64), torch.randn(2, 3), ["pick", "cube"])
     assert attn.shape == (2, 2, 2, TINY_GRID * TINY_GRID)  # per head
-    with pytest.raises(ConfigError, match="no such ResNet-18 weights file"):
+    with pytest.raises(ConfigError, match=r"missing\.pt: no such file \(a ResNet-18 state dict"):
         tiny_model(vision="resnet18", vision_weights=str(tmp_path / "missing.pt"))
 
 
