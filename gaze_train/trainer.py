@@ -314,8 +314,8 @@ def _train(run: Run, resume: bool, overwrite: bool, progress: bool, stop_after: 
     ckpt = last_checkpoint(run.dir) if resume else None
     state = None
     if ckpt is None and cfg.init_from:  # the forked design: this run starts where another stopped
-        source = resolve_checkpoint(cfg.init_from)
-        load_weights(policy, source, f"this run's policy (--init-from {cfg.init_from})")
+        # `resolve` named the checkpoint directory itself (a run given is resolved there once)
+        load_weights(policy, Path(cfg.init_from), f"this run's policy (--init-from {cfg.init_from})")
     saved = None
     if ckpt is not None:
         state = load_training_state(ckpt)

@@ -254,10 +254,9 @@ def _no_large_files() -> None:  # in the child: files above 40 kB fail as a full
     resource.setrlimit(resource.RLIMIT_FSIZE, (40_000, 40_000))
 
 
-@pytest.mark.slow
-def test_a_full_disk_while_saving_a_checkpoint_is_one_line(trained, tmp_path):
-    out = tmp_path / "run"
-    cmd = [
+def _fit_in_a_process(trained) -> list[str]:
+    """`gaze-train fit` of the trained fixture's dataset and config, as a command for a child process."""
+    return [
         sys.executable,
         "-m",
         "gaze_train.cli",
@@ -266,6 +265,12 @@ def test_a_full_disk_while_saving_a_checkpoint_is_one_line(trained, tmp_path):
         "--config",
         str(trained.config),
     ]
+
+
+@pytest.mark.slow
+def test_a_full_disk_while_saving_a_checkpoint_is_one_line(trained, tmp_path):
+    out = tmp_path / "run"
+    cmd = _fit_in_a_process(trained)
     cmd += ["--steps", "2", "--output", str(out), "--no-progress"]
     done = subprocess.run(cmd, capture_output=True, text=True, preexec_fn=_no_large_files, timeout=300)
     assert done.returncode == 2, done.stderr
@@ -610,15 +615,7 @@ def test_a_full_disk_while_saving_the_optimiser_state_is_one_line(trained, tmp_p
         resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
 
     out = tmp_path / "run"
-    cmd = [
-        sys.executable,
-        "-m",
-        "gaze_train.cli",
-        "fit",
-        str(trained.dataset),
-        "--config",
-        str(trained.config),
-    ]
+    cmd = _fit_in_a_process(trained)
     cmd += ["--gaze", str(trained.sidecar), "--steps", "2", "--output", str(out), "--no-progress"]
     done = subprocess.run(cmd, capture_output=True, text=True, preexec_fn=no_room, timeout=300)
     assert done.returncode == 2, done.stderr

@@ -100,17 +100,22 @@ def traced(worker: Worker, job: EpisodeJob) -> dict:
     return trace
 
 
+def run_both_ways(worker: Worker, jobs: list[EpisodeJob]) -> list[tuple[dict, dict]]:
+    """Each job run by `worker` rendering every step, then on demand."""
+    out = []
+    for job in jobs:
+        worker.s.render_every_step = True
+        every = traced(worker, job)
+        worker.s.render_every_step = False
+        out.append((every, traced(worker, job)))
+    return out
+
+
 def both_ways(settings: EvalSettings, jobs: list[EpisodeJob]) -> list[tuple[dict, dict]]:
     """Each job run rendering every step, then on demand, by one worker (the same scenes)."""
     worker = Worker(scene_defaults(settings))
     try:
-        out = []
-        for job in jobs:
-            worker.s.render_every_step = True
-            every = traced(worker, job)
-            worker.s.render_every_step = False
-            out.append((every, traced(worker, job)))
-        return out
+        return run_both_ways(worker, jobs)
     finally:
         worker.close()
 
@@ -259,12 +264,7 @@ def test_libero_policy_gives_the_same_episodes_on_demand_as_every_step(libero_ru
         now = env.reset(1)
         for key in (AGENT, WRIST, "state", "objects"):
             assert np.array_equal(always[key], now[key]), key
-        out = []
-        for job in jobs:
-            worker.s.render_every_step = True
-            every = traced(worker, job)
-            worker.s.render_every_step = False
-            out.append((every, traced(worker, job)))
+        out = run_both_ways(worker, jobs)
     finally:
         worker.close()
     assert_same_episodes(out, CHUNK["n_action_steps"])
