@@ -15,7 +15,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -30,8 +30,11 @@ from gaze_train.paired import SeededRun, check_same_training_data, paired_markdo
 from gaze_train.seed_level import seed_level_markdown
 from gaze_train.sim.tasks import LiberoSuite
 
+if TYPE_CHECKING:
+    from gaze_train.overlap import OverlapResult
 
-def _pyplot():
+
+def _pyplot() -> Any:
     import matplotlib
 
     matplotlib.use("Agg")  # files only, no display
@@ -43,7 +46,9 @@ def _pyplot():
 # --- overlap -----------------------------------------------------------------------------------------------
 
 
-def overlap_figures(result, out: Path, grid: int, baseline=None, n_frames: int = 4) -> list[Path]:
+def overlap_figures(
+    result: OverlapResult, out: Path, grid: int, baseline: OverlapResult | None = None, n_frames: int = 4
+) -> list[Path]:
     """Figures of an `OverlapResult` (and of a baseline measured on the same frames)."""
     plt = _pyplot()
     out.mkdir(parents=True, exist_ok=True)

@@ -209,7 +209,7 @@ class GazePolicy(nn.Module):
         return self._queue.popleft().numpy()
 
 
-def image_tensor(image) -> torch.Tensor:
+def image_tensor(image: np.ndarray | torch.Tensor) -> torch.Tensor:
     """HxWx3 uint8 (numpy or torch) or 3xHxW float in [0, 1] -> 3xHxW float."""
     t = torch.as_tensor(np.asarray(image)) if not isinstance(image, torch.Tensor) else image
     if t.dtype == torch.uint8:
