@@ -193,7 +193,7 @@ def network(args: argparse.Namespace, model: GLC) -> None:
 
 def real_clips(dataset: Path, clips: int, size: int) -> torch.Tensor:
     """`clips` normalised clips of real frames, one per episode in turn, at the official 30 fps stride."""
-    from gaze_prep.lerobot_io import LeRobotReader
+    from gaze_common.lerobot_io import LeRobotReader
     from gaze_prep.sources.glc.dense import MEAN, STD, preprocess, sample_step
 
     reader = LeRobotReader.open(dataset)
@@ -241,7 +241,7 @@ def precision(args: argparse.Namespace, model: GLC) -> None:
 
 
 def annotate(args: argparse.Namespace, model: GLC) -> None:
-    from gaze_prep.lerobot_io import LeRobotReader
+    from gaze_common.lerobot_io import LeRobotReader
     from gaze_prep.sources.glc.dense import clip_plan, sample_step
 
     reader = LeRobotReader.open(Path(args.dataset))

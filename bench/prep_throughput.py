@@ -30,8 +30,8 @@ sys.path.insert(0, str(ROOT))
 
 from datatrove.pipeline.base import PipelineStep  # noqa: E402
 
+from gaze_common.lerobot_io import LeRobotReader  # noqa: E402
 from gaze_prep.executors import make_executor, quiet_datatrove  # noqa: E402
-from gaze_prep.lerobot_io import LeRobotReader  # noqa: E402
 from gaze_prep.plan import plan  # noqa: E402
 from gaze_prep.runner import run_job  # noqa: E402
 from gaze_prep.settings import AnnotateSettings  # noqa: E402

@@ -64,7 +64,7 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(max(1, os.cpu_count() or 1))
     gaze = args.gaze or str(Path(args.dataset) / "gaze" / "kinematic")
-    from gaze_prep.sidecar import GazeSidecar
+    from gaze_common.sidecar import GazeSidecar
 
     sidecar = GazeSidecar(gaze)
     policy_cfg = PolicyConfig(grid=sidecar.grid, geometry=sidecar.geometry)

@@ -10,6 +10,27 @@ class GazeVlaError(Exception):
     """A problem with the user's input or environment, explained in one line: which file, what to do."""
 
 
+class DatasetError(GazeVlaError):
+    """The LeRobot dataset cannot be read as asked (wrong version, missing files, bad metadata)."""
+
+
+class EpisodeError(DatasetError):
+    """One episode cannot be processed; the job may continue past it with --skip-errors."""
+
+    def __init__(self, episode_index: int, message: str):
+        self.episode_index = episode_index
+        super().__init__(f"episode {episode_index}: {message}")
+
+
+class SidecarError(GazeVlaError):
+    """A sidecar is missing, incomplete, invalid, or does not belong to the dataset it is used with."""
+
+
+class SidecarMismatchError(SidecarError):
+    """A sound sidecar that does not fit the dataset or the policy it is used with
+    (`GazeSidecar.check_fits`); `gaze_train.errors.GazeMismatchError` is this class."""
+
+
 def load_refusal(exc: BaseException) -> str:
     """Why `torch.load(..., weights_only=True)` refused a file, in one line, without torch's advice:
     it suggests re-running with `weights_only=False` or allow-listing the file's globals, either of which

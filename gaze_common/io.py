@@ -7,6 +7,7 @@ staged file is removed, so nothing half-written is left behind.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
@@ -56,3 +57,12 @@ def read_jsonl(path: Path) -> list[Any]:
                 f"{path}: line {number} is not JSON (the file was edited or damaged); remove that line"
             )
     return rows
+
+
+def sha256_file(path: Path) -> str:
+    """`sha256:HEX` of a file, read in 1 MiB blocks (checkpoints, calibrations, GLC weights)."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return "sha256:" + digest.hexdigest()

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from gaze_common.lerobot_io import EpisodeInfo, LeRobotReader
+from gaze_common.patches import entropy, project, resample
 from gaze_prep.aggregate import aggregate
-from gaze_prep.lerobot_io import EpisodeInfo, LeRobotReader
-from gaze_prep.patches import entropy, project, resample
 from gaze_prep.settings import AnnotateSettings
 from gaze_prep.sidecar_write import EpisodeResult
 from gaze_prep.sources.base import CameraGaze, EpisodeContext, GazeSource, check_gaze

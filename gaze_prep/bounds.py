@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING
 from gaze_prep.errors import GazePrepError
 
 if TYPE_CHECKING:
-    from gaze_prep.lerobot_io import LeRobotReader
+    from gaze_common.lerobot_io import LeRobotReader
     from gaze_prep.settings import AnnotateSettings
 
 MAX_HEATMAP_SIZE = 1024  # float16 [frames, cameras, S, S]: 2 MB per frame and camera at this size

@@ -13,10 +13,10 @@ from typing import Annotated
 import typer
 
 from gaze_common.cli import command_app, friendly, key_values
+from gaze_common.patches import Coverage, Geometry
 from gaze_prep.aggregate import WindowWeights
 from gaze_prep.executors import ExecutorKind
 from gaze_prep.finetune_settings import FinetuneSettings, GLCArchitecture
-from gaze_prep.patches import Coverage, Geometry
 from gaze_prep.settings import AnnotateSettings, GLCPrecision
 from gaze_prep.sources import SourceName
 
@@ -195,7 +195,7 @@ def validate(
 
     fingerprint = None
     if dataset is not None:
-        from gaze_prep.lerobot_io import LeRobotReader
+        from gaze_common.lerobot_io import LeRobotReader
 
         fingerprint = LeRobotReader.open(dataset).fingerprint()
     problems = validate_sidecar(sidecar, fingerprint)
@@ -203,7 +203,7 @@ def validate(
         typer.echo(f"invalid: {problem}", err=True)
     if problems:
         raise typer.Exit(1)
-    from gaze_prep.sidecar import GazeSidecar
+    from gaze_common.sidecar import GazeSidecar
 
     if "checksums" not in GazeSidecar(sidecar).manifest:
         typer.echo(
@@ -241,7 +241,7 @@ def render(
     mp4: Annotated[bool, typer.Option(help="Also write an MP4 of every frame.")] = False,
 ) -> None:
     """Draw the aggregated gaze over the episode's frames (PNG grid, optional MP4)."""
-    from gaze_prep.render import render_episode
+    from gaze_common.render import render_episode
 
     for path in render_episode(sidecar, episode, dataset, out, frames, mp4):
         typer.echo(f"wrote {path}")

@@ -8,10 +8,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from gaze_common.errors import DatasetError, EpisodeError
+from gaze_common.lerobot_io import LeRobotReader
+from gaze_common.patches import Coverage, Geometry
 from gaze_prep.bounds import check_grid_fits, check_settings
-from gaze_prep.errors import DatasetError, EpisodeError, GazePrepError
-from gaze_prep.lerobot_io import LeRobotReader
-from gaze_prep.patches import Coverage, Geometry
+from gaze_prep.errors import GazePrepError
 from gaze_prep.settings import AnnotateSettings
 from gaze_prep.sidecar_layout import JobFile, job_file, job_manifest
 from gaze_prep.sources import build_source

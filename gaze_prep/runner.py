@@ -18,15 +18,16 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from gaze_common.errors import SidecarError
 from gaze_common.process import normal_scheduling
 from gaze_common.progress import progress_bar
+from gaze_common.sidecar import MANIFEST, WORK
 from gaze_prep.bounds import check_workers
-from gaze_prep.errors import GazePrepError, SidecarError
+from gaze_prep.errors import GazePrepError
 from gaze_prep.executors import ExecutorKind, check_executor_options, make_executor, quiet_datatrove
 from gaze_prep.lifetime import mark_main_process
 from gaze_prep.output import output_errors, output_lock
 from gaze_prep.plan import Job
-from gaze_prep.sidecar import MANIFEST, WORK
 from gaze_prep.sidecar_layout import SLURM_LOGS, clear_output, discard_work, open_output, start_job
 from gaze_prep.sidecar_validate import validate
 from gaze_prep.sidecar_write import error_path, staged_path

@@ -7,8 +7,8 @@ from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
+from gaze_common.patches import Coverage, Geometry
 from gaze_prep.aggregate import WindowWeights
-from gaze_prep.patches import Coverage, Geometry
 
 
 class GLCPrecision(StrEnum):

@@ -16,12 +16,12 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+from gaze_common.errors import SidecarError
 from gaze_common.io import write_text_atomic
+from gaze_common.lerobot_io import LeRobotReader
+from gaze_common.sidecar import EPISODES, FRAMES, MANIFEST, SPEC_VERSION, WORK, ZARR
 from gaze_prep import __version__
-from gaze_prep.errors import SidecarError
-from gaze_prep.lerobot_io import LeRobotReader
 from gaze_prep.settings import AnnotateSettings
-from gaze_prep.sidecar import EPISODES, FRAMES, MANIFEST, SPEC_VERSION, WORK, ZARR
 from gaze_prep.sidecar_write import error_path
 
 JOB_FILE = "job.json"

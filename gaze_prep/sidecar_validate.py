@@ -1,6 +1,6 @@
 """`gaze-prep validate`: every way a sidecar breaks `data_specs/gaze-sidecar.md`, as messages.
 
-The reader (`gaze_prep.sidecar`) refuses what would mislead a trainer, at the first problem; this reads
+The reader (`gaze_common.sidecar`) refuses what would mislead a trainer, at the first problem; this reads
 the whole sidecar and lists each problem: the manifest against its JSON schema, every row, the Parquet
 tables, the checksums the manifest recorded, and optionally the dataset's fingerprint.
 """
@@ -16,8 +16,8 @@ from typing import Any
 import numpy as np
 import pyarrow.parquet as pq
 
-from gaze_prep.errors import SidecarError
-from gaze_prep.sidecar import (
+from gaze_common.errors import SidecarError
+from gaze_common.sidecar import (
     FRAMES,
     MANIFEST,
     ROWS_PER_CHUNK,

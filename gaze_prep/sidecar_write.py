@@ -4,7 +4,7 @@
 file under `.work/episodes/` (written to a temporary name and renamed, so a killed process leaves whole
 episodes or nothing). Episodes of different lengths do not line up with Zarr chunks, so workers never
 write the Zarr arrays: a single consolidation step streams the staged episodes into `gaze.zarr` chunk by
-chunk, writes the Parquet tables and, last, `manifest.json`. The reader is `gaze_prep.sidecar`.
+chunk, writes the Parquet tables and, last, `manifest.json`. The reader is `gaze_common.sidecar`.
 """
 
 from __future__ import annotations
@@ -21,9 +21,9 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from gaze_common.errors import SidecarError
 from gaze_common.io import atomic_path, write_text_atomic
-from gaze_prep.errors import SidecarError
-from gaze_prep.sidecar import EPISODES, FRAMES, MANIFEST, ROWS_PER_CHUNK, WORK, ZARR, ArrayDigests
+from gaze_common.sidecar import EPISODES, FRAMES, MANIFEST, ROWS_PER_CHUNK, WORK, ZARR, ArrayDigests
 
 if TYPE_CHECKING:
     import zarr

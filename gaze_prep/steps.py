@@ -18,13 +18,14 @@ from typing import Any
 import numpy as np
 from datatrove.pipeline.base import PipelineStep
 
+from gaze_common.errors import GazeVlaError
 from gaze_common.io import write_text_atomic
+from gaze_common.lerobot_io import LeRobotReader
+from gaze_common.patches import uniform_patches
+from gaze_common.sidecar import WORK
 from gaze_prep.annotate_episode import annotate_episodes
 from gaze_prep.errors import GazePrepError
-from gaze_prep.lerobot_io import LeRobotReader
 from gaze_prep.lifetime import die_with_parent
-from gaze_prep.patches import uniform_patches
-from gaze_prep.sidecar import WORK
 from gaze_prep.sidecar_layout import JobFile, discard_work, published_manifest
 from gaze_prep.sidecar_write import consolidate, error_path, staged_path
 from gaze_prep.sources import build_source
@@ -118,7 +119,7 @@ class AnnotateShard(_JobStep):
         with self.track_time():
             try:
                 results = annotate_episodes(job.settings, reader, source, eps, job.cameras)
-            except GazePrepError as exc:
+            except GazeVlaError as exc:  # gaze_prep's errors and the dataset's (gaze_common)
                 if len(indices) > 1:  # find the episode at fault; the others still get annotated
                     for index in indices:
                         self._annotate_group(job, reader, source, [index])

@@ -9,7 +9,7 @@ import numpy as np
 import pyarrow.compute as pc
 from rich.table import Table
 
-from gaze_prep.sidecar import GazeSidecar
+from gaze_common.sidecar import GazeSidecar
 
 
 def camera_stats(sidecar: GazeSidecar) -> list[dict[str, float | str]]:

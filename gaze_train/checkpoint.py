@@ -28,9 +28,8 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
 from gaze_common.errors import load_refusal
-from gaze_common.io import atomic_path, write_text_atomic
+from gaze_common.io import atomic_path, sha256_file, write_text_atomic
 from gaze_common.output import describe_os_error, exclusive_dir, output_errors
-from gaze_prep.sources.base import sha256_file
 from gaze_train.config import FitConfig, PolicyConfig
 from gaze_train.errors import ConfigError, RunError
 from gaze_train.model.policy import GazePolicy

@@ -4,7 +4,7 @@ They are plain strings too (a `StrEnum` member equals and serialises as its valu
 checkpoints keep their strings, and typer lists each set in `--help`. This module imports nothing heavy:
 the command line builds its options from it before any model code is loaded. The backbones' set lives
 with their registry (`gaze_train.backbones.registry.Backbone`); the token geometry with the patch maths
-(`gaze_prep.patches.Geometry`).
+(`gaze_common.patches.Geometry`).
 """
 
 from __future__ import annotations

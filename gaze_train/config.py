@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from gaze_common.io import write_text_atomic
-from gaze_prep.patches import Geometry
+from gaze_common.patches import Geometry
 from gaze_train.backbones.registry import BACKBONES, Backbone, backbones_help, gaze_layer_help
 from gaze_train.choices import (
     ActionHead,

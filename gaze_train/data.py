@@ -32,10 +32,10 @@ import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
 
 from gaze_common.hub import stay_offline
+from gaze_common.lerobot_io import EpisodeInfo, LeRobotReader
+from gaze_common.patches import Geometry, uniform_patches
 from gaze_common.process import loader_worker_init
-from gaze_prep.lerobot_io import EpisodeInfo, LeRobotReader
-from gaze_prep.patches import Geometry, uniform_patches
-from gaze_prep.sidecar import GazeSidecar
+from gaze_common.sidecar import GazeSidecar
 from gaze_train.backbones.registry import BACKBONES
 from gaze_train.config import ACTION_KEY, NO_GAZE, STATE_KEY, GazeSpec, PolicyConfig
 from gaze_train.errors import ConfigError, RunError

@@ -6,11 +6,10 @@ They share gaze-prep's root (`gaze_common.errors.GazeVlaError`), so both command
 
 from __future__ import annotations
 
-from gaze_common.errors import GazeVlaError
-from gaze_prep.errors import SidecarMismatchError
+from gaze_common.errors import GazeVlaError, SidecarMismatchError
 
 # A sidecar that does not fit the dataset or the policy's token geometry: raised by the one check every
-# trainer asks (`gaze_prep.sidecar.GazeSidecar.check_fits`), under the name gaze-train has always used.
+# trainer asks (`gaze_common.sidecar.GazeSidecar.check_fits`), under the name gaze-train has always used.
 GazeMismatchError = SidecarMismatchError
 
 

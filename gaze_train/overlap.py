@@ -15,7 +15,7 @@ import torch
 
 from gaze_common.io import write_text_atomic
 from gaze_common.output import output_errors
-from gaze_prep.sidecar import GazeSidecar
+from gaze_common.sidecar import GazeSidecar
 from gaze_train.attention import head_mean, topk_overlap
 from gaze_train.checkpoint import load_policy, resolve_checkpoint, run_config_of
 from gaze_train.config import FitConfig, GazeSpec
@@ -157,7 +157,7 @@ def same_dataset(a: Path, b: Path) -> bool:
         return True
     if not (b / "meta" / "info.json").is_file():
         return False
-    from gaze_prep.lerobot_io import LeRobotReader
+    from gaze_common.lerobot_io import LeRobotReader
 
     return LeRobotReader.open(a).fingerprint()["digest"] == LeRobotReader.open(b).fingerprint()["digest"]
 

@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from gaze_common.io import read_jsonl, write_text_atomic
-from gaze_prep.render import patches_to_frame
+from gaze_common.render import patches_to_frame
 from gaze_train.checkpoint import CONFIG, METRICS, load_run_config
 from gaze_train.config import FitConfig
 from gaze_train.errors import ConfigError, RunError

@@ -20,7 +20,7 @@ from typing import IO, TYPE_CHECKING, Any
 import numpy as np
 import torch
 
-from gaze_prep.sidecar import GazeSidecar
+from gaze_common.sidecar import GazeSidecar
 from gaze_train.attention import head_mean
 from gaze_train.averaging import TRAINED_WEIGHTS, WeightAverage
 from gaze_train.backbones.base import check_kl_reaches, gaze_loss, gaze_overlap

@@ -131,8 +131,8 @@ class GazeTerm:
         """`make_adapter(cameras)` builds the backbone's adapter for the policy's cameras that have gaze
         (policy order); `fix` is what the refusal says when the KL reaches nothing. `config` is the
         lerobot policy's config with the `GazeFields`."""
-        from gaze_prep.lerobot_io import LeRobotReader
-        from gaze_prep.sidecar import GazeSidecar
+        from gaze_common.lerobot_io import LeRobotReader
+        from gaze_common.sidecar import GazeSidecar
 
         self.loss = config.gaze_loss
         self.fix = fix

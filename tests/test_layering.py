@@ -1,5 +1,7 @@
-"""Which package may import which: the plugin builds on gaze_train, gaze_prep and gaze_common, never the
-other way round; trainers read sidecars through the reader alone (writing and validation are gaze-prep's).
+"""Which package may import which. gaze_common is the bottom layer: the sidecar reader and its spec, the
+LeRobot reader, the token geometry and each policy's tokens (`gaze_common.backbones`). gaze_prep (the
+offline stage) and gaze_train (the trainer) build on it and not on each other; the plugin builds on
+gaze_train and gaze_common, and nothing builds on the plugin.
 
 Read from the source (the import statements), so a lazy import inside a function counts too.
 """
@@ -42,15 +44,24 @@ def test_only_the_plugin_imports_the_plugin():
     assert offenders(["gaze_common", "gaze_prep", "gaze_train"], forbidden) == []
 
 
-def test_trainers_import_the_sidecar_reader_only():
-    forbidden = (
-        "gaze_prep.sidecar_write",
-        "gaze_prep.sidecar_validate",
-        "gaze_prep.steps",
-        "gaze_prep.runner",
-    )
-    assert offenders(["gaze_train", "lerobot_policy_gaze"], forbidden) == []
-    reader = imported_modules("gaze_prep")["gaze_prep/sidecar.py"]
-    assert not {n for n in reader if n.startswith(("gaze_prep.sidecar_", "jsonschema", "gaze_common.io"))}
-    source = (ROOT / "gaze_prep" / "sidecar.py").read_text()
+def test_the_shared_layer_imports_no_stage():
+    forbidden = ("gaze_prep", "gaze_train", "lerobot_policy_gaze")
+    assert offenders(["gaze_common"], forbidden) == []
+
+
+def test_the_two_stages_do_not_import_each_other():
+    assert offenders(["gaze_train", "lerobot_policy_gaze"], ("gaze_prep",)) == []
+    # One lazy exception: `gaze-prep view --run RUN` draws a trained run's attention, which only the
+    # trainer can compute (the same function as `gaze-train overlap`); imported when --run is given.
+    viewer = {
+        "gaze_prep/view.py: gaze_train.overlap",
+        "gaze_prep/view.py: gaze_train.overlap.measure_overlap",
+    }
+    assert set(offenders(["gaze_prep"], ("gaze_train",))) == viewer
+
+
+def test_the_sidecar_reader_holds_no_writer():
+    reader = imported_modules("gaze_common")["gaze_common/sidecar.py"]
+    assert not {n for n in reader if n.startswith(("jsonschema", "gaze_common.io"))}
+    source = (ROOT / "gaze_common" / "sidecar.py").read_text()
     assert "def consolidate(" not in source and "def validate(" not in source

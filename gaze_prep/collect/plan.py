@@ -15,9 +15,9 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
+from gaze_common.errors import DatasetError
 from gaze_common.io import atomic_path
-from gaze_prep.errors import DatasetError
-from gaze_prep.lerobot_io import LeRobotReader
+from gaze_common.lerobot_io import LeRobotReader
 from gaze_prep.plan import parse_episodes
 
 PLAYABLE = frozenset({"h264", "vp8", "vp9", "av1"})  # what Chromium and Firefox decode in <video>

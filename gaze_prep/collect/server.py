@@ -192,10 +192,10 @@ def run(
     """`gaze-prep collect`: plan the items, take the output's lock, serve until Ctrl-C. Returns the
     merged table's path."""
     require_server()
+    from gaze_common.lerobot_io import LeRobotReader
     from gaze_common.output import exclusive_dir, output_errors
     from gaze_prep.collect.plan import build_plan
     from gaze_prep.collect.store import FIXATIONS
-    from gaze_prep.lerobot_io import LeRobotReader
 
     reader = LeRobotReader.open(dataset)
     out = Path(out) if out is not None else reader.root / "gaze" / "collected"

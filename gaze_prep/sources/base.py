@@ -11,7 +11,6 @@ source asks for them, so sources that need none never pay for decoding.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import math
 import types
 import typing
@@ -25,8 +24,8 @@ from typing import Any, ClassVar
 import numpy as np
 import pyarrow as pa
 
+from gaze_common.lerobot_io import CameraInfo, EpisodeInfo, LeRobotReader
 from gaze_prep.errors import GazeValueError, SourceConfigError
-from gaze_prep.lerobot_io import CameraInfo, EpisodeInfo, LeRobotReader
 
 
 @dataclass
@@ -206,14 +205,6 @@ def check_gaze(gaze: CameraGaze, n_frames: int, where: str) -> None:
     if (h < 0).any():
         frame = int(np.argwhere((h < 0).any(axis=(1, 2)))[0, 0])
         raise GazeValueError(f"{where}: heatmap of frame {frame} has negative values (min {h.min():.3g})")
-
-
-def sha256_file(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return "sha256:" + digest.hexdigest()
 
 
 def _coerce(raw: str, hint: Any, what: str) -> Any:

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gaze_prep.lerobot_io import CameraInfo
+from gaze_common.lerobot_io import CameraInfo
 from gaze_prep.sources.base import (
     AT_LEAST_ONE,
     POSITIVE,

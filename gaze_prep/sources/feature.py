@@ -14,8 +14,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gaze_prep.errors import EpisodeError, SourceConfigError
-from gaze_prep.lerobot_io import CameraInfo, LeRobotReader, _read_info
+from gaze_common.errors import EpisodeError
+from gaze_common.lerobot_io import CameraInfo, LeRobotReader, _read_info
+from gaze_prep.errors import SourceConfigError
 from gaze_prep.sources.base import CameraGaze, EpisodeContext, GazeSource, feature_rows
 from gaze_prep.sources.labels import gaussian_label, label_shape
 

@@ -24,8 +24,8 @@ import pyarrow.compute as pc
 import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 
+from gaze_common.lerobot_io import LeRobotReader
 from gaze_prep.errors import SourceConfigError
-from gaze_prep.lerobot_io import LeRobotReader
 
 NEEDED = "episode_index, frame_index or timestamp, camera, x, y"
 

@@ -17,15 +17,15 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
+from gaze_common.io import sha256_file
+from gaze_common.lerobot_io import CameraInfo, LeRobotReader
 from gaze_prep.errors import SourceConfigError
-from gaze_prep.lerobot_io import CameraInfo, LeRobotReader
 from gaze_prep.sources.base import (
     AT_LEAST_ONE,
     NON_NEGATIVE,
     CameraGaze,
     EpisodeContext,
     GazeSource,
-    sha256_file,
 )
 from gaze_prep.sources.fixation_table import group_samples, load_fixations
 from gaze_prep.sources.labels import gaussian_label, label_shape

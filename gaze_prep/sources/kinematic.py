@@ -17,8 +17,11 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
-from gaze_prep.errors import EpisodeError, SourceConfigError
-from gaze_prep.lerobot_io import CameraInfo, LeRobotReader
+from gaze_common.camera import pose_matrix
+from gaze_common.errors import EpisodeError
+from gaze_common.io import sha256_file
+from gaze_common.lerobot_io import CameraInfo, LeRobotReader
+from gaze_prep.errors import SourceConfigError
 from gaze_prep.sources.base import (
     AT_LEAST_ONE,
     NON_NEGATIVE,
@@ -28,7 +31,6 @@ from gaze_prep.sources.base import (
     GazeSource,
     aspect_shape,
     feature_rows,
-    sha256_file,
 )
 
 
@@ -45,22 +47,6 @@ def column(table: pa.Table, key: str, width: int | None = None) -> np.ndarray:
     if width is not None and values.shape[1] != width:
         raise SourceConfigError(f"feature {key!r} has {values.shape[1]} values per frame, expected {width}")
     return values
-
-
-def pose_matrix(position: np.ndarray, axis_angle: np.ndarray) -> np.ndarray:
-    """`[n, 4, 4]` poses from positions and axis-angle rotations (Rodrigues)."""
-    n = len(position)
-    angle = np.linalg.norm(axis_angle, axis=1)
-    axis = np.divide(axis_angle, angle[:, None], out=np.zeros_like(axis_angle), where=angle[:, None] > 1e-12)
-    x, y, z = axis.T
-    skew = np.zeros((n, 3, 3))
-    skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -z, y, -x
-    skew[:, 1, 0], skew[:, 2, 0], skew[:, 2, 1] = z, -y, x
-    s, c = np.sin(angle)[:, None, None], np.cos(angle)[:, None, None]
-    pose = np.tile(np.eye(4), (n, 1, 1))
-    pose[:, :3, :3] = np.eye(3) + s * skew + (1 - c) * skew @ skew
-    pose[:, :3, 3] = position
-    return pose
 
 
 def gripper_events(gripper: np.ndarray) -> np.ndarray:

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from gaze_prep.lerobot_io import CameraInfo
+from gaze_common.lerobot_io import CameraInfo
 
 GLC_LABEL_SIZE = 64  # GLC's label map: a quarter of its 256-pixel input crop
 GLC_KERNEL = 19

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from gaze_prep.lerobot_io import CameraInfo
+from gaze_common.lerobot_io import CameraInfo
 from gaze_prep.sources.base import POSITIVE, Bound, CameraGaze, EpisodeContext, GazeSource, aspect_shape
 
 

@@ -231,7 +231,7 @@ class CameraAdapter(Protocol):
 
     cameras: list[str]
     grid: int
-    geometry: Any  # a gaze_prep.patches.Geometry (lerobot's config decides which)
+    geometry: Any  # a gaze_common.patches.Geometry (lerobot's config decides which)
     capture: AttentionCapture
 
     def capturing(self, batch: dict[str, Any]) -> AbstractContextManager[None]: ...

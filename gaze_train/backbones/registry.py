@@ -1,5 +1,6 @@
 """The backbones `gaze-train fit --policy NAME` and the lerobot plugin train, and every fact about each
-that is known before import: its token grid and geometry, its canvas, what its refusals tell the user.
+that is known before import: its tokens (grid, geometry, canvas: `gaze_common.backbones`, shared with
+`gaze-prep annotate --for-policy`), the KL's defaults, what its refusals tell the user.
 
 Light on purpose (no torch, no lerobot): the command line builds `--policy`'s choices and help from
 `BACKBONES`, the adapters and the plugin read their grid, geometry and fixes from here, and a backbone's
@@ -11,18 +12,10 @@ and the user guide's (docs/guide.md) backbone table to these entries.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from enum import StrEnum
 
-from gaze_prep.patches import Geometry
+from gaze_common.backbones import TOKEN_LAYOUTS, Backbone, TokenLayout
+from gaze_common.patches import Geometry
 from gaze_train.choices import GazeLayer, choose
-
-
-class Backbone(StrEnum):
-    lean = "lean"  # this project's VLA
-    smolvla = "smolvla"  # lerobot's SmolVLA through its gaze adapter
-    pi0 = "pi0"  # lerobot's Pi0
-    pi05 = "pi05"  # lerobot's Pi0.5
-
 
 # What `gaze-train fit` says when the KL reaches no trainable parameter of a lerobot backbone.
 FIT_FIX = "drop --train-expert-only (gaze-train's default trains the VLM), or use --gaze-layer expert"
@@ -42,11 +35,7 @@ class BackboneEntry:
     """One backbone. `module` (a `base.BackboneModule`) is imported only when used (`loader.py`)."""
 
     module: str
-    grid: int  # tokens per side of each camera at the backbone's default resolution
-    geometry: Geometry  # how its preprocessing places a frame on the square it tokenises
-    # The side in px of the square canvas it tokenises; None: the lean VLA's own `grid * patch_px`, so
-    # its grid is a setting (`--grid`), where a lerobot backbone's is fixed by its preprocessing.
-    canvas: int | None
+    layout: TokenLayout  # its tokens per camera (gaze_common.backbones, which gaze-prep reads too)
     kl_defaults: str  # what `gaze-train fit` changes from the backbone's own defaults so the KL reaches
     # What the refusal "the KL reaches no trainable parameter" tells the user to change: in `gaze-train
     # fit` (None: every parameter trains, nothing to check) and in lerobot-train (`--policy.type`).
@@ -62,8 +51,20 @@ class BackboneEntry:
     gaze_layer: GazeLayer = GazeLayer.last
 
     @property
+    def grid(self) -> int:
+        return self.layout.grid
+
+    @property
+    def geometry(self) -> Geometry:
+        return self.layout.geometry
+
+    @property
+    def canvas(self) -> int | None:
+        return self.layout.canvas
+
+    @property
     def tokens_per_camera(self) -> int:
-        return self.grid * self.grid
+        return self.layout.tokens_per_camera
 
     def kl_fix(self, layer: GazeLayer | str) -> str:
         """The plugin's fix for a KL that reaches nothing at `gaze_layer=layer`."""
@@ -74,17 +75,13 @@ class BackboneEntry:
 BACKBONES: dict[Backbone, BackboneEntry] = {
     Backbone.lean: BackboneEntry(
         "gaze_train.backbones.lean",
-        16,
-        Geometry.stretch,
-        None,
+        TOKEN_LAYOUTS[Backbone.lean],
         "every parameter trains",
         antialias=True,
     ),
     Backbone.smolvla: BackboneEntry(
         "gaze_train.backbones.smolvla",
-        8,  # 512 px / 16 px SigLIP patches / the connector's pixel shuffle of 4
-        Geometry.pad_bottomright,  # lerobot's resize_with_pad pads left and top
-        512,
+        TOKEN_LAYOUTS[Backbone.smolvla],
         "train_expert_only=false (lerobot's default freezes the whole VLM)",
         fit_fix=FIT_FIX,
         plugin="gaze_smolvla",
@@ -96,9 +93,7 @@ BACKBONES: dict[Backbone, BackboneEntry] = {
     ),
     Backbone.pi0: BackboneEntry(
         "gaze_train.backbones.pi0",
-        16,  # 224 px / 14 px SigLIP patches, lerobot's default `image_resolution`
-        Geometry.pad_center,  # resize_with_pad_torch letterboxes centred
-        224,
+        TOKEN_LAYOUTS[Backbone.pi0],
         "train_expert_only=false (lerobot's default for Pi0; PEFT's default targets miss the VLM)",
         fit_fix=FIT_FIX,
         plugin="gaze_pi0",
@@ -107,9 +102,7 @@ BACKBONES: dict[Backbone, BackboneEntry] = {
     ),
     Backbone.pi05: BackboneEntry(
         "gaze_train.backbones.pi05",
-        16,
-        Geometry.pad_center,
-        224,
+        TOKEN_LAYOUTS[Backbone.pi05],
         "train_expert_only=false (lerobot's default for Pi0.5; PEFT's default targets miss the VLM)",
         fit_fix=FIT_FIX,
         plugin="gaze_pi05",

@@ -34,7 +34,7 @@ from typing import TYPE_CHECKING, Any
 
 import torch
 
-from gaze_prep.patches import Geometry
+from gaze_common.patches import Geometry
 from gaze_train.backbones.base import (
     AttentionCapture,
     Processor,

@@ -19,7 +19,7 @@ from gaze_train.evaluation.settings import DEFAULT_SIZE, EvalSettings
 from gaze_train.sim.record import recorded_actions
 
 if TYPE_CHECKING:
-    from gaze_prep.lerobot_io import LeRobotReader
+    from gaze_common.lerobot_io import LeRobotReader
     from gaze_train.model.policy import GazePolicy
     from gaze_train.sim.env import SimEnv
 
@@ -84,7 +84,7 @@ class Worker:
     def actions_of(self, episode_index: int) -> np.ndarray:
         if episode_index not in self.replay_actions:
             if self.reader is None:
-                from gaze_prep.lerobot_io import LeRobotReader
+                from gaze_common.lerobot_io import LeRobotReader
 
                 self.reader = LeRobotReader.open(self.s.dataset_dir)
             self.replay_actions[episode_index] = recorded_actions(self.reader, episode_index)
@@ -150,7 +150,7 @@ class Worker:
         return act, lambda: reads_next_observation(policy)
 
     def _video_frame(self, obs: dict, cameras: list[str]) -> np.ndarray:
-        from gaze_prep.render import overlay, patches_to_frame
+        from gaze_common.render import overlay, patches_to_frame
 
         tiles = []
         policy = self.policy
@@ -167,7 +167,7 @@ class Worker:
         return np.concatenate(tiles, axis=1)
 
     def _write_video(self, out: Path, job: EpisodeJob, frames: list[np.ndarray], fps: int) -> Path:
-        from gaze_prep.render import write_mp4
+        from gaze_common.render import write_mp4
 
         out.mkdir(parents=True, exist_ok=True)
         path = out / f"{job.task.replace(':', '-')}-seed{job.seed}.mp4"

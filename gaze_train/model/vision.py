@@ -1,7 +1,7 @@
 """Per-view visual tokens on exactly the sidecar's P x P grid.
 
 `to_canvas` places a camera frame on the square image the tokens tile, by the same rule gaze-prep used
-to project gaze onto patches (`gaze_prep.patches.canvas_box`): token (r, c) of the policy sees the pixels
+to project gaze onto patches (`gaze_common.patches.canvas_box`): token (r, c) of the policy sees the pixels
 whose gaze mass is `G[r * P + c]`. Training batches and `select_action` both go through it.
 """
 
@@ -15,7 +15,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from gaze_common.errors import load_refusal
-from gaze_prep.patches import Geometry, canvas_box
+from gaze_common.patches import Geometry, canvas_box
 from gaze_train.choices import VisionTrunk
 from gaze_train.errors import ConfigError
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from gaze_prep.sources.kinematic import pose_matrix
+from gaze_common.camera import pose_matrix
 
 
 def calibrate(

@@ -28,7 +28,7 @@ from gaze_train.sim.meta import RecordedEpisode, SceneSource, SimMeta
 from gaze_train.sim.tasks import TaskName, parse_suite
 
 if TYPE_CHECKING:
-    from gaze_prep.lerobot_io import LeRobotReader
+    from gaze_common.lerobot_io import LeRobotReader
     from gaze_train.sim.env import SimEnv
 
 
@@ -341,7 +341,7 @@ def recorded_actions(reader: LeRobotReader, episode_index: int) -> np.ndarray:
 def replay(dataset: Path, episodes: list[int] | None = None) -> list[tuple[int, bool]]:
     """Re-run each episode's recorded actions from its scene (LIBERO: its recorded initial state;
     robosuite: its seed); success per episode."""
-    from gaze_prep.lerobot_io import LeRobotReader
+    from gaze_common.lerobot_io import LeRobotReader
     from gaze_train.sim.env import SceneSettings
     from gaze_train.sim.scenes import make_env
 

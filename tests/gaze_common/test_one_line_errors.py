@@ -8,8 +8,7 @@ import typer
 from typer.testing import CliRunner
 
 from gaze_common.cli import friendly, key_values
-from gaze_common.errors import GazeVlaError
-from gaze_prep.errors import SidecarMismatchError
+from gaze_common.errors import GazeVlaError, SidecarMismatchError
 from gaze_train.errors import ConfigError
 
 RAISED: dict[str, BaseException] = {

@@ -13,9 +13,9 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from gaze_prep.errors import SidecarError
-from gaze_prep.lerobot_io import LeRobotReader
-from gaze_prep.sidecar import GazeSidecar
+from gaze_common.errors import SidecarError
+from gaze_common.lerobot_io import LeRobotReader
+from gaze_common.sidecar import GazeSidecar
 from gaze_prep.sidecar_validate import validate
 from tests.support.datasets import TINY_CAMERAS, TINY_LENGTHS, square_center
 from tests.support.prep import annotate_fixations, arrays, cli, edit_info

@@ -11,6 +11,8 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
+from gaze_common.errors import DatasetError
+from gaze_common.lerobot_io import LeRobotReader
 from gaze_prep.collect.plan import CollectPlan, build_plan, transcoded, video_codec
 from gaze_prep.collect.store import (
     FIXATIONS,
@@ -20,8 +22,7 @@ from gaze_prep.collect.store import (
     SubmissionError,
     parse_submission,
 )
-from gaze_prep.errors import DatasetError, GazePrepError
-from gaze_prep.lerobot_io import LeRobotReader
+from gaze_prep.errors import GazePrepError
 from gaze_prep.sources.fixation_table import load_fixations
 from tests.support.datasets import LINGZU, TINY_CAMERAS, TINY_FPS, TINY_LENGTHS, square_center
 

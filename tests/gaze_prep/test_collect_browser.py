@@ -131,8 +131,8 @@ def test_scripted_participants_are_recorded_along_their_path(tiny_dataset, tmp_p
         "0",
     )
     assert "fixations: all" in result.stdout and "0 failed" in result.stdout, result.stdout
-    from gaze_prep.lerobot_io import LeRobotReader
-    from gaze_prep.sidecar import GazeSidecar
+    from gaze_common.lerobot_io import LeRobotReader
+    from gaze_common.sidecar import GazeSidecar
 
     reader = LeRobotReader.open(tiny_dataset)
     sidecar = GazeSidecar(tiny_dataset / "gaze" / "fixations")

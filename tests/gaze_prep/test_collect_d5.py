@@ -41,7 +41,7 @@ def test_collected_gaze_fine_tunes_glc_whose_prior_trains_a_policy(tiny_dataset:
     require_chromium()
     import torch
 
-    from gaze_prep.sidecar import GazeSidecar
+    from gaze_common.sidecar import GazeSidecar
     from gaze_prep.sources.glc.checkpoint import save_glc
     from gaze_prep.sources.glc.model import GLCConfig
     from gaze_train.trainer import fit

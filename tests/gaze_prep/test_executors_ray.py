@@ -24,7 +24,7 @@ import numpy as np
 import psutil
 import pytest
 
-from gaze_prep.sidecar import WORK
+from gaze_common.sidecar import WORK
 from tests.support.prep import arrays, cli
 
 ray = pytest.importorskip("ray", reason="Ray is not installed: `make install` installs the ray extra")

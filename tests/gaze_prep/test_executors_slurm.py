@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gaze_prep.lerobot_io import LeRobotReader
-from gaze_prep.sidecar import WORK
+from gaze_common.lerobot_io import LeRobotReader
+from gaze_common.sidecar import WORK
 from gaze_prep.sidecar_validate import validate
 from tests.support.prep import arrays, cli
 from tests.support.slurm import SlurmCluster, missing

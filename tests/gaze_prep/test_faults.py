@@ -17,9 +17,10 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from gaze_prep.errors import SidecarError, SourceConfigError
-from gaze_prep.lerobot_io import LeRobotReader, fingerprint_digest
-from gaze_prep.sidecar import GazeSidecar
+from gaze_common.errors import SidecarError
+from gaze_common.lerobot_io import LeRobotReader, fingerprint_digest
+from gaze_common.sidecar import GazeSidecar
+from gaze_prep.errors import SourceConfigError
 from gaze_prep.sidecar_validate import validate
 from gaze_prep.sources import build_source
 from tests.support.datasets import TINY_CAMERAS, TINY_LENGTHS

@@ -10,8 +10,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from gaze_common.lerobot_io import LeRobotReader
 from gaze_prep.errors import SourceConfigError
-from gaze_prep.lerobot_io import LeRobotReader
 from gaze_prep.settings import GLCPrecision
 from gaze_prep.sidecar_validate import validate
 from gaze_prep.sources.glc.checkpoint import config_from_state_dict, load_glc, save_glc, save_official_format
@@ -355,7 +355,7 @@ def test_batching_across_episodes_and_cameras_changes_nothing(tiny_dataset, smal
 
 
 def test_a_bad_episode_in_a_batch_fails_alone(lingzu, small_weights):
-    from gaze_prep.sidecar import GazeSidecar
+    from gaze_common.sidecar import GazeSidecar
 
     (lingzu / "videos/image/chunk-000/file-004.mp4").write_bytes(b"\x00garbage" * 1000)  # episode 2
     annotate_glc(lingzu, small_weights, "-o", "episode_batch=5", "-o", "batch_size=16", "--skip-errors")

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from gaze_prep.lerobot_io import LeRobotReader
+from gaze_common.lerobot_io import LeRobotReader
 from gaze_prep.settings import GLCBatchShape
 from gaze_prep.sidecar_validate import validate
 from gaze_prep.sources.glc.batch_shape import ORDER, WARM_UP, BatchShapePicker, fastest

@@ -7,8 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from gaze_prep.errors import EpisodeError
-from gaze_prep.lerobot_io import LeRobotReader
+from gaze_common.errors import EpisodeError
+from gaze_common.lerobot_io import LeRobotReader
 from gaze_prep.sidecar_validate import validate
 from gaze_prep.sources import build_source
 from gaze_prep.sources.base import EpisodeContext

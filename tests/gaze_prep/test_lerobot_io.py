@@ -8,8 +8,8 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from gaze_prep.errors import DatasetError, EpisodeError
-from gaze_prep.lerobot_io import LeRobotReader
+from gaze_common.errors import DatasetError, EpisodeError
+from gaze_common.lerobot_io import LeRobotReader
 from tests.support.datasets import TINY_CAMERAS, TINY_LENGTHS, square_center
 from tests.support.prep import edit_info
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from gaze_prep.patches import Coverage, Geometry, entropy, project, resample, uniform_patches
+from gaze_common.patches import Coverage, Geometry, entropy, project, resample, uniform_patches
 
 
 def algorithm1_reference(heatmap: np.ndarray, grid: int) -> np.ndarray:

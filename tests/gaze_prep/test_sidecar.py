@@ -7,7 +7,7 @@ import json
 import cv2
 import zarr
 
-from gaze_prep.sidecar import GazeSidecar
+from gaze_common.sidecar import GazeSidecar
 from gaze_prep.sidecar_validate import manifest_schema, validate
 from tests.support.datasets import TINY_LENGTHS
 from tests.support.prep import cli

@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 import zarr
 
-from gaze_prep.errors import SidecarError, SidecarMismatchError
-from gaze_prep.lerobot_io import LeRobotReader
-from gaze_prep.sidecar import GazeSidecar
+from gaze_common.errors import SidecarError, SidecarMismatchError
+from gaze_common.lerobot_io import LeRobotReader
+from gaze_common.sidecar import GazeSidecar
 from tests.support.datasets import TINY_CAMERAS, TINY_LENGTHS
 from tests.support.prep import annotate_fixations, edit_info
 from tests.support.train import TINY_GRID, one_line, tiny_fit, train_cli

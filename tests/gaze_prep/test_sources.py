@@ -7,8 +7,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
+from gaze_common.lerobot_io import LeRobotReader
 from gaze_prep.errors import GazeValueError, SourceConfigError
-from gaze_prep.lerobot_io import LeRobotReader
 from gaze_prep.sources import SOURCES, build_source
 from gaze_prep.sources.base import CameraGaze, EpisodeContext, check_gaze
 from tests.support.datasets import TINY_CAMERAS, square_center

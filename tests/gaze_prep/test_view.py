@@ -14,7 +14,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from gaze_prep.patches import canvas_box
+from gaze_common.patches import canvas_box
 from tests.support.datasets import TINY_CAMERAS, TINY_LENGTHS
 from tests.support.prep import cli
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from gaze_prep.patches import Geometry, project
+from gaze_common.patches import Geometry, project
 from gaze_train.backbones.base import NoKLGradient, check_kl_reaches, gaze_loss
 from gaze_train.backbones.pi0 import TASK_ROWS, PiAttention
 from gaze_train.backbones.registry import kl_fix

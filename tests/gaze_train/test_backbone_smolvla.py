@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from gaze_prep.patches import Geometry, project
+from gaze_common.patches import Geometry, project
 from gaze_train.backbones.base import NoKLGradient, check_kl_reaches, gaze_loss
 from tests.support.smolvla import CAMERAS, preprocessed_batch, smolvla_policy, tiny_vlm_dir
 

@@ -19,8 +19,8 @@ import torch
 import zarr
 from safetensors.torch import load_file
 
-from gaze_prep.errors import SidecarError
-from gaze_prep.sidecar import GazeSidecar
+from gaze_common.errors import SidecarError
+from gaze_common.sidecar import GazeSidecar
 from gaze_prep.sidecar_validate import validate
 from gaze_train.checkpoint import load_policy, resolve_checkpoint
 from gaze_train.errors import RunError

@@ -13,7 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gaze_prep.sources.kinematic import pose_matrix, project
+from gaze_common.camera import pose_matrix
+from gaze_prep.sources.kinematic import project
 from tests.support.rendering import needs_gl
 
 pytestmark = needs_gl

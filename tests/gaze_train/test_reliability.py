@@ -445,7 +445,7 @@ def _roll_rows(sidecar: Path) -> None:
 
 
 def test_a_run_records_its_gaze_and_refuses_to_resume_or_measure_against_other_gaze(trained, tmp_path):
-    from gaze_prep.sidecar import GazeSidecar
+    from gaze_common.sidecar import GazeSidecar
     from tests.support.prep import cli as prep_cli
 
     saved = json.loads((trained.run / "config.json").read_text())
@@ -486,7 +486,7 @@ def test_an_edited_sidecar_is_refused_where_it_is_used(trained, tmp_path):
 
 
 def test_checksums_are_verified_once_per_process_until_the_files_change(trained, tmp_path):
-    from gaze_prep import sidecar as module
+    from gaze_common import sidecar as module
 
     copy = shutil.copytree(trained.sidecar, tmp_path / "fixations")
     reads = []

@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from gaze_prep.lerobot_io import LeRobotReader
+from gaze_common.lerobot_io import LeRobotReader
 from gaze_prep.sidecar_validate import validate
 from gaze_prep.sources.kinematic import project
 from gaze_train.cli import app as train_app

@@ -11,7 +11,7 @@ import torch
 from safetensors.torch import load_file
 from typer.testing import CliRunner
 
-from gaze_prep.sidecar import GazeSidecar
+from gaze_common.sidecar import GazeSidecar
 from gaze_train.attention import topk_overlap
 from gaze_train.checkpoint import load_policy, load_run_config, resolve_checkpoint
 from gaze_train.cli import app

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 import torch
 
-from gaze_prep.errors import SidecarError
+from gaze_common.errors import SidecarError
 from gaze_train.errors import ConfigError, GazeMismatchError
 from tests.support.prep import cli, fixation_table
 
@@ -89,7 +89,7 @@ def copy_sidecar(sidecar: Path, into: Path, edit, reannotated: bool = True) -> P
     the edited arrays, as if annotate had written these rows; else the edit is one the checksums catch."""
     import zarr
 
-    from gaze_prep.sidecar import GazeSidecar
+    from gaze_common.sidecar import GazeSidecar
 
     shutil.rmtree(into, ignore_errors=True)
     shutil.copytree(sidecar, into)
@@ -324,8 +324,8 @@ def test_an_edited_sidecar_is_refused_and_a_resume_refuses_other_gaze(tiny_gaze,
     the sidecar's path absolute."""
     import dataclasses
 
-    from gaze_prep.errors import SidecarMismatchError
-    from gaze_prep.sidecar import GazeSidecar
+    from gaze_common.errors import SidecarMismatchError
+    from gaze_common.sidecar import GazeSidecar
     from lerobot_policy_gaze import GazeSmolVLAConfig
 
     ds, sidecar, vlm = tiny_gaze

@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 import torch
 
-from gaze_prep.patches import Geometry, project
+from gaze_common.patches import Geometry, project
 from tests.support.prep import cli
 from tests.support.smolvla import CAMERAS, TASKS, preprocessed_batch, smolvla_policy
 

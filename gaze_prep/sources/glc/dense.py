@@ -23,7 +23,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from gaze_prep.patches import axis_overlap
+from gaze_common.patches import axis_overlap
 from gaze_prep.settings import GLCPrecision
 from gaze_prep.sources.glc.model import GLC, heatmaps_from_logits
 from gaze_prep.sources.glc.precision import autocast

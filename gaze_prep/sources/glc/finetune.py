@@ -17,13 +17,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from gaze_common.errors import SidecarError
 from gaze_common.io import atomic_path
+from gaze_common.lerobot_io import LeRobotReader
+from gaze_common.patches import axis_overlap
 from gaze_common.progress import progress_bar
-from gaze_prep.errors import GazePrepError, SidecarError
+from gaze_common.sidecar import GazeSidecar
+from gaze_prep.errors import GazePrepError
 from gaze_prep.finetune_settings import FinetuneSettings, GLCArchitecture
-from gaze_prep.lerobot_io import LeRobotReader
-from gaze_prep.patches import axis_overlap
-from gaze_prep.sidecar import GazeSidecar
 from gaze_prep.sources.glc.checkpoint import load_glc, save_glc
 from gaze_prep.sources.glc.dense import MEAN, STD, crop_geometry, preprocess, sample_step
 from gaze_prep.sources.glc.model import GLC, GLCConfig

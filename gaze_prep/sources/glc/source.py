@@ -8,8 +8,9 @@ from typing import TYPE_CHECKING, Any, ClassVar, cast
 
 import numpy as np
 
+from gaze_common.io import sha256_file
+from gaze_common.lerobot_io import CameraInfo, LeRobotReader
 from gaze_prep.errors import SourceConfigError
-from gaze_prep.lerobot_io import CameraInfo, LeRobotReader
 from gaze_prep.settings import GLCBatchShape, GLCPrecision
 from gaze_prep.sources.base import (
     AT_LEAST_ONE,
@@ -18,7 +19,6 @@ from gaze_prep.sources.base import (
     CameraGaze,
     EpisodeContext,
     GazeSource,
-    sha256_file,
 )
 
 if TYPE_CHECKING:

@@ -25,8 +25,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from gaze_common.errors import DatasetError, EpisodeError
 from gaze_common.hub import stay_offline
-from gaze_prep.errors import DatasetError, EpisodeError
 
 CONVERTER_HINT = (
     "convert it with lerobot's converter: "

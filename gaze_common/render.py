@@ -11,10 +11,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from gaze_prep.errors import GazePrepError
-from gaze_prep.lerobot_io import LeRobotReader
-from gaze_prep.patches import Geometry, canvas_box
-from gaze_prep.sidecar import GazeSidecar
+from gaze_common.errors import DatasetError
+from gaze_common.lerobot_io import LeRobotReader
+from gaze_common.patches import Geometry, canvas_box
+from gaze_common.sidecar import GazeSidecar
 
 
 def patches_to_frame(
@@ -53,7 +53,7 @@ def render_episode(
     sidecar = GazeSidecar(sidecar_path)
     dataset = dataset or sidecar.path.parent.parent
     if not (Path(dataset) / "meta" / "info.json").is_file():
-        raise GazePrepError(f"{sidecar.path}: cannot find its dataset; pass --dataset DIR")
+        raise DatasetError(f"{sidecar.path}: cannot find its dataset; pass --dataset DIR")
     reader = LeRobotReader.open(dataset)
     sidecar.check_dataset(reader.fingerprint())
     ep = reader.episode(episode)

@@ -19,13 +19,13 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from gaze_prep.errors import SidecarError, SidecarMismatchError
-from gaze_prep.lerobot_io import fingerprint_digest
+from gaze_common.errors import SidecarError, SidecarMismatchError
+from gaze_common.lerobot_io import fingerprint_digest
 
 if TYPE_CHECKING:
     import zarr
 
-    from gaze_prep.lerobot_io import LeRobotReader
+    from gaze_common.lerobot_io import LeRobotReader
 
 SPEC_VERSION = "1.3"
 MANIFEST = "manifest.json"
