@@ -49,9 +49,14 @@ TOKEN_LAYOUTS: dict[Backbone, TokenLayout] = {
 assert set(TOKEN_LAYOUTS) == set(Backbone), "every Backbone needs its token layout"
 
 
-def for_policy_flag(layout: TokenLayout) -> str:
-    """The `gaze-prep annotate` option that writes a sidecar with this layout, for refusals to name."""
-    names = [b.value for b, lay in TOKEN_LAYOUTS.items() if lay == layout]
-    if names:
-        return f"--for-policy {names[0]}"
-    return f"--patch-grid {layout.grid} --geometry {layout.geometry}"
+def annotate_flags(grid: int, geometry: str, policy: str | None = None) -> str:
+    """The `gaze-prep annotate` options that write `grid` x `grid` `geometry` patches, for refusals to
+    name: `--for-policy NAME` when that is what `policy` (a `Backbone` name) tokenises, with the lean
+    VLA's own grid (a setting) added where it differs from its default."""
+    spelled = f"--patch-grid {grid} --geometry {geometry}"
+    if policy not in set(Backbone):
+        return spelled
+    layout = TOKEN_LAYOUTS[Backbone(policy)]
+    if str(layout.geometry) != str(geometry) or (layout.canvas is not None and layout.grid != grid):
+        return spelled  # not the policy's stock tokens (e.g. a lerobot VLA at another resolution)
+    return f"--for-policy {policy}" + (f" --patch-grid {grid}" if grid != layout.grid else "")

@@ -5,7 +5,7 @@ LeRobot's own `LeRobotDatasetMetadata` parses the metadata (so the format contra
 frames are not fetched through `LeRobotDataset[i]`: random access re-seeks for every item (about 110
 items/s here) while one forward pass over an episode runs at the decoder's full speed. The frame picked
 for each row is the one `LeRobotDataset` would pick (nearest decoded frame to `from_timestamp +
-timestamp`, PyAV `rgb24` conversion); `tests/test_lerobot_io.py` checks this against `LeRobotDataset`.
+timestamp`, PyAV `rgb24` conversion); `tests/gaze_prep/test_lerobot_io.py` checks this against `LeRobotDataset`.
 """
 
 from __future__ import annotations

@@ -19,6 +19,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from gaze_common.backbones import annotate_flags
 from gaze_common.errors import SidecarError, SidecarMismatchError
 from gaze_common.lerobot_io import fingerprint_digest
 
@@ -209,6 +210,7 @@ class GazeSidecar:
         geometry: str,
         frames: Sequence[tuple[int, int]] | None = None,
         instead: str = "",
+        policy: str | None = None,
     ) -> dict[str, float]:
         """The one answer to "does this sidecar fit this policy and this dataset?", asked by every
         trainer (`gaze-train fit`, `gaze-train overlap`, the lerobot plugin) before it reads a row.
@@ -217,7 +219,8 @@ class GazeSidecar:
         frames, episode ranges, cameras...), no gaze for one of the policy's `cameras` (dataset keys),
         patches on another token grid or geometry than the policy's `grid` x `grid` `geometry` (with
         the `gaze-prep annotate` command that makes the right ones; `instead`, when given, is the
-        trainer's own alternative, e.g. "or train with --grid 8"), a row that is not a distribution
+        trainer's own alternative, e.g. "or train with --grid 8"; `policy`, the backbone's name, lets it
+        say `--for-policy NAME`), a row that is not a distribution
         (NaN, negative, not summing to 1: it would train NaN weights), and a camera without one valid
         gaze frame in `frames` (`[from, to)` index ranges, default all: its KL would be a constant).
         Returns each camera's valid fraction in `frames`."""
@@ -237,7 +240,7 @@ class GazeSidecar:
             raise SidecarMismatchError(
                 f"{self.path}: gaze patches are {self.grid}x{self.grid} {self.geometry}, the policy "
                 f"tokenises each camera as {grid}x{grid} {geometry}; re-run gaze-prep annotate {root} "
-                f"--patch-grid {grid} --geometry {geometry} (with the same --source) --overwrite"
+                f"{annotate_flags(grid, geometry, policy)} (with the same --source) --overwrite"
                 + (f", {instead}" if instead else "")
             )
         self.check_rows()

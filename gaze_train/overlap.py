@@ -187,7 +187,7 @@ def measure_overlap(
     # overlap would be NaN, "nan +- nan" instead of saying why.
     sidecar = GazeSidecar(gaze)
     ranges = [(ep.from_index, ep.to_index) for ep in frames]
-    sidecar.check_fits(info.reader, cfg.cameras, cfg.grid, cfg.geometry, ranges)
+    sidecar.check_fits(info.reader, cfg.cameras, cfg.grid, cfg.geometry, ranges, policy=cfg.backbone)
     # Checksums verified; the run's own sidecar (its path) must still hold the gaze the run trained on.
     recorded = ""
     if run_cfg is not None and run_cfg.uses_sidecar and GazeSpec.sidecar(gaze).same_as(run_cfg.gaze):

@@ -114,7 +114,7 @@ def resolve(cfg: FitConfig) -> Run:
         if BACKBONES[p.backbone].canvas is None:  # the lean VLA's grid is a setting
             instead = f"or train with --grid {sidecar.grid} --geometry {sidecar.geometry}"
         frames = [(ep.from_index, ep.to_index) for ep in episodes]
-        sidecar.check_fits(info.reader, p.cameras, p.grid, p.geometry, frames, instead)
+        sidecar.check_fits(info.reader, p.cameras, p.grid, p.geometry, frames, instead, policy=p.backbone)
         # The gaze itself, checksums verified: a resumed run must train on the gaze it started with.
         cfg.gaze_identity = sidecar.check_identity(cfg.gaze_identity, Path(cfg.output) / CONFIG)
     else:

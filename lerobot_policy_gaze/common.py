@@ -159,11 +159,13 @@ class GazeTerm:
         sidecar_cameras = [dataset_key[c] for c in self.adapter.cameras]
         # The check `gaze-train fit` and `overlap` ask too: the dataset, the cameras, the adapter's token
         # grid and geometry, every row a distribution, some valid gaze per camera.
+        plugin = getattr(config, "type", None)  # e.g. "gaze_smolvla": the refusal names --for-policy smolvla
         self.sidecar.check_fits(
             LeRobotReader.open(meta.root),
             sidecar_cameras,
             self.adapter.grid,
             str(self.adapter.geometry),
+            policy=next((str(b) for b, e in BACKBONES.items() if e.plugin and e.plugin == plugin), None),
         )
         # Checksums verified; a resumed run refuses other gaze than it trained on, and every checkpoint's
         # config records the gaze it was trained with.

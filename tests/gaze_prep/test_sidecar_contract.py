@@ -133,7 +133,7 @@ def test_overlap_refuses_with_the_contract(tiny_dataset, sidecar, tmp_path, rese
     coarse = tmp_path / "grid-2"
     annotate_fixations(tiny_dataset, tmp_path, "--patch-grid", "2", "--output", coarse)
     with pytest.raises(SidecarMismatchError) as contract:
-        fits(coarse, tiny_dataset)
+        fits(coarse, tiny_dataset, policy="lean")
     args = ["overlap", run, "--dataset", tiny_dataset, "--gaze", coarse, "--episodes", "all"]
     assert one_line(train_cli(*args, expect=2)) == f"error: {contract.value}"
 
@@ -154,7 +154,8 @@ def test_the_plugin_refuses_with_the_contract(tiny_dataset, sidecar, tmp_path):
     )
     policy = make_policy(cfg, ds_meta=LeRobotDatasetMetadata("local/x", root=tiny_dataset))
     with pytest.raises(SidecarMismatchError) as contract:
-        fits(sidecar, tiny_dataset, grid=8, geometry="pad-bottomright")
+        fits(sidecar, tiny_dataset, grid=8, geometry="pad-bottomright", policy="smolvla")
+    assert "--for-policy smolvla " in str(contract.value)
     with pytest.raises(SidecarMismatchError) as door:
         policy._gaze_term()
     assert str(door.value) == str(contract.value)

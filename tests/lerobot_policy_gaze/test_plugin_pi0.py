@@ -98,7 +98,7 @@ def test_lerobot_train_gaze_pi0_logs_the_kl_and_writes_a_checkpoint(
         tiny_dataset, tmp_path, "--patch-grid", "8", "--geometry", "pad-center", "--name", "coarse"
     )
     wrong = tiny_dataset / "gaze" / "coarse"
-    with pytest.raises(Exception, match="--patch-grid 16 --geometry pad-center"):
+    with pytest.raises(Exception, match="--for-policy pi0 "):
         lerobot_train(monkeypatch, *common_args(tiny_dataset, wrong, tokenizer, tmp_path / "r2"), "--steps=1")
 
 

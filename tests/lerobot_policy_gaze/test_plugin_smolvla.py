@@ -107,5 +107,5 @@ def test_sidecar_of_another_geometry_is_refused_with_what_to_rerun(sim_gaze, tmp
         device="cpu",
     )
     policy = make_policy(cfg, ds_meta=LeRobotDatasetMetadata("local/x", root=ds))
-    with pytest.raises(GazeMismatchError, match="--patch-grid 8 --geometry pad-bottomright"):
+    with pytest.raises(GazeMismatchError, match="--for-policy smolvla "):
         policy._gaze_term()

@@ -225,7 +225,7 @@ def glc_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Te
     """Global-Local Correlation attention in O(N): for local token i a softmax over two logits,
     (q_i . k_i, q_i . k_global); the global token keeps its own value.
 
-    Equal to the full softmax with every other logit masked out (tests/test_glc.py checks it against
+    Equal to the full softmax with every other logit masked out (tests/gaze_prep/test_glc.py checks it against
     that explicit form), without building the N x N matrix.
     """
     scale = q.shape[-1] ** -0.5
