@@ -17,6 +17,9 @@ episodes, with b_s (A only solved) and c_s (B only):
 - the variance split: within a seed q_s = (b_s + c_s) / E_s - d_s^2 (the variance of one episode's
   difference), between seeds tau^2 = max(0, s_d^2 - mean(q_s / E_s)); the design effect of the pooled
   McNemar 1 + E tau^2 / q and the effective number of independent pairs S E / design effect;
+- sizing a decisive study from a pilot: an interval for tau (the chi-square interval of the variance of
+  d_s less the sampling part) and the seeds per recipe a study with E episodes per seed needs to detect a
+  given difference with the t test at 80 % power, v = tau^2 + q / E per seed (`seeds_needed`);
 - secondary rows: the probability of improvement (the share of seeds where A beat B, ties half) and a
   leave-one-seed-out range of d-bar (how much one seed moves the estimate).
 
@@ -36,6 +39,7 @@ from gaze_train.paired import PairedTable, SeededRun, arm_pairs, arms, cell, see
 # More seeds than this are tested by random sign flips (a fixed seed) instead of all 2^S of them.
 EXACT_SIGN_FLIP_MAX_SEEDS = 20
 MONTE_CARLO_FLIPS = 200_000
+SIZING_EFFECT = 0.10  # the true difference in success rate the report's sizing row plans to detect
 
 
 def _incomplete_beta(x: float, a: float, b: float) -> float:
@@ -84,6 +88,34 @@ def t_quantile(p: float, df: float) -> float:
     for _ in range(200):
         mid = (lo + hi) / 2
         lo, hi = (mid, hi) if t_cdf(mid, df) < p else (lo, mid)
+    return (lo + hi) / 2
+
+
+def chi2_cdf(x: float, df: float) -> float:
+    """P(X <= x) for chi-square with `df` degrees of freedom: the regularised lower incomplete gamma
+    P(df / 2, x / 2) by its power series (which converges for every x)."""
+    if x <= 0:
+        return 0.0
+    a, y = df / 2, x / 2
+    term = total = 1.0 / a
+    for n in range(1, 100_000):
+        term *= y / (a + n)
+        total += term
+        if term < total * 1e-16:
+            break
+    return min(1.0, math.exp(a * math.log(y) - y - math.lgamma(a)) * total)
+
+
+def chi2_quantile(p: float, df: float) -> float:
+    """The p-quantile of chi-square (bisection on `chi2_cdf`; p in (0, 1))."""
+    if not 0 < p < 1:
+        raise ValueError(f"p must be in (0, 1), got {p}")
+    lo, hi = 0.0, max(1.0, 2.0 * df)
+    while chi2_cdf(hi, df) < p:
+        hi *= 2
+    for _ in range(200):
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if chi2_cdf(mid, df) < p else (lo, mid)
     return (lo + hi) / 2
 
 
@@ -175,12 +207,46 @@ class SeedLevel:
     @property
     def tau2(self) -> float:
         """The seed-to-seed variance of the effect: max(0, s_d^2 - mean(q_s / E_s))."""
-        sampling = float(np.mean(self.within / np.array([t.n for t in self.tables])))
-        return max(0.0, self.sd**2 - sampling)
+        return max(0.0, self.sd**2 - self.sampling_variance)
 
     @property
     def tau(self) -> float:
         return math.sqrt(self.tau2)
+
+    @property
+    def sampling_variance(self) -> float:
+        """mean(q_s / E_s): the part of s_d^2 that episode noise alone would give."""
+        return float(np.mean(self.within / np.array([t.n for t in self.tables])))
+
+    def tau_interval(self, level: float = 0.95) -> tuple[float, float]:
+        """An interval for tau: the chi-square interval of the variance of d_s, (S-1) s_d^2 / chi2(S-1)
+        at both tails, less the sampling variance, clipped at 0 (treats the d_s as normal and the sampling
+        part as known), capped at 1, the largest SD a difference of two rates can have ((0, 1) with one
+        seed)."""
+        if self.n_seeds < 2:
+            return (0.0, 1.0)
+        df = self.n_seeds - 1
+        low_var = df * self.sd**2 / chi2_quantile(0.5 + level / 2, df)
+        high_var = df * self.sd**2 / chi2_quantile(0.5 - level / 2, df)
+        low, high = (min(1.0, math.sqrt(max(0.0, v - self.sampling_variance))) for v in (low_var, high_var))
+        return (low, high)
+
+    def seeds_needed(
+        self, effect: float, episodes: int, tau: float | None = None, power: float = 0.8, alpha: float = 0.05
+    ) -> int:
+        """Training seeds per recipe for a study with `episodes` paired episodes per seed to detect a true
+        difference `effect` (a rate, e.g. 0.10) with the t test at `power`: the smallest S (6 at least,
+        below which the sign-flip p cannot reach 0.05) with effect / sqrt(v / S) >= t(S-1, 1-alpha/2) +
+        t(S-1, power), v = tau^2 + q / episodes the variance of one seed's difference (tau: this
+        comparison's, unless given; q: its mean within-seed episode variance)."""
+        tau = self.tau if tau is None else tau
+        v = tau**2 + float(self.within.mean()) / episodes
+        if v <= 0:
+            return 6
+        for n in range(6, 100_000):
+            if effect / math.sqrt(v / n) >= t_quantile(1 - alpha / 2, n - 1) + t_quantile(power, n - 1):
+                return n
+        return 100_000
 
     @property
     def design_effect(self) -> float:
@@ -257,6 +323,11 @@ def seed_level_markdown(runs: list[SeededRun]) -> str:
         "| A vs B | per-seed differences (pp) | P(A's run beats B's) across seeds | d-bar leaving one seed out |",
         "|---|---|---|---|",
     ]
+    sizing = [
+        f"| A vs B | tau [95 % interval] | differences the t interval rules out | seeds per recipe to detect "
+        f"{100 * SIZING_EFFECT:.0f} pp at 80 % power, same episodes per seed: at tau / at tau's upper bound |",
+        "|---|---|---|---|",
+    ]
     left_out = []
     for a, b, seeds in pairs:
         r = SeedLevel(tuple(seeds), tuple(seed_tables(pooled, a, b, seeds)))
@@ -278,6 +349,13 @@ def seed_level_markdown(runs: list[SeededRun]) -> str:
             f"| {cell(a)} vs {cell(b)} | {', '.join(f'{100 * d:+.0f}' for d in r.differences)} | "
             f"{r.probability_of_improvement:.2f} | {_pp(lo1)} to {_pp(hi1)} pp |"
         )
+        t_lo, t_hi = r.tau_interval()
+        e = round(r.episodes_per_seed)
+        sizing.append(
+            f"| {cell(a)} vs {cell(b)} | {100 * r.tau:.1f} pp [{100 * t_lo:.1f}, {100 * t_hi:.1f}] | "
+            f"below {_pp(lo)} pp and above {_pp(hi)} pp | {r.seeds_needed(SIZING_EFFECT, e)} / "
+            f"{r.seeds_needed(SIZING_EFFECT, e, tau=t_hi)} ({e} episodes) |"
+        )
     if left_out:
         head += ["", "Left out (a seed pairs only with the same seed): " + "; ".join(left_out) + "."]
     return (
@@ -295,6 +373,11 @@ def seed_level_markdown(runs: list[SeededRun]) -> str:
                 "Secondary (sensitivity, not the test):",
                 "",
                 *second,
+                "",
+                "Sizing a decisive study from these seeds (estimates: tau from few seeds is uncertain, so the "
+                "upper bound is the safer plan; `SeedLevel.seeds_needed` answers for other episode counts):",
+                "",
+                *sizing,
             ]
         )
         + "\n"

@@ -292,3 +292,44 @@ def test_the_schedule_floor_takes_one_and_a_huge_seed_names_one_bound():
     with pytest.raises(ConfigError) as refused:
         FitConfig(split_seed=10**30).check()
     assert str(refused.value).endswith("must be an integer >= 0 and < 4294967296")
+
+
+# --- sizing a study from a pilot --------------------------------------------------------------------------
+
+
+def test_chi_square_quantiles_match_scipy():
+    from scipy import stats
+
+    from gaze_train.seed_level import chi2_cdf, chi2_quantile
+
+    for df in (1, 5, 11, 200):
+        for p in (0.025, 0.5, 0.975):
+            assert chi2_quantile(p, df) == pytest.approx(stats.chi2.ppf(p, df), rel=1e-9)
+    assert chi2_cdf(3.0, 4) == pytest.approx(stats.chi2.cdf(3.0, 4), rel=1e-12)
+
+
+def test_tau_interval_by_hand():
+    # README's two seeds: d = +1/3, -11/30; s_d^2 = 0.245; sampling part mean(q_s / 30)
+    r = KIN_VS_BASE
+    sampling = ((10 / 30 - (10 / 30) ** 2) + (15 / 30 - (11 / 30) ** 2)) / 2 / 30
+    low = math.sqrt(r.sd**2 / 5.023886187314888 - sampling)  # chi2(1) quantile 0.975
+    assert r.tau_interval() == pytest.approx((low, 1.0))  # the upper end capped at 1
+    assert r.tau_interval()[0] < r.tau < r.tau_interval()[1]
+    assert SeedLevel((0,), (PairedTable(1, 1, 0, 1),)).tau_interval() == (0.0, 1.0)
+
+
+def test_seeds_needed_is_the_smallest_study_that_reaches_the_power():
+    from scipy import stats
+
+    r = KIN_VS_BASE
+    for tau, episodes in ((r.tau, 30), (0.1, 30), (0.0, 100)):
+        n = r.seeds_needed(0.10, episodes, tau=tau)
+        v = tau**2 + r.within.mean() / episodes
+
+        def reaches(s: int) -> bool:
+            return 0.10 / math.sqrt(v / s) >= stats.t.ppf(0.975, s - 1) + stats.t.ppf(0.8, s - 1)
+
+        assert reaches(n) and (n == 6 or not reaches(n - 1))
+    # the README's 48.5 pp seed SD needs on the order of 200 seeds for 10 pp; no seed variance, a handful
+    assert 150 < r.seeds_needed(0.10, 30) < 250
+    assert r.seeds_needed(0.10, 100, tau=0.0) < 20
