@@ -326,7 +326,7 @@ def test_seeds_needed_is_the_smallest_study_that_reaches_the_power():
         n = r.seeds_needed(0.10, episodes, tau=tau)
         v = tau**2 + r.within.mean() / episodes
 
-        def reaches(s: int) -> bool:
+        def reaches(s: int, v: float = v) -> bool:
             return 0.10 / math.sqrt(v / s) >= stats.t.ppf(0.975, s - 1) + stats.t.ppf(0.8, s - 1)
 
         assert reaches(n) and (n == 6 or not reaches(n - 1))
