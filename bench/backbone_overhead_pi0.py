@@ -30,8 +30,8 @@ from gaze_common.hub import stay_offline  # noqa: E402
 
 stay_offline()
 
-from gaze_train.backbones.base import gaze_loss  # noqa: E402
 from gaze_train.backbones.pi0 import PiAttention  # noqa: E402
+from gaze_train.kl import gaze_kl  # noqa: E402
 from tests.support.pi import raw_batch, tiny_pi, tiny_processors  # noqa: E402
 
 CAMERAS = {"observation.images.front": (48, 64), "observation.images.wrist": (32, 32)}
@@ -85,7 +85,7 @@ def main() -> None:
         if lam > 0:
             with adapter.capturing(batch):
                 loss, _ = policy.forward(batch)
-            loss = loss + lam * gaze_loss(gaze, adapter.attention(), valid)
+            loss = loss + lam * gaze_kl(gaze, adapter.attention(), valid)
         else:
             loss, _ = policy.forward(batch)
         optimizer.zero_grad(set_to_none=True)

@@ -44,9 +44,9 @@ def main() -> None:
     from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
     from lerobot.policies.smolvla.processor_smolvla import make_smolvla_pre_post_processors
 
-    from gaze_train.backbones.base import gaze_loss
     from gaze_train.backbones.smolvla import SmolVLAAttention
     from gaze_train.backbones.tiny_vlm import write_tiny_smolvlm
+    from gaze_train.kl import gaze_kl
 
     tasks = ["pick up the red cube", "put the green cube in the bowl"]
     vlm = args.vlm or write_tiny_smolvlm(Path(tempfile.mkdtemp()) / "vlm", tasks)
@@ -97,7 +97,7 @@ def main() -> None:
             if lam > 0:
                 with adapter.capturing(batch):
                     loss, _ = policy.forward(batch)
-                loss = loss + lam * gaze_loss(gaze, adapter.attention(), valid)
+                loss = loss + lam * gaze_kl(gaze, adapter.attention(), valid)
             else:
                 adapter.capture.close()
                 loss, _ = policy.forward(batch)

@@ -1,4 +1,4 @@
-"""The policy's spatial attention S over each view's tokens, and how it is compared with gaze.
+"""The lean policy's spatial attention S over each view's tokens.
 
 Two forms (`PolicyConfig.attention`):
 - `readout`: S_i = softmax(Q_lang K_i^T / sqrt(d)) per head, where Q_lang is a learned projection of
@@ -7,6 +7,8 @@ Two forms (`PolicyConfig.attention`):
 - `self`: S_i is the block's own self-attention from the language tokens, restricted to view i's tokens
   and renormalised (softmax of the block's real queries and keys over those tokens), averaged over the
   language tokens (`language_self_attention`).
+
+Both give S per head `[B, V, H, N]`; the KL against gaze and the top-k overlap are `gaze_train.kl`'s.
 """
 
 from __future__ import annotations
@@ -46,28 +48,7 @@ def language_self_attention(q: torch.Tensor, keys: torch.Tensor, keep: torch.Ten
     return (rows * w).sum(3) / w.sum(3).clamp_min(1.0)
 
 
-def head_mean(attn: torch.Tensor) -> torch.Tensor:
-    """Per-head attention `[B, V, H, N]` -> `[B, V, N]` (a head-less `[B, V, N]` passes through)."""
-    return attn.mean(2) if attn.dim() == 4 else attn
-
-
 def readout(attn: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
     """attn `[B, V, H, N]`, values `[B, H, V, N, dh]` -> one vector per view `[B, V, H * dh]`."""
     out = torch.einsum("bvhn,bhvnd->bvhd", attn.to(values.dtype), values)
     return out.flatten(2)
-
-
-def topk_overlap(attn: torch.Tensor, gaze: torch.Tensor, k: int = 10) -> torch.Tensor:
-    """Gaze mass inside the k most attended tokens (paper, Appendix C.1).
-
-    attn, gaze: `[..., N]` -> `[...]` in [0, 1]. 1 means the model's k most attended patches hold all of
-    the gaze; a uniform gaze gives k / N whatever the attention. Tokens tied with the k-th largest
-    attention share the slots left (the expectation over random tie breaking), so a flat attention
-    scores k / N of the gaze, not the gaze on the k lowest (top-left) tokens.
-    """
-    k = min(k, attn.shape[-1])
-    kth = attn.topk(k, dim=-1).values[..., -1:]
-    tied = torch.isclose(attn, kth, rtol=1e-5, atol=0.0)
-    above = (attn > kth) & ~tied
-    share = (k - above.sum(-1)).to(gaze.dtype) / tied.sum(-1).to(gaze.dtype)
-    return (gaze * above).sum(-1) + share * (gaze * tied).sum(-1)

@@ -32,8 +32,8 @@ from gaze_train.choices import (
 )
 from gaze_train.errors import ConfigError
 from gaze_train.flags import flag
-from gaze_train.gaze_loss import DEFAULT as GAZE_DEFAULT
-from gaze_train.gaze_loss import GazeLoss
+from gaze_train.gaze_settings import DEFAULT as GAZE_DEFAULT
+from gaze_train.gaze_settings import GazeSettings
 
 if TYPE_CHECKING:
     from _typeshed import DataclassInstance
@@ -67,7 +67,7 @@ class PolicyConfig:
     # None: the backbone's default (`registry.BackboneEntry.gaze_layer`); a run's config.json records the
     # one it used.
     gaze_layer: GazeLayer | None = field(default=None, metadata=flag(gaze_layer_help(), show_default=False))
-    per_head: bool = False  # lerobot backbones return S per head (set from FitConfig.gaze_loss.per_head)
+    per_head: bool = False  # FitConfig.kl_heads == each, recorded here (set from FitConfig.gaze_settings)
     # Unlike lerobot's default (True), which freezes every parameter the KL reaches.
     train_expert_only: bool = field(
         default=False,
@@ -354,9 +354,9 @@ class FitConfig:
         return self.gaze.sidecar_path is not None
 
     @property
-    def gaze_loss(self) -> GazeLoss:
+    def gaze_settings(self) -> GazeSettings:
         """The gaze term's settings in the vocabulary the loss code reads (shared with the plugin)."""
-        return GazeLoss(
+        return GazeSettings(
             weight=self.lambda_,
             per_head=self.kl_heads is KLHeads.each,
             layer=self.policy.attention_layer,

@@ -17,7 +17,7 @@ from typing import Any
 from gaze_common.io import atomic_path
 from gaze_train.backbones.registry import BACKBONES
 from gaze_train.errors import ConfigError
-from gaze_train.gaze_loss import GAZE_FIELDS
+from gaze_train.gaze_settings import GAZE_FIELDS
 
 # The plugin's `--policy.type` of each lerobot backbone -> the backbone's own lerobot type.
 BASE_TYPES = {e.plugin: str(name) for name, e in BACKBONES.items() if e.plugin}

@@ -1,6 +1,6 @@
-"""The gaze term's settings, one vocabulary for both trainers.
+"""The gaze term's settings, one vocabulary for both trainers (the term itself is `gaze_train.kl`).
 
-`GazeLoss` is what the loss code reads (the trainer's step, the plugin's `GazeTerm`, the adapters): the
+`GazeSettings` is what the loss code reads (the trainer's step, the plugin's `GazeTerm`, the adapters): the
 KL's weight, whether it pulls every head or the head average, which attention and which language rows
 S is made of, and the k of the logged top-k overlap, as typed members. Each trainer keeps the spelling
 its users type and converts once:
@@ -10,7 +10,7 @@ its users type and converts once:
 - lerobot-train: the plugin config's `GazeFields` (`--policy.gaze_lambda=...`), which lerobot's draccus
   parses and saves with every checkpoint.
 
-Both give their `gaze_loss` property (docs/design-notes.md, "One vocabulary for the gaze knobs").
+Both give their `gaze_settings` property (docs/design-notes.md, "One vocabulary for the gaze knobs").
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from gaze_train.errors import ConfigError
 
 
 @dataclass(frozen=True)
-class GazeLoss:
+class GazeSettings:
     """lambda * KL(G || S) and its logged overlap.
 
     Args:
@@ -49,21 +49,21 @@ class GazeLoss:
         object.__setattr__(self, "rows", choose(GazeRows, self.rows, "gaze_rows"))
 
 
-DEFAULT = GazeLoss()
+DEFAULT = GazeSettings()
 
 
 @dataclass
 class GazeFields:
-    """The gaze term's fields of every gaze_* lerobot policy config (`--policy.gaze_*`); see `GazeLoss`.
+    """The gaze term's fields of every gaze_* lerobot policy config (`--policy.gaze_*`); see `GazeSettings`.
 
     Args:
         gaze_sidecar: a gaze-prep sidecar of the training dataset (anywhere: it is checked against the
             dataset lerobot trains on); None trains the base policy.
-        gaze_lambda: `GazeLoss.weight`.
-        gaze_layer: `GazeLoss.layer` (see docs/guide.md, "Your lerobot VLA").
-        gaze_per_head: `GazeLoss.per_head`.
-        gaze_overlap_k: `GazeLoss.overlap_k`.
-        gaze_rows: `GazeLoss.rows`: the instruction's own tokens (not the newline lerobot appends, nor
+        gaze_lambda: `GazeSettings.weight`.
+        gaze_layer: `GazeSettings.layer` (see docs/guide.md, "Your lerobot VLA").
+        gaze_per_head: `GazeSettings.per_head`.
+        gaze_overlap_k: `GazeSettings.overlap_k`.
+        gaze_rows: `GazeSettings.rows`: the instruction's own tokens (not the newline lerobot appends, nor
             Pi0.5's state part), or every real token of the prompt.
         gaze_identity: the sidecar's identity (`GazeSidecar.identity`, a digest of its arrays'
             checksums), written by the first training step and saved with every checkpoint; a resumed
@@ -79,8 +79,8 @@ class GazeFields:
     gaze_identity: str | None = None
 
     @property
-    def gaze_loss(self) -> GazeLoss:
-        return GazeLoss(
+    def gaze_settings(self) -> GazeSettings:
+        return GazeSettings(
             self.gaze_lambda, self.gaze_per_head, self.gaze_layer, self.gaze_rows, self.gaze_overlap_k
         )
 

@@ -16,11 +16,11 @@ import torch
 from gaze_common.io import write_text_atomic
 from gaze_common.output import output_errors
 from gaze_common.sidecar import GazeSidecar
-from gaze_train.attention import head_mean, topk_overlap
 from gaze_train.checkpoint import load_policy, resolve_checkpoint, run_config_of
 from gaze_train.config import FitConfig, GazeSpec
 from gaze_train.data import ItemSpec, TrainSet, read_dataset
 from gaze_train.errors import ConfigError
+from gaze_train.kl import head_mean, topk_overlap
 
 
 @dataclass

@@ -21,9 +21,7 @@ import numpy as np
 import torch
 
 from gaze_common.sidecar import GazeSidecar
-from gaze_train.attention import head_mean
 from gaze_train.averaging import TRAINED_WEIGHTS, WeightAverage
-from gaze_train.backbones.base import check_kl_reaches, gaze_loss, gaze_overlap
 from gaze_train.backbones.loader import backbone_module
 from gaze_train.backbones.registry import BACKBONES
 from gaze_train.checkpoint import (
@@ -56,6 +54,7 @@ from gaze_train.data import (
 )
 from gaze_train.errors import ConfigError, RunError
 from gaze_train.foveate import foveate
+from gaze_train.kl import check_kl_reaches, gaze_term
 from gaze_train.model.language import build_vocab
 from gaze_train.model.policy import GazePolicy
 from gaze_train.resume import resumed_config, trim_metrics
@@ -74,7 +73,7 @@ class Run:
 
 def settle_policy(cfg: FitConfig) -> None:
     """The policy fields that other settings decide, so a resumed run compares like with like."""
-    cfg.policy.per_head = cfg.gaze_loss.per_head  # lerobot backbones return per-head S only when asked
+    cfg.policy.per_head = cfg.gaze_settings.per_head  # recorded in the policy's config (policy.json)
     cfg.policy.gaze_layer = cfg.policy.attention_layer  # the backbone's default, written in the run's config
     backbone_module(cfg.policy.backbone).prepare_config(cfg.policy)  # a lerobot VLA fixes its token grid
 
@@ -232,19 +231,13 @@ def step_losses(
     if cfg.foveate:
         images = foveate(images, batch["gaze"], batch["gaze_valid"], cfg.policy.grid, cfg.foveate_sigma)
     with autocast():
-        action_loss, heads = policy(
+        action_loss, heads = policy(  # S per head [B, V, H, N]
             images, batch["state"], batch["task"], batch["action"], batch["action_is_pad"]
         )
-    attn = head_mean(heads)  # [B, V, H, N] per head -> [B, V, N]
     out = {"action_loss": action_loss, "loss": action_loss}
     if "gaze" in batch:
-        valid = batch["gaze_valid"]
-        # gaze_loss is losses.gaze_kl; per-head attention [B, V, H, N] counts every head as its own view
-        settings = cfg.gaze_loss
-        regularised = heads if settings.per_head else attn
-        kl = gaze_loss(batch["gaze"], regularised if lam > 0 else regularised.detach(), valid)
+        kl, out["overlap"] = gaze_term(batch["gaze"], heads, batch["gaze_valid"], cfg.gaze_settings, lam > 0)
         out["kl"] = kl
-        out["overlap"] = gaze_overlap(batch["gaze"], attn, valid, settings.overlap_k)
         if lam > 0:
             out["loss"] = action_loss + lam * kl
     return out

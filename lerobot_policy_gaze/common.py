@@ -2,7 +2,7 @@
 
 The term follows the adapter protocol of `gaze_train.backbones.base`: the adapter captures S during the
 base policy's own forward, G comes from the sidecar by the batch's global `index` (which lerobot's
-preprocessor passes through), and the KL is the lean trainer's (`gaze_loss`).
+preprocessor passes through), and the KL is the lean trainer's (`gaze_train.kl.gaze_term`).
 """
 
 from __future__ import annotations
@@ -19,17 +19,12 @@ from typing import Any
 import numpy as np
 import torch
 
-from gaze_train.backbones.base import (
-    CameraAdapter,
-    NoKLGradient,
-    check_kl_reaches,
-    gaze_loss,
-    gaze_overlap,
-)
+from gaze_train.backbones.base import CameraAdapter
 from gaze_train.backbones.registry import BACKBONES, Backbone, kl_fix
 from gaze_train.choices import GazeLayer
 from gaze_train.errors import ConfigError, GazeMismatchError
-from gaze_train.gaze_loss import GazeFields
+from gaze_train.gaze_settings import GazeFields
+from gaze_train.kl import NoKLGradient, check_kl_reaches, gaze_term
 
 # torchvision / lerobot image transforms that change pixel values but not where things are: the gaze rows,
 # computed on the unaugmented frame, still point at the same tokens. Any other transform is refused.
@@ -134,7 +129,7 @@ class GazeTerm:
         from gaze_common.lerobot_io import LeRobotReader
         from gaze_common.sidecar import GazeSidecar
 
-        self.loss = config.gaze_loss
+        self.settings = config.gaze_settings
         self.fix = fix
         self.checked = False
         path = Path(os.path.expanduser(str(config.gaze_sidecar)))
@@ -196,16 +191,15 @@ class GazeTerm:
         """loss + lambda * KL for the forward just captured; also the logged `gaze_kl`, `gaze_overlap`."""
         if "index" not in batch:
             raise ConfigError("the batch has no 'index' to look gaze up by (is it a LeRobotDataset batch?)")
-        lam = self.loss.weight
+        lam = self.settings.weight
         s = self.adapter.attention()
         g, valid = self.gaze_of(batch["index"], s.device)
-        kl = gaze_loss(g, s if lam > 0 else s.detach(), valid)
+        kl, overlap = gaze_term(g, s, valid, self.settings, lam > 0)
         # Once, on the first batch with any valid gaze (a batch without any has a constant KL, which
         # says nothing about which parameters the KL reaches): a refusal up front, not a silent no-op.
         if lam > 0 and not self.checked and bool(valid.any()):
             check_kl_reaches(kl, named_parameters(), self.fix)
             self.checked = True
-        overlap = gaze_overlap(g, s, valid, self.loss.overlap_k)
         stats = {"gaze_kl": float(kl.detach()), "gaze_overlap": float(overlap)}
         if lam > 0:
             loss = loss + lam * kl  # with reduction="none" the (batch-mean) KL is added to every sample
@@ -214,16 +208,16 @@ class GazeTerm:
 
 def refuse_frozen(config: Any, backbone: Backbone) -> None:
     """Refuse before building: with the VLM frozen, nothing upstream of its attention can learn."""
-    loss = config.gaze_loss
+    settings = config.gaze_settings
     if (
         config.gaze_sidecar
-        and loss.weight > 0
+        and settings.weight > 0
         and config.train_expert_only
-        and loss.layer is not GazeLayer.expert
+        and settings.layer is not GazeLayer.expert
     ):
         raise NoKLGradient(
             f"{BACKBONES[backbone].plugin}: train_expert_only=true freezes every parameter the gaze KL at "
-            f"gaze_layer={loss.layer} reaches: {kl_fix(backbone, loss.layer)}"
+            f"gaze_layer={settings.layer} reaches: {kl_fix(backbone, settings.layer)}"
         )
 
 

@@ -56,12 +56,12 @@ def gaze_forward(
         return parent_forward(batch, reduction=reduction)
     cfg = policy.config
     if policy._gaze is None:
-        loss = cfg.gaze_loss
+        settings = cfg.gaze_settings
         policy._gaze = GazeTerm(
             cfg,
             policy._gaze_context,
-            lambda cameras: PiAttention(policy, cameras, loss.layer, loss.per_head, loss.rows),
-            kl_fix(cfg.type.removeprefix("gaze_"), loss.layer),
+            lambda cameras: PiAttention(policy, cameras, settings.layer, settings.rows),
+            kl_fix(cfg.type.removeprefix("gaze_"), settings.layer),
         )
     if policy._task_rows.wanted(batch):
         batch = {**batch, TASK_ROWS: policy._task_rows(batch)}
@@ -81,9 +81,11 @@ class TaskRowMarker:
         self.checked = False
 
     def wanted(self, batch: dict) -> bool:
-        loss = self.config.gaze_loss
+        settings = self.config.gaze_settings
         return (
-            TASK_ROWS not in batch and loss.rows is GazeRows.task_text and loss.layer is not GazeLayer.expert
+            TASK_ROWS not in batch
+            and settings.rows is GazeRows.task_text
+            and settings.layer is not GazeLayer.expert
         )
 
     def __call__(self, batch: dict) -> torch.Tensor:

@@ -1,10 +1,11 @@
-"""What every gaze adapter shares: the attention S it must produce, its capture, its KL and overlap.
+"""What every gaze adapter shares: the attention S it must produce and its capture.
 
 Every backbone (the lean VLA, lerobot's SmolVLA, Pi0, Pi0.5) turns one training forward pass into the
-attention S `[B, V, N]` of its language queries over each camera's N = P*P image tokens, laid out row-major
-like the sidecar's patches, and is pulled toward gaze by the one KL of `gaze_train.losses.gaze_kl`. What
-differs per backbone (where its attention is computed, which rows are language, which columns belong to
-which camera, its token geometry) lives in its own module; what they share is here:
+attention S `[B, V, H, N]` of its language queries over each camera's N = P*P image tokens, per head, laid
+out row-major like the sidecar's patches, and is pulled toward gaze by the one KL of `gaze_train.kl`
+(which also decides, by `kl_heads`, whether the KL pulls the head mean or every head). What differs per
+backbone (where its attention is computed, which rows are language, which columns belong to which camera,
+its token geometry) lives in its own module; what they share is here:
 
 - `GazeLayer` (gaze_train.choices): which attention is regularised (`last`, `penultimate` VLM layer,
   or `expert`: the action expert's queries over the image keys);
@@ -13,12 +14,8 @@ which camera, its token geometry) lives in its own module; what they share is he
 - `AttentionCapture`: holds the FIRST capture of a step. Under gradient checkpointing the attention
   function runs again during backward; those re-runs are ignored;
 - `TokenLayout` + `camera_attention`: real query rows kept (padding, Pi0.5's state digits dropped), each
-  (row, head) renormalised over each camera's image columns, then averaged over rows and (unless
-  per-head) heads, as the lean policy averages its heads;
-- `gaze_loss` / `gaze_overlap`: the lean trainer's KL and top-k overlap, reused (same invalid-view
-  masking, same epsilon); per-head S `[B, V, H, N]` becomes H views per camera;
-- `check_kl_reaches`: refuses a set-up in which no trainable parameter receives KL gradient, naming the
-  flag to change (lerobot's SmolVLA defaults freeze everything the KL reaches);
+  (row, head) renormalised over each camera's image columns, then averaged over rows (per head, as the
+  lean policy's S);
 - `CameraAdapter`: what a lerobot backbone's adapter offers (capture S during the base forward);
 - `BackboneModule`: what a backbone's module offers the trainer (`prepare_config`, `build_policy`);
 - `TrainablePolicy`: what the trainer needs of the policy `build_policy(cfg, stats)` returns.
@@ -29,25 +26,19 @@ them, so `--help` never imports lerobot's policies; `loader.backbone_module` imp
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 from contextlib import AbstractContextManager
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 import torch
-from torch import nn
 
-from gaze_train.attention import topk_overlap
 from gaze_train.errors import ConfigError, GazeTrainError
-from gaze_train.losses import EPS, gaze_kl
+from gaze_train.kl import EPS
 
 if TYPE_CHECKING:
     from gaze_train.config import PolicyConfig
-
-
-class NoKLGradient(GazeTrainError):
-    """The set-up leaves no trainable parameter that the gaze KL reaches."""
 
 
 # --- attention ------------------------------------------------------------------------------------------
@@ -135,15 +126,13 @@ class TokenLayout:
                 )
 
 
-def camera_attention(
-    probs: torch.Tensor, rows: torch.Tensor, layout: TokenLayout, per_head: bool = False
-) -> torch.Tensor:
+def camera_attention(probs: torch.Tensor, rows: torch.Tensor, layout: TokenLayout) -> torch.Tensor:
     """S per camera from captured attention probabilities.
 
     probs `[B, H, Lq, Lk]` (float32, each row a distribution over all Lk keys); rows `[B, Lq]` bool, the
     query rows to keep (real language tokens, or the expert's action tokens). Each kept (row, head) is
-    restricted to a camera's columns and renormalised there, then averaged over the kept rows and
-    (unless `per_head`) the heads. -> `[B, V, N]`, or `[B, V, H, N]` with `per_head`.
+    restricted to a camera's columns and renormalised there, then averaged over the kept rows ->
+    `[B, V, H, N]`, per head like the lean policy's S (`gaze_train.kl` decides what the KL pulls).
     """
     with torch.autocast(probs.device.type, enabled=False):  # the einsum would run in bf16 under autocast
         w = rows.to(probs.dtype)
@@ -153,65 +142,7 @@ def camera_attention(
             cam = probs[..., start:stop]  # [B, H, Lq, N]
             cam = cam / cam.sum(dim=-1, keepdim=True).clamp_min(EPS)
             views.append(torch.einsum("bhqn,bq->bhn", cam, w))
-        s = torch.stack(views, dim=1)  # [B, V, H, N]
-        return s if per_head else s.mean(dim=2)
-
-
-def gaze_loss(gaze: torch.Tensor, attn: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-    """The lean trainer's KL(G || S) (`gaze_train.losses.gaze_kl`): gaze `[B, V, N]`, valid `[B, V]`,
-    attn `[B, V, N]` or per head `[B, V, H, N]` (every head its own view: the mean per-head KL)."""
-    if attn.dim() == 4:
-        h = attn.shape[2]
-        gaze = gaze[:, :, None].expand(-1, -1, h, -1).flatten(1, 2)
-        valid = valid[:, :, None].expand(-1, -1, h).flatten(1, 2)
-        attn = attn.flatten(1, 2)
-    return gaze_kl(gaze, attn, valid)
-
-
-def gaze_overlap(gaze: torch.Tensor, attn: torch.Tensor, valid: torch.Tensor, k: int) -> torch.Tensor:
-    """Mean top-k overlap over valid views (the lean trainer's metric); per-head S is head-averaged."""
-    s = attn.detach().float()
-    if s.dim() == 4:
-        s = s.mean(dim=2)
-    overlap = topk_overlap(s, gaze, k)
-    v = valid.to(overlap.dtype)
-    return (overlap * v).sum() / v.sum().clamp_min(1.0)
-
-
-def check_kl_reaches(kl: torch.Tensor, named: Iterable[tuple[str, nn.Parameter]], fix: str) -> list[str]:
-    """Names of the trainable parameters with a non-zero KL gradient; refuses when there is none.
-
-    Run once, on the first step with lambda > 0 (it costs one extra backward of the KL alone). It keeps
-    no gradient: a hook on each trainable parameter notes whether its gradient is non-zero and hands
-    autograd a one-element stand-in, so the check holds a gradient only while autograd computes it (for
-    a multi-GB VLM, not a second copy of its weights on top of step 1). A parameter merely connected to
-    the KL (e.g. the state token's key, masked out for the language rows) has a zero gradient and does
-    not count. `fix` says what to change, e.g. "pass --policy.train_expert_only=false".
-    """
-    trainable = [(n, p) for n, p in named if p.requires_grad]
-    nonzero: dict[str, torch.Tensor] = {}  # one-element flags, read once at the end (no sync per parameter)
-
-    def noting(name: str) -> Callable[[torch.Tensor], torch.Tensor]:
-        def hook(grad: torch.Tensor) -> torch.Tensor:
-            flag = grad.any()
-            nonzero[name] = nonzero[name] | flag if name in nonzero else flag
-            return grad.new_zeros(()).expand_as(grad)  # shape-compatible, no storage of the gradient's size
-
-        return hook
-
-    if kl.requires_grad and trainable:
-        handles = [p.register_hook(noting(n)) for n, p in trainable]
-        try:
-            torch.autograd.grad(kl, [p for _, p in trainable], retain_graph=True, allow_unused=True)
-        finally:
-            for h in handles:
-                h.remove()
-    reached = [n for n, _ in trainable if n in nonzero and bool(nonzero[n])]
-    if not reached:
-        raise NoKLGradient(
-            f"the gaze KL reaches no trainable parameter (the attention it regularises is frozen): {fix}"
-        )
-    return reached
+        return torch.stack(views, dim=1)  # [B, V, H, N]
 
 
 # --- what the trainer needs of a backbone ---------------------------------------------------------------
@@ -254,7 +185,7 @@ class TrainablePolicy(Protocol):
     """The contract of `gaze-train fit`, `overlap` and `eval` with a policy (the lean `GazePolicy` is one).
 
     forward(images `[B, V, 3, S, S]` canvases in [0, 1], state `[B, D]`, tasks, action `[B, H, A]`,
-    action_is_pad `[B, H]`) -> (action loss, S `[B, V, N]` or `[B, V, H, N]`); `predict_chunk` and
+    action_is_pad `[B, H]`) -> (action loss, S per head `[B, V, H, N]`); `predict_chunk` and
     `select_action` as `GazePolicy`'s; `cfg` is the `PolicyConfig` saved in checkpoints.
     """
 

@@ -171,8 +171,8 @@ class PiAttention:
     """Attention S of a lerobot Pi0 / Pi0.5 over each sidecar camera's 16 x 16 image tokens.
 
     `cameras`: the policy's image keys in the sidecar's order. Use: `with adapter.capturing(batch):
-    loss, info = policy.forward(batch)` (a preprocessed batch), then `adapter.attention()` -> `[B, V, N]`
-    (or `[B, V, H, N]` with `per_head`), float32, each row a distribution over one camera's tokens.
+    loss, info = policy.forward(batch)` (a preprocessed batch), then `adapter.attention()` -> per head
+    `[B, V, H, N]`, float32, each row a distribution over one camera's tokens.
     """
 
     def __init__(
@@ -180,7 +180,6 @@ class PiAttention:
         policy: Any,
         cameras: Sequence[str],
         layer: GazeLayer | str = GazeLayer.last,
-        per_head: bool = False,
         rows: GazeRows | str = GazeRows.task_text,
     ):
         kind = policy.config.type.removeprefix("gaze_")
@@ -188,7 +187,7 @@ class PiAttention:
             raise ConfigError(f"PiAttention: a pi0 or pi05 policy expected, got {kind!r}")
         self.policy, self.kind = policy, kind
         self.cameras = list(cameras)
-        self.layer, self.rows, self.per_head = GazeLayer(layer), GazeRows(rows), per_head
+        self.layer, self.rows = GazeLayer(layer), GazeRows(rows)
         missing = [c for c in self.cameras if c not in policy.config.image_features]
         self._layout: TokenLayout | None = None
         self._rows: torch.Tensor | None = None
@@ -287,7 +286,7 @@ class PiAttention:
         return batch[TASK_ROWS].bool() & batch[OBS_LANGUAGE_ATTENTION_MASK].bool()
 
     def attention(self) -> torch.Tensor:
-        """S `[B, V, N]` (or `[B, V, H, N]`) of the last `capturing()` pass."""
+        """S per head `[B, V, H, N]` of the last `capturing()` pass."""
         c: _Captured = self.capture.take()
         length = c.key.shape[2]
         expected = self._prefix_len + self.policy.config.chunk_size + (1 if self.kind == "pi0" else 0)
@@ -304,7 +303,7 @@ class PiAttention:
         rows, layout = self._rows, self._layout
         if rows is None or layout is None:
             raise GazeTrainError(f"{self.kind}: attention() outside capturing(batch)")
-        return camera_attention(probs, rows.to(probs.device), layout, self.per_head)
+        return camera_attention(probs, rows.to(probs.device), layout)
 
 
 def modeling_repeat_kv(key: torch.Tensor, groups: int) -> torch.Tensor:
@@ -346,7 +345,7 @@ class PiTrainable(LerobotTrainable):
         return dict(image_resolution=(size, size))
 
     def make_adapter(self) -> PiAttention:
-        return PiAttention(self.policy, self.cfg.cameras, self.cfg.attention_layer, self.cfg.per_head)
+        return PiAttention(self.policy, self.cfg.cameras, self.cfg.attention_layer)
 
     def stats_of(self, s: dict[str, Any]) -> dict[str, Any]:
         # Pi0.5 normalises by the 1st/99th percentiles; a dataset without them falls back to its range.

@@ -103,7 +103,7 @@ def geometry_of(policy: Any) -> Geometry:
 
 
 class SmolVLAAttention:
-    """Captures S `[B, V, N]` (or `[B, V, H, N]`) of one SmolVLAPolicy at `layer` during its forward.
+    """Captures S `[B, V, H, N]` (per head) of one SmolVLAPolicy at `layer` during its forward.
 
     `cameras`: the policy's image keys (e.g. "observation.images.front") in the sidecar's order.
     Use: `with adapter.capturing(batch): loss, out = policy.forward(batch)`, then `adapter.attention()`.
@@ -114,13 +114,11 @@ class SmolVLAAttention:
         policy: Any,
         cameras: list[str],
         layer: GazeLayer | str = BACKBONES[Backbone.smolvla].gaze_layer,
-        per_head: bool = False,
         rows: GazeRows | str = GazeRows.task_text,
     ) -> None:
         self.policy = policy
         self.vlm = policy.model.vlm_with_expert
         self.layer = GazeLayer(layer)
-        self.per_head = per_head
         self.rows = GazeRows(rows)
         self.cameras = list(cameras)
         self.grid = policy_tokens_per_side(policy)
@@ -293,10 +291,10 @@ class SmolVLAAttention:
             raise
 
     def attention(self) -> torch.Tensor:
-        """S of the armed forward pass: `[B, V, N]` (`[B, V, H, N]` per head), float32."""
+        """S of the armed forward pass per head, `[B, V, H, N]`, float32."""
         probs, rows = self.capture.take()
         assert self._layout is not None
-        return camera_attention(probs, rows, self._layout, self.per_head)
+        return camera_attention(probs, rows, self._layout)
 
 
 # --- `gaze-train fit --policy smolvla` -----------------------------------------------------------------
@@ -337,7 +335,7 @@ class SmolVLATrainable(LerobotTrainable):
         )
 
     def make_adapter(self) -> SmolVLAAttention:
-        return SmolVLAAttention(self.policy, self.cfg.cameras, self.cfg.attention_layer, self.cfg.per_head)
+        return SmolVLAAttention(self.policy, self.cfg.cameras, self.cfg.attention_layer)
 
     def _build_processors(self) -> tuple[Processor, Processor]:
         from lerobot.policies.smolvla.processor_smolvla import make_smolvla_pre_post_processors

@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from gaze_train.backbones.base import CameraAdapter, Processor, Stats
+from gaze_train.kl import head_mean
 
 if TYPE_CHECKING:
     from gaze_train.config import PolicyConfig
@@ -150,8 +151,7 @@ class LerobotTrainable(torch.nn.Module):
         batch = self._preprocess(images, state, tasks)
         with self.adapter.capturing(batch):
             self.policy.forward(batch)
-        s = self.adapter.attention()
-        return None, s.mean(2) if s.dim() == 4 else s
+        return None, head_mean(self.adapter.attention())
 
     @torch.no_grad()
     def predict_chunk(

@@ -10,7 +10,7 @@ from lerobot.policies.pi05.configuration_pi05 import PI05Config
 from gaze_train.backbones.pi0 import PiGazeFields, gaze_tokenizer_step_class
 from gaze_train.backbones.registry import BACKBONES, Backbone
 from gaze_train.choices import GazeLayer
-from gaze_train.gaze_loss import GazeFields
+from gaze_train.gaze_settings import GazeFields
 
 # Registered when a gaze_pi0 / gaze_pi05 config is imported (lerobot's plugin discovery imports this
 # package): a saved gaze pipeline names the step, and lerobot's pretrained-pipeline path (`--resume`,

@@ -9,7 +9,7 @@ from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
 
 from gaze_train.backbones.registry import BACKBONES, Backbone
 from gaze_train.choices import GazeLayer
-from gaze_train.gaze_loss import GazeFields
+from gaze_train.gaze_settings import GazeFields
 
 
 @PreTrainedConfig.register_subclass("gaze_smolvla")

@@ -31,12 +31,12 @@ class GazeSmolVLAPolicy(SmolVLAPolicy):
     def _gaze_term(self) -> GazeTerm:
         if self._gaze is None:
             cfg = self.config
-            loss = cfg.gaze_loss
+            settings = cfg.gaze_settings
             self._gaze = GazeTerm(
                 cfg,
                 self._gaze_context,
-                lambda cameras: SmolVLAAttention(self, cameras, loss.layer, loss.per_head, loss.rows),
-                kl_fix(Backbone.smolvla, loss.layer),
+                lambda cameras: SmolVLAAttention(self, cameras, settings.layer, settings.rows),
+                kl_fix(Backbone.smolvla, settings.layer),
             )
         return self._gaze
 

@@ -9,9 +9,9 @@ import pytest
 import torch
 
 from gaze_common.patches import Geometry, project
-from gaze_train.backbones.base import NoKLGradient, check_kl_reaches, gaze_loss
 from gaze_train.backbones.pi0 import TASK_ROWS, PiAttention
 from gaze_train.backbones.registry import kl_fix
+from gaze_train.kl import NoKLGradient, check_kl_reaches, gaze_kl, head_mean
 from tests.support.pi import raw_batch, tiny_pi, tiny_processors, tiny_tokenizer
 
 CAMERAS = {"observation.images.front": (48, 64), "observation.images.wrist": (32, 32)}
@@ -34,11 +34,13 @@ def batch_for(policy, tasks=TASKS, seed=0, images=None):
 
 
 def captured(policy, batch, layer="last", per_head=False, rows="task-text"):
-    adapter = PiAttention(policy, list(CAMERAS), layer, per_head, rows)
+    """(adapter, loss, S): S per head `[B, V, H, N]` with `per_head`, else the head mean `[B, V, N]`."""
+    adapter = PiAttention(policy, list(CAMERAS), layer, rows)
     torch.manual_seed(1)
     with adapter.capturing(batch):
         loss, _ = policy.forward(batch)
-    return adapter, loss, adapter.attention()
+    s = adapter.attention()
+    return adapter, loss, s if per_head else head_mean(s)
 
 
 def independent_attention(policy, batch, layer_idx: int, rows: torch.Tensor, expert: bool) -> torch.Tensor:
@@ -167,14 +169,14 @@ def test_kl_gradient_reaches_the_layers_it_should(pi0):
     valid = torch.ones(2, 2, dtype=torch.bool)
     last = len(pi0.model.paligemma_with_expert.paligemma.model.language_model.layers) - 1
     _, _, s = captured(pi0, batch, "last")
-    reached = check_kl_reaches(gaze_loss(gaze, s, valid), pi0.named_parameters(), kl_fix("pi0", "last"))
+    reached = check_kl_reaches(gaze_kl(gaze, s, valid), pi0.named_parameters(), kl_fix("pi0", "last"))
     assert any(f"language_model.layers.{last}.self_attn.q_proj" in n for n in reached)
     assert any(f"language_model.layers.{last}.self_attn.k_proj" in n for n in reached)
     assert any("vision_tower" in n for n in reached)
     # Layer L's output and the expert are downstream of its attention: no KL gradient there.
     assert not any(f"layers.{last}.mlp" in n or "gemma_expert" in n for n in reached)
     _, _, s = captured(pi0, batch, "expert")
-    reached = check_kl_reaches(gaze_loss(gaze, s, valid), pi0.named_parameters(), kl_fix("pi0", "expert"))
+    reached = check_kl_reaches(gaze_kl(gaze, s, valid), pi0.named_parameters(), kl_fix("pi0", "expert"))
     assert any(f"gemma_expert.model.layers.{last}.self_attn.q_proj" in n for n in reached)
 
 
@@ -185,10 +187,10 @@ def test_refused_when_the_vlm_is_frozen():
     gaze, valid = torch.full((2, 2, 256), 1 / 256), torch.ones(2, 2, dtype=torch.bool)
     _, _, s = captured(frozen, batch, "last")
     with pytest.raises(NoKLGradient, match="train_expert_only=false"):
-        check_kl_reaches(gaze_loss(gaze, s, valid), frozen.named_parameters(), kl_fix("pi0", "last"))
+        check_kl_reaches(gaze_kl(gaze, s, valid), frozen.named_parameters(), kl_fix("pi0", "last"))
     # The expert's own queries still train under train_expert_only: gaze_layer=expert is accepted.
     _, _, s = captured(frozen, batch, "expert")
-    check_kl_reaches(gaze_loss(gaze, s, valid), frozen.named_parameters(), kl_fix("pi0", "expert"))
+    check_kl_reaches(gaze_kl(gaze, s, valid), frozen.named_parameters(), kl_fix("pi0", "expert"))
 
     # Only the modules of Pi0's default PEFT targets trainable (what LoRA with those targets trains).
     targets = re.compile(frozen._get_default_peft_targets()["target_modules"])
@@ -197,7 +199,7 @@ def test_refused_when_the_vlm_is_frozen():
     assert any(p.requires_grad for p in frozen.parameters())
     _, _, s = captured(frozen, batch, "last")
     with pytest.raises(NoKLGradient, match=r"\(q\|k\)_proj"):
-        check_kl_reaches(gaze_loss(gaze, s, valid), frozen.named_parameters(), kl_fix("pi0", "last"))
+        check_kl_reaches(gaze_kl(gaze, s, valid), frozen.named_parameters(), kl_fix("pi0", "last"))
 
 
 def test_gradient_checkpointing_captures_once_and_backpropagates(pi0, monkeypatch):
@@ -225,8 +227,8 @@ def test_gradient_checkpointing_captures_once_and_backpropagates(pi0, monkeypatc
         torch.manual_seed(1)
         with adapter.capturing(batch):  # backward inside: the wrapper sees the recomputation too
             loss, _ = pi0.forward(batch)
-            s = adapter.attention()
-            kl = gaze_loss(torch.full_like(s, 1 / 256), s, torch.ones(2, 2, dtype=torch.bool))
+            s = head_mean(adapter.attention())
+            kl = gaze_kl(torch.full_like(s, 1 / 256), s, torch.ones(2, 2, dtype=torch.bool))
             (loss + kl).backward()
     finally:
         pi0.model.gradient_checkpointing_disable()
@@ -268,13 +270,15 @@ def test_bf16_autocast_step_gets_float32_attention_from_the_same_q_and_k(kind, m
     with torch.autocast("cpu", dtype=torch.bfloat16):
         with adapter.capturing(batch):
             loss, _ = policy.forward(batch)
-        s = adapter.attention()
-    kl = gaze_loss(torch.full_like(s, 1 / 256), s, torch.ones(2, 2, dtype=torch.bool))
+        s = head_mean(adapter.attention())
+    kl = gaze_kl(torch.full_like(s, 1 / 256), s, torch.ones(2, 2, dtype=torch.bool))
     (loss + 0.1 * kl).backward()
     optimizer.step()
     (call,) = spy.calls
     assert call.autocast and call.q.dtype == torch.bfloat16
     assert s.dtype == torch.float32 and torch.allclose(s.sum(-1), torch.ones(2, 2), atol=1e-5)
-    expected = camera_attention(float64_probs(call), adapter.query_rows(batch), adapter.layout(batch))
+    expected = head_mean(
+        camera_attention(float64_probs(call), adapter.query_rows(batch), adapter.layout(batch))
+    )
     assert (s - expected).abs().max() <= 1e-5
     assert torch.isfinite(loss) and torch.isfinite(kl) and kl > 0

@@ -97,10 +97,10 @@ def test_fit_takes_the_backbones_default_layer_unless_one_is_given(backbone):
     from gaze_train.config import FitConfig, PolicyConfig
 
     cfg = FitConfig(policy=PolicyConfig.from_dict({"backbone": str(backbone), "gaze_layer": None}))
-    assert cfg.gaze_loss.layer is BACKBONES[backbone].gaze_layer
+    assert cfg.gaze_settings.layer is BACKBONES[backbone].gaze_layer
     cfg.policy.gaze_layer = GazeLayer.expert
     cfg.check()
-    assert cfg.gaze_loss.layer is GazeLayer.expert
+    assert cfg.gaze_settings.layer is GazeLayer.expert
 
 
 def test_a_fit_run_writes_the_layer_it_used_into_its_config(tmp_path):

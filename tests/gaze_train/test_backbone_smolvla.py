@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from gaze_common.patches import Geometry, project
-from gaze_train.backbones.base import NoKLGradient, check_kl_reaches, gaze_loss
+from gaze_train.kl import NoKLGradient, check_kl_reaches, gaze_kl, head_mean
 from tests.support.smolvla import CAMERAS, preprocessed_batch, smolvla_policy, tiny_vlm_dir
 
 pytest.importorskip("num2words", reason="lerobot[smolvla] (num2words) is not installed: run make install")
@@ -19,12 +19,14 @@ def vlm(tmp_path_factory):
 
 
 def captured(policy, batch, layer="last", per_head=False):
+    """(adapter, loss, S): S per head `[B, V, H, N]` with `per_head`, else the head mean `[B, V, N]`."""
     from gaze_train.backbones.smolvla import SmolVLAAttention
 
-    adapter = SmolVLAAttention(policy, CAMERAS, layer, per_head)
+    adapter = SmolVLAAttention(policy, CAMERAS, layer)
     with adapter.capturing(batch):
         loss, _ = policy.forward(batch)
-    return adapter, loss, adapter.attention()
+    s = adapter.attention()
+    return adapter, loss, s if per_head else head_mean(s)
 
 
 def independent_attention(policy, batch, layer_idx: int, n_tok: int = 64, rows=None) -> torch.Tensor:
@@ -93,8 +95,8 @@ def test_capture_keeps_the_first_call_under_gradient_checkpointing(vlm):
     adapter.capture.offer = lambda v: (calls.append(adapter.capture.wants), offer(v))
     with adapter.capturing(batch):
         loss, _ = torch.utils.checkpoint.checkpoint(policy.forward, batch, use_reentrant=False)
-    s = adapter.attention()
-    (loss + gaze_loss(torch.full_like(s, 1 / 64), s, torch.ones(2, 2, dtype=torch.bool))).backward()
+    s = head_mean(adapter.attention())
+    (loss + gaze_kl(torch.full_like(s, 1 / 64), s, torch.ones(2, 2, dtype=torch.bool))).backward()
     # The backward re-ran the layer and its capture (as checkpointing requires); the capture dropped it.
     assert calls == [True, False] and not adapter.capture.wants
 
@@ -136,7 +138,7 @@ def test_kl_gradient_reaches_the_vlm_below_the_last_layer_and_the_frozen_default
     policy = smolvla_policy(vlm, train_expert_only=False)
     batch = preprocessed_batch(policy)
     _, _, s = captured(policy, batch, "last")
-    reached = check_kl_reaches(gaze_loss(gaze, s, valid), policy.named_parameters(), "fix")
+    reached = check_kl_reaches(gaze_kl(gaze, s, valid), policy.named_parameters(), "fix")
     assert any("text_model.layers.0." in n for n in reached)
     assert any("connector" in n for n in reached)
     # lerobot freezes the last VLM layer itself, and the expert is not upstream of the VLM's attention.
@@ -144,14 +146,14 @@ def test_kl_gradient_reaches_the_vlm_below_the_last_layer_and_the_frozen_default
 
     expert = smolvla_policy(vlm, train_expert_only=False)
     _, _, s = captured(expert, batch, "expert")
-    reached = check_kl_reaches(gaze_loss(gaze, s, valid), expert.named_parameters(), "fix")
+    reached = check_kl_reaches(gaze_kl(gaze, s, valid), expert.named_parameters(), "fix")
     assert any("lm_expert.layers.1.self_attn.q_proj" in n for n in reached)
 
     frozen = smolvla_policy(vlm)  # lerobot's defaults: train_expert_only=True, frozen vision
     _, _, s = captured(frozen, batch, "last")
     with pytest.raises(NoKLGradient, match="train_expert_only=false"):
         check_kl_reaches(
-            gaze_loss(gaze, s, valid), frozen.named_parameters(), "pass --policy.train_expert_only=false"
+            gaze_kl(gaze, s, valid), frozen.named_parameters(), "pass --policy.train_expert_only=false"
         )
 
 
@@ -171,16 +173,18 @@ def test_bf16_autocast_step_gets_float32_attention_from_the_same_q_and_k(vlm, mo
     with torch.autocast("cpu", dtype=torch.bfloat16):
         with adapter.capturing(batch):
             loss, _ = policy.forward(batch)
-        s = adapter.attention()
+        s = head_mean(adapter.attention())
     gaze = torch.full_like(s, 1 / 64)
-    kl = gaze_loss(gaze, s, torch.ones(2, 2, dtype=torch.bool))
+    kl = gaze_kl(gaze, s, torch.ones(2, 2, dtype=torch.bool))
     (loss + 0.1 * kl).backward()
     optimizer.step()
     (call,) = spy.calls
     assert call.autocast and call.q.dtype == torch.bfloat16  # the layer really ran in bf16
     assert s.dtype == torch.float32 and call.out.dtype == torch.float32
     assert torch.allclose(s.sum(-1), torch.ones(2, 2), atol=1e-5)
-    expected = camera_attention(float64_probs(call), adapter.query_rows(batch), adapter.layout_of(batch)[0])
+    expected = head_mean(
+        camera_attention(float64_probs(call), adapter.query_rows(batch), adapter.layout_of(batch)[0])
+    )
     assert (s - expected).abs().max() <= 1e-5
     assert torch.isfinite(loss) and torch.isfinite(kl) and kl > 0
 
@@ -233,12 +237,12 @@ def test_task_text_rows_drop_lerobots_newline_token(tmp_path):
     from gaze_train.backbones.smolvla import SmolVLAAttention
 
     same = smolvla_policy(vlm, train_expert_only=False)  # seeded: the same weights
-    all_lang = SmolVLAAttention(same, CAMERAS, "last", False, "all-lang")
+    all_lang = SmolVLAAttention(same, CAMERAS, "last", "all-lang")
     torch.manual_seed(1)
     with all_lang.capturing(batch):
         same.forward(batch)
     assert torch.equal(all_lang.query_rows(batch), real)
-    assert not torch.allclose(all_lang.attention(), s, atol=1e-4)
+    assert not torch.allclose(head_mean(all_lang.attention()), s, atol=1e-4)
 
 
 def test_kl_check_holds_no_gradient_of_the_parameters_size(vlm):
@@ -250,7 +254,7 @@ def test_kl_check_holds_no_gradient_of_the_parameters_size(vlm):
     policy = smolvla_policy(vlm, train_expert_only=False)
     batch = preprocessed_batch(policy)
     _, _, s = captured(policy, batch, "last")
-    kl = gaze_loss(torch.full_like(s, 1 / 64), s, torch.ones(2, 2, dtype=torch.bool))
+    kl = gaze_kl(torch.full_like(s, 1 / 64), s, torch.ones(2, 2, dtype=torch.bool))
     with LivePeak() as check:
         reached = check_kl_reaches(kl, policy.named_parameters(), "fix")
     trainable = [p for p in policy.parameters() if p.requires_grad]

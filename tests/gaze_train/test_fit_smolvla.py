@@ -21,9 +21,9 @@ def smolvla_fit(dataset, out, gaze, vlm, **changes):
 
 
 def test_fit_policy_smolvla_trains_resumes_and_is_measured(tiny_dataset, tmp_path):
-    from gaze_train.backbones.base import NoKLGradient
     from gaze_train.backbones.tiny_vlm import write_tiny_smolvlm
     from gaze_train.checkpoint import load_policy
+    from gaze_train.kl import NoKLGradient
     from gaze_train.overlap import measure_overlap
     from gaze_train.trainer import fit
 
@@ -88,8 +88,8 @@ def test_fit_policy_smolvla_bf16_step_on_cpu(tiny_dataset, tmp_path, monkeypatch
     vlm = write_tiny_smolvlm(tmp_path / "vlm", ["move the square (0)", "move the square (1)"])
     spy, views = ProbsSpy(), []
 
-    def recording(probs, rows, layout, per_head=False):
-        views.append((rows, layout, camera_attention(probs, rows, layout, per_head)))
+    def recording(probs, rows, layout):
+        views.append((rows, layout, camera_attention(probs, rows, layout)))
         return views[-1][2]
 
     monkeypatch.setattr(smolvla, "attention_probs", spy)

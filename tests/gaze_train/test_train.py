@@ -12,13 +12,12 @@ from safetensors.torch import load_file
 from typer.testing import CliRunner
 
 from gaze_common.sidecar import GazeSidecar
-from gaze_train.attention import topk_overlap
 from gaze_train.checkpoint import load_policy, load_run_config, resolve_checkpoint
 from gaze_train.cli import app
 from gaze_train.data import ItemSpec, StreamBatches, TrainSet, read_dataset
 from gaze_train.errors import ConfigError, GazeMismatchError
 from gaze_train.foveate import foveate
-from gaze_train.losses import gaze_kl
+from gaze_train.kl import gaze_kl, topk_overlap
 from gaze_train.model.policy import GazePolicy
 from gaze_train.overlap import measure_overlap, select_episodes
 from gaze_train.trainer import fit, item_spec
@@ -132,7 +131,7 @@ def test_kl_gradient_reaches_language_query_and_keys(layers, heads):
     assert attn.shape == (3, 2, 2, TINY_GRID * TINY_GRID)  # per head
     assert torch.allclose(attn.sum(-1), torch.ones(3, 2, 2), atol=1e-5)
     gaze = torch.softmax(torch.randn(3, 2, TINY_GRID * TINY_GRID), -1)
-    gaze_kl(gaze, attn if heads == "each" else attn.mean(2), torch.ones(3, 2, dtype=torch.bool)).backward()
+    gaze_kl(gaze, attn, torch.ones(3, 2, dtype=torch.bool), per_head=heads == "each").backward()
     d = model.cfg.dim
     for q in model.q_lang:
         assert q.weight.grad is not None and q.weight.grad.abs().sum() > 0

@@ -12,7 +12,7 @@ import sys
 import pytest
 import torch
 
-from gaze_train.backbones.base import NoKLGradient
+from gaze_train.kl import NoKLGradient
 from tests.support.datasets import TINY_CAMERAS
 from tests.support.pi import tiny_pi_patches, tiny_tokenizer
 from tests.support.prep import annotate_fixations

@@ -77,7 +77,7 @@ def test_frozen_defaults_are_refused_naming_the_flag(sim_gaze):
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
     from lerobot.policies.factory import make_policy
 
-    from gaze_train.backbones.base import NoKLGradient
+    from gaze_train.kl import NoKLGradient
     from lerobot_policy_gaze import GazeSmolVLAConfig
 
     ds, sidecar, vlm = sim_gaze

@@ -66,6 +66,7 @@ def dataset(tmp_path_factory):
 
 def test_full_size_s_has_64_columns_per_camera_and_the_marker_lands_on_its_token(full_vlm):
     from gaze_train.backbones.smolvla import SmolVLAAttention
+    from gaze_train.kl import head_mean
 
     policy = smolvla_policy(full_vlm, train_expert_only=False, frame_hw=FRAME_HW)
     vlm = policy.model.vlm_with_expert
@@ -79,7 +80,7 @@ def test_full_size_s_has_64_columns_per_camera_and_the_marker_lands_on_its_token
         with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
             with adapter.capturing(batch):
                 policy.forward(batch)
-            s = adapter.attention()
+            s = head_mean(adapter.attention())
         assert s.shape == (1, 2, 64) and s.dtype == torch.float32, autocast
         assert torch.allclose(s.sum(-1), torch.ones(1, 2), atol=1e-5), autocast
 
