@@ -67,7 +67,8 @@ comma         := ,
 # costs ~0.6 s a step for two 64 px cameras on llvmpipe, fast ~0.23 s. The quality is kept in the dataset's
 # meta/sim.json and eval renders the benchmark's scenes the same way.
 # POLICY=smolvla VLM=DIR (a local SmolVLM directory) or POLICY=pi0 / pi05 trains a lerobot VLA instead of
-# the lean one; the sidecar is then made on that policy's own token grid and geometry.
+# the lean one; the sidecar is then made on that policy's own token grid and geometry (gaze-prep annotate
+# --for-policy $(POLICY), from gaze_common.backbones; LIBERO_GEOMETRY only names the sidecar's folder).
 POLICY        ?= lean
 VLM           ?=
 LIBERO_PROFILE ?= cpu
@@ -161,7 +162,7 @@ bench: install $(DEMO_DATA)  ## benchmarks that print ratios measured in one run
 	HF_HUB_OFFLINE=1 $(BIN)/python bench/smolvla_overhead.py
 	HF_HUB_OFFLINE=1 $(BIN)/python bench/backbone_overhead_pi0.py
 	HF_HUB_OFFLINE=1 $(BIN)/gaze-prep annotate $(DEMO_DATA) --source kinematic \
-	  -o objects=observation.object_pos --patch-grid $(DEMO_GRID) --workers $(WORKERS)
+	  -o objects=observation.object_pos --for-policy lean --patch-grid $(DEMO_GRID) --workers $(WORKERS)
 	HF_HUB_OFFLINE=1 $(BIN)/python bench/train_overhead.py --dataset $(DEMO_DATA)
 
 demo_data/lingzu:
@@ -190,9 +191,9 @@ $(DEMO_DATA):
 # center sidecars: gaze the runs were not trained on.
 demo: install $(DEMO_DATA)  ## record, annotate, train (lambda 0 / 0.1 / uniform), overlap, evaluate, report (~15 min on 2 cores)
 	HF_HUB_OFFLINE=1 $(BIN)/gaze-prep annotate $(DEMO_DATA) --source kinematic \
-	  -o objects=observation.object_pos --patch-grid $(DEMO_GRID) --workers $(WORKERS)
+	  -o objects=observation.object_pos --for-policy lean --patch-grid $(DEMO_GRID) --workers $(WORKERS)
 	for source in saliency center; do HF_HUB_OFFLINE=1 $(BIN)/gaze-prep annotate $(DEMO_DATA) --source $$source \
-	  --patch-grid $(DEMO_GRID) --workers $(WORKERS) || exit 1; done
+	  --for-policy lean --patch-grid $(DEMO_GRID) --workers $(WORKERS) || exit 1; done
 	$(GT) fit $(DEMO_DATA) $(DEMO_FIT) --gaze $(DEMO_GAZE) --lambda 0 --output $(DEMO_RUNS)/baseline --overwrite
 	$(GT) fit $(DEMO_DATA) $(DEMO_FIT) --gaze $(DEMO_GAZE) --lambda 0.1 --output $(DEMO_RUNS)/gaze --overwrite
 	$(GT) fit $(DEMO_DATA) $(DEMO_FIT) --gaze uniform --lambda 0.1 --output $(DEMO_RUNS)/uniform --overwrite
@@ -207,7 +208,7 @@ demo: install $(DEMO_DATA)  ## record, annotate, train (lambda 0 / 0.1 / uniform
 
 demo-seeds: install $(DEMO_DATA)  ## make demo's 3 recipes x DEMO_SEEDS training seeds (8: ~110 min on 2 cores), seed-level report
 	HF_HUB_OFFLINE=1 $(BIN)/gaze-prep annotate $(DEMO_DATA) --source kinematic \
-	  -o objects=observation.object_pos --patch-grid $(DEMO_GRID) --workers $(WORKERS)
+	  -o objects=observation.object_pos --for-policy lean --patch-grid $(DEMO_GRID) --workers $(WORKERS)
 	for seed in $(DEMO_SEEDS); do for arm in $(DEMO_SEED_ARMS); do run=$(DEMO_SEED_RUNS)/$$arm-s$$seed; \
 	  ls $$run/eval/eval-*.json >/dev/null 2>&1 && continue; \
 	  case $$arm in baseline) g="--gaze $(DEMO_GAZE) --lambda 0";; gaze) g="--gaze $(DEMO_GAZE) --lambda 0.1";; \
@@ -229,7 +230,7 @@ $(LIBERO_DATA):
 
 libero: install $(LIBERO_DATA)  ## LIBERO-Spatial end to end: record, gaze, 3 trainings, overlap, benchmark eval, report (LIBERO_K LIBERO_N LIBERO_STEPS LIBERO_SIZE LIBERO_TASKS LIBERO_SEEDS POLICY)
 	@test -d $(LIBERO_GAZE) || HF_HUB_OFFLINE=1 $(BIN)/gaze-prep annotate $(LIBERO_DATA) --source kinematic \
-	  -o objects=observation.object_pos --patch-grid $(LIBERO_GRID) --geometry $(LIBERO_GEOMETRY) \
+	  -o objects=observation.object_pos --for-policy $(POLICY) --patch-grid $(LIBERO_GRID) \
 	  --workers $(LIBERO_WORKERS) --output $(LIBERO_GAZE)
 	for seed in $(LIBERO_SEEDS); do s=$(if $(word 2,$(LIBERO_SEEDS)),-s$$seed); \
 	  $(LIBERO_FIT) --gaze $(LIBERO_GAZE) --lambda 0 --output $(LIBERO_RUNS)/baseline$$s && \
@@ -261,7 +262,7 @@ libero-pilot:  ## the LIBERO seed-variance pilot: tasks 0-2 x 5 demos, lambda 0 
 
 libero-pilot-runs: install $(LIBERO_DATA)
 	@test -d $(LIBERO_GAZE) || HF_HUB_OFFLINE=1 $(BIN)/gaze-prep annotate $(LIBERO_DATA) --source kinematic \
-	  -o objects=observation.object_pos --patch-grid $(LIBERO_GRID) --geometry $(LIBERO_GEOMETRY) \
+	  -o objects=observation.object_pos --for-policy $(POLICY) --patch-grid $(LIBERO_GRID) \
 	  --workers $(LIBERO_WORKERS) --output $(LIBERO_GAZE)
 	for seed in $(PILOT_SEEDS); do for arm in baseline gaze; do run=$(PILOT_RUNS)/$$arm-s$$seed; \
 	  ls $$run/eval/eval-*.json >/dev/null 2>&1 && continue; \

@@ -2,40 +2,30 @@
 
 A value out of range used to surface as a crash inside a worker (after `.work/` was created, which then
 blocked the corrected rerun) or as a sidecar of all-invalid rows; here it is one line naming the flag.
-Source options are checked by each source's `limits` (gaze_prep/sources/base.py).
+The bounds and choices are declared on the settings' fields (`gaze_prep.settings`) and checked by
+`gaze_common.settings_cli.check`, as `gaze-train`'s are; source options are checked by each source's
+`limits` (gaze_prep/sources/base.py).
 """
 
 from __future__ import annotations
 
-import math
 from typing import TYPE_CHECKING
 
+from gaze_common import settings_cli
 from gaze_prep.errors import GazePrepError
+from gaze_prep.settings import AnnotateRun, AnnotateSettings
 
 if TYPE_CHECKING:
     from gaze_common.lerobot_io import LeRobotReader
-    from gaze_prep.settings import AnnotateSettings
-
-MAX_HEATMAP_SIZE = 1024  # float16 [frames, cameras, S, S]: 2 MB per frame and camera at this size
 
 
 def check_settings(settings: AnnotateSettings) -> None:
-    """Bounds of --patch-grid, --window, --sigma and --heatmap-size."""
-    if settings.grid < 1:
-        raise GazePrepError(f"--patch-grid {settings.grid}: must be >= 1")
-    if settings.window < 0:
-        raise GazePrepError(f"--window {settings.window}: must be >= 0 (0 = no temporal window)")
-    if not math.isfinite(settings.sigma) or settings.sigma <= 0:
-        raise GazePrepError(f"--sigma {settings.sigma}: must be > 0 (frames)")
-    if not 0 <= settings.heatmap_size <= MAX_HEATMAP_SIZE:
-        raise GazePrepError(
-            f"--heatmap-size {settings.heatmap_size}: must be 0 (not stored) .. {MAX_HEATMAP_SIZE}"
-        )
+    """Bounds of --patch-grid, --window, --sigma and --heatmap-size, and every choice."""
+    settings_cli.check(settings, GazePrepError)
 
 
 def check_workers(workers: int) -> None:
-    if workers < 1:
-        raise GazePrepError(f"--workers {workers}: must be >= 1")
+    settings_cli.check(AnnotateRun(workers=workers), GazePrepError)
 
 
 def check_grid_fits(grid: int, reader: LeRobotReader, cameras: list[str]) -> None:

@@ -1,24 +1,24 @@
 """`gaze-prep`: annotate a LeRobot v3.0 dataset with gaze, then validate, inspect and render the sidecar.
 
 The CLI is a thin layer over plan.py / runner.py / sidecar.py / render.py. Heavy modules (lerobot, torch,
-zarr, datatrove) are imported inside the commands so that `--help` answers at once. Defaults come from the
-settings dataclasses (`AnnotateSettings`, `FinetuneSettings`), so `--help` shows what a run really uses.
+zarr, datatrove) are imported inside the commands so that `--help` answers at once. A command's options
+are derived from its settings dataclasses (`AnnotateSettings`, `FinetuneSettings`, ...), so `--help` shows
+what a run really uses.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
+from gaze_common import settings_cli
 from gaze_common.cli import command_app, friendly, key_values
-from gaze_common.patches import Coverage, Geometry
-from gaze_prep.aggregate import WindowWeights
-from gaze_prep.executors import ExecutorKind
-from gaze_prep.finetune_settings import FinetuneSettings, GLCArchitecture
-from gaze_prep.settings import AnnotateSettings, GLCPrecision
-from gaze_prep.sources import SourceName
+from gaze_common.settings_cli import Progress
+from gaze_prep.errors import GazePrepError
+from gaze_prep.finetune_settings import FinetuneSettings
+from gaze_prep.settings import AnnotateRun, AnnotateSettings, SourceFlags, for_policy
 
 app = command_app(
     "Precompute gaze for a LeRobot v3.0 dataset into an aligned sidecar (Zarr + Parquet + manifest). "
@@ -26,138 +26,38 @@ app = command_app(
     "gaze-prep",
 )
 
-# The defaults of every option that has a setting: one place to change them.
-ANNOTATE = AnnotateSettings(dataset=Path())
-FINETUNE = FinetuneSettings(dataset=Path(), labels=Path(), out=Path())
+# Each command's options are the flagged fields of its settings dataclasses (gaze_common.settings_cli):
+# a setting's flag, help, default, range and choices are declared once, on its field.
+ANNOTATE_SECTIONS = (AnnotateSettings, SourceFlags, AnnotateRun, Progress)
+FINETUNE_SECTIONS = (FinetuneSettings, Progress)
 
 
 @app.command()
 @friendly
-def annotate(
-    dataset: Annotated[Path, typer.Argument(help="LeRobot v3.0 dataset directory (holds meta/info.json).")],
-    source: Annotated[
-        SourceName, typer.Option(help="Gaze source (docs/guide.md's Gaze sources section explains each).")
-    ] = SourceName(ANNOTATE.source),
-    output: Annotated[
-        Path | None, typer.Option(help="Sidecar directory (default: DATASET/gaze/NAME).")
-    ] = None,
-    name: Annotated[
-        str | None, typer.Option(help="Sidecar name under DATASET/gaze/ (default: the source).")
-    ] = None,
-    patch_grid: Annotated[
-        int, typer.Option(help="P: the policy sees P x P tokens per camera.")
-    ] = ANNOTATE.grid,
-    window: Annotated[
-        int, typer.Option(help="T: aggregate heatmaps over T frames on each side (0 = off).")
-    ] = ANNOTATE.window,
-    weights: Annotated[
-        WindowWeights, typer.Option(help="Window weights (causal = past frames only).")
-    ] = ANNOTATE.weights,
-    sigma: Annotated[float, typer.Option(help="Sigma of the gaussian window, in frames.")] = ANNOTATE.sigma,
-    geometry: Annotated[
-        Geometry,
-        typer.Option(
-            help="How frames map onto the policy's square input: resized, letterboxed, or padded right/bottom."
-        ),
-    ] = ANNOTATE.geometry,
-    coverage: Annotated[
-        Coverage,
-        typer.Option(help="exact: every pixel counts; floor: the paper's Algorithm 1 (drops edge pixels)."),
-    ] = ANNOTATE.coverage,
-    cameras: Annotated[str | None, typer.Option(help="Comma-separated camera keys (default: all).")] = None,
-    episodes: Annotated[str | None, typer.Option(help="Episodes, e.g. 0:10 or 1,4,7 (default: all).")] = None,
-    fixations: Annotated[
-        Path | None, typer.Option(help="Fixation table for --source fixations (CSV/Parquet).")
-    ] = None,
-    checkpoint: Annotated[
-        Path | None, typer.Option(help="GLC weights for --source glc (.pyth / .pt / .safetensors).")
-    ] = None,
-    device: Annotated[str | None, typer.Option(help="Device for --source glc: cpu, cuda, cuda:1 ...")] = None,
-    precision: Annotated[
-        GLCPrecision | None,
-        typer.Option(
-            help="Arithmetic for --source glc: auto (default: bf16 on CUDA, fp32 on the CPU), fp32, bf16 "
-            "(autocast) or int8 (CPU: dynamically quantised linear layers). bf16 and int8 change the maps "
-            "slightly; see docs/guide.md."
-        ),
-    ] = None,
-    option: Annotated[
-        list[str] | None,
-        typer.Option(
-            "--option", "-o", help="Source option KEY=VALUE (repeatable), e.g. -o sigma=0.2 for center."
-        ),
-    ] = None,
-    heatmap_size: Annotated[
-        int, typer.Option(help="Also store aggregated heatmaps at SxS (0 = no).")
-    ] = ANNOTATE.heatmap_size,
-    workers: Annotated[int, typer.Option(help="Parallel worker processes.")] = 1,
-    executor: Annotated[
-        ExecutorKind,
-        typer.Option(help="datatrove executor: local (process pool), ray (a Ray cluster) or slurm (sbatch)."),
-    ] = ExecutorKind.local,
-    executor_option: Annotated[
-        list[str] | None,
-        typer.Option(
-            help="Executor setting KEY=VALUE (repeatable). ray: address (a running cluster; default "
-            "$RAY_ADDRESS, else a local instance with --workers CPUs), cpus_per_task, mem_per_cpu_gb. "
-            "slurm: partition (required), time, cpus_per_task, mem_per_cpu_gb, qos, venv_path, condaenv, "
-            "env_command."
-        ),
-    ] = None,
-    overwrite: Annotated[bool, typer.Option(help="Replace an existing sidecar or interrupted job.")] = False,
-    skip_errors: Annotated[
-        bool, typer.Option(help="Record failing episodes and annotate the rest.")
-    ] = ANNOTATE.skip_errors,
-    dry_run: Annotated[bool, typer.Option(help="Check inputs and print the plan; write nothing.")] = False,
-    progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
-) -> None:
+def annotate(ctx: typer.Context, **values: Any) -> None:
     """Run a gaze source over every episode and write the sidecar. Rerun the same command to resume."""
     from gaze_prep.bounds import check_workers
-    from gaze_prep.errors import SourceConfigError
     from gaze_prep.plan import describe_plan, plan
     from gaze_prep.runner import run_job
 
-    check_workers(workers)
-
-    options = key_values(option, "--option")
-    if fixations is not None:
-        options["file"] = str(fixations)
-    if checkpoint is not None:
-        options["checkpoint"] = str(checkpoint)
-    if device is not None:
-        options["device"] = device
-    if precision is not None:
-        if source.value != "glc":
-            raise SourceConfigError(f"--precision {precision.value}: applies to --source glc only")
-        options["precision"] = precision.value
-    settings = AnnotateSettings(
-        dataset=dataset,
-        source=source.value,
-        source_options=options,
-        output=output,
-        name=name,
-        grid=patch_grid,
-        window=window,
-        weights=weights,
-        sigma=sigma,
-        geometry=geometry,
-        coverage=coverage,
-        cameras=cameras.split(",") if cameras else None,
-        episodes=episodes,
-        heatmap_size=heatmap_size,
-        skip_errors=skip_errors,
-    )
+    run = settings_cli.build(AnnotateRun, values)
+    check_workers(run.workers)
+    settings = settings_cli.build(AnnotateSettings, values)
+    settings.source_options = settings_cli.build(SourceFlags, values).source_options(settings.source)
+    if run.for_policy is not None:
+        settings = for_policy(settings, run.for_policy, _given(ctx, "grid"), _given(ctx, "geometry"))
+    progress = settings_cli.build(Progress, values).progress
     job = plan(settings)
-    typer.echo(describe_plan(job, workers, executor.value))
-    if dry_run:
+    typer.echo(describe_plan(job, run.workers, run.executor.value))
+    if run.dry_run:
         typer.echo("dry run: nothing written")
         return
     summary = run_job(
         job,
-        executor.value,
-        workers,
-        overwrite,
-        key_values(executor_option, "--executor-option"),
+        run.executor.value,
+        run.workers,
+        run.overwrite,
+        key_values(run.executor_option, "--executor-option"),
         progress=progress,
     )
     if summary.already_complete:
@@ -180,6 +80,15 @@ def annotate(
         for message in summary.warnings:
             typer.echo(f"warning: {message}", err=True)
         typer.echo(f"sidecar: {summary.out}")
+
+
+settings_cli.command(annotate, *(settings_cli.options(kind) for kind in ANNOTATE_SECTIONS))
+
+
+def _given(ctx: typer.Context, name: str) -> bool:
+    """Whether the user typed the option of parameter `name` (not its default)."""
+    source = ctx.get_parameter_source(name)  # typer's own click: compared by name
+    return source is not None and source.name != "DEFAULT"
 
 
 @app.command()
@@ -249,51 +158,23 @@ def render(
 
 @app.command("finetune-glc")
 @friendly
-def finetune_glc(
-    dataset: Annotated[Path, typer.Argument(help="LeRobot v3.0 dataset whose video GLC learns from.")],
-    labels: Annotated[Path, typer.Option(help="Sidecar with stored heatmaps (annotate --heatmap-size 64).")],
-    out: Annotated[
-        Path, typer.Option(help="Fine-tuned weights (.safetensors); STATE beside it for --resume.")
-    ],
-    checkpoint: Annotated[Path | None, typer.Option(help="Initial GLC weights (official .pyth).")] = None,
-    config: Annotated[
-        GLCArchitecture, typer.Option(help="Architecture without --checkpoint (small: tests, smoke runs).")
-    ] = FINETUNE.config,
-    steps: Annotated[int, typer.Option(help="Optimiser steps.")] = FINETUNE.steps,
-    batch_size: Annotated[int, typer.Option(help="Clips per step.")] = FINETUNE.batch_size,
-    lr: Annotated[float, typer.Option(help="AdamW learning rate (cosine decay).")] = FINETUNE.lr,
-    seed: Annotated[int, typer.Option(help="Seed for sampling and initialisation.")] = FINETUNE.seed,
-    save_every: Annotated[int, typer.Option(help="Checkpoint every N steps.")] = FINETUNE.save_every,
-    device: Annotated[str, typer.Option(help="cpu, cuda, ...")] = FINETUNE.device,
-    stop_after: Annotated[
-        int | None, typer.Option(help="Stop at this step (resume later); schedule unchanged.")
-    ] = FINETUNE.stop_after,
-    resume: Annotated[bool, typer.Option(help="Continue from --out and its state file.")] = FINETUNE.resume,
-    progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
-) -> None:
+def finetune_glc(**values: Any) -> None:
     """Fine-tune GLC on a dataset with gaze labels from a fixations or kinematic sidecar (GLC's KL loss)."""
     from gaze_prep.sources.glc.finetune import finetune
 
-    settings = FinetuneSettings(
-        dataset=dataset,
-        labels=labels,
-        out=out,
-        checkpoint=checkpoint,
-        config=config,
-        steps=steps,
-        batch_size=batch_size,
-        lr=lr,
-        seed=seed,
-        save_every=save_every,
-        device=device,
-        stop_after=stop_after,
-        resume=resume,
-    )
+    settings = settings_cli.build(FinetuneSettings, values)
+    settings_cli.check(settings, GazePrepError)
+    progress = settings_cli.build(Progress, values).progress
     losses = finetune(settings, progress=progress)
     if losses:
-        typer.echo(f"trained {len(losses)} steps; loss {losses[0]:.4f} -> {losses[-1]:.4f}; weights: {out}")
+        typer.echo(
+            f"trained {len(losses)} steps; loss {losses[0]:.4f} -> {losses[-1]:.4f}; weights: {settings.out}"
+        )
     else:
-        typer.echo(f"nothing to do: {out} has already run {steps} steps")
+        typer.echo(f"nothing to do: {settings.out} has already run {settings.steps} steps")
+
+
+settings_cli.command(finetune_glc, *(settings_cli.options(kind) for kind in FINETUNE_SECTIONS))
 
 
 @app.command()

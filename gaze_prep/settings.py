@@ -1,14 +1,25 @@
-"""The settings of an annotation job, typed, with the plain JSON form that carries them to workers."""
+"""The settings of an annotation job, typed, with the plain JSON form that carries them to workers, and
+how `gaze-prep annotate` runs it; each field declares its flag (`gaze_common.settings_cli`)."""
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import asdict, dataclass, field
 from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
+from gaze_common import settings_cli
+from gaze_common.backbones import TOKEN_LAYOUTS, Backbone
+from gaze_common.cli import key_values
 from gaze_common.patches import Coverage, Geometry
+from gaze_common.settings_cli import Range, flag, integer
 from gaze_prep.aggregate import WindowWeights
+from gaze_prep.errors import GazePrepError, SourceConfigError
+from gaze_prep.executors import ExecutorKind
+from gaze_prep.sources import SourceName
+
+MAX_HEATMAP_SIZE = 1024  # float16 [frames, cameras, S, S]: 2 MB per frame and camera at this size
 
 
 class GLCPrecision(StrEnum):
@@ -30,59 +41,176 @@ class GLCBatchShape(StrEnum):
 
 @dataclass
 class AnnotateSettings:
-    """Everything that decides what an annotation job computes.
+    """Everything that decides what an annotation job computes; each field with its `gaze-prep annotate`
+    flag (`gaze_common.settings_cli`), whose help says what it does.
 
     Args:
-        dataset: the LeRobot v3.0 dataset directory.
-        source: gaze source name (uniform, center, saliency, fixations, ...).
-        source_options: the source's Config fields as strings (`--option key=value`).
-        output: sidecar directory; default `<dataset>/gaze/<name>`.
-        name: sidecar name under `<dataset>/gaze/`; default the source name.
-        grid: P, the policy's token grid is P x P per camera.
-        window: T, frames on each side of the temporal window (0 = no aggregation).
-        weights: window weights: uniform, gaussian or causal.
-        sigma: gaussian window sigma, in frames.
-        geometry: where the frame sits in the policy's square input (`patches.Geometry`).
-        coverage: exact (every pixel) or floor (the paper's Algorithm 1, edge pixels dropped).
-        cameras: camera keys to annotate, in sidecar order; default every camera of the dataset.
-        episodes: selection like "0:10", "3", "1,4,7" or "0:10,20:30"; default all.
-        heatmap_size: also store aggregated heatmaps at this size (0 = not stored).
-        skip_errors: record a failing episode and go on instead of stopping the job.
+        source_options: the source's Config fields as strings (`--option key=value` and the shortcuts
+            of `SourceFlags`).
+        cameras: in sidecar order.
+        episodes: a selection like "0:10", "3", "1,4,7" or "0:10,20:30".
     """
 
-    dataset: Path
-    source: str = "saliency"
+    dataset: Path = field(
+        metadata=flag("LeRobot v3.0 dataset directory (holds meta/info.json).", argument=True)
+    )
+    source: SourceName = field(
+        default=SourceName.saliency,
+        metadata=flag("Gaze source (docs/guide.md's Gaze sources section explains each)."),
+    )
     source_options: dict[str, str] = field(default_factory=dict)
-    output: Path | None = None
-    name: str | None = None
-    grid: int = 16
-    window: int = 2
-    weights: WindowWeights = WindowWeights.gaussian
-    sigma: float = 1.0
-    geometry: Geometry = Geometry.stretch
-    coverage: Coverage = Coverage.exact
-    cameras: list[str] | None = None
-    episodes: str | None = None
-    heatmap_size: int = 0
-    skip_errors: bool = False
+    output: Path | None = field(
+        default=None, metadata=flag("Sidecar directory (default: DATASET/gaze/NAME).")
+    )
+    name: str | None = field(
+        default=None, metadata=flag("Sidecar name under DATASET/gaze/ (default: the source).")
+    )
+    grid: int = field(
+        default=16,
+        metadata=flag("P: the policy sees P x P tokens per camera.", "--patch-grid", range=integer(1)),
+    )
+    window: int = field(
+        default=2,
+        metadata=flag(
+            "T: aggregate heatmaps over T frames on each side (0 = off).",
+            range=integer(0, note="0 = no temporal window"),
+        ),
+    )
+    weights: WindowWeights = field(
+        default=WindowWeights.gaussian,
+        metadata=flag("Window weights (causal = past frames only)."),
+    )
+    sigma: float = field(
+        default=1.0,
+        metadata=flag("Sigma of the gaussian window, in frames.", range=Range(0, above=True, note="frames")),
+    )
+    geometry: Geometry = field(
+        default=Geometry.stretch,
+        metadata=flag(
+            "How frames map onto the policy's square input: resized, letterboxed, or padded right/bottom."
+        ),
+    )
+    coverage: Coverage = field(
+        default=Coverage.exact,
+        metadata=flag("exact: every pixel counts; floor: the paper's Algorithm 1 (drops edge pixels)."),
+    )
+    cameras: list[str] | None = field(
+        default=None, metadata=flag("Comma-separated camera keys (default: all).", comma=True)
+    )
+    episodes: str | None = field(default=None, metadata=flag("Episodes, e.g. 0:10 or 1,4,7 (default: all)."))
+    heatmap_size: int = field(
+        default=0,
+        metadata=flag(
+            "Also store aggregated heatmaps at SxS (0 = no).",
+            range=integer(0, MAX_HEATMAP_SIZE, up_to=True, note="0 = not stored"),
+        ),
+    )
+    skip_errors: bool = field(default=False, metadata=flag("Record failing episodes and annotate the rest."))
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready: paths and choices as strings (the `settings` of `.work/job.json`)."""
-        return {
-            k: (str(v) if isinstance(v, Path | WindowWeights | Geometry | Coverage) else v)
-            for k, v in asdict(self).items()
-        }
+        return {k: (str(v) if isinstance(v, Path | StrEnum) else v) for k, v in asdict(self).items()}
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> AnnotateSettings:
         """The inverse of `to_dict`: strings become paths and choices again."""
-        return cls(
+        settings = cls(
             **{
                 **data,
                 "dataset": Path(data["dataset"]),
                 "output": Path(data["output"]) if data.get("output") is not None else None,
-                "weights": WindowWeights(data["weights"]),
-                "geometry": Geometry(data["geometry"]),
-                "coverage": Coverage(data["coverage"]),
             }
         )
+        settings_cli.choose_all(settings, GazePrepError)
+        return settings
+
+
+@dataclass
+class SourceFlags:
+    """`gaze-prep annotate`'s options that go into `AnnotateSettings.source_options`."""
+
+    fixations: Path | None = field(
+        default=None, metadata=flag("Fixation table for --source fixations (CSV/Parquet).")
+    )
+    checkpoint: Path | None = field(
+        default=None,
+        metadata=flag("GLC weights for --source glc (.pyth / .pt / .safetensors)."),
+    )
+    device: str | None = field(default=None, metadata=flag("Device for --source glc: cpu, cuda, cuda:1 ..."))
+    precision: GLCPrecision | None = field(
+        default=None,
+        metadata=flag(
+            "Arithmetic for --source glc: auto (default: bf16 on CUDA, fp32 on the CPU), fp32, bf16 "
+            "(autocast) or int8 (CPU: dynamically quantised linear layers). bf16 and int8 change the maps "
+            "slightly; see docs/guide.md."
+        ),
+    )
+    option: list[str] | None = field(
+        default=None,
+        metadata=flag("Source option KEY=VALUE (repeatable), e.g. -o sigma=0.2 for center.", short="-o"),
+    )
+
+    def source_options(self, source: SourceName) -> dict[str, str]:
+        """`--option KEY=VALUE`s with the shortcuts added."""
+        options = key_values(self.option, "--option")
+        if self.fixations is not None:
+            options["file"] = str(self.fixations)
+        if self.checkpoint is not None:
+            options["checkpoint"] = str(self.checkpoint)
+        if self.device is not None:
+            options["device"] = self.device
+        if self.precision is not None:
+            if source is not SourceName.glc:
+                raise SourceConfigError(f"--precision {self.precision.value}: applies to --source glc only")
+            options["precision"] = self.precision.value
+        return options
+
+
+@dataclass
+class AnnotateRun:
+    """How `gaze-prep annotate` runs a job (what it computes is `AnnotateSettings`)."""
+
+    for_policy: Backbone | None = field(
+        default=None,
+        metadata=flag(
+            "Project onto the tokens this policy trains with: its --patch-grid and --geometry "
+            "(gaze_common.backbones; lean's grid is a setting, so --patch-grid may change it)."
+        ),
+    )
+    workers: int = field(default=1, metadata=flag("Parallel worker processes.", range=integer(1)))
+    executor: ExecutorKind = field(
+        default=ExecutorKind.local,
+        metadata=flag("datatrove executor: local (process pool), ray (a Ray cluster) or slurm (sbatch)."),
+    )
+    executor_option: list[str] | None = field(
+        default=None,
+        metadata=flag(
+            "Executor setting KEY=VALUE (repeatable). ray: address (a running cluster; default "
+            "$RAY_ADDRESS, else a local instance with --workers CPUs), cpus_per_task, mem_per_cpu_gb. "
+            "slurm: partition (required), time, cpus_per_task, mem_per_cpu_gb, qos, venv_path, condaenv, "
+            "env_command."
+        ),
+    )
+    overwrite: bool = field(default=False, metadata=flag("Replace an existing sidecar or interrupted job."))
+    dry_run: bool = field(default=False, metadata=flag("Check inputs and print the plan; write nothing."))
+
+
+def for_policy(
+    settings: AnnotateSettings, policy: Backbone, grid_given: bool, geometry_given: bool
+) -> AnnotateSettings:
+    """`settings` on `policy`'s tokens (`gaze_common.backbones.TOKEN_LAYOUTS`): its grid and geometry. A
+    lerobot VLA's are fixed by its preprocessing, so a --patch-grid or --geometry given that disagrees is
+    refused; the lean VLA's grid is a setting (`gaze-train fit --grid`), so --patch-grid overrides it."""
+    layout = TOKEN_LAYOUTS[policy]
+    fixed = layout.canvas is not None
+    for given, option, value, wanted in (
+        (grid_given, "--patch-grid", settings.grid, layout.grid),
+        (geometry_given, "--geometry", settings.geometry, layout.geometry),
+    ):
+        if given and value != wanted and (fixed or option == "--geometry"):
+            raise GazePrepError(
+                f"{option} {value}: --for-policy {policy} trains on {layout.grid}x{layout.grid} "
+                f"{layout.geometry} tokens per camera; leave {option} out"
+            )
+    grid = settings.grid if grid_given and not fixed else layout.grid
+    return dataclasses.replace(settings, grid=grid, geometry=layout.geometry)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from enum import StrEnum
 
+from gaze_common import settings_cli
 from gaze_train.errors import ConfigError
 
 
@@ -88,8 +89,4 @@ class Perturbation(StrEnum):
 def choose[E: StrEnum](kind: type[E], value: str, name: str) -> E:
     """`value` (a JSON string, or already a member) as a member of `kind`; anything else (another
     string, or a number from a hand-written JSON file) is a one-line error naming `name` and the choices."""
-    try:
-        return kind(value)
-    except ValueError:
-        allowed = ", ".join(member.value for member in kind)
-        raise ConfigError(f"{name}={value!r}: expected one of {allowed}") from None
+    return settings_cli.choose(kind, value, name, ConfigError)

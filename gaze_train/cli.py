@@ -2,16 +2,15 @@
 
 from __future__ import annotations
 
-import inspect
 from pathlib import Path
 from typing import Annotated, Any
 
 import typer
 
+from gaze_common import settings_cli
 from gaze_common.cli import command_app, friendly
 from gaze_common.io import write_text_atomic
 from gaze_common.output import output_errors
-from gaze_train import flags
 from gaze_train.choices import (
     EvalPolicy,
     Perturbation,
@@ -120,8 +119,8 @@ def fit(
     if rename_map is not None:
         cfg.rename_map = _json_option("--rename-map", rename_map)
     # Flags given on the command line override the config file; flags left out keep its values.
-    flags.apply(cfg, settings)
-    flags.apply(cfg.policy, settings, POLICY_FLAG)
+    settings_cli.apply(cfg, settings)
+    settings_cli.apply(cfg.policy, settings, POLICY_FLAG)
     run = run_fit(cfg, resume=resume, overwrite=overwrite, progress=progress, stop_after=stop_after)
     typer.echo(f"run: {run}")
 
@@ -137,19 +136,14 @@ def _json_option(option: str, text: str) -> Any:
         raise ConfigError(f'{option} {text!r}: not JSON ({exc.msg}); quote it, e.g. \'{{"a": "b"}}\'')
 
 
-def _fit_signature() -> inspect.Signature:
-    """`fit`'s own parameters with every flagged FitConfig / PolicyConfig field as an option between
-    `--config` and `--resume` (gaze_train.flags): a setting is declared once, in its config."""
-    own = [
-        p for p in inspect.signature(fit, eval_str=True).parameters.values() if p.kind is not p.VAR_KEYWORD
-    ]
-    at = [p.name for p in own].index("config") + 1
-    derived = flags.options(FitConfig, FIT) + flags.options(PolicyConfig, POLICY, POLICY_FLAG)
-    plain = [p.replace(kind=p.POSITIONAL_OR_KEYWORD) for p in derived]
-    return inspect.Signature([*own[:at], *plain, *own[at:]])
-
-
-fit.__signature__ = _fit_signature()  # type: ignore[attr-defined]  # what typer reads
+# Every flagged FitConfig / PolicyConfig field is an option between `--config` and `--resume`, None when
+# not given (so --config FILE and --resume keep their values): a setting is declared once, in its config.
+FIT_SECTIONS = ((FitConfig, FIT, ""), (PolicyConfig, POLICY, POLICY_FLAG))
+settings_cli.command(
+    fit,
+    *(settings_cli.options(kind, d, prefix, given_only=True) for kind, d, prefix in FIT_SECTIONS),
+    at="config",
+)
 
 
 @app.command()

@@ -10,14 +10,15 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 from dataclasses import dataclass, field
 from enum import StrEnum
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from gaze_common import settings_cli
 from gaze_common.io import write_text_atomic
 from gaze_common.patches import Geometry
+from gaze_common.settings_cli import SEED_LIMIT, Range, bounded, flag, integer
 from gaze_train.backbones.registry import BACKBONES, Backbone, backbones_help, gaze_layer_help
 from gaze_train.choices import (
     ActionHead,
@@ -31,9 +32,8 @@ from gaze_train.choices import (
     choose,
 )
 from gaze_train.errors import ConfigError
-from gaze_train.flags import flag
 from gaze_train.gaze_settings import DEFAULT as GAZE_DEFAULT
-from gaze_train.gaze_settings import GazeSettings
+from gaze_train.gaze_settings import OVERLAP_K_RANGE, WEIGHT_RANGE, GazeSettings
 
 if TYPE_CHECKING:
     from _typeshed import DataclassInstance
@@ -91,12 +91,15 @@ class PolicyConfig:
     lerobot: dict[str, Any] = field(default_factory=dict)
     # Filled from the dataset (and checked against the sidecar) when a run starts.
     cameras: list[str] = field(default_factory=list)  # dataset keys, in the sidecar's order
-    state_dim: int = 0
-    action_dim: int = 0
+    state_dim: int = field(default=0, metadata=bounded(integer(0)))
+    action_dim: int = field(default=0, metadata=bounded(integer(0)))
     # Token geometry: each view becomes `grid x grid` tokens of a square `grid * patch_px` image. It must
     # equal the sidecar's grid and geometry, which say where gaze mass lands on those tokens.
-    grid: int = field(default=16, metadata=flag("Tokens per side of each view; must equal the sidecar's."))
-    patch_px: int = 8
+    grid: int = field(
+        default=16,
+        metadata=flag("Tokens per side of each view; must equal the sidecar's.", range=integer(1)),
+    )
+    patch_px: int = field(default=8, metadata=bounded(integer(1)))
     geometry: Geometry = field(
         default=Geometry.stretch,
         metadata=flag("Where the frame sits in the square; must equal the sidecar's."),
@@ -115,13 +118,13 @@ class PolicyConfig:
         metadata=flag("A word vocabulary of the dataset's tasks or frozen all-MiniLM-L6-v2."),
     )
     vocab: list[str] = field(default_factory=list)
-    max_words: int = 24
+    max_words: int = field(default=24, metadata=bounded(integer(1)))
     # Fusion transformer over [language tokens; state token; visual tokens of all views].
-    dim: int = 128
-    depth: int = 4
-    heads: int = 4
-    mlp_ratio: float = 4.0
-    dropout: float = 0.0
+    dim: int = field(default=128, metadata=bounded(integer(1)))
+    depth: int = field(default=4, metadata=bounded(integer(1)))
+    heads: int = field(default=4, metadata=bounded(integer(1)))
+    mlp_ratio: float = field(default=4.0, metadata=bounded(Range(0, above=True)))
+    dropout: float = field(default=0.0, metadata=bounded(Range(0, high=1)))
     # Spatial attention S_i used by the action pathway and regularised toward gaze ("mean" is the paper's
     # all-layer variant).
     attention_layers: AttentionLayers = field(
@@ -138,12 +141,12 @@ class PolicyConfig:
         ),
     )
     # Action chunk of `chunk` steps; `n_action_steps` of them are executed before the next inference.
-    chunk: int = 8
-    n_action_steps: int = 4
+    chunk: int = field(default=8, metadata=bounded(integer(1)))
+    n_action_steps: int = field(default=4, metadata=bounded(integer(1)))
     action_head: ActionHead = field(
         default=ActionHead.l1, metadata=flag("L1 regression or flow matching of the chunk.")
     )
-    flow_steps: int = 10  # Euler steps at inference for the flow head
+    flow_steps: int = field(default=10, metadata=bounded(integer(1)))  # Euler steps of the flow head
 
     @property
     def image_size(self) -> int:
@@ -154,7 +157,7 @@ class PolicyConfig:
         return self.grid * self.grid
 
     def __post_init__(self) -> None:
-        _choose_all(self, _POLICY_CHOICES, "policy.")  # JSON gives strings
+        settings_cli.choose_all(self, ConfigError, "policy.")  # JSON gives strings
 
     @property
     def attention_layer(self) -> GazeLayer:
@@ -162,8 +165,7 @@ class PolicyConfig:
         return self.gaze_layer or BACKBONES[choose(Backbone, self.backbone, "policy.backbone")].gaze_layer
 
     def check(self) -> None:
-        _choose_all(self, _POLICY_CHOICES, "policy.")  # a field set after construction
-        _check_ranges(self, _POLICY_RANGES, "policy.")
+        settings_cli.check(self, ConfigError, "policy.")  # choices too: a field set after construction
         if self.dim % self.heads:
             raise ConfigError(f"policy.dim={self.dim} must be divisible by policy.heads={self.heads}")
         if not 1 <= self.n_action_steps <= self.chunk:
@@ -265,9 +267,10 @@ class FitConfig:
     gaze_identity: str = ""
     # JSON key "lambda"
     lambda_: float = field(
-        default=GAZE_DEFAULT.weight, metadata=flag("Weight of mean_views KL(G || S).", "--lambda")
+        default=GAZE_DEFAULT.weight,
+        metadata=flag("Weight of mean_views KL(G || S).", "--lambda", range=WEIGHT_RANGE),
     )
-    lambda_warmup: int = field(default=0, metadata=flag("Steps of linear lambda warm-up."))
+    lambda_warmup: int = field(default=0, metadata=flag("Steps of linear lambda warm-up.", range=integer(0)))
     # "each": mean_h KL(G || S_h), so each head that reads a view is pulled toward gaze.
     kl_heads: KLHeads = field(
         default=KLHeads.mean, metadata=flag("KL on the head-mean attention or on every head.")
@@ -280,20 +283,27 @@ class FitConfig:
             off="--no-foveate",
         ),
     )
-    foveate_sigma: float = 0.25  # radius of the sharp region, as a fraction of the image side
-    steps: int = field(default=2000, metadata=flag("Total optimiser steps."))
-    batch_size: int = field(default=32, metadata=flag("Batch size per process."))
-    lr: float = field(default=3e-4, metadata=flag("Peak AdamW learning rate."))
-    weight_decay: float = 1e-4
-    warmup_steps: int = 100  # linear LR warm-up, at most a tenth of schedule_steps (trainer.lr_factor)
+    # The radius of the sharp region, as a fraction of the image side.
+    foveate_sigma: float = field(default=0.25, metadata=bounded(Range(0, above=True)))
+    steps: int = field(default=2000, metadata=flag("Total optimiser steps.", range=integer(1)))
+    batch_size: int = field(default=32, metadata=flag("Batch size per process.", range=integer(1)))
+    lr: float = field(default=3e-4, metadata=flag("Peak AdamW learning rate.", range=Range(0, above=True)))
+    weight_decay: float = field(default=1e-4, metadata=bounded(Range(0)))
+    # Linear LR warm-up, at most a tenth of schedule_steps (trainer.lr_factor).
+    warmup_steps: int = field(default=100, metadata=bounded(integer(0)))
     lr_floor: float = field(
-        default=0.1, metadata=flag("The cosine decay's final LR as a fraction of the peak (0: to zero).")
+        default=0.1,
+        metadata=flag(
+            "The cosine decay's final LR as a fraction of the peak (0: to zero).",
+            range=Range(0, high=1, up_to=True),
+        ),
     )
     ema_decay: float = field(
         default=0.0,
         metadata=flag(
             "Checkpoints hold an exponential moving average of the weights with this decay per step "
-            "(0: the last weights; 0.999 spans about 1000 steps)."
+            "(0: the last weights; 0.999 spans about 1000 steps).",
+            range=Range(0, high=1),
         ),
     )
     # The forked design: start from another run's weights (its last checkpoint, or a checkpoint directory),
@@ -310,25 +320,37 @@ class FitConfig:
     # Length of the cosine LR decay; 0 = `steps`, fixed when the run starts. A resumed run with a larger
     # --steps keeps it, so the extension trains at the decay's final LR and the schedule of the steps
     # already taken never changes (gaze_train/resume.py).
-    schedule_steps: int = 0
-    grad_clip: float = 1.0
-    seed: int = field(default=0, metadata=flag("Seed of the weights and the batch order."))
+    schedule_steps: int = field(default=0, metadata=bounded(integer(0)))
+    grad_clip: float = field(default=1.0, metadata=bounded(Range(0)))  # 0 = no clipping
+    seed: int = field(
+        default=0,
+        metadata=flag("Seed of the weights and the batch order.", range=integer(0, SEED_LIMIT)),
+    )
     # 0 reads in the training process
-    num_workers: int = field(default=0, metadata=flag("DataLoader worker processes, spawned.", "--workers"))
-    val_episodes: int = -1  # held-out episodes; -1 = about 10 % (at least 1 when there are 2+)
+    num_workers: int = field(
+        default=0,
+        metadata=flag("DataLoader worker processes, spawned.", "--workers", range=integer(0)),
+    )
+    # Held-out episodes; -1 = about 10 % (at least 1 when there are 2+).
+    val_episodes: int = field(default=-1, metadata=bounded(integer(-1)))
     # The held-out split has its own seed, so that training seeds and arms train on the same episodes
     # (data.split_episodes; before, the split followed --seed, and such runs keep their saved lists).
     split_seed: int = field(
-        default=0, metadata=flag("Seed of the task-stratified held-out split, the same for every --seed.")
+        default=0,
+        metadata=flag(
+            "Seed of the task-stratified held-out split, the same for every --seed.",
+            range=integer(0, SEED_LIMIT),
+        ),
     )
     train_episodes_list: list[int] = field(default_factory=list)  # resolved at start
     val_episodes_list: list[int] = field(default_factory=list)
-    overlap_k: int = GAZE_DEFAULT.overlap_k  # k of the logged top-k attention-gaze overlap
-    log_every: int = 10
-    eval_every: int = 200
-    eval_batches: int = 4
-    save_every: int = 500
-    keep_checkpoints: int = 2
+    # The k of the logged top-k attention-gaze overlap.
+    overlap_k: int = field(default=GAZE_DEFAULT.overlap_k, metadata=bounded(OVERLAP_K_RANGE))
+    log_every: int = field(default=10, metadata=bounded(integer(1)))
+    eval_every: int = field(default=200, metadata=bounded(integer(1)))
+    eval_batches: int = field(default=4, metadata=bounded(integer(1)))
+    save_every: int = field(default=500, metadata=bounded(integer(1)))
+    keep_checkpoints: int = field(default=2, metadata=bounded(integer(0)))  # 0 = keep every checkpoint
     video_backend: str = "pyav"
     cache_frames: bool = field(
         default=False,
@@ -346,7 +368,7 @@ class FitConfig:
     policy: PolicyConfig = field(default_factory=PolicyConfig)
 
     def __post_init__(self) -> None:
-        _choose_all(self, _FIT_CHOICES, "")
+        settings_cli.choose_all(self, ConfigError)
         self.gaze = GazeSpec.parse(self.gaze)  # JSON gives a string
 
     @property
@@ -375,9 +397,8 @@ class FitConfig:
         return self.lambda_ * min(1.0, (step + 1) / self.lambda_warmup)
 
     def check(self) -> None:
-        _choose_all(self, _FIT_CHOICES, "")
         self.gaze = GazeSpec.parse(self.gaze)  # a field set after construction
-        _check_ranges(self, _FIT_RANGES, "")
+        settings_cli.check(self, ConfigError)  # choices too
         check_rename_map(self.rename_map)
         for name in ("train_episodes_list", "val_episodes_list"):
             value = getattr(self, name)
@@ -470,133 +491,6 @@ def check_rename_map(rename_map: object) -> None:
         raise ConfigError(f"--rename-map: two dataset features renamed to {twice[0]}; name one")
 
 
-_POLICY_CHOICES: dict[str, type[StrEnum]] = {
-    "backbone": Backbone,
-    "gaze_layer": GazeLayer,
-    "geometry": Geometry,
-    "vision": VisionTrunk,
-    "language": LanguageEncoder,
-    "attention_layers": AttentionLayers,
-    "attention": AttentionForm,
-    "action_head": ActionHead,
-}
-_FIT_CHOICES: dict[str, type[StrEnum]] = {"kl_heads": KLHeads, "mixed_precision": MixedPrecision}
-_NONE_MEANS_DEFAULT = {"gaze_layer"}  # choice fields whose None is "the backbone's default"
-
-
-@dataclass(frozen=True)
-class Range:
-    """The numbers a field accepts: finite, `low <= value` (`low < value` when `above`), `value < high`
-    when `high` is given, and a whole number when `integer`. NaN fails every comparison, so it is
-    refused by the finiteness test before any of them."""
-
-    low: float
-    above: bool = False
-    high: float | None = None
-    integer: bool = False
-    up_to: bool = False  # `value <= high` instead of `value < high`
-
-    def describe(self) -> str:
-        kind = "an integer" if self.integer else "a finite number"
-        bound = f"{'>' if self.above else '>='} {self.low:g}"
-        if self.high is None:
-            return f"{kind} {bound}"
-        high = self.high if isinstance(self.high, int) else f"{self.high:g}"
-        return f"{kind} {bound} and {'<=' if self.up_to else '<'} {high}"
-
-    def accepts(self, value: object) -> bool:
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            return False
-        if self.integer and not isinstance(value, int):
-            return False
-        if isinstance(value, float) and not math.isfinite(value):  # an int is finite (and may not fit
-            return False  # a float: math.isfinite(10**400) overflows)
-        if isinstance(value, int) and abs(value) >= INT_LIMIT:
-            return False
-        if value < self.low or (self.above and value == self.low):
-            return False
-        return self.high is None or value < self.high or (self.up_to and value == self.high)
-
-
-def _int(low: int, high: int | None = None) -> Range:
-    return Range(low, high=high, integer=True)
-
-
-INT_LIMIT = 2**63  # every integer field is below int64's limit, what torch and numpy hold
-
-
-SEED_LIMIT = 2**32  # numpy's legacy seeding (accelerate's set_seed) takes seeds below 2**32
-
-
-# Every number a run divides by, loops over or hands to the optimiser, checked before anything is written
-# (a NaN lambda passed a `< 0` test and trained with lambda 0; an interval of 0 crashed mid-run).
-_FIT_RANGES: dict[str, Range] = {
-    "lambda_": Range(0),
-    "lambda_warmup": _int(0),
-    "foveate_sigma": Range(0, above=True),
-    "steps": _int(1),
-    "batch_size": _int(1),
-    "lr": Range(0, above=True),
-    "weight_decay": Range(0),
-    "warmup_steps": _int(0),
-    "lr_floor": Range(0, high=1, up_to=True),
-    "ema_decay": Range(0, high=1),
-    "schedule_steps": _int(0),
-    "grad_clip": Range(0),  # 0 = no clipping
-    "seed": _int(0, SEED_LIMIT),
-    "num_workers": _int(0),
-    "val_episodes": _int(-1),
-    "split_seed": _int(0, SEED_LIMIT),
-    "overlap_k": _int(1),
-    "log_every": _int(1),
-    "eval_every": _int(1),
-    "eval_batches": _int(1),
-    "save_every": _int(1),
-    "keep_checkpoints": _int(0),  # 0 = keep every checkpoint
-}
-_POLICY_RANGES: dict[str, Range] = {
-    "state_dim": _int(0),
-    "action_dim": _int(0),
-    "grid": _int(1),
-    "patch_px": _int(1),
-    "max_words": _int(1),
-    "dim": _int(1),
-    "depth": _int(1),
-    "heads": _int(1),
-    "mlp_ratio": Range(0, above=True),
-    "dropout": Range(0, high=1),
-    "chunk": _int(1),
-    "n_action_steps": _int(1),
-    "flow_steps": _int(1),
-}
-# The command-line flags of the fields that have one, so a message names what the user typed.
-FLAGS = {
-    "lambda_": "--lambda",
-    "lambda_warmup": "--lambda-warmup",
-    "steps": "--steps",
-    "batch_size": "--batch-size",
-    "lr": "--lr",
-    "seed": "--seed",
-    "num_workers": "--workers",
-    "policy.grid": "--grid",
-}
-
-
-def _check_ranges(cfg: object, ranges: dict[str, Range], prefix: str) -> None:
-    for name, allowed in ranges.items():
-        value = getattr(cfg, name)
-        if not allowed.accepts(value):
-            key = prefix + name
-            where = FLAGS.get(key, f"{key.removesuffix('_')} (config field)")
-            shown = repr(value)
-            if len(shown) > 40:  # a number of hundreds of digits
-                shown = f"{shown[:12]}... ({len(shown)} characters)"
-            huge = allowed.high is None and isinstance(value, int) and abs(value) >= INT_LIMIT
-            raise ConfigError(
-                f"{where} {shown}: must be {allowed.describe()}{' below 2**63' if huge else ''}"
-            )
-
-
 def _is_int(value: object) -> bool:
     return isinstance(value, int) and not isinstance(value, bool)
 
@@ -604,14 +498,6 @@ def _is_int(value: object) -> bool:
 def _short_repr(value: object) -> str:
     text = json.dumps(value, default=str)
     return text if len(text) <= 40 else text[:37] + "..."
-
-
-def _choose_all(cfg: object, choices: dict[str, type[StrEnum]], prefix: str) -> None:
-    for name, kind in choices.items():
-        value = getattr(cfg, name)
-        if value is None and name in _NONE_MEANS_DEFAULT:
-            continue
-        setattr(cfg, name, choose(kind, value, prefix + name))
 
 
 def _build[T: DataclassInstance](kind: type[T], values: dict[str, Any], where: str) -> T:

@@ -15,13 +15,19 @@ Both give their `gaze_settings` property (docs/design-notes.md, "One vocabulary 
 
 from __future__ import annotations
 
-import math
 import os
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
+from gaze_common import settings_cli
+from gaze_common.settings_cli import Range, bounded, integer
 from gaze_train.choices import GazeLayer, GazeRows, choose
 from gaze_train.errors import ConfigError
+
+# The numbers of the gaze knobs, one rule for both doors: `gaze-train fit --lambda` / config.json's
+# `overlap_k` (FitConfig) and lerobot-train's `--policy.gaze_lambda` / `gaze_overlap_k` (GazeFields).
+WEIGHT_RANGE = Range(0)
+OVERLAP_K_RANGE = integer(1)
 
 
 @dataclass(frozen=True)
@@ -71,10 +77,10 @@ class GazeFields:
     """
 
     gaze_sidecar: str | None = None
-    gaze_lambda: float = DEFAULT.weight
+    gaze_lambda: float = field(default=DEFAULT.weight, metadata=bounded(WEIGHT_RANGE))
     gaze_layer: GazeLayer = DEFAULT.layer
     gaze_per_head: bool = DEFAULT.per_head
-    gaze_overlap_k: int = DEFAULT.overlap_k
+    gaze_overlap_k: int = field(default=DEFAULT.overlap_k, metadata=bounded(OVERLAP_K_RANGE))
     gaze_rows: GazeRows = DEFAULT.rows
     gaze_identity: str | None = None
 
@@ -85,13 +91,9 @@ class GazeFields:
         )
 
     def check_gaze_fields(self) -> None:
-        """Refuse a value no run could use, naming the flag; the choices become members."""
-        if not (math.isfinite(self.gaze_lambda) and self.gaze_lambda >= 0):
-            raise ConfigError(f"--policy.gaze_lambda={self.gaze_lambda} must be a finite number >= 0")
-        if self.gaze_overlap_k < 1:
-            raise ConfigError(f"--policy.gaze_overlap_k={self.gaze_overlap_k} must be >= 1")
-        self.gaze_layer = choose(GazeLayer, self.gaze_layer, "--policy.gaze_layer")
-        self.gaze_rows = choose(GazeRows, self.gaze_rows, "--policy.gaze_rows")
+        """Refuse a value no run could use, naming the flag (by the rules `FitConfig.check` applies to
+        the same knobs); the choices become members."""
+        settings_cli.check(self, ConfigError, "--policy.", unflagged="{}", kind=GazeFields)
         if self.gaze_sidecar:  # absolute, so that a resume from another directory finds it
             self.gaze_sidecar = str(Path(os.path.expanduser(self.gaze_sidecar)).absolute())
 

@@ -1,4 +1,4 @@
-"""`gaze-train fit`'s settings are declared once, as config fields with a flag (`gaze_train.flags`): the
+"""`gaze-train fit`'s settings are declared once, as config fields with a flag (`gaze_common.settings_cli`): the
 command line's options, their help and their defaults come from those fields, and a flag given lands on
 the field it names."""
 
@@ -9,9 +9,9 @@ import json
 
 import typer.main
 
+from gaze_common.settings_cli import FLAG
 from gaze_train.cli import app
 from gaze_train.config import FitConfig, PolicyConfig
-from gaze_train.flags import FLAG
 from tests.support.train import train_cli
 
 # What users type today (README, Makefile, configs): these must keep working.

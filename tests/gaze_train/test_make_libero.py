@@ -70,7 +70,8 @@ def test_a_lerobot_vla_keeps_its_own_grid_under_the_gpu_profile(tmp_path):
         assert dry.returncode == 0, dry.stderr
         lines = dry.stdout.replace("\\\n", " ").splitlines()  # the recipe's continued lines joined
         (annotate,) = [line for line in lines if "gaze-prep annotate" in line]
-        assert f"--patch-grid {grid} --geometry {geometry}" in annotate
+        assert f"--for-policy {policy} --patch-grid {grid}" in annotate and "--geometry" not in annotate
+        assert f"kinematic-{geometry}-{grid}" in annotate  # the sidecar's folder
         fits = dry.stdout.split("gaze-train fit ")[1:]  # the three arms share one shell loop
         assert len(fits) == 3 and all(f"--grid {grid} " in f and f"--policy {policy} " in f for f in fits)
 

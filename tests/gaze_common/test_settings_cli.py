@@ -1,0 +1,136 @@
+"""Every derived command's options are its settings dataclasses' flagged fields (`gaze_common.settings_cli`):
+the same names, the same defaults (`gaze-train fit`: None, "not given"), the same choices, and each
+field's range refused under the option's name. The gaze knobs follow one rule in both doors."""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import math
+from pathlib import Path
+from typing import Any
+
+import pytest
+import typer.main
+
+from gaze_common import settings_cli
+from gaze_common.settings_cli import RANGE, Range, flagged
+from gaze_prep import cli as prep_cli
+from gaze_prep.errors import GazePrepError
+from gaze_train import cli as train_cli
+from gaze_train.config import FitConfig
+from gaze_train.errors import ConfigError
+from gaze_train.gaze_settings import GazeFields
+
+# command -> (its app, its sections: (dataclass, the instance whose values are the defaults, prefix),
+# whether flags left out are None, the options it declares itself, not settings)
+COMMANDS: dict[str, tuple[Any, list[tuple[type[Any], Any, str]], bool, set[str]]] = {
+    "annotate": (prep_cli.app, [(k, None, "") for k in prep_cli.ANNOTATE_SECTIONS], False, set()),
+    "finetune-glc": (prep_cli.app, [(k, None, "") for k in prep_cli.FINETUNE_SECTIONS], False, set()),
+    "fit": (
+        train_cli.app,
+        list(train_cli.FIT_SECTIONS),
+        True,
+        {"dataset", "gaze", "config", "rename_map", "resume", "overwrite", "progress", "stop_after"},
+    ),
+}
+
+
+def _params(app: Any, name: str) -> dict[str, Any]:
+    command = typer.main.get_command(app).commands[name]  # type: ignore[attr-defined]
+    return {p.name: p for p in command.params}
+
+
+def _expected_names(spec: settings_cli.Flag, field: dataclasses.Field[Any], is_bool: bool) -> set[str]:
+    option = spec.option(field.name)
+    names = {option}
+    if spec.off or is_bool:
+        names.add(spec.off or "--no-" + option.removeprefix("--"))
+    if spec.short:
+        names.add(spec.short)
+    return set() if spec.argument else names
+
+
+def _refused(allowed: Range) -> Any:
+    return allowed.low - 1 if allowed.integer else math.nan
+
+
+@pytest.mark.parametrize("name", COMMANDS)
+def test_a_commands_options_are_its_settings_fields(name):
+    app, sections, given_only, own = COMMANDS[name]
+    params = _params(app, name)
+    derived = set()
+    for kind, defaults, prefix in sections:
+        for field, spec in flagged(kind):
+            param = params[prefix + field.name]
+            derived.add(param.name)
+            value = (
+                getattr(defaults, field.name) if defaults is not None else settings_cli._default(field, None)
+            )
+            is_bool = isinstance(value, bool)
+            assert set(param.opts) | set(param.secondary_opts) - {""} >= _expected_names(spec, field, is_bool)
+            if spec.argument:
+                assert param.param_type_name == "argument", field.name
+            if given_only:
+                assert param.default is None, field.name
+            elif value is inspect_empty():
+                assert param.required, field.name
+            else:
+                shown = settings_cli._cli_value(spec, value)
+                assert param.default == (shown.value if isinstance(shown, enum.Enum) else shown) or (
+                    param.default == shown
+                ), field.name
+            kind_hint = settings_cli._without_none(settings_cli._hints(kind)[field.name])
+            if isinstance(kind_hint, type) and issubclass(kind_hint, enum.Enum):
+                assert param.type_descriptor.annotation is kind_hint, (
+                    field.name
+                )  # its choices, listed by --help
+    # Nothing on the command line that is not a settings field, apart from what the command names.
+    assert set(params) - derived == own
+
+
+@pytest.mark.parametrize("name", COMMANDS)
+def test_each_range_is_refused_under_its_options_name(name):
+    app, sections, _, _ = COMMANDS[name]
+    params = _params(app, name)
+    error = ConfigError if app is train_cli.app else GazePrepError
+    for kind, _, prefix in sections:
+        for field, spec in flagged(kind):
+            allowed = field.metadata.get(RANGE)
+            if allowed is None:
+                continue
+            assert spec.option(field.name) in params[prefix + field.name].opts
+            instance = _instance(kind)
+            setattr(instance, field.name, _refused(allowed))
+            with pytest.raises(error, match=f"^{spec.option(field.name)} "):
+                settings_cli.check(instance, error)
+
+
+def _instance(kind: type[Any]) -> Any:
+    required = {
+        f.name: Path("x")
+        for f in dataclasses.fields(kind)
+        if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+    }
+    return kind(**required)
+
+
+def inspect_empty() -> Any:
+    import inspect
+
+    return inspect.Parameter.empty
+
+
+def test_the_gaze_knobs_follow_one_rule_in_both_doors():
+    fit = {f.name: f for f in dataclasses.fields(FitConfig)}
+    plugin = {f.name: f for f in dataclasses.fields(GazeFields)}
+    for mine, theirs in (("lambda_", "gaze_lambda"), ("overlap_k", "gaze_overlap_k")):
+        assert fit[mine].metadata[RANGE] is plugin[theirs].metadata[RANGE]
+    with pytest.raises(ConfigError, match=r"^--lambda nan: must be a finite number >= 0$"):
+        FitConfig(lambda_=math.nan).check()
+    with pytest.raises(ConfigError, match=r"^--policy.gaze_lambda nan: must be a finite number >= 0$"):
+        GazeFields(gaze_lambda=math.nan).check_gaze_fields()
+    with pytest.raises(ConfigError, match=r"^--policy.gaze_overlap_k 0: must be an integer >= 1$"):
+        GazeFields(gaze_overlap_k=0).check_gaze_fields()
+    with pytest.raises(ConfigError, match=r"^--policy.gaze_layer='x': expected one of"):
+        GazeFields(gaze_layer="x").check_gaze_fields()  # type: ignore[arg-type]
