@@ -9,108 +9,32 @@ from __future__ import annotations
 
 import json
 import os
-import sys
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from types import FrameType
 from typing import Any
 
 import numpy as np
 import torch
 
+from gaze_common.errors import SidecarMismatchError
+from gaze_train.backbone_registry import BACKBONES, Backbone, kl_fix
 from gaze_train.backbones.base import CameraAdapter
-from gaze_train.backbones.registry import BACKBONES, Backbone, kl_fix
 from gaze_train.choices import GazeLayer
 from gaze_train.errors import ConfigError, GazeMismatchError
 from gaze_train.gaze_settings import GazeFields
 from gaze_train.kl import NoKLGradient, check_kl_reaches, gaze_term
-
-# torchvision / lerobot image transforms that change pixel values but not where things are: the gaze rows,
-# computed on the unaugmented frame, still point at the same tokens. Any other transform is refused.
-PHOTOMETRIC = frozenset(
-    {
-        "ColorJitter",
-        "SharpnessJitter",
-        "RandomAdjustSharpness",
-        "RandomAutocontrast",
-        "RandomEqualize",
-        "RandomGrayscale",
-        "Grayscale",
-        "GaussianBlur",
-        "GaussianNoise",
-        "RandomPosterize",
-        "RandomSolarize",
-        "RandomInvert",
-        "RandomPhotometricDistort",
-        "Identity",
-    }
-)
+from lerobot_policy_gaze.run import RunCheck, policy_cameras
 
 
 @dataclass(frozen=True)
 class RunContext:
     """What the gaze term needs of the run training the policy, beyond its config: lerobot's metadata of
-    the dataset it trains on (`make_policy(cfg, ds_meta=...)`) and `--rename_map` (dataset key -> policy
-    key), which lerobot's preprocessor applies to the batch but the sidecar's camera keys do not know."""
+    the dataset it trains on (`make_policy(cfg, ds_meta=...)` hands it to the policy's `__init__`). The
+    rest of the run (`--rename_map`, `--dataset.image_transforms`) the user states in the config's
+    `GazeRunFields`, checked on the first batch (`lerobot_policy_gaze.run`)."""
 
     dataset_meta: Any = None  # lerobot's LeRobotDatasetMetadata; None outside make_policy(ds_meta=...)
-    rename_map: dict[str, str] = field(default_factory=dict)
-    resume: bool = False  # lerobot-train --resume=true: the sidecar must hold the gaze it trained on
-
-
-def lerobot_train_config() -> Any:
-    """The `TrainPipelineConfig` of the `lerobot-train` run building this policy, or None.
-
-    lerobot gives a policy its own config and the dataset's metadata, not the run's: `--rename_map` and
-    the dataset's `image_transforms` live only on the `cfg` that lerobot's `train(cfg)` holds while it
-    calls `make_policy`. So look for it up the call stack (train -> make_policy -> the policy's
-    `__init__`); any other caller (a script, lerobot-eval) has none and gets None."""
-    from lerobot.configs.train import TrainPipelineConfig
-
-    frame: FrameType | None = sys._getframe(1)
-    while frame is not None:
-        cfg = frame.f_locals.get("cfg")
-        if isinstance(cfg, TrainPipelineConfig):
-            return cfg
-        frame = frame.f_back
-    return None
-
-
-def refuse_geometric_transforms(transforms: Any) -> None:
-    """Refuse lerobot image augmentation that moves pixels (`RandomAffine`, crops, flips...) under a KL:
-    the sidecar's rows were computed on the unaugmented frame, so a shifted image puts the gaze on the
-    wrong tokens. Photometric transforms pass (see docs/design-notes.md, "Image augmentation")."""
-    if transforms is None or not transforms.enable:
-        return
-    active = {name: t for name, t in transforms.tfs.items() if t.weight > 0}
-    moving = {name: t.type for name, t in active.items() if t.type not in PHOTOMETRIC}
-    if not moving:
-        return
-    kept = {
-        name: {"weight": t.weight, "type": t.type, "kwargs": t.kwargs}
-        for name, t in active.items()
-        if name not in moving
-    }
-    listed = ", ".join(f"{name} ({kind})" for name, kind in moving.items())
-    raise ConfigError(
-        f"--dataset.image_transforms moves pixels under the gaze ({listed}): the sidecar's rows are of "
-        "the unaugmented frames; with --policy.gaze_lambda>0 keep only photometric transforms, "
-        f"--dataset.image_transforms.tfs='{json.dumps(kept, default=list)}', or disable them"
-    )
-
-
-def run_context(config: Any, dataset_meta: Any) -> RunContext:
-    """Called by each gaze_* policy's `__init__` (inside lerobot's make_policy): refuses augmentation that
-    moves pixels before anything is built, and keeps what the gaze term needs at the first step."""
-    if not config.gaze_sidecar:
-        return RunContext(dataset_meta)
-    train = lerobot_train_config()
-    if train is None:
-        return RunContext(dataset_meta)
-    if config.gaze_lambda > 0:
-        refuse_geometric_transforms(train.dataset.image_transforms)
-    return RunContext(dataset_meta, dict(train.rename_map or {}), bool(train.resume))
 
 
 class GazeTerm:
@@ -140,17 +64,18 @@ class GazeTerm:
                 f"{path}: the gaze term needs the training dataset's metadata to check the sidecar "
                 "against; build the policy with lerobot's make_policy(cfg, ds_meta=dataset.meta)"
             )
-        # The sidecar names cameras by the dataset's keys; the policy sees them renamed by --rename_map.
-        dataset_key = {context.rename_map.get(c, c): c for c in self.sidecar.cameras}
-        image_features: dict[str, Any] = getattr(config, "image_features", {})
-        cameras = [key for key in image_features if key in dataset_key]
-        if not cameras:
+        # The sidecar names cameras by the dataset's keys; the policy sees them renamed by --rename_map,
+        # which the user states as --policy.gaze_rename_map (checked on the first batch).
+        rename = dict(getattr(config, "gaze_rename_map", {}))
+        dataset_key = policy_cameras(config, self.sidecar.cameras, list(meta.camera_keys))
+        if not dataset_key:
+            image_features: dict[str, Any] = getattr(config, "image_features", {})
             raise GazeMismatchError(
                 f"{path}: gaze for {self.sidecar.cameras}, none of the policy's cameras "
                 f"{list(image_features)}"
-                + (f" (after --rename_map {context.rename_map})" if context.rename_map else "")
+                + (f" (after --policy.gaze_rename_map {json.dumps(rename)})" if rename else "")
             )
-        self.adapter = make_adapter(cameras)
+        self.adapter = make_adapter(list(dataset_key))
         sidecar_cameras = [dataset_key[c] for c in self.adapter.cameras]
         # The check `gaze-train fit` and `overlap` ask too: the dataset, the cameras, the adapter's token
         # grid and geometry, every row a distribution, some valid gaze per camera.
@@ -162,12 +87,17 @@ class GazeTerm:
             str(self.adapter.geometry),
             policy=next((str(b) for b, e in BACKBONES.items() if e.plugin and e.plugin == plugin), None),
         )
-        # Checksums verified; a resumed run refuses other gaze than it trained on, and every checkpoint's
-        # config records the gaze it was trained with.
-        recorded = getattr(config, "gaze_identity", None) if context.resume else None
-        where = "the resumed checkpoint's config (gaze_identity)"
-        config.gaze_identity = self.sidecar.check_identity(recorded, where)
+        # Checksums verified; every checkpoint's config records the gaze it was trained with, and a policy
+        # loaded from one (`--resume`, `--policy.path`: the policy cannot tell which) refuses other gaze.
+        recorded = getattr(config, "gaze_identity", None)
+        try:
+            config.gaze_identity = self.sidecar.check_identity(recorded, "the checkpoint's config")
+        except SidecarMismatchError as e:
+            raise SidecarMismatchError(
+                f"{e} (a new run from this checkpoint on this gaze: pass --policy.gaze_identity=null)"
+            ) from None
         self.columns = [self.sidecar.cameras.index(c) for c in sidecar_cameras]
+        self.run_check = RunCheck(config, {k: dataset_key[k] for k in self.adapter.cameras}, meta)
 
     def gaze_of(self, index: torch.Tensor, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
         idx = index.detach().cpu().numpy().astype(np.int64).reshape(-1)
@@ -227,7 +157,9 @@ def forward_with_gaze(
     batch: dict[str, Any],
     run: Callable[[], tuple[torch.Tensor, dict[str, Any]]],
 ) -> tuple[torch.Tensor, dict[str, Any]]:
-    """`run()` (the base policy's forward) inside the capture, plus lambda * KL and the gaze statistics."""
+    """`run()` (the base policy's forward) inside the capture, plus lambda * KL and the gaze statistics.
+    The first batch is checked against what the user stated of the run before the forward runs."""
+    term.run_check(batch)
     with term.adapter.capturing(batch):
         loss, out = run()
     loss, stats = term.add_to(loss, batch, policy.named_parameters)

@@ -11,17 +11,17 @@ from typing import Any
 
 import torch
 
+from gaze_train.backbone_registry import Backbone, kl_fix
 from gaze_train.backbones.pi0 import (
     OBS_LANGUAGE_TOKENS,
     TASK_ROWS,
     PiAttention,
     gaze_tokenizer_step_class,
 )
-from gaze_train.backbones.registry import Backbone, kl_fix
 from gaze_train.backbones.task_text import task_rows
 from gaze_train.choices import GazeLayer, GazeRows
 from gaze_train.errors import ConfigError
-from lerobot_policy_gaze.common import GazeTerm, forward_with_gaze, refuse_frozen, run_context
+from lerobot_policy_gaze.common import GazeTerm, RunContext, forward_with_gaze, refuse_frozen
 
 
 class PiGazePolicy:
@@ -35,7 +35,7 @@ class PiGazePolicy:
 
     def __init__(self, config: Any, **kwargs: Any) -> None:
         refuse_frozen(config, self.backbone)
-        context = run_context(config, kwargs.get("dataset_meta"))
+        context = RunContext(kwargs.get("dataset_meta"))
         super().__init__(config, **kwargs)  # type: ignore[call-arg]  # lerobot's policy, next in the MRO
         self._gaze_context = context
         self._gaze: GazeTerm | None = None

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from lerobot.policies.pi0.modeling_pi0 import PI0Policy
 
-from gaze_train.backbones.registry import Backbone
+from gaze_train.backbone_registry import Backbone
 from lerobot_policy_gaze.gaze_pi0.configuration_gaze_pi0 import GazePI0Config
 from lerobot_policy_gaze.pi_common import PiGazePolicy
 

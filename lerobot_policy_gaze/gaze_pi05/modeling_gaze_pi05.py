@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from lerobot.policies.pi05.modeling_pi05 import PI05Policy
 
-from gaze_train.backbones.registry import Backbone
+from gaze_train.backbone_registry import Backbone
 from lerobot_policy_gaze.gaze_pi05.configuration_gaze_pi05 import GazePI05Config
 from lerobot_policy_gaze.pi_common import PiGazePolicy
 

@@ -11,9 +11,9 @@ from typing import Any
 import torch
 from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
 
-from gaze_train.backbones.registry import Backbone, kl_fix
+from gaze_train.backbone_registry import Backbone, kl_fix
 from gaze_train.backbones.smolvla import SmolVLAAttention
-from lerobot_policy_gaze.common import GazeTerm, forward_with_gaze, refuse_frozen, run_context
+from lerobot_policy_gaze.common import GazeTerm, RunContext, forward_with_gaze, refuse_frozen
 from lerobot_policy_gaze.gaze_smolvla.configuration_gaze_smolvla import GazeSmolVLAConfig
 
 
@@ -23,7 +23,7 @@ class GazeSmolVLAPolicy(SmolVLAPolicy):
 
     def __init__(self, config: GazeSmolVLAConfig, **kwargs: Any) -> None:
         refuse_frozen(config, Backbone.smolvla)
-        context = run_context(config, kwargs.get("dataset_meta"))
+        context = RunContext(kwargs.get("dataset_meta"))
         super().__init__(config, **kwargs)
         self._gaze_context = context
         self._gaze: GazeTerm | None = None

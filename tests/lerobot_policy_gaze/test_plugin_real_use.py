@@ -1,6 +1,8 @@
 """`gaze_smolvla` as a LeRobot user runs it (issue 20): a sidecar kept anywhere and checked against the
 dataset lerobot trains on, the same gaze-row checks as `gaze-train fit`, lerobot's image augmentation, a
-pretrained start, `--policy.path` of a gaze checkpoint with `--rename_map`, and bf16 autocast.
+pretrained start, `--policy.path` of a gaze checkpoint with `--rename_map` and its resume, and bf16
+autocast; what lerobot does not hand the policy (`--rename_map`, the image transforms) is checked on the
+first batch (issue 32, item 5).
 
 All on the tiny four-episode, two-camera dataset with a tiny random SmolVLM (no GL, nothing downloaded);
 runs go through lerobot's own `lerobot-train` in-process. The issue's command itself, run by the installed
@@ -34,7 +36,7 @@ PHOTOMETRIC = {"brightness": {"type": "ColorJitter", "kwargs": {"brightness": [0
 def tiny_gaze(tiny_dataset_master, tmp_path_factory):
     """(dataset, sidecar, vlm): the sidecar made by `gaze-prep annotate DATASET --output SIDECAR` in a
     folder of its own, on SmolVLA's 8 x 8 bottom-right grid."""
-    from gaze_train.backbones.tiny_vlm import write_tiny_smolvlm
+    from tests.support.tiny_vlm import write_tiny_smolvlm
 
     root = tmp_path_factory.mktemp("real_use")
     ds = root / "tiny"
@@ -178,20 +180,44 @@ def test_the_reachability_check_waits_for_a_batch_with_valid_gaze(tiny_gaze):
         assert term.checked is checked and np.isfinite(out["gaze_kl"])
 
 
-def test_augmentation_that_moves_pixels_is_refused_before_step_1(tiny_gaze, tmp_path, monkeypatch):
-    """lerobot's default augmentation includes RandomAffine: refused with the flag that keeps only the
-    photometric transforms; photometric ones pass (the pretrained-start test trains with one)."""
+AFFINE = {"affine": {"type": "RandomAffine", "kwargs": {"degrees": [-5.0, 5.0], "translate": [0.05, 0.05]}}}
+
+
+@pytest.mark.parametrize(
+    "tfs",
+    [None, AFFINE, PHOTOMETRIC],
+    ids=["lerobot-default-set", "affine-only", "photometric-not-stated"],
+)
+def test_augmented_frames_are_refused_at_step_1_unless_stated_photometric(
+    tiny_gaze, tmp_path, monkeypatch, tfs
+):
+    """lerobot gives the policy nothing of `--dataset.image_transforms` (issue 32, item 5): the first
+    batch's frames are compared with the dataset's at its `index`. Augmented ones are refused before the
+    first update, naming the photometric part of lerobot's default set and the flag that states it; the
+    pretrained-start test trains with `--policy.gaze_image_transforms=photometric`."""
     ds, sidecar, vlm = tiny_gaze
     args = ["--policy.type=gaze_smolvla", f"--policy.vlm_model_name={vlm}", "--policy.load_vlm_weights=false"]
-    with pytest.raises(ConfigError, match=r"affine \(RandomAffine\).*--dataset\.image_transforms\.tfs="):
-        lerobot_train(
-            monkeypatch,
-            *args,
-            *run_args(ds, sidecar, tmp_path / "run"),
-            "--dataset.image_transforms.enable=true",
-            "--steps=1",
-        )
+    args += ["--dataset.image_transforms.enable=true"]
+    args += [f"--dataset.image_transforms.tfs={json.dumps(tfs)}"] if tfs else []
+    with pytest.raises(ConfigError) as refused:
+        lerobot_train(monkeypatch, *args, *run_args(ds, sidecar, tmp_path / "run"), "--steps=1")
+    message = str(refused.value)
+    assert (
+        "frames are not the dataset's" in message and "--policy.gaze_image_transforms=photometric" in message
+    )
+    suggested = json.loads(message.split("--dataset.image_transforms.tfs='")[1].split("'")[0])
+    assert suggested and all(t["type"] in ("ColorJitter", "SharpnessJitter") for t in suggested.values())
     assert not (tmp_path / "run" / "checkpoints").exists()
+
+
+def test_the_plugin_walks_no_call_stack():
+    """What the guards need comes from the policy's own fields and the batches, not lerobot's locals."""
+    import lerobot_policy_gaze
+
+    root = Path(lerobot_policy_gaze.__file__).parent
+    for path in root.rglob("*.py"):
+        text = path.read_text()
+        assert not any(s in text for s in ("_getframe", "inspect.stack", "f_locals", "f_back")), path
 
 
 def save_tiny_checkpoint(policy, out: Path) -> Path:
@@ -223,6 +249,7 @@ def test_a_pretrained_smolvla_starts_a_gaze_smolvla_run(tiny_gaze, tmp_path, mon
         *run_args(ds, sidecar, out),
         "--dataset.image_transforms.enable=true",
         f"--dataset.image_transforms.tfs={json.dumps(PHOTOMETRIC)}",
+        "--policy.gaze_image_transforms=photometric",
         "--steps=1",
     )
     start, trained = (
@@ -233,34 +260,75 @@ def test_a_pretrained_smolvla_starts_a_gaze_smolvla_run(tiny_gaze, tmp_path, mon
     assert frozen and all(torch.equal(start[k], trained[k]) for k in frozen)
 
 
-def test_policy_path_of_a_gaze_checkpoint_with_renamed_cameras(tiny_gaze, tmp_path, monkeypatch):
-    """`--policy.path=GAZE_CKPT` whose cameras are named differently, mapped with `--rename_map`: the
-    sidecar's (dataset) camera keys are renamed too, so both cameras stay in the KL."""
+def renamed_gaze_checkpoint(vlm: Path, out: Path) -> Path:
+    """A gaze_smolvla checkpoint whose cameras are `observation.images.cam_front` / `cam_wrist`."""
     from lerobot.configs.types import FeatureType, PolicyFeature
 
     from lerobot_policy_gaze import GazeSmolVLAConfig
     from lerobot_policy_gaze.gaze_smolvla.modeling_gaze_smolvla import GazeSmolVLAPolicy
 
-    ds, sidecar, vlm = tiny_gaze
-    renames = {f"observation.images.{c}": f"observation.images.cam_{c}" for c in ("front", "wrist")}
     cfg = GazeSmolVLAConfig(
         vlm_model_name=str(vlm), load_vlm_weights=False, chunk_size=4, n_action_steps=4, device="cpu"
     )
-    cfg.input_features = {new: PolicyFeature(FeatureType.VISUAL, (3, 48, 64)) for new in renames.values()}
+    cams = [f"observation.images.cam_{c}" for c in ("front", "wrist")]
+    cfg.input_features = {new: PolicyFeature(FeatureType.VISUAL, (3, 48, 64)) for new in cams}
     cfg.input_features["observation.state"] = PolicyFeature(FeatureType.STATE, (2,))
     cfg.output_features = {"action": PolicyFeature(FeatureType.ACTION, (2,))}
     torch.manual_seed(0)
-    ckpt = save_tiny_checkpoint(GazeSmolVLAPolicy(cfg), tmp_path / "gaze_smolvla")
+    return save_tiny_checkpoint(GazeSmolVLAPolicy(cfg), out)
+
+
+RENAMES = {f"observation.images.{c}": f"observation.images.cam_{c}" for c in ("front", "wrist")}
+
+
+def test_policy_path_of_a_gaze_checkpoint_with_renamed_cameras_and_its_resume(
+    tiny_gaze, tmp_path, monkeypatch
+):
+    """`--policy.path=GAZE_CKPT` whose cameras are named differently, mapped with `--rename_map`, which
+    lerobot does not give the policy: stated again as `--policy.gaze_rename_map`, both cameras stay in the
+    KL. The run fields go to train_config.json (a `--resume` keeps them, and trains), not config.json."""
+    ds, sidecar, vlm = tiny_gaze
+    ckpt = renamed_gaze_checkpoint(vlm, tmp_path / "gaze_smolvla")
     out = tmp_path / "run"
-    lerobot_train(
-        monkeypatch,
-        f"--policy.path={ckpt}",
-        *run_args(ds, sidecar, out),
-        f"--rename_map={json.dumps(renames)}",
-        "--steps=1",
-    )
-    saved = json.loads((out / "checkpoints" / "last" / "pretrained_model" / "config.json").read_text())
+    renames = json.dumps(RENAMES)
+    args = [f"--policy.path={ckpt}", *run_args(ds, sidecar, out), f"--rename_map={renames}"]
+    with pytest.raises(
+        ConfigError, match=r"cam_front.*pass the run's --rename_map .*--policy.gaze_rename_map"
+    ):
+        lerobot_train(monkeypatch, *args, "--steps=1")
+    lerobot_train(monkeypatch, *args, f"--policy.gaze_rename_map={renames}", "--steps=1", "--save_freq=1")
+    pretrained = out / "checkpoints" / "last" / "pretrained_model"
+    saved = json.loads((pretrained / "config.json").read_text())
     assert saved["type"] == "gaze_smolvla" and saved["gaze_sidecar"] == str(sidecar)
+    assert "gaze_rename_map" not in saved and "gaze_image_transforms" not in saved
+    train_config = json.loads((pretrained / "train_config.json").read_text())
+    assert train_config["policy"]["gaze_rename_map"] == RENAMES
+    lerobot_train(
+        monkeypatch, f"--config_path={pretrained / 'train_config.json'}", "--resume=true", "--steps=2"
+    )
+    assert (out / "checkpoints" / "000002").is_dir()
+
+
+def test_cameras_swapped_by_the_rename_map_are_refused_naming_the_map(tiny_gaze, tmp_path, monkeypatch):
+    """A `--policy.gaze_rename_map` that is not the run's `--rename_map` (here the run swaps the cameras):
+    the first batch's frames show it, and the refusal names the map they show."""
+    ds, sidecar, vlm = tiny_gaze
+    ckpt = renamed_gaze_checkpoint(vlm, tmp_path / "gaze_smolvla")
+    swapped = {"observation.images.front": "observation.images.cam_wrist"}
+    swapped["observation.images.wrist"] = "observation.images.cam_front"
+    with pytest.raises(GazeMismatchError) as refused:
+        lerobot_train(
+            monkeypatch,
+            f"--policy.path={ckpt}",
+            *run_args(ds, sidecar, tmp_path / "run"),
+            f"--rename_map={json.dumps(swapped)}",
+            f"--policy.gaze_rename_map={json.dumps(RENAMES)}",
+            "--steps=1",
+        )
+    message = str(refused.value)
+    assert "cam_front shows the dataset's observation.images.wrist" in message
+    fix = json.loads(message.split("--policy.gaze_rename_map='")[1].split("'")[0])
+    assert fix == swapped
 
 
 @pytest.mark.usefixtures("reset_accelerate")
@@ -322,8 +390,6 @@ def test_an_edited_sidecar_is_refused_and_a_resume_refuses_other_gaze(tiny_gaze,
     """Issue 35, items 1, 2 and 10: the plugin verifies the sidecar's checksums, records its gaze identity
     in the policy config (saved with every checkpoint), refuses a resume against other gaze, and keeps
     the sidecar's path absolute."""
-    import dataclasses
-
     from gaze_common.errors import SidecarMismatchError
     from gaze_common.sidecar import GazeSidecar
     from lerobot_policy_gaze import GazeSmolVLAConfig
@@ -347,9 +413,13 @@ def test_an_edited_sidecar_is_refused_and_a_resume_refuses_other_gaze(tiny_gaze,
     )
     cfg.gaze_identity = "sha256:" + "0" * 64  # the checkpoint being resumed trained on other gaze
     policy = make_policy(cfg, ds_meta=LeRobotDatasetMetadata("local/x", root=ds))
-    policy._gaze_context = dataclasses.replace(policy._gaze_context, resume=True)
+    # A policy from a checkpoint (`--resume` or `--policy.path`: it cannot tell which) refuses other gaze,
+    # naming the way to start a new run from the checkpoint on this gaze.
     with pytest.raises(SidecarMismatchError, match="not the gaze the run trained on .gaze identity 0000000"):
         policy._gaze_term()
+    cfg.gaze_identity = "sha256:" + "0" * 64
+    with pytest.raises(SidecarMismatchError, match=r"--policy\.gaze_identity=null"):
+        make_policy(cfg, ds_meta=LeRobotDatasetMetadata("local/x", root=ds))._gaze_term()
     monkeypatch.chdir(sidecar.parent)
     relative = GazeSmolVLAConfig(vlm_model_name=str(vlm), gaze_sidecar=sidecar.name, device="cpu")
     assert relative.gaze_sidecar == str(sidecar)
