@@ -1,4 +1,9 @@
-"""`gaze-train fit --resume`: the saved run's settings, with the changes the flags ask for.
+"""Which settings a run trains with: `gaze-train fit`'s precedence, and `--resume`'s saved run with the
+changes the flags ask for. Every resume rule lives here; `cli.fit` only parses, `trainer.open_run` calls.
+
+Precedence (`fit_config`): a new run starts from `FitConfig()`'s defaults, then a `--config FILE`, then
+the flags given; `--resume` starts from the run's own config.json instead, then the fields a `--config`
+file sets, then the flags given. A flag left out never overrides what came before it.
 
 A run directory is self-contained and relocatable: a resumed run writes only into the directory it was
 pointed at (the `output` saved in config.json is where the run was first made, nothing more). It keeps
@@ -16,12 +21,14 @@ from __future__ import annotations
 
 import copy
 import json
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from gaze_common.io import read_jsonl, write_text_atomic
-from gaze_train.config import FitConfig
-from gaze_train.errors import RunError
+from gaze_train.checkpoint import CONFIG, load_run_config
+from gaze_train.config import FitConfig, GazeSpec
+from gaze_train.errors import ConfigError, RunError
 
 # Fields filled in when a run starts (from the dataset); empty in a fresh FitConfig.
 RESOLVED = ("train_episodes_list", "val_episodes_list")
@@ -39,6 +46,61 @@ FROZEN = (
     "split_seed",
     *RESOLVED,
 )
+
+
+def fit_config(
+    dataset: Path,
+    gaze: str | None,
+    config_file: Path | None,
+    rename_map: dict[str, Any] | None,
+    output: str | Path | None,
+    resume: bool,
+    apply_flags: Callable[[FitConfig], None],
+) -> FitConfig:
+    """The FitConfig `gaze-train fit` runs: the dataset argument, `--gaze`, `--config FILE`,
+    `--rename-map` (parsed), `--output` and `--resume` as given (None: not given), and `apply_flags`, which
+    writes the other flags given onto a config (the CLI's own names for the fields).
+
+    Under `--resume` the run's own settings stay unless something given changes them: the dataset
+    argument only when it names another directory, `--gaze` only when given and other gaze.
+    `trainer.open_run` then checks the changes against what the checkpoint fixes (`resumed_config`)."""
+    if resume:
+        cfg = saved_run(output)
+        if config_file is not None:  # the fields the file sets count as changes, like flags
+            cfg = with_config_file(cfg, config_file)
+    else:
+        cfg = FitConfig.load(config_file) if config_file else FitConfig()
+    if not (resume and _same_path(cfg.dataset, dataset)):
+        cfg.dataset = str(dataset)
+    if not resume or (gaze is not None and not cfg.gaze.same_as(GazeSpec.parse(gaze))):
+        cfg.gaze = GazeSpec.parse(gaze or "none")
+    if rename_map is not None:
+        cfg.rename_map = rename_map
+    # Flags given on the command line override the config file; flags left out keep its values.
+    apply_flags(cfg)
+    return cfg
+
+
+def saved_run(output: str | Path | None) -> FitConfig:
+    """The config.json of the run `--resume` continues (the run in `--output`)."""
+    if output is None or output == "":
+        raise ConfigError("--resume needs --output RUN_DIR: the run directory to continue")
+    return load_run_config(Path(output))
+
+
+def resume_config(wanted: FitConfig) -> tuple[FitConfig, list[str]]:
+    """The saved run in `wanted.output` with the changes `wanted` asks for (`resumed_config`), and those
+    changes; refuses a saved sidecar path this directory cannot find."""
+    out = Path(wanted.output)
+    merged, changes = resumed_config(saved_run(wanted.output), wanted, out)
+    gaze = merged.gaze.sidecar_path
+    if gaze is not None and not gaze.is_absolute() and not gaze.exists():
+        raise RunError(
+            f"--resume: the run's sidecar {gaze} ({out / CONFIG}) is relative to the directory the "
+            "run was started in and is not found from here; resume from that directory, or pass "
+            "--gaze with its path"
+        )
+    return merged, changes
 
 
 def resumed_config(saved: FitConfig, wanted: FitConfig, run_dir: Path) -> tuple[FitConfig, list[str]]:
@@ -98,6 +160,10 @@ def trim_metrics(path: Path, step: int) -> None:
     fresh = "".join(json.dumps(row) + "\n" for row in kept)
     if fresh != text:  # also when only the torn line goes, so that new rows start on a line of their own
         write_text_atomic(path, fresh)
+
+
+def _same_path(saved: str, given: str | Path) -> bool:
+    return Path(saved).resolve() == Path(given).resolve()
 
 
 def _flat(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:

@@ -30,7 +30,6 @@ from gaze_train.checkpoint import (
     check_output,
     clear_run,
     last_checkpoint,
-    load_run_config,
     load_training_state,
     load_weights,
     read_weights,
@@ -57,7 +56,7 @@ from gaze_train.foveate import foveate
 from gaze_train.kl import check_kl_reaches, gaze_term
 from gaze_train.model.language import build_vocab
 from gaze_train.model.policy import GazePolicy
-from gaze_train.resume import resumed_config, trim_metrics
+from gaze_train.resume import resume_config, trim_metrics
 
 if TYPE_CHECKING:
     from rich.progress import Progress
@@ -153,22 +152,10 @@ def check_episode_lists(cfg: FitConfig, episodes: list[int]) -> None:
 def open_run(cfg: FitConfig, resume: bool, overwrite: bool = False) -> Run:
     """Resolve a new run, or (resume) the saved run's config with the changes `cfg` asks for. Writes
     nothing, so every process of a distributed launch can call it before one of them writes."""
-    out = Path(cfg.output) if cfg.output else None
     if resume:
-        if out is None:
-            raise RunError("--resume needs --output RUN_DIR: the run directory to continue")
-        if not (out / CONFIG).is_file():
-            raise RunError(f"--resume: no run at {out} (no {CONFIG}); start it without --resume")
         wanted = copy.deepcopy(cfg)
         settle_policy(wanted)
-        merged, changes = resumed_config(load_run_config(out), wanted, out)
-        gaze = merged.gaze.sidecar_path
-        if gaze is not None and not gaze.is_absolute() and not gaze.exists():
-            raise RunError(
-                f"--resume: the run's sidecar {gaze} ({out / CONFIG}) is relative to the directory the "
-                "run was started in and is not found from here; resume from that directory, or pass "
-                "--gaze with its path"
-            )
+        merged, changes = resume_config(wanted)
         run = resolve(merged)
         run.changes = changes
         return run
