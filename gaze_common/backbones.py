@@ -1,6 +1,6 @@
 """What each policy's vision tokens look like, the facts both stages need: `gaze-prep annotate
 --for-policy NAME` projects gaze onto this grid and geometry, and `gaze-train fit`, the adapters and the
-lerobot plugin refuse a sidecar that does not match it (`gaze_train.backbones.registry` adds what only
+lerobot plugin refuse a sidecar that does not match it (`gaze_train.backbone_registry` adds what only
 the trainer needs: the adapter module, the KL's defaults, the fixes its refusals print).
 
 Light on purpose (numpy-free apart from `patches`): no torch, no lerobot.

@@ -3,7 +3,7 @@
 They are plain strings too (a `StrEnum` member equals and serialises as its value), so JSON configs and
 checkpoints keep their strings, and typer lists each set in `--help`. This module imports nothing heavy:
 the command line builds its options from it before any model code is loaded. The backbones' set lives
-with their registry (`gaze_train.backbones.registry.Backbone`); the token geometry with the patch maths
+with their registry (`gaze_train.backbone_registry.Backbone`); the token geometry with the patch maths
 (`gaze_common.patches.Geometry`).
 """
 

@@ -19,7 +19,7 @@ from gaze_common import settings_cli
 from gaze_common.io import write_text_atomic
 from gaze_common.patches import Geometry
 from gaze_common.settings_cli import SEED_LIMIT, Range, bounded, flag, integer
-from gaze_train.backbones.registry import BACKBONES, Backbone, backbones_help, gaze_layer_help
+from gaze_train.backbone_registry import BACKBONES, Backbone, backbones_help, gaze_layer_help
 from gaze_train.choices import (
     ActionHead,
     AttentionForm,
@@ -44,7 +44,7 @@ class PolicyConfig:
     """The policy: the lean VLA (sizes default to a CPU-trainable policy; scale `dim`/`depth` up on GPUs)
     or, with `backbone`, one of lerobot's VLAs through its gaze adapter (`gaze_train.backbones`)."""
 
-    # "lean" or a lerobot VLA ("smolvla", "pi0", "pi05"); see gaze_train.backbones.registry.
+    # "lean" or a lerobot VLA ("smolvla", "pi0", "pi05"); see gaze_train.backbone_registry.
     backbone: Backbone = field(default=Backbone.lean, metadata=flag(backbones_help(), "--policy"))
     vlm: str | None = field(
         default=None,

@@ -36,7 +36,7 @@ from gaze_common.lerobot_io import EpisodeInfo, LeRobotReader
 from gaze_common.patches import Geometry, uniform_patches
 from gaze_common.process import loader_worker_init
 from gaze_common.sidecar import GazeSidecar
-from gaze_train.backbones.registry import BACKBONES
+from gaze_train.backbone_registry import BACKBONES
 from gaze_train.config import ACTION_KEY, NO_GAZE, STATE_KEY, GazeSpec, PolicyConfig
 from gaze_train.errors import ConfigError, RunError
 from gaze_train.model.vision import to_canvas

@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from gaze_common.io import atomic_path
-from gaze_train.backbones.registry import BACKBONES
+from gaze_train.backbone_registry import BACKBONES
 from gaze_train.errors import ConfigError
 from gaze_train.gaze_settings import GAZE_FIELDS
 

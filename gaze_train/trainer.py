@@ -22,8 +22,8 @@ import torch
 
 from gaze_common.sidecar import GazeSidecar
 from gaze_train.averaging import TRAINED_WEIGHTS, WeightAverage
+from gaze_train.backbone_registry import BACKBONES
 from gaze_train.backbones.loader import backbone_module
-from gaze_train.backbones.registry import BACKBONES
 from gaze_train.checkpoint import (
     CONFIG,
     METRICS,

@@ -143,6 +143,6 @@ def test_loading_counts_lazy_imports_and_parents_and_reading_counts_type_only_im
 
 def test_no_import_cycle_in_the_house():
     loading, reading = module_graphs()
-    assert len(loading) > 90 and {"gaze_train.backbones.registry", "gaze_train.sim.record"} <= loading.keys()
+    assert len(loading) > 90 and {"gaze_train.backbone_registry", "gaze_train.sim.record"} <= loading.keys()
     assert [edges(loading, c) for c in cycles(loading)] == []
     assert [edges(reading, c) for c in cycles(reading)] == []

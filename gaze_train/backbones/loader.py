@@ -9,7 +9,7 @@ from __future__ import annotations
 import importlib
 from typing import TYPE_CHECKING, cast
 
-from gaze_train.backbones.registry import Backbone, entry
+from gaze_train.backbone_registry import Backbone, entry
 
 if TYPE_CHECKING:
     from gaze_train.backbones import lean, pi0, pi05, smolvla

@@ -44,6 +44,7 @@ from typing import TYPE_CHECKING, Any
 
 import torch
 
+from gaze_train.backbone_registry import BACKBONES, Backbone
 from gaze_train.backbones.base import (
     AttentionCapture,
     Processor,
@@ -52,7 +53,6 @@ from gaze_train.backbones.base import (
     attention_probs,
     camera_attention,
 )
-from gaze_train.backbones.registry import BACKBONES, Backbone
 from gaze_train.backbones.task_text import task_rows
 from gaze_train.backbones.trainable import LerobotTrainable
 from gaze_train.choices import GazeLayer, GazeRows
@@ -61,7 +61,7 @@ from gaze_train.errors import ConfigError, GazeTrainError
 if TYPE_CHECKING:
     from gaze_train.config import PolicyConfig
 
-# The facts of the backbone (gaze_train.backbones.registry); Pi0.5's are the same.
+# The facts of the backbone (gaze_train.backbone_registry); Pi0.5's are the same.
 _FACTS = BACKBONES[Backbone.pi0]
 assert _FACTS.canvas is not None
 GEOMETRY, GRID, CANVAS = _FACTS.geometry, _FACTS.grid, _FACTS.canvas

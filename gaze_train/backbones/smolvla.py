@@ -35,6 +35,7 @@ from typing import TYPE_CHECKING, Any
 import torch
 
 from gaze_common.patches import Geometry
+from gaze_train.backbone_registry import BACKBONES, Backbone
 from gaze_train.backbones.base import (
     AttentionCapture,
     Processor,
@@ -43,7 +44,6 @@ from gaze_train.backbones.base import (
     attention_probs,
     camera_attention,
 )
-from gaze_train.backbones.registry import BACKBONES, Backbone
 from gaze_train.backbones.task_text import task_rows
 from gaze_train.backbones.trainable import LerobotTrainable
 from gaze_train.choices import GazeLayer, GazeRows

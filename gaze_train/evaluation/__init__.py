@@ -6,7 +6,7 @@ episode of the task it already has built, and moves to another task only when it
 LIBERO seeds are the benchmark's init states (seed k -> init state k % 50, so seeds 0..49 are LIBERO's
 own evaluation episodes); robosuite seeds start at 100000 unless given, so they never coincide with
 recorded demonstrations (whose seeds start at 0). Scenes that a training episode started from
-(`gaze_train.splits`) are refused unless `allow_overlap`; the result then says so.
+(`gaze_train.evaluation.splits`) are refused unless `allow_overlap`; the result then says so.
 
 Finished episodes are appended to a journal next to the result file (`eval-KEY.partial.jsonl`), so a
 killed evaluation continues with `resume` and writes the same result file as an uninterrupted run.

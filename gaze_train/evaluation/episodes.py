@@ -1,5 +1,5 @@
 """Which episodes an evaluation runs: (task, seed) jobs, and the check that none of them is a scene the
-policy was trained on (`gaze_train.splits`)."""
+policy was trained on (`gaze_train.evaluation.splits`)."""
 
 from __future__ import annotations
 
@@ -58,7 +58,7 @@ def rotation(s: EvalSettings) -> int:
 
 def check_split(s: EvalSettings, jobs: list[EpisodeJob]) -> SplitCheck:
     """Refuse evaluation scenes that training episodes started from (unless `allow_overlap`)."""
-    from gaze_train.splits import describe, overlapping_jobs
+    from gaze_train.evaluation.splits import describe, overlapping_jobs
 
     if s.policy is not EvalPolicy.checkpoint:
         return SplitCheck(False, reason=f"{s.policy} policy (no training scenes)")

@@ -3,7 +3,7 @@
 It keeps the task, the scene settings (cameras, image size, render quality, control rate, step limit)
 and each episode's scene: its seed, and for LIBERO its initial flattened MuJoCo state. `sim replay`
 rebuilds scenes from it, `eval` renders a policy's scenes as its dataset was rendered, and
-`gaze_train.splits` tells training scenes from evaluation ones. Datasets recorded before a field existed
+`gaze_train.evaluation.splits` tells training scenes from evaluation ones. Datasets recorded before a field existed
 still read: no `render_quality` is `full`, no `scenes` is the benchmark's init states (LIBERO) or the
 seed (robosuite), and an episode without `task` has the dataset's.
 """

@@ -9,8 +9,8 @@ import pytest
 import torch
 
 from gaze_common.patches import Geometry, project
+from gaze_train.backbone_registry import kl_fix
 from gaze_train.backbones.pi0 import TASK_ROWS, PiAttention
-from gaze_train.backbones.registry import kl_fix
 from gaze_train.kl import NoKLGradient, check_kl_reaches, gaze_kl, head_mean
 from tests.support.pi import raw_batch, tiny_pi, tiny_processors, tiny_tokenizer
 

@@ -1,4 +1,4 @@
-"""Each backbone's facts live in `gaze_train.backbones.registry`; the Makefile and the user guide (docs/guide.md) repeat
+"""Each backbone's facts live in `gaze_train.backbone_registry`; the Makefile and the user guide (docs/guide.md) repeat
 some of them for their readers, and these tests keep the copies equal to the registry."""
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from gaze_train.backbones.registry import BACKBONES, Backbone
+from gaze_train.backbone_registry import BACKBONES, Backbone
 
 ROOT = Path(__file__).resolve().parents[2]
 LEROBOT = [name for name, e in BACKBONES.items() if e.canvas is not None]
@@ -72,7 +72,7 @@ def test_the_guides_backbone_table_is_the_registrys():
 
 
 def test_the_fit_help_lists_each_backbones_facts():
-    from gaze_train.backbones.registry import backbones_help
+    from gaze_train.backbone_registry import backbones_help
 
     text = backbones_help()
     for name, entry in BACKBONES.items():

@@ -112,9 +112,9 @@ def test_sampled_scenes_are_seeded_and_never_the_benchmarks(libero_env):
 
 def test_split_check_finds_benchmark_scenes_in_training_data():
     from gaze_train.evaluation.results import EpisodeJob
+    from gaze_train.evaluation.splits import overlapping_jobs
     from gaze_train.sim.libero_env import benchmark_init_states
     from gaze_train.sim.meta import SimMeta
-    from gaze_train.splits import overlapping_jobs
 
     bench = benchmark_init_states("libero_spatial:2")
     jobs = [EpisodeJob("libero_spatial:2", k, False) for k in range(4)]

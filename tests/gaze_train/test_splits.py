@@ -1,4 +1,4 @@
-"""Evaluation scenes vs training scenes as a specification (`gaze_train.splits`, and
+"""Evaluation scenes vs training scenes as a specification (`gaze_train.evaluation.splits`, and
 `gaze_train.evaluation.episodes.check_split` that `gaze-train eval` asks before any scene is built).
 
 robosuite scenes, from a hand-written `meta/sim.json`: the seed is the scene, so nothing is simulated.
@@ -18,8 +18,8 @@ from gaze_train.errors import ConfigError
 from gaze_train.evaluation.episodes import check_split, episode_jobs
 from gaze_train.evaluation.results import EpisodeJob, SplitCheck
 from gaze_train.evaluation.settings import EvalSettings
+from gaze_train.evaluation.splits import describe, overlapping_jobs
 from gaze_train.sim.meta import SimMeta
-from gaze_train.splits import describe, overlapping_jobs
 
 
 def _meta(*episodes: tuple[str, int]) -> SimMeta:

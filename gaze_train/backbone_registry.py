@@ -4,9 +4,11 @@ that is known before import: its tokens (grid, geometry, canvas: `gaze_common.ba
 
 Light on purpose (no torch, no lerobot): the command line builds `--policy`'s choices and help from
 `BACKBONES`, the adapters and the plugin read their grid, geometry and fixes from here, and a backbone's
-module is imported only when it is used (`loader.backbone_module`). It imports no backbone, so the
-adapters can read it without a cycle. A test ties the Makefile's `POLICY=` table
-and the user guide's (docs/guide.md) backbone table to these entries.
+module is imported only when it is used (`backbones.loader.backbone_module`). It imports no backbone, so
+the adapters can read it without a cycle, and it sits outside `backbones/`, below `config` (which reads
+its facts) while the adapters sit above it (they read `PolicyConfig`): no folder loop
+(`tests/test_layering.py`). A test ties the Makefile's `POLICY=` table and the user guide's
+(docs/guide.md) backbone table to these entries.
 """
 
 from __future__ import annotations
