@@ -92,6 +92,7 @@ class Flag:
     argument: bool = False  # a positional argument, not an option
     hidden: bool = False
     comma: bool = False  # a list stored, "a,b,c" on the command line
+    metavar: str = ""  # a positional argument's name in --help (default: the field's, upper case)
 
     def option(self, field_name: str) -> str:
         return self.name or "--" + field_name.removesuffix("_").replace("_", "-")
@@ -109,9 +110,10 @@ def flag(
     argument: bool = False,
     hidden: bool = False,
     comma: bool = False,
+    metavar: str = "",
 ) -> dict[str, Any]:
     """The `metadata` of a dataclass field that has a command-line flag (and, with `range`, bounds)."""
-    spec = Flag(help, name, off, path, show_default, short, argument, hidden, comma)
+    spec = Flag(help, name, off, path, show_default, short, argument, hidden, comma, metavar)
     return {FLAG: spec} | bounded(range)
 
 
@@ -162,7 +164,8 @@ def options(
             decls.append(spec.short)
         show = spec.show_default and not given_only
         if spec.argument:
-            info = _typer("Argument", help=text, show_default=show, hidden=spec.hidden)
+            named = {"metavar": spec.metavar} if spec.metavar else {}
+            info = _typer("Argument", help=text, show_default=show, hidden=spec.hidden, **named)
         else:
             info = _typer("Option", *decls, help=text, show_default=show, hidden=spec.hidden)
         params.append(
@@ -178,14 +181,18 @@ def options(
 
 def command[F: Callable[..., Any]](fn: F, *sections: list[inspect.Parameter], at: str | None = None) -> F:
     """Give typer `fn`'s own parameters (all but its `**values`) with the derived `sections` inserted
-    after parameter `at` (default: at the end), as the command's signature."""
+    after parameter `at` (default: at the end), as the command's signature. A derived parameter named
+    like one of `fn`'s own takes its place (so `fn` may keep named parameters, declared by a section)."""
     own = [
         p.replace(kind=p.KEYWORD_ONLY) if p.kind is not p.VAR_KEYWORD else p
         for p in inspect.signature(fn, eval_str=True).parameters.values()
     ]
     own = [p for p in own if p.kind is not p.VAR_KEYWORD]
-    where = len(own) if at is None else [p.name for p in own].index(at) + 1
     derived = [p for section in sections for p in section]
+    named = {p.name: p for p in derived}
+    own = [named.get(p.name, p) for p in own]
+    derived = [p for p in derived if p not in own]
+    where = len(own) if at is None else [p.name for p in own].index(at) + 1
     fn.__signature__ = inspect.Signature([*own[:where], *derived, *own[where:]])  # type: ignore[attr-defined]
     return fn
 

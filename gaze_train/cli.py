@@ -11,12 +11,10 @@ from gaze_common import settings_cli
 from gaze_common.cli import command_app, friendly
 from gaze_common.io import write_text_atomic
 from gaze_common.output import output_errors
-from gaze_train.choices import (
-    EvalPolicy,
-    Perturbation,
-    RenderQuality,
-)
-from gaze_train.config import FitConfig, PolicyConfig
+from gaze_common.settings_cli import Progress
+from gaze_train.choices import RenderQuality
+from gaze_train.config import FitConfig, GazeSpec, PolicyConfig
+from gaze_train.evaluation.settings import EvalRun, EvalSettings
 
 # Help texts quote these defaults (what a flag left out falls back to), so they are never retyped.
 FIT = FitConfig()
@@ -39,6 +37,10 @@ def version() -> None:
     from gaze_train import __version__
 
     typer.echo(__version__)
+
+
+def _same_path(saved: str, given: str | Path) -> bool:
+    return Path(saved).resolve() == Path(given).resolve()
 
 
 @app.command()
@@ -94,16 +96,29 @@ def fit(
     **settings: Any,
 ) -> None:
     """Train a policy with action loss + lambda * KL(gaze || attention). Multi-GPU: `accelerate launch -m gaze_train.cli fit ...`."""
-    from gaze_train.resume import fit_config
+    from gaze_train.checkpoint import load_run_config
+    from gaze_train.errors import ConfigError
+    from gaze_train.resume import with_config_file
     from gaze_train.trainer import fit as run_fit
 
-    def apply_flags(cfg: FitConfig) -> None:
-        settings_cli.apply(cfg, settings)
-        settings_cli.apply(cfg.policy, settings, POLICY_FLAG)
-
-    renames = None if rename_map is None else _json_option("--rename-map", rename_map)
     output = settings.get("output")
-    cfg = fit_config(dataset, gaze, config, renames, output, resume, apply_flags)
+    if resume:  # the run's own settings; only the flags given below change them
+        if output is None:
+            raise ConfigError("--resume needs --output RUN_DIR: the run directory to continue")
+        cfg = load_run_config(output)
+        if config is not None:  # the fields the file sets count as changes, like flags
+            cfg = with_config_file(cfg, config)
+    else:
+        cfg = FitConfig.load(config) if config else FitConfig()
+    if not (resume and _same_path(cfg.dataset, dataset)):
+        cfg.dataset = str(dataset)
+    if not resume or (gaze is not None and not cfg.gaze.same_as(GazeSpec.parse(gaze))):
+        cfg.gaze = GazeSpec.parse(gaze or "none")
+    if rename_map is not None:
+        cfg.rename_map = _json_option("--rename-map", rename_map)
+    # Flags given on the command line override the config file; flags left out keep its values.
+    settings_cli.apply(cfg, settings)
+    settings_cli.apply(cfg.policy, settings, POLICY_FLAG)
     run = run_fit(cfg, resume=resume, overwrite=overwrite, progress=progress, stop_after=stop_after)
     typer.echo(f"run: {run}")
 
@@ -191,74 +206,7 @@ def overlap(
 
 @app.command("eval")
 @friendly
-def eval_(
-    target: Annotated[
-        str | None, typer.Argument(help="Run directory or checkpoint (omit with --policy scripted/replay).")
-    ] = None,
-    suite: Annotated[
-        str | None,
-        typer.Option(
-            help="A LIBERO suite (libero_spatial, libero_object, libero_goal or libero_10) or robosuite "
-            "scenes, e.g. robosuite:lift,stack,pickplace:milk."
-        ),
-    ] = None,
-    policy: Annotated[
-        EvalPolicy,
-        typer.Option(help="checkpoint (TARGET), scripted (the experts) or replay (--dataset's actions)."),
-    ] = EvalPolicy.checkpoint,
-    dataset: Annotated[
-        Path | None, typer.Option(help="replay: a dataset from `gaze-train sim record`.")
-    ] = None,
-    episodes_per_task: Annotated[int, typer.Option(help="Episodes (seeds / init states) per task.")] = 5,
-    workers: Annotated[int, typer.Option(help="Processes, each with its own renderer.")] = 1,
-    seed: Annotated[
-        int | None, typer.Option(help="First seed (LIBERO: 0 = init state 0; robosuite: 100000).")
-    ] = None,
-    rotate: Annotated[
-        bool,
-        typer.Option(
-            help="Each training seed gets its own block of scenes: the first seed moves by the run's "
-            "--seed x --episodes-per-task, so a recipe's seeds together cover more init states."
-        ),
-    ] = False,
-    max_steps: Annotated[int | None, typer.Option(help="Step limit (scene default).")] = None,
-    size: Annotated[int | None, typer.Option(help="Image size (the training dataset's).")] = None,
-    render_quality: Annotated[
-        RenderQuality | None,
-        typer.Option(help="full or fast (the training dataset's; a trained policy is refused any other)."),
-    ] = None,
-    missing_view: Annotated[
-        str | None,
-        typer.Option(help="Blank this camera (scene name, e.g. robot0_eye_in_hand, or dataset key)."),
-    ] = None,
-    paraphrase: Annotated[bool, typer.Option(help="Rewrite instructions with verb substitutions.")] = False,
-    perturb: Annotated[
-        Perturbation | None,
-        typer.Option(help="Dim and tint the scene's lights, or add Gaussian sensor noise (neither)."),
-    ] = None,
-    output: Annotated[Path | None, typer.Option(help="Result folder (RUN_DIR/eval, else eval/).")] = None,
-    video_dir: Annotated[Path | None, typer.Option(help="Write videos (attention overlaid) here.")] = None,
-    videos_per_task: Annotated[int, typer.Option(help="Episodes per task with a video.")] = 1,
-    resume: Annotated[
-        bool,
-        typer.Option(help="Keep the finished episodes of an interrupted run of the same settings."),
-    ] = False,
-    allow_overlap: Annotated[
-        bool,
-        typer.Option(
-            help="Evaluate even scenes the policy was trained on (refused otherwise; the result is marked)."
-        ),
-    ] = False,
-    render_every_step: Annotated[
-        bool,
-        typer.Option(
-            help="Render the cameras on every step, also the frames the policy does not read (by default "
-            "only the steps whose images it reads are rendered; the results are the same, only slower)."
-        ),
-    ] = False,
-    progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
-    stop_after: Annotated[int | None, typer.Option(hidden=True)] = None,
-) -> None:
+def eval_(**values: Any) -> None:
     """Closed-loop success per task with 95 % intervals; writes eval-SUITE-PROTOCOL.json and .md.
 
     LIBERO runs the benchmark's init states; scenes that the policy's training episodes started from
@@ -267,42 +215,31 @@ def eval_(
     from gaze_train.evaluation.journal import journal_path
     from gaze_train.evaluation.markdown import write_result
     from gaze_train.evaluation.run import evaluate
-    from gaze_train.evaluation.settings import EvalSettings
 
-    settings = EvalSettings(
-        suite=suite or "",
-        policy=policy,
-        checkpoint=target,
-        dataset=None if dataset is None else str(dataset),
-        episodes_per_task=episodes_per_task,
-        workers=workers,
-        seed=seed,
-        rotate=rotate,
-        size=size,
-        render_quality=render_quality,
-        max_steps=max_steps,
-        missing_view=missing_view,
-        paraphrase=paraphrase,
-        perturb=perturb,
-        video_dir=None if video_dir is None else str(video_dir),
-        videos_per_task=videos_per_task,
-        allow_overlap=allow_overlap,
-        render_every_step=render_every_step,
-    ).checked()
+    settings = settings_cli.build(EvalSettings, values).checked()
+    run = settings_cli.build(EvalRun, values)
+    progress = settings_cli.build(Progress, values).progress
+    target = settings.checkpoint
+    output = run.output
     if output is None:
         output = (
             Path(target) / "eval" if target and (Path(target) / "config.json").is_file() else Path("eval")
         )
     journal = journal_path(output, settings)
     with output_errors(output, ConfigError, "rerun with --resume to keep the finished episodes"):
-        result = evaluate(settings, progress, journal, resume, stop_after)
-        name = Path(target).name if target else policy
+        result = evaluate(settings, progress, journal, run.resume, run.stop_after)
+        name = Path(target).name if target else settings.policy
         json_path, md_path = write_result(result, output, name)
         journal.unlink(missing_ok=True)
     typer.echo(md_path.read_text())
     typer.echo(f"wrote {json_path} and {md_path}")
     overall = result.overall
     typer.echo(f"success rate: {overall.rate:.1%} ({overall.successes}/{overall.episodes})")
+
+
+# eval's options: every flagged EvalSettings field, then where the result goes (EvalRun) and --progress.
+EVAL_SECTIONS = (EvalSettings, EvalRun, Progress)
+settings_cli.command(eval_, *(settings_cli.options(kind) for kind in EVAL_SECTIONS))
 
 
 @app.command()

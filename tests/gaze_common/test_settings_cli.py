@@ -12,6 +12,7 @@ from typing import Any
 
 import pytest
 import typer.main
+from typer.testing import CliRunner
 
 from gaze_common import settings_cli
 from gaze_common.settings_cli import RANGE, Range, flagged
@@ -22,8 +23,8 @@ from gaze_train.config import FitConfig
 from gaze_train.errors import ConfigError
 from gaze_train.gaze_settings import GazeFields
 
-# command -> (its app, its sections: (dataclass, the instance whose values are the defaults, prefix),
-# whether flags left out are None, the options it declares itself, not settings)
+# command -> (its app and its path in it, its sections: (dataclass, the instance whose values are the
+# defaults, prefix), whether flags left out are None, the options it declares itself, not settings)
 COMMANDS: dict[str, tuple[Any, list[tuple[type[Any], Any, str]], bool, set[str]]] = {
     "annotate": (prep_cli.app, [(k, None, "") for k in prep_cli.ANNOTATE_SECTIONS], False, set()),
     "finetune-glc": (prep_cli.app, [(k, None, "") for k in prep_cli.FINETUNE_SECTIONS], False, set()),
@@ -33,11 +34,14 @@ COMMANDS: dict[str, tuple[Any, list[tuple[type[Any], Any, str]], bool, set[str]]
         True,
         {"dataset", "gaze", "config", "rename_map", "resume", "overwrite", "progress", "stop_after"},
     ),
+    "eval": (train_cli.app, [(k, None, "") for k in train_cli.EVAL_SECTIONS], False, set()),
 }
 
 
 def _params(app: Any, name: str) -> dict[str, Any]:
-    command = typer.main.get_command(app).commands[name]  # type: ignore[attr-defined]
+    command = typer.main.get_command(app)
+    for part in name.split():  # "sim record": the group, then its command
+        command = command.commands[part]  # type: ignore[attr-defined]
     return {p.name: p for p in command.params}
 
 
@@ -93,7 +97,7 @@ def test_a_commands_options_are_its_settings_fields(name):
 def test_each_range_is_refused_under_its_options_name(name):
     app, sections, _, _ = COMMANDS[name]
     params = _params(app, name)
-    error = ConfigError if app is train_cli.app else GazePrepError
+    error = GazePrepError if app is prep_cli.app else ConfigError
     for kind, _, prefix in sections:
         for field, spec in flagged(kind):
             allowed = field.metadata.get(RANGE)
@@ -134,3 +138,17 @@ def test_the_gaze_knobs_follow_one_rule_in_both_doors():
         GazeFields(gaze_overlap_k=0).check_gaze_fields()
     with pytest.raises(ConfigError, match=r"^--policy.gaze_layer='x': expected one of"):
         GazeFields(gaze_layer="x").check_gaze_fields()  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["eval", "--policy", "scripted", "--suite", "lift", "--workers", "0"], "--workers 0: must be"),
+        (["eval", "--policy", "scripted", "--suite", "lift", "--seed", "-1"], "--seed -1: must be"),
+    ],
+)
+def test_a_derived_commands_refusal_names_its_flag_before_anything_runs(args, message, tmp_path):
+    result = CliRunner().invoke(train_cli.app, [*args, "--output", str(tmp_path / "out")])
+    assert result.exit_code == 2, result.output  # friendly's exit status for a refused setting
+    assert f"error: {message}" in result.output
+    assert not (tmp_path / "out").exists()
