@@ -18,10 +18,11 @@ import tempfile
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(1, str(Path(__file__).resolve().parents[1]))  # tests.support: the tiny VLM
 
 import smolvla_overhead  # noqa: E402  (the bench next to this file)
 
-from gaze_train.backbones.tiny_vlm import write_full_size_smolvlm  # noqa: E402
+from tests.support.tiny_vlm import write_full_size_smolvlm  # noqa: E402
 
 TASKS = ["pick up the red cube", "put the green cube in the bowl"]  # smolvla_overhead's tasks
 

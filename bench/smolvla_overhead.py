@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import statistics
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -39,14 +40,15 @@ def main() -> None:
     if args.flush_denormal:
         torch.set_flush_denormal(True)
 
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the tiny VLM is test support
     from lerobot.configs.types import FeatureType, PolicyFeature
     from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
     from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
     from lerobot.policies.smolvla.processor_smolvla import make_smolvla_pre_post_processors
 
     from gaze_train.backbones.smolvla import SmolVLAAttention
-    from gaze_train.backbones.tiny_vlm import write_tiny_smolvlm
     from gaze_train.kl import gaze_kl
+    from tests.support.tiny_vlm import write_tiny_smolvlm
 
     tasks = ["pick up the red cube", "put the green cube in the bowl"]
     vlm = args.vlm or write_tiny_smolvlm(Path(tempfile.mkdtemp()) / "vlm", tasks)

@@ -53,8 +53,8 @@ def test_the_smolvla_sidecar_is_accepted_by_the_plugin(tiny_dataset, tmp_path):
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
     from lerobot.policies.factory import make_policy
 
-    from gaze_train.backbones.tiny_vlm import write_tiny_smolvlm
     from lerobot_policy_gaze import GazeSmolVLAConfig
+    from tests.support.tiny_vlm import write_tiny_smolvlm
 
     out = tmp_path / "smolvla"
     annotate(tiny_dataset, out, "--for-policy", "smolvla")

@@ -145,8 +145,8 @@ def test_the_plugin_refuses_with_the_contract(tiny_dataset, sidecar, tmp_path):
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
     from lerobot.policies.factory import make_policy
 
-    from gaze_train.backbones.tiny_vlm import write_tiny_smolvlm
     from lerobot_policy_gaze import GazeSmolVLAConfig
+    from tests.support.tiny_vlm import write_tiny_smolvlm
 
     vlm = write_tiny_smolvlm(tmp_path / "vlm", [f"move the square ({i})" for i in (0, 1)])
     cfg = GazeSmolVLAConfig(

@@ -104,9 +104,9 @@ def test_fit_takes_the_backbones_default_layer_unless_one_is_given(backbone):
 
 
 def test_a_fit_run_writes_the_layer_it_used_into_its_config(tmp_path):
-    from gaze_train.backbones.tiny_vlm import write_tiny_smolvlm
     from gaze_train.config import FitConfig, PolicyConfig
     from gaze_train.trainer import settle_policy
+    from tests.support.tiny_vlm import write_tiny_smolvlm
 
     vlm = write_tiny_smolvlm(tmp_path / "vlm", ["pick up the cube"])
     cfg = FitConfig(policy=PolicyConfig(backbone=Backbone.smolvla, vlm=str(vlm)))

@@ -21,11 +21,11 @@ def smolvla_fit(dataset, out, gaze, vlm, **changes):
 
 
 def test_fit_policy_smolvla_trains_resumes_and_is_measured(tiny_dataset, tmp_path):
-    from gaze_train.backbones.tiny_vlm import write_tiny_smolvlm
     from gaze_train.checkpoint import load_policy
     from gaze_train.kl import NoKLGradient
     from gaze_train.overlap import measure_overlap
     from gaze_train.trainer import fit
+    from tests.support.tiny_vlm import write_tiny_smolvlm
 
     sidecar = annotate_fixations(tiny_dataset, tmp_path, "--patch-grid", "8", "--geometry", "pad-bottomright")
     vlm = write_tiny_smolvlm(tmp_path / "vlm", ["move the square (0)", "move the square (1)"])
@@ -80,9 +80,9 @@ def test_fit_policy_smolvla_bf16_step_on_cpu(tiny_dataset, tmp_path, monkeypatch
 
     from gaze_train.backbones import smolvla
     from gaze_train.backbones.base import camera_attention
-    from gaze_train.backbones.tiny_vlm import write_tiny_smolvlm
     from gaze_train.cli import app
     from tests.support.precision import ProbsSpy, float64_probs
+    from tests.support.tiny_vlm import write_tiny_smolvlm
 
     sidecar = annotate_fixations(tiny_dataset, tmp_path, "--patch-grid", "8", "--geometry", "pad-bottomright")
     vlm = write_tiny_smolvlm(tmp_path / "vlm", ["move the square (0)", "move the square (1)"])

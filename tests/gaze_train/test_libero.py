@@ -210,9 +210,9 @@ def test_lerobot_eval_runs_a_gaze_trained_smolvla_export_on_libero(spatial_demo,
     import pyarrow.parquet as pq
     from typer.testing import CliRunner
 
-    from gaze_train.backbones.tiny_vlm import write_tiny_smolvlm
     from gaze_train.cli import app
     from tests.support.prep import cli
+    from tests.support.tiny_vlm import write_tiny_smolvlm
 
     sidecar = spatial_demo / "gaze" / "kinematic-8-pad-bottomright"  # SmolVLA's 8x8 grid and geometry
     cli(

@@ -222,8 +222,8 @@ def test_smolvla_through_eval_gives_the_same_episodes_on_demand(pick_recording, 
     """lerobot's SmolVLA (a tiny random SmolVLM, two training steps) keeps its own action queue: it too
     is rendered only when it reads, with the same actions."""
     pytest.importorskip("num2words", reason="lerobot[smolvla] (num2words) is not installed: run make install")
-    from gaze_train.backbones.tiny_vlm import write_tiny_smolvlm
     from gaze_train.trainer import fit
+    from tests.support.tiny_vlm import write_tiny_smolvlm
 
     vlm = write_tiny_smolvlm(tmp_path / "vlm", ["pick up the red cube", "pick up the green cube"])
     policy = {"backbone": "smolvla", "vlm": str(vlm), "chunk": 4, "n_action_steps": 2}

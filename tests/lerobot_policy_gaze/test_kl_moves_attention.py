@@ -48,9 +48,9 @@ def pick(tmp_path_factory):
     import pyarrow.parquet as pq
     from typer.testing import CliRunner
 
-    from gaze_train.backbones.tiny_vlm import write_tiny_smolvlm
     from gaze_train.cli import app
     from tests.support.pi import tiny_tokenizer
+    from tests.support.tiny_vlm import write_tiny_smolvlm
 
     root = tmp_path_factory.mktemp("kl")
     ds = root / "pick"

@@ -19,7 +19,7 @@ pytest.importorskip("num2words", reason="lerobot[smolvla] (num2words) is not ins
 def sim_gaze(pick_recording, tmp_path_factory):
     """(dataset, sidecar, vlm): 2 scripted pick episodes, kinematic gaze on SmolVLA's 8x8 bottom-right grid,
     the sidecar made by `gaze-prep annotate DATASET --output SIDECAR` in a folder of its own."""
-    from gaze_train.backbones.tiny_vlm import write_tiny_smolvlm
+    from tests.support.tiny_vlm import write_tiny_smolvlm
 
     root = tmp_path_factory.mktemp("plugin")
     ds = shutil.copytree(pick_recording, root / "pick")

@@ -34,7 +34,7 @@ FRAME_HW = (96, 128)  # 4:3, as 480 x 640 cameras are; resize_with_pad puts 128 
 
 @pytest.fixture(scope="module")
 def full_vlm(tmp_path_factory):
-    from gaze_train.backbones.tiny_vlm import write_full_size_smolvlm
+    from tests.support.tiny_vlm import write_full_size_smolvlm
 
     return write_full_size_smolvlm(tmp_path_factory.mktemp("vlm") / "smolvlm2-500m", TASKS)
 

@@ -14,7 +14,7 @@ TASKS = ["pick up the red cube", "lift the green cube from the table"]
 
 
 def tiny_vlm_dir(root: Path) -> Path:
-    from gaze_train.backbones.tiny_vlm import write_tiny_smolvlm
+    from tests.support.tiny_vlm import write_tiny_smolvlm
 
     return write_tiny_smolvlm(root, TASKS)
 
