@@ -13,7 +13,7 @@ from gaze_common.io import write_text_atomic
 from gaze_common.output import output_errors
 from gaze_common.settings_cli import Progress
 from gaze_train.choices import RenderQuality
-from gaze_train.config import FitConfig, GazeSpec, PolicyConfig
+from gaze_train.config import FitConfig, PolicyConfig
 from gaze_train.evaluation.settings import EvalRun, EvalSettings
 
 # Help texts quote these defaults (what a flag left out falls back to), so they are never retyped.
@@ -37,10 +37,6 @@ def version() -> None:
     from gaze_train import __version__
 
     typer.echo(__version__)
-
-
-def _same_path(saved: str, given: str | Path) -> bool:
-    return Path(saved).resolve() == Path(given).resolve()
 
 
 @app.command()
@@ -96,29 +92,16 @@ def fit(
     **settings: Any,
 ) -> None:
     """Train a policy with action loss + lambda * KL(gaze || attention). Multi-GPU: `accelerate launch -m gaze_train.cli fit ...`."""
-    from gaze_train.checkpoint import load_run_config
-    from gaze_train.errors import ConfigError
-    from gaze_train.resume import with_config_file
+    from gaze_train.resume import fit_config
     from gaze_train.trainer import fit as run_fit
 
+    def apply_flags(cfg: FitConfig) -> None:
+        settings_cli.apply(cfg, settings)
+        settings_cli.apply(cfg.policy, settings, POLICY_FLAG)
+
+    renames = None if rename_map is None else _json_option("--rename-map", rename_map)
     output = settings.get("output")
-    if resume:  # the run's own settings; only the flags given below change them
-        if output is None:
-            raise ConfigError("--resume needs --output RUN_DIR: the run directory to continue")
-        cfg = load_run_config(output)
-        if config is not None:  # the fields the file sets count as changes, like flags
-            cfg = with_config_file(cfg, config)
-    else:
-        cfg = FitConfig.load(config) if config else FitConfig()
-    if not (resume and _same_path(cfg.dataset, dataset)):
-        cfg.dataset = str(dataset)
-    if not resume or (gaze is not None and not cfg.gaze.same_as(GazeSpec.parse(gaze))):
-        cfg.gaze = GazeSpec.parse(gaze or "none")
-    if rename_map is not None:
-        cfg.rename_map = _json_option("--rename-map", rename_map)
-    # Flags given on the command line override the config file; flags left out keep its values.
-    settings_cli.apply(cfg, settings)
-    settings_cli.apply(cfg.policy, settings, POLICY_FLAG)
+    cfg = fit_config(dataset, gaze, config, renames, output, resume, apply_flags)
     run = run_fit(cfg, resume=resume, overwrite=overwrite, progress=progress, stop_after=stop_after)
     typer.echo(f"run: {run}")
 
