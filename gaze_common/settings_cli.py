@@ -192,6 +192,9 @@ def command[F: Callable[..., Any]](fn: F, *sections: list[inspect.Parameter], at
     named = {p.name: p for p in derived}
     own = [named.get(p.name, p) for p in own]
     derived = [p for p in derived if p not in own]
+    for p in own:  # typer reads the annotations (get_type_hints) before the signature's
+        if p.name in named and p.name in fn.__annotations__:
+            fn.__annotations__[p.name] = p.annotation
     where = len(own) if at is None else [p.name for p in own].index(at) + 1
     fn.__signature__ = inspect.Signature([*own[:where], *derived, *own[where:]])  # type: ignore[attr-defined]
     return fn

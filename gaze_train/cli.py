@@ -12,7 +12,13 @@ from gaze_common.cli import command_app, friendly
 from gaze_common.io import write_text_atomic
 from gaze_common.output import output_errors
 from gaze_common.settings_cli import Progress
-from gaze_train.choices import RenderQuality
+from gaze_train.command_settings import (
+    ExportSettings,
+    FitRun,
+    OverlapSettings,
+    ReportSettings,
+    SimRecordSettings,
+)
 from gaze_train.config import FitConfig, PolicyConfig
 from gaze_train.evaluation.settings import EvalRun, EvalSettings
 
@@ -41,54 +47,29 @@ def version() -> None:
 
 @app.command()
 @friendly
-def export(
-    checkpoint: Annotated[
-        Path,
-        typer.Argument(
-            help="A lerobot-train output, checkpoint or pretrained_model directory of a gaze_* policy, or a gaze-train run or checkpoint of a lerobot backbone."
-        ),
-    ],
-    out: Annotated[Path, typer.Option("--out", "-o", help="Directory to write the base-type checkpoint to.")],
-    overwrite: Annotated[bool, typer.Option(help="Replace --out if it exists.")] = False,
-) -> None:
+def export(**values: Any) -> None:
     """Write a gaze_smolvla (gaze_pi0, gaze_pi05) checkpoint as its base lerobot type: stock lerobot loads it, no sidecar needed."""
     from gaze_train.export import export_base
 
-    typer.echo(f"exported: {export_base(checkpoint, out, overwrite)}")
+    s = settings_cli.build(ExportSettings, values)
+    typer.echo(f"exported: {export_base(s.checkpoint, s.out, s.overwrite)}")
+
+
+EXPORT_SECTIONS = (ExportSettings,)
+settings_cli.command(export, *(settings_cli.options(kind) for kind in EXPORT_SECTIONS))
 
 
 @app.command()
 @friendly
-def fit(
-    dataset: Annotated[Path, typer.Argument(help="LeRobot v3.0 dataset directory.")],
-    gaze: Annotated[
-        str | None,
-        typer.Option(
-            help=f"none (baseline, lambda 0), uniform, or a gaze-prep sidecar directory ({FIT.gaze})."
-        ),
-    ] = None,
-    config: Annotated[
-        Path | None,
-        typer.Option(help="JSON file with any FitConfig fields (policy nested); flags override it."),
-    ] = None,
-    rename_map: Annotated[
-        str | None,
-        typer.Option(
-            help="JSON object of dataset feature -> observation.state or action, for a dataset that "
-            'names them otherwise, e.g. \'{"state": "observation.state", "actions": "action"}\' '
-            "(lerobot's --rename_map)."
-        ),
-    ] = None,
-    resume: Annotated[
-        bool,
-        typer.Option(
-            help="Continue the run in --output from its last checkpoint with its own config.json; flags "
-            "given change those settings (printed), e.g. --steps to train longer."
-        ),
-    ] = False,
-    overwrite: Annotated[bool, typer.Option(help="Replace an existing run in --output.")] = False,
-    progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
-    stop_after: Annotated[int | None, typer.Option(hidden=True)] = None,
+def fit(  # its parameters are FitRun's and Progress's options, the rest FitConfig's and PolicyConfig's
+    dataset: Path,
+    gaze: str | None,
+    config: Path | None,
+    rename_map: str | None,
+    resume: bool,
+    overwrite: bool,
+    progress: bool,
+    stop_after: int | None,
     **settings: Any,
 ) -> None:
     """Train a policy with action loss + lambda * KL(gaze || attention). Multi-GPU: `accelerate launch -m gaze_train.cli fit ...`."""
@@ -117,11 +98,14 @@ def _json_option(option: str, text: str) -> Any:
         raise ConfigError(f'{option} {text!r}: not JSON ({exc.msg}); quote it, e.g. \'{{"a": "b"}}\'')
 
 
-# Every flagged FitConfig / PolicyConfig field is an option between `--config` and `--resume`, None when
-# not given (so --config FILE and --resume keep their values): a setting is declared once, in its config.
+# Every flagged FitConfig / PolicyConfig field is an option between `--config` and `--rename-map`, None
+# when not given (so --config FILE and --resume keep their values): a setting is declared once, in its
+# config. fit's own parameters (dataset, --gaze, --config, ..., --progress) are FitRun's and Progress's.
 FIT_SECTIONS = ((FitConfig, FIT, ""), (PolicyConfig, POLICY, POLICY_FLAG))
+FIT_OWN = (FitRun, Progress)
 settings_cli.command(
     fit,
+    *(settings_cli.options(kind) for kind in FIT_OWN),
     *(settings_cli.options(kind, d, prefix, given_only=True) for kind, d, prefix in FIT_SECTIONS),
     at="config",
 )
@@ -129,32 +113,7 @@ settings_cli.command(
 
 @app.command()
 @friendly
-def overlap(
-    run: Annotated[
-        Path, typer.Argument(help="Run directory (its last checkpoint) or a checkpoint directory.")
-    ],
-    dataset: Annotated[Path, typer.Option(help="The dataset to measure on.")],
-    gaze: Annotated[Path, typer.Option(help="Gaze sidecar of that dataset.")],
-    k: Annotated[int, typer.Option(help="Most attended patches per view.")] = 10,
-    episodes: Annotated[
-        str, typer.Option(help="val (the run's held-out episodes), train, all, or indices 0,3,7.")
-    ] = "val",
-    batch_size: Annotated[int, typer.Option(help="Frames per forward pass.")] = 32,
-    figures: Annotated[
-        Path | None, typer.Option(help="Write a per-camera box plot and per-frame figure grids here.")
-    ] = None,
-    baseline: Annotated[
-        Path | None, typer.Option(help="A baseline run (e.g. lambda 0) shown next to this one in --figures.")
-    ] = None,
-    frames: Annotated[int, typer.Option(help="Frames drawn in --figures.")] = 4,
-    independent: Annotated[
-        list[Path] | None,
-        typer.Option(
-            help="Also measure against this sidecar (repeatable), e.g. a saliency and a center sidecar: "
-            "gaze the run was not trained on, reported alongside."
-        ),
-    ] = None,
-) -> None:
+def overlap(**values: Any) -> None:
     """Gaze mass inside the policy's k most attended patches, per camera; the last line is the mean.
 
     The overlap against the sidecar the run was trained on says how well the KL was fitted; against an
@@ -165,26 +124,33 @@ def overlap(
     from gaze_train.overlap import OverlapSummary, measure_overlap
     from gaze_train.report import overlap_figures
 
-    result = measure_overlap(run, dataset, gaze, k, episodes, batch_size)
+    o = settings_cli.build(OverlapSettings, values)
+    settings_cli.check(o, ConfigError)
+    run = o.run
+    result = measure_overlap(run, o.dataset, o.gaze, o.k, o.episodes, o.batch_size)
     others = {}
-    for other in independent or []:
-        others[other] = measure_overlap(run, dataset, other, k, episodes, batch_size)
+    for other in o.independent or []:
+        others[other] = measure_overlap(run, o.dataset, other, o.k, o.episodes, o.batch_size)
         typer.echo(f"against {other} (independent): {others[other].mean:.4f}")
-    summary = OverlapSummary.of(result, run, episodes, gaze, others)
+    summary = OverlapSummary.of(result, run, o.episodes, o.gaze, others)
     if (run / "config.json").is_file():
         typer.echo(f"wrote {summary.write(run)}")
-    if figures is not None:
+    if o.figures is not None:
         base = None
-        if baseline is not None:
+        if o.baseline is not None:
             same = ",".join(str(e) for e in result.episodes)
-            base = measure_overlap(baseline, dataset, gaze, k, same, batch_size)
-        with output_errors(figures, ConfigError, "rerun"):
-            written = overlap_figures(result, figures, result.items.spec.grid, base, frames)
-        typer.echo(f"wrote {len(written)} figures to {figures}")
+            base = measure_overlap(o.baseline, o.dataset, o.gaze, o.k, same, o.batch_size)
+        with output_errors(o.figures, ConfigError, "rerun"):
+            written = overlap_figures(result, o.figures, result.items.spec.grid, base, o.frames)
+        typer.echo(f"wrote {len(written)} figures to {o.figures}")
     for cam, (mean, std) in result.per_camera().items():
         typer.echo(f"{cam}: {mean:.4f} +- {std:.4f} over {len(result.indices)} frames")
     typer.echo(f"chance level (uniform attention): {summary.chance:.4f}")
     typer.echo(f"{result.mean:.6f}")
+
+
+OVERLAP_SECTIONS = (OverlapSettings,)
+settings_cli.command(overlap, *(settings_cli.options(kind) for kind in OVERLAP_SECTIONS))
 
 
 @app.command("eval")
@@ -227,10 +193,7 @@ settings_cli.command(eval_, *(settings_cli.options(kind) for kind in EVAL_SECTIO
 
 @app.command()
 @friendly
-def report(
-    runs: Annotated[list[Path], typer.Argument(help="Run directories to compare.")],
-    out: Annotated[Path, typer.Option(help="Folder for report.md and its PNG plots.")] = Path("report"),
-) -> None:
+def report(**values: Any) -> None:
     """Markdown + PNG comparison of runs: learning curves, success per task, attention-gaze overlap.
 
     Runs evaluated on the same episodes are paired episode by episode (2x2 table, exact McNemar p, the
@@ -240,74 +203,51 @@ def report(
     from gaze_train.errors import ConfigError
     from gaze_train.report import write_report
 
-    with output_errors(out, ConfigError, "rerun"):
-        path = write_report(runs, out)
+    s = settings_cli.build(ReportSettings, values)
+    with output_errors(s.out, ConfigError, "rerun"):
+        path = write_report(s.runs, s.out)
     typer.echo(path.read_text())
     typer.echo(f"wrote {path}")
 
 
+REPORT_SECTIONS = (ReportSettings,)
+settings_cli.command(report, *(settings_cli.options(kind) for kind in REPORT_SECTIONS))
+
+
 @sim.command("record")
 @friendly
-def sim_record(
-    task: Annotated[
-        str,
-        typer.Option(
-            help="lift, stack, pick, pick:<red|green>, pickplace, pickplace:<milk|bread|cereal|can>, "
-            "<libero suite>:<id>, a LIBERO suite (libero_spatial: its 10 tasks) or a comma-separated list."
-        ),
-    ],
-    episodes: Annotated[int, typer.Option(help="Successful episodes to keep per task.")],
-    out: Annotated[Path, typer.Option(help="New dataset directory.")],
-    cameras: Annotated[
-        str | None,
-        typer.Option(
-            help="KEY=SCENE_CAMERA,... (default: agentview as observation.images.image and "
-            "robot0_eye_in_hand as observation.images.wrist_image)."
-        ),
-    ] = None,
-    size: Annotated[int, typer.Option(help="Square image size.")] = 128,
-    seed: Annotated[int, typer.Option(help="First seed; attempt k uses seed + k.")] = 0,
-    max_steps: Annotated[int, typer.Option(help="Step limit per attempt.")] = 300,
-    control_freq: Annotated[int, typer.Option(help="Policy steps per second (the dataset's fps).")] = 20,
-    workers: Annotated[
-        int, typer.Option(help="Processes running the expert, each with its own renderer (1).")
-    ] = 1,
-    render_quality: Annotated[
-        RenderQuality,
-        typer.Option(
-            help="full: the scene's own rendering; fast: no multisampling or reflections (~2.5x faster "
-            "on CPU, other images; kept in meta/sim.json, and eval renders the same way)."
-        ),
-    ] = RenderQuality.full,
-    progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
-) -> None:
+def sim_record(**values: Any) -> None:
     """Record scripted-expert demonstrations (successful ones only) as a LeRobot v3.0 dataset.
 
     LIBERO scenes are sampled from each task's placement regions, never the benchmark's init states
     (which `eval` uses); meta/sim.json keeps every episode's initial simulator state."""
+    from gaze_train.errors import ConfigError
     from gaze_train.sim.record import record
 
-    cams = None
-    if cameras:
-        cams = dict(item.split("=", 1) for item in cameras.split(","))
+    s = settings_cli.build(SimRecordSettings, values)
+    settings_cli.check(s, ConfigError)
     summary = record(
-        task,
-        episodes,
-        out,
-        cams,
-        size,
-        seed,
-        max_steps,
-        control_freq=control_freq,
-        progress=progress,
-        workers=workers,
-        quality=render_quality,
+        s.task,
+        s.episodes,
+        s.out,
+        s.camera_map(),
+        s.size,
+        s.seed,
+        s.max_steps,
+        control_freq=s.control_freq,
+        progress=settings_cli.build(Progress, values).progress,
+        workers=s.workers,
+        quality=s.render_quality,
     )
     rate = summary.kept / summary.attempts
     typer.echo(
         f"kept {summary.kept} of {summary.attempts} attempts ({rate:.0%} expert success), "
         f"{summary.frames} frames: {summary.out}"
     )
+
+
+SIM_RECORD_SECTIONS = (SimRecordSettings, Progress)
+settings_cli.command(sim_record, *(settings_cli.options(kind) for kind in SIM_RECORD_SECTIONS))
 
 
 @sim.command("replay")

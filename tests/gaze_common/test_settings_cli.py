@@ -23,18 +23,27 @@ from gaze_train.config import FitConfig
 from gaze_train.errors import ConfigError
 from gaze_train.gaze_settings import GazeFields
 
-# command -> (its app and its path in it, its sections: (dataclass, the instance whose values are the
-# defaults, prefix), whether flags left out are None, the options it declares itself, not settings)
-COMMANDS: dict[str, tuple[Any, list[tuple[type[Any], Any, str]], bool, set[str]]] = {
-    "annotate": (prep_cli.app, [(k, None, "") for k in prep_cli.ANNOTATE_SECTIONS], False, set()),
-    "finetune-glc": (prep_cli.app, [(k, None, "") for k in prep_cli.FINETUNE_SECTIONS], False, set()),
+# command (its path in its app) -> (its app, its sections: (dataclass, the instance whose values are the
+# defaults, prefix, whether a flag left out is None: "not given", so a config file's value stands))
+Section = tuple[type[Any], Any, str, bool]
+
+
+def _plain(kinds: tuple[type[Any], ...]) -> list[Section]:
+    return [(kind, None, "", False) for kind in kinds]
+
+
+COMMANDS: dict[str, tuple[Any, list[Section]]] = {
+    "annotate": (prep_cli.app, _plain(prep_cli.ANNOTATE_SECTIONS)),
+    "finetune-glc": (prep_cli.app, _plain(prep_cli.FINETUNE_SECTIONS)),
     "fit": (
         train_cli.app,
-        list(train_cli.FIT_SECTIONS),
-        True,
-        {"dataset", "gaze", "config", "rename_map", "resume", "overwrite", "progress", "stop_after"},
+        _plain(train_cli.FIT_OWN) + [(kind, d, prefix, True) for kind, d, prefix in train_cli.FIT_SECTIONS],
     ),
-    "eval": (train_cli.app, [(k, None, "") for k in train_cli.EVAL_SECTIONS], False, set()),
+    "eval": (train_cli.app, _plain(train_cli.EVAL_SECTIONS)),
+    "sim record": (train_cli.app, _plain(train_cli.SIM_RECORD_SECTIONS)),
+    "overlap": (train_cli.app, _plain(train_cli.OVERLAP_SECTIONS)),
+    "report": (train_cli.app, _plain(train_cli.REPORT_SECTIONS)),
+    "export": (train_cli.app, _plain(train_cli.EXPORT_SECTIONS)),
 }
 
 
@@ -61,10 +70,10 @@ def _refused(allowed: Range) -> Any:
 
 @pytest.mark.parametrize("name", COMMANDS)
 def test_a_commands_options_are_its_settings_fields(name):
-    app, sections, given_only, own = COMMANDS[name]
+    app, sections = COMMANDS[name]
     params = _params(app, name)
     derived = set()
-    for kind, defaults, prefix in sections:
+    for kind, defaults, prefix, given_only in sections:
         for field, spec in flagged(kind):
             param = params[prefix + field.name]
             derived.add(param.name)
@@ -89,16 +98,16 @@ def test_a_commands_options_are_its_settings_fields(name):
                 assert param.type_descriptor.annotation is kind_hint, (
                     field.name
                 )  # its choices, listed by --help
-    # Nothing on the command line that is not a settings field, apart from what the command names.
-    assert set(params) - derived == own
+    # Nothing on the command line that is not a settings field.
+    assert set(params) == derived
 
 
 @pytest.mark.parametrize("name", COMMANDS)
 def test_each_range_is_refused_under_its_options_name(name):
-    app, sections, _, _ = COMMANDS[name]
+    app, sections = COMMANDS[name]
     params = _params(app, name)
     error = GazePrepError if app is prep_cli.app else ConfigError
-    for kind, _, prefix in sections:
+    for kind, _, prefix, _ in sections:
         for field, spec in flagged(kind):
             allowed = field.metadata.get(RANGE)
             if allowed is None:
@@ -111,11 +120,17 @@ def test_each_range_is_refused_under_its_options_name(name):
 
 
 def _instance(kind: type[Any]) -> Any:
-    required = {
-        f.name: Path("x")
-        for f in dataclasses.fields(kind)
-        if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
-    }
+    """`kind` with each required field given an accepted value (a number its range accepts, "x", a path)."""
+    hints = settings_cli._hints(kind)
+    required = {}
+    for f in dataclasses.fields(kind):
+        if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+            allowed = f.metadata.get(RANGE)
+            hint = hints[f.name]
+            if allowed is not None:
+                required[f.name] = int(allowed.low) + 1
+            else:
+                required[f.name] = "x" if hint is str else [Path("x")] if hint == list[Path] else Path("x")
     return kind(**required)
 
 
@@ -145,10 +160,13 @@ def test_the_gaze_knobs_follow_one_rule_in_both_doors():
     [
         (["eval", "--policy", "scripted", "--suite", "lift", "--workers", "0"], "--workers 0: must be"),
         (["eval", "--policy", "scripted", "--suite", "lift", "--seed", "-1"], "--seed -1: must be"),
+        (["overlap", "run", "--dataset", "d", "--gaze", "g", "--k", "0"], "--k 0: must be"),
+        (["sim", "record", "--task", "lift", "--episodes", "0", "--out", "o"], "--episodes 0: must be"),
     ],
 )
-def test_a_derived_commands_refusal_names_its_flag_before_anything_runs(args, message, tmp_path):
-    result = CliRunner().invoke(train_cli.app, [*args, "--output", str(tmp_path / "out")])
+def test_a_derived_commands_refusal_names_its_flag_before_anything_runs(args, message, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    result = CliRunner().invoke(train_cli.app, args)
     assert result.exit_code == 2, result.output  # friendly's exit status for a refused setting
     assert f"error: {message}" in result.output
-    assert not (tmp_path / "out").exists()
+    assert list(tmp_path.iterdir()) == []  # nothing written
