@@ -134,10 +134,11 @@ def test_a_refused_flag_leaves_no_run_behind(trained, tmp_path):
     line = one_line(train_cli(*args, "--grid", 0, expect=2))
     assert "--grid 0" in line and "--patch-grid 0" not in line
     assert not out.exists()  # a corrected rerun is not refused as "a run exists here"
-    k0 = train_cli(
-        "overlap", trained.run, "--dataset", trained.dataset, "--gaze", trained.sidecar, "--k", 0, expect=2
-    )
-    assert f"--k 0: must be in 1..{TINY_GRID**2}" in one_line(k0)
+    overlap = ["overlap", trained.run, "--dataset", trained.dataset, "--gaze", trained.sidecar, "--k"]
+    assert "--k 0: must be an integer >= 1" in one_line(train_cli(*overlap, 0, expect=2))
+    # the upper bound is the policy's tokens per camera, known once the run is read
+    too_many = one_line(train_cli(*overlap, TINY_GRID**2 + 1, expect=2))
+    assert f"--k {TINY_GRID**2 + 1}: must be in 1..{TINY_GRID**2}" in too_many
 
 
 # --- item 1: --overwrite replaces a run, nothing else ------------------------------------------------------
