@@ -277,6 +277,34 @@ def load_run_config(run: Path) -> FitConfig:
     return FitConfig.load(run / CONFIG)
 
 
+def check_trained_gaze(
+    run: Path, path: Path | None, identity: str | None, recorded_in: Path, what: str
+) -> None:
+    """The sidecar a run trained on (`path`) must still hold the gaze it trained on (`identity`, as
+    `recorded_in` holds it): a sidecar re-annotated or edited in place since is refused in one line naming
+    the run, the sidecar and what to do; `what` says what the command would get wrong. Nothing to check
+    for a run without a sidecar or an identity (from before identities were recorded), or when the
+    sidecar is gone (nothing here reads it then). Checksums are cached per process (size and mtime)."""
+    from gaze_common.errors import SidecarError
+    from gaze_common.sidecar import MANIFEST, GazeSidecar
+
+    if path is None or not identity or not (path / MANIFEST).is_file():
+        return
+    try:
+        found = GazeSidecar(path).identity()
+    except SidecarError as exc:  # edited against its own checksums, or damaged
+        found, why = "", str(exc).removeprefix(f"{path}: ")
+    if found == identity:
+        return
+    if found:
+        short = [i.removeprefix("sha256:")[:12] for i in (identity, found)]
+        why = f"gaze identity {short[0]} in {recorded_in}, the sidecar's {short[1]}: re-annotated or edited since"
+    raise RunError(
+        f"{run}: the sidecar it trained on, {path}, no longer holds that gaze ({why}); {what}: put back "
+        "the sidecar the run trained on (annotate new gaze under another --name), or train a new run on it"
+    )
+
+
 def run_config_of(path: Path) -> FitConfig | None:
     """The run config of a run directory or of a checkpoint inside one (None for a bare checkpoint)."""
     for candidate in (path, path.parent.parent):

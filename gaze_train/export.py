@@ -58,6 +58,9 @@ def export_base(checkpoint: Path, out: Path, overwrite: bool = False) -> Path:
         )
     out = Path(out)
     check_out(out, overwrite, src)
+    _check_gaze(
+        Path(checkpoint), config.get("gaze_sidecar"), config.get("gaze_identity"), src / "config.json"
+    )
     check_weights(src)
     with atomic_path(out) as tmp:
         tmp.mkdir(parents=True)
@@ -147,13 +150,17 @@ def check_weights(src: Path) -> None:
 
 def export_gaze_train_run(run: Path, out: Path, overwrite: bool = False) -> Path:
     """A gaze-train run of a lerobot backbone -> the lerobot policy with its processors (dataset stats)."""
-    from gaze_train.checkpoint import load_policy
+    from gaze_train.checkpoint import CONFIG, load_policy, run_config_of
 
     policy: Any = load_policy(run)  # a backbone wrapper: its `policy` and `processors` are lerobot's
     inner = getattr(policy, "policy", None)
     if inner is None or not hasattr(inner, "save_pretrained"):
         raise ConfigError(f"{run}: a lean-policy run; only lerobot backbones (--policy smolvla) export")
     check_out(out, overwrite, run)
+    cfg = run_config_of(run)
+    if cfg is not None:  # the run's directory: `run` or the run holding the checkpoint `run`
+        where = run if (run / CONFIG).is_file() else run.parent.parent
+        _check_gaze(where, cfg.gaze.sidecar_path, cfg.gaze_identity, where / CONFIG)
     # The processors the run trained with, stats from its buffers: SmolVLA's mean/std, and for Pi0 / Pi0.5
     # also the q01/q99 Pi0.5's quantile normaliser reads, with the run's PaliGemma tokenizer.
     pre, post = policy.processors()
@@ -169,6 +176,13 @@ def export_gaze_train_run(run: Path, out: Path, overwrite: bool = False) -> Path
                 stock_pipeline_file(f)
         shutil.rmtree(out, ignore_errors=True)  # a directory is replaced only once it is gone
     return out
+
+
+def _check_gaze(run: Path, sidecar: str | Path | None, identity: str | None, recorded_in: Path) -> None:
+    from gaze_train.checkpoint import check_trained_gaze
+
+    what = "its export would name the gaze there now as the gaze it trained on"
+    check_trained_gaze(run, Path(sidecar) if sidecar else None, identity, recorded_in, what)
 
 
 def _run_gaze_identity(run: Path) -> str | None:

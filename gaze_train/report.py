@@ -21,7 +21,7 @@ import numpy as np
 
 from gaze_common.io import read_jsonl, write_text_atomic
 from gaze_common.render import patches_to_frame
-from gaze_train.checkpoint import CONFIG, METRICS, load_run_config
+from gaze_train.checkpoint import CONFIG, METRICS, check_trained_gaze, load_run_config
 from gaze_train.config import FitConfig
 from gaze_train.errors import ConfigError, RunError
 from gaze_train.evaluation.markdown import markdown_table, split_note
@@ -160,6 +160,8 @@ def load_run(run: Path) -> ReportRun:
         cfg = load_run_config(run)
     except (ConfigError, UnicodeDecodeError, OSError) as exc:
         raise RunError(f"{run / CONFIG}: cannot read the run's config ({exc}); is the run complete?")
+    what = "the report would name the gaze there now as the run's"
+    check_trained_gaze(run, cfg.gaze.sidecar_path, cfg.gaze_identity, run / CONFIG, what)
     return ReportRun(
         name=run.name,
         config=cfg,

@@ -382,6 +382,7 @@ def _train(run: Run, resume: bool, overwrite: bool, progress: bool, stop_after: 
                     held_out_metrics(evaluated, val_set, cfg, accelerator.device, accelerator.autocast),
                 )
             if done % cfg.save_every == 0 or done == end:
+                check_gaze_unchanged(cfg, done, accelerator, run.dir)
                 accelerator.wait_for_everyone()
                 if accelerator.is_main_process:
                     training_state = {
@@ -404,6 +405,39 @@ def _train(run: Run, resume: bool, overwrite: bool, progress: bool, stop_after: 
         metrics_file.close()
     accelerator.end_training()
     return run.dir
+
+
+def check_gaze_unchanged(cfg: FitConfig, done: int, accelerator: Any, run: Path) -> None:
+    """Before a checkpoint is saved: the sidecar must still hold the gaze the run started on (one
+    re-annotated or edited while the run trained would have fed its rows to the steps since the last
+    checkpoint). Stops in one line, before anything of this checkpoint is written (on every process);
+    the last good checkpoint stays. Cheap while the files are unchanged (checksums cached on size and
+    mtime)."""
+    from gaze_common.errors import GazeVlaError
+
+    path = cfg.gaze.sidecar_path
+    if path is None or not cfg.gaze_identity:
+        return
+    try:
+        found = GazeSidecar(path).identity()
+    except GazeVlaError as exc:  # removed, half rewritten, or edited against its own checksums
+        found, why = "", str(exc).removeprefix(f"{path}: ")
+    bad = torch.tensor(float(found != cfg.gaze_identity), device=accelerator.device)
+    if accelerator.num_processes > 1:
+        bad = accelerator.reduce(bad, reduction="sum")
+    if bad.item() == 0:
+        return
+    if found == cfg.gaze_identity:
+        why = "another process found it changed"
+    elif found:
+        short = [i.removeprefix("sha256:")[:12] for i in (cfg.gaze_identity, found)]
+        why = f"gaze identity {short[0]} when the run started, {short[1]} now: re-annotated or edited"
+    last = last_checkpoint(run)
+    raise RunError(
+        f"step {done}: the sidecar {path} changed while the run trained ({why}); training stopped "
+        f"before saving step {done} (last good checkpoint: {last.name if last else 'none'}); put the "
+        "sidecar the run trained on back and continue with --resume, or train a new run on the new gaze"
+    )
 
 
 def check_finite(
