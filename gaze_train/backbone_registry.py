@@ -74,6 +74,19 @@ class BackboneEntry:
         return (self.plugin_fix_expert if expert else "") or self.plugin_fix
 
 
+def _pi(kind: Backbone, title: str) -> BackboneEntry:
+    """Pi0 and Pi0.5: the same adapter family, KL defaults and fixes, each under its own name."""
+    return BackboneEntry(
+        f"gaze_train.backbones.{kind}",
+        TOKEN_LAYOUTS[kind],
+        f"train_expert_only=false (lerobot's default for {title}; PEFT's default targets miss the VLM)",
+        fit_fix=FIT_FIX,
+        plugin=f"gaze_{kind}",
+        plugin_fix=_PI_PLUGIN_FIX.format(kind=kind),
+        plugin_fix_expert=_PI_PLUGIN_FIX_EXPERT,
+    )
+
+
 BACKBONES: dict[Backbone, BackboneEntry] = {
     Backbone.lean: BackboneEntry(
         "gaze_train.backbones.lean",
@@ -93,24 +106,8 @@ BACKBONES: dict[Backbone, BackboneEntry] = {
         # nothing), so S there comes from fixed projections; the layer below trains and is on the action path.
         gaze_layer=GazeLayer.penultimate,
     ),
-    Backbone.pi0: BackboneEntry(
-        "gaze_train.backbones.pi0",
-        TOKEN_LAYOUTS[Backbone.pi0],
-        "train_expert_only=false (lerobot's default for Pi0; PEFT's default targets miss the VLM)",
-        fit_fix=FIT_FIX,
-        plugin="gaze_pi0",
-        plugin_fix=_PI_PLUGIN_FIX.format(kind="pi0"),
-        plugin_fix_expert=_PI_PLUGIN_FIX_EXPERT,
-    ),
-    Backbone.pi05: BackboneEntry(
-        "gaze_train.backbones.pi05",
-        TOKEN_LAYOUTS[Backbone.pi05],
-        "train_expert_only=false (lerobot's default for Pi0.5; PEFT's default targets miss the VLM)",
-        fit_fix=FIT_FIX,
-        plugin="gaze_pi05",
-        plugin_fix=_PI_PLUGIN_FIX.format(kind="pi05"),
-        plugin_fix_expert=_PI_PLUGIN_FIX_EXPERT,
-    ),
+    Backbone.pi0: _pi(Backbone.pi0, "Pi0"),
+    Backbone.pi05: _pi(Backbone.pi05, "Pi0.5"),
 }
 assert set(BACKBONES) == set(Backbone), "every Backbone needs its BACKBONES entry"
 

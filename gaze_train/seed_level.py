@@ -29,6 +29,7 @@ Formulas and why: docs/design-notes.md ("Statistics: the training seed is the un
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -70,6 +71,18 @@ def _incomplete_beta(x: float, a: float, b: float) -> float:
     return math.exp(log_front) * value / a
 
 
+def _invert(cdf: Callable[[float], float], p: float, hi: float) -> float:
+    """The x >= 0 where an increasing `cdf` reaches p (p above cdf(0)): bisection, `hi` doubled until
+    it brackets."""
+    lo = 0.0
+    while cdf(hi) < p:
+        hi *= 2
+    for _ in range(200):
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if cdf(mid) < p else (lo, mid)
+    return (lo + hi) / 2
+
+
 def t_cdf(t: float, df: float) -> float:
     """P(T <= t) for Student's t with `df` degrees of freedom."""
     tail = 0.5 * _incomplete_beta(df / (df + t * t), df / 2, 0.5)
@@ -82,13 +95,7 @@ def t_quantile(p: float, df: float) -> float:
         raise ValueError(f"p must be in (0, 1), got {p}")
     if p < 0.5:
         return -t_quantile(1 - p, df)
-    lo, hi = 0.0, 1.0
-    while t_cdf(hi, df) < p:
-        hi *= 2
-    for _ in range(200):
-        mid = (lo + hi) / 2
-        lo, hi = (mid, hi) if t_cdf(mid, df) < p else (lo, mid)
-    return (lo + hi) / 2
+    return _invert(lambda x: t_cdf(x, df), p, 1.0)
 
 
 def chi2_cdf(x: float, df: float) -> float:
@@ -110,13 +117,7 @@ def chi2_quantile(p: float, df: float) -> float:
     """The p-quantile of chi-square (bisection on `chi2_cdf`; p in (0, 1))."""
     if not 0 < p < 1:
         raise ValueError(f"p must be in (0, 1), got {p}")
-    lo, hi = 0.0, max(1.0, 2.0 * df)
-    while chi2_cdf(hi, df) < p:
-        hi *= 2
-    for _ in range(200):
-        mid = (lo + hi) / 2
-        lo, hi = (mid, hi) if chi2_cdf(mid, df) < p else (lo, mid)
-    return (lo + hi) / 2
+    return _invert(lambda x: chi2_cdf(x, df), p, max(1.0, 2.0 * df))
 
 
 def sign_flip_p(d: list[float] | np.ndarray) -> tuple[float, bool]:
