@@ -58,21 +58,25 @@ def exclusive_dir(out: Path, busy: GazeVlaError) -> Iterator[None]:
 
 
 @contextlib.contextmanager
-def output_errors(out: Path, error: type[GazeVlaError] = GazeVlaError, again: str = AGAIN) -> Iterator[None]:
+def output_errors(
+    out: Path, error: type[GazeVlaError] = GazeVlaError, again: str = AGAIN, flag: str = "--output"
+) -> Iterator[None]:
     """OSErrors about the output (its path, or a full / read-only file system) -> one `error` line;
     any other OSError (reading an input, a bug) passes through unchanged. `again` says how to carry on
-    once the disk has room (annotate: the same command; fit: with --resume)."""
+    once the disk has room (annotate: the same command; fit: with --resume); `flag` is the command's
+    output option (render and view: --out)."""
     try:
         yield
     except OSError as exc:
         name = exc.filename
         inside = name is not None and Path(os.path.abspath(name)).is_relative_to(os.path.abspath(out))
         if inside or exc.errno in FULL_OR_READ_ONLY:
-            raise error(describe_os_error(out, exc, again)) from exc
+            raise error(describe_os_error(out, exc, again, flag)) from exc
         raise
 
 
-def describe_os_error(out: Path, exc: OSError, again: str = AGAIN) -> str:
+def describe_os_error(out: Path, exc: OSError, again: str = AGAIN, flag: str = "--output") -> str:
     where = exc.filename or out
     hint = HINTS.get(exc.errno or 0, "check the output directory").format(again=again)
+    hint = hint.replace("--output", flag)
     return f"{out}: cannot write {where} ({exc.strerror or exc}); {hint}"

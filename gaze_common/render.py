@@ -6,6 +6,8 @@ token geometry onto the frame (or the stored aggregated heatmap, when the sideca
 
 from __future__ import annotations
 
+import contextlib
+import errno
 from pathlib import Path
 
 import cv2
@@ -13,6 +15,7 @@ import numpy as np
 
 from gaze_common.errors import DatasetError
 from gaze_common.lerobot_io import LeRobotReader
+from gaze_common.output import output_errors
 from gaze_common.patches import Geometry, canvas_box
 from gaze_common.sidecar import GazeSidecar
 
@@ -88,21 +91,27 @@ def render_episode(
     grid = np.concatenate([np.pad(r, ((0, 0), (0, width - r.shape[1]), (0, 0))) for r in rows], axis=0)
     # The folder is made only now that every frame was drawn: a failed render leaves nothing behind.
     created = not out.exists()
-    out.mkdir(parents=True, exist_ok=True)
+    with output_errors(out, flag="--out"):  # read-only, full, a file in the way: one line
+        out.mkdir(parents=True, exist_ok=True)
     png = out / f"episode-{episode:06d}.png"
     written = [png]
     try:
-        cv2.imwrite(str(png), grid[..., ::-1])
+        with output_errors(out, flag="--out"):
+            if not cv2.imwrite(str(png), grid[..., ::-1]):  # cv2 says False instead of raising
+                with open(png, "wb"):  # the OSError that says why
+                    pass
+                raise OSError(errno.EIO, "cannot write the PNG", str(png))
         if mp4:
             for key, frames in videos.items():
                 path = out / f"episode-{episode:06d}-{key.replace('/', '_')}.mp4"
                 written.append(path)
                 write_mp4(path, frames, reader.fps)
     except BaseException:
-        for path in written:
-            path.unlink(missing_ok=True)
-        if created and not any(out.iterdir()):
-            out.rmdir()
+        with contextlib.suppress(OSError):  # where nothing could be written, nothing to remove
+            for path in written:
+                path.unlink(missing_ok=True)
+            if created and not any(out.iterdir()):
+                out.rmdir()
         raise
     return written
 

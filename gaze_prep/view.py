@@ -29,6 +29,7 @@ import cv2
 import numpy as np
 
 from gaze_common.lerobot_io import LeRobotReader
+from gaze_common.output import output_errors
 from gaze_common.render import patches_to_frame
 from gaze_common.sidecar import GazeSidecar
 from gaze_prep.errors import GazePrepError
@@ -119,11 +120,13 @@ def write_recording(
     chosen = parse_episodes(episodes, [ep.index for ep in reader.episodes])
     attention = run_attention(run, dataset, sidecar.path, chosen, k, device) if run is not None else None
     out = Path(out) if out is not None else sidecar.path / "view.rrd"
-    out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.tmp")
+    with output_errors(out.parent, flag="--out"):  # rerun's own error would be a RuntimeError traceback
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp.touch()
     rec = rr.RecordingStream("gaze-vla", recording_id=f"{reader.root.name}-{sidecar.path.name}")
-    rec.save(str(tmp))
     try:
+        rec.save(str(tmp))
         rec.send_blueprint(blueprint(rr, reader, sidecar, chosen, attention is not None))
         for index in chosen:
             log_episode(rr, rec, reader, sidecar, index, attention)
