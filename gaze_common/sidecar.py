@@ -279,7 +279,7 @@ class GazeSidecar:
 
     def locate(self, index: int) -> tuple[int, int]:
         """(episode_index, frame_index) of a global dataset index, from episodes.parquet."""
-        table = pq.read_table(self.path / EPISODES, columns=["episode_index", "from_index", "to_index"])
+        table = self.table(EPISODES, ["episode_index", "from_index", "to_index"])
         for ep, lo, hi in zip(*(table[c].to_pylist() for c in table.column_names), strict=True):
             if lo <= index < hi:
                 return int(ep), index - int(lo)
@@ -352,10 +352,20 @@ class GazeSidecar:
         return self.read("heatmaps", indices)
 
     def frames(self) -> pa.Table:
-        return pq.read_table(self.path / FRAMES)
+        return self.table(FRAMES)
 
     def episodes(self) -> pa.Table:
-        return pq.read_table(self.path / EPISODES)
+        return self.table(EPISODES)
+
+    def table(self, name: str, columns: list[str] | None = None) -> pa.Table:
+        """One of the sidecar's Parquet tables; a missing or damaged file is one SidecarError line."""
+        try:
+            return pq.read_table(self.path / name, columns=columns)
+        except (OSError, pa.ArrowException) as exc:
+            raise SidecarError(
+                f"{self.path / name}: cannot be read ({str(exc).splitlines()[0][:200]}); the sidecar is "
+                "damaged: re-run gaze-prep annotate --overwrite"
+            ) from exc
 
 
 # The arrays a trainer reads, whose checksums make a sidecar's identity (heatmaps are for figures only).

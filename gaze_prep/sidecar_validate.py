@@ -14,7 +14,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pyarrow.parquet as pq
 
 from gaze_common.errors import SidecarError
 from gaze_common.sidecar import (
@@ -76,7 +75,7 @@ def _validate_open(sidecar: GazeSidecar, fingerprint: dict[str, Any] | None) -> 
             f"{manifest['cameras'][cam]['key']} is not a distribution ({describe_row(row)}); "
             f"{bad_rows} such rows"
         )
-    frames = pq.read_table(sidecar.path / FRAMES, columns=["index", "episode_index", "frame_index"])
+    frames = sidecar.table(FRAMES, ["index", "episode_index", "frame_index"])
     if frames.num_rows != total or not np.array_equal(frames["index"].to_numpy(), np.arange(total)):
         problems.append(f"frames.parquet: index column is not 0..{total - 1} in order")
     episodes = sidecar.episodes()

@@ -1,5 +1,6 @@
 """`gaze-prep render` and `view` where their output cannot be written (a file where the folder should be,
-as a read-only sidecar or a full disk also fail): one line naming `--out`, no traceback, nothing left."""
+as a read-only sidecar or a full disk also fail): one line naming `--out`, no traceback, nothing left;
+and `validate` / `inspect` of a sidecar whose Parquet tables are damaged: one line, no traceback."""
 
 from __future__ import annotations
 
@@ -38,3 +39,13 @@ def test_view_where_it_cannot_write_is_one_line(sidecar, tmp_path):
     out = tmp_path / "v.rrd"
     cli("view", sidecar, "--episodes", 1, "--out", out)
     assert out.is_file() and not list(tmp_path.glob(".*.tmp"))
+
+
+@pytest.mark.parametrize("table", ["frames.parquet", "episodes.parquet"])
+def test_a_damaged_sidecar_table_is_one_line_in_validate_and_inspect(sidecar, tiny_dataset, table):
+    data = (sidecar / table).read_bytes()
+    (sidecar / table).write_bytes(data[:100])  # truncated: no Parquet footer
+    result = cli("validate", sidecar, "--dataset", tiny_dataset, expect=1)
+    assert f"invalid: {sidecar / table}: cannot be read" in result.output and "Traceback" not in result.output
+    line = _one_line(cli("inspect", sidecar, expect=None))
+    assert f"{sidecar / table}: cannot be read" in line and "annotate --overwrite" in line, line
