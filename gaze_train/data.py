@@ -122,6 +122,9 @@ def _own_features(features: dict[str, Any]) -> str:
 
 def read_dataset(root: str | Path, rename_map: dict[str, str] | None = None) -> DatasetInfo:
     reader = LeRobotReader.open(root)
+    # total_frames and fps against the data, and the data files read (their index columns): a damaged
+    # parquet is named by `check_episode` before a run writes anything, not blamed on its videos mid-run.
+    reader.check_data()
     meta = reader.meta
     keys = feature_keys(root, meta.features, rename_map or {})
     stats = {k: {s: np.asarray(v) for s, v in d.items()} for k, d in (meta.stats or {}).items()}
