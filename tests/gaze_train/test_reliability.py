@@ -8,7 +8,6 @@ tests that change a run work on a copy of it."""
 from __future__ import annotations
 
 import json
-import os
 import resource
 import shutil
 import signal
@@ -29,29 +28,12 @@ from gaze_train.evaluation.results import EpisodeResult, EvalResult
 from gaze_train.evaluation.settings import EvalSettings
 from gaze_train.report import write_report
 from gaze_train.resume import trim_metrics
-from tests.support.prep import annotate_fixations
-from tests.support.train import TINY_GRID, one_line, tiny_fit, train_cli
+from tests.support.train import TINY_GRID, TINY_RUN, FixationsRun, one_line, tiny_fit, train_cli
 
-TINY = {
-    "batch_size": 8,
-    "cache_frames": True,
-    "log_every": 1,
-    "eval_every": 2,
-    "save_every": 2,
-    "val_episodes": 1,
-    "warmup_steps": 1,
-    "policy": {"grid": TINY_GRID, "patch_px": 4, "dim": 32, "depth": 1, "heads": 2, "chunk": 4},
-}
+TINY = TINY_RUN | {"eval_every": 2}
 
 
-class Trained:
-    def __init__(self, root: Path):
-        self.root = root
-        self.dataset = root / "tiny"
-        self.sidecar = self.dataset / "gaze" / "fixations"
-        self.config = root / "tiny.json"
-        self.run = root / "run"
-
+class Trained(FixationsRun):
     def copy_run(self, dst: Path) -> Path:
         shutil.copytree(self.run, dst)
         return dst
@@ -59,19 +41,9 @@ class Trained:
 
 @pytest.fixture(scope="module")
 def trained(tiny_dataset_master, tmp_path_factory) -> Trained:
-    t = Trained(tmp_path_factory.mktemp("issue22"))
-    shutil.copytree(tiny_dataset_master, t.dataset)
-    annotate_fixations(t.dataset, t.root, "--patch-grid", str(TINY_GRID))
-    t.config.write_text(json.dumps(TINY))
-    here = os.getcwd()
-    os.chdir(t.root)  # relative paths, as a user types them
-    try:
-        train_cli(
-            "fit", "tiny", "--gaze", "tiny/gaze/fixations", "--config", "tiny.json", "--steps", 2,
-            "--output", "run", "--no-progress",
-        )  # fmt: skip
-    finally:
-        os.chdir(here)
+    t = Trained(tmp_path_factory.mktemp("issue22"), eval_every=2)
+    t.prepare(tiny_dataset_master)
+    t.fit(relative=True)  # relative paths, as a user types them
     return t
 
 

@@ -21,31 +21,11 @@ from safetensors.torch import save_file
 
 from gaze_common.sidecar import GazeSidecar
 from gaze_train.checkpoint import last_checkpoint, resolve_checkpoint, verify_checksum
-from tests.support.prep import annotate_fixations
 from tests.support.prep import cli as prep_cli
-from tests.support.train import TINY_GRID, one_line, train_cli
-
-TINY = {
-    "batch_size": 8,
-    "cache_frames": True,
-    "log_every": 1,
-    "eval_every": 1000,
-    "save_every": 2,
-    "val_episodes": 1,
-    "warmup_steps": 1,
-    "policy": {"grid": TINY_GRID, "patch_px": 4, "dim": 32, "depth": 1, "heads": 2, "chunk": 4},
-}
+from tests.support.train import TINY_GRID, FixationsRun, one_line, train_cli
 
 
-class Trained:
-    def __init__(self, root: Path):
-        self.root = root
-        self.dataset = root / "tiny"
-        self.sidecar = self.dataset / "gaze" / "fixations"
-        self.other = self.dataset / "gaze" / "center"  # other gaze on the same tokens
-        self.config = root / "tiny.json"
-        self.run = root / "run"
-
+class Trained(FixationsRun):
     def copies(self, dst: Path) -> tuple[Path, Path, Path]:
         """A copy of the dataset (with both sidecars) and of the run, the run pointing at the copy."""
         dataset = shutil.copytree(self.dataset, dst / "tiny")
@@ -59,14 +39,9 @@ class Trained:
 @pytest.fixture(scope="module")
 def trained(tiny_dataset_master, tmp_path_factory) -> Trained:
     t = Trained(tmp_path_factory.mktemp("trained-gaze"))
-    shutil.copytree(tiny_dataset_master, t.dataset)
-    annotate_fixations(t.dataset, t.root, "--patch-grid", str(TINY_GRID))
+    t.prepare(tiny_dataset_master)
     prep_cli("annotate", t.dataset, "--source", "center", "--patch-grid", TINY_GRID, "--no-progress")
-    t.config.write_text(json.dumps(TINY))
-    train_cli(
-        "fit", t.dataset, "--gaze", t.sidecar, "--config", t.config, "--steps", 2, "--output", t.run,
-        "--no-progress",
-    )  # fmt: skip
+    t.fit()
     return t
 
 
