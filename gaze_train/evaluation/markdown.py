@@ -56,8 +56,11 @@ def write_result(result: EvalResult, out: Path, name: str) -> tuple[Path, Path]:
 
 
 def split_note(columns: dict[str, EvalResult]) -> str:
-    """A line under a success table: whether evaluation scenes were disjoint from training scenes."""
-    lines = []
+    """A line under a success table: whether evaluation scenes were disjoint from training scenes. Runs
+    with the same finding share one line (a seed study has dozens of runs); a run that ran in training
+    scenes gets its own line, in bold."""
+    lines: list[str] = []
+    shared: dict[str, list[str]] = {}  # a finding -> the runs it holds for, in table order
     for name, r in columns.items():
         split = r.split
         if split is None:
@@ -68,9 +71,10 @@ def split_note(columns: dict[str, EvalResult]) -> str:
                 "scenes the policy was trained on (--allow-overlap); they do not measure generalisation.**"
             )
         elif split.checked:
-            lines.append(
-                f"{name}: no evaluation scene is a training scene ({split.dataset}/meta/{SIM_META})."
-            )
+            shared.setdefault(
+                f"no evaluation scene is a training scene ({split.dataset}/meta/{SIM_META}).", []
+            ).append(name)
         else:
-            lines.append(f"{name}: split not checked ({split.reason or 'unknown'}).")
+            shared.setdefault(f"split not checked ({split.reason or 'unknown'}).", []).append(name)
+    lines += [f"{', '.join(names)}: {finding}" for finding, names in shared.items()]
     return ("\n" + "\n\n".join(lines) + "\n") if lines else ""

@@ -212,3 +212,14 @@ def test_a_refused_pairing_leaves_no_output_and_a_link_is_not_a_second_run(tmp_p
     (tmp_path / "a-again").symlink_to(a)
     with pytest.raises(RunError, match="is given twice"):
         write_report([a, tmp_path / "a-again"], tmp_path / "out")
+
+
+def test_runs_with_the_same_split_finding_share_one_line(tmp_path):
+    runs = []
+    for name in ("a-s0", "b-s0", "a-s1"):
+        run = _run(tmp_path, name, "none", 0.0)
+        _result(run, "pick-red-standard", "pick:red", [("pick:red", 0, True, 9)], CHECKED)
+        runs.append(run)
+    text = write_report(runs, tmp_path / "out").read_text()
+    line = "a-s0, b-s0, a-s1: no evaluation scene is a training scene (/data/d/meta/sim.json)."
+    assert line in text and text.count("no evaluation scene is a training scene") == 1
