@@ -65,11 +65,14 @@ def parse_episodes(spec: str | None, available: list[int]) -> list[int]:
         except ValueError:
             raise DatasetError(f"--episodes {spec!r}: use indices and ranges like 0:10,15")
     missing = sorted(chosen - have)
-    if missing and not (":" in spec and all(m > max(available) for m in missing)):
+    found = sorted(chosen & have)
+    # A range may run past the last episode ("5:" , "0:100"), but it must select one: "99:100" of a
+    # 4-episode dataset is refused like "99" (collect served nothing, view wrote an empty recording).
+    if missing and (not found or not (":" in spec and all(m > max(available) for m in missing))):
         raise DatasetError(
             f"--episodes {spec!r}: episode(s) {missing[:5]} not in the dataset (episodes 0..{max(available)})"
         )
-    return sorted(chosen & have)
+    return found
 
 
 def plan(settings: AnnotateSettings) -> Job:

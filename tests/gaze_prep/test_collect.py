@@ -4,6 +4,8 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 import warnings
 from pathlib import Path
 
@@ -225,6 +227,27 @@ def test_image_cameras_and_unplayable_codecs_are_explained(reader, tmp_path):
     assert video_codec(video) == "mpeg4"
     with pytest.raises(DatasetError, match="mpeg4 video does not play in a browser"):
         build_plan(lingzu, "0", None, tmp_path, transcode=False)
+
+
+def test_episodes_the_dataset_lacks_are_refused_before_the_server_starts(tiny_dataset, tmp_path):
+    """`--episodes 99:100` of the four-episode dataset: refused in one line as view and annotate refuse
+    it (it started the server with nothing to show), nothing written; a range running past the last
+    episode still selects the ones there are."""
+    cmd = [sys.executable, "-m", "gaze_prep.cli", "collect", str(tiny_dataset), "--port", "0"]
+    try:
+        done = subprocess.run(
+            [*cmd, "--episodes", "99:100"], capture_output=True, text=True, timeout=60, cwd=tmp_path
+        )
+    except subprocess.TimeoutExpired:
+        pytest.fail("collect --episodes 99:100 served instead of refusing")
+    assert done.returncode == 2, done.stdout + done.stderr
+    assert (
+        done.stderr.strip()
+        == "error: --episodes '99:100': episode(s) [99] not in the dataset (episodes 0..3)"
+    )
+    assert not (tiny_dataset / "gaze").exists()
+    plan = build_plan(LeRobotReader.open(tiny_dataset), "2:100", [FRONT], tmp_path)
+    assert [item.episode for item in plan.items] == [2, 3]
 
 
 def test_transcoded_copy_keeps_every_frame_at_its_time(reader, tmp_path):
