@@ -61,8 +61,8 @@ comma         := ,
 # each task's placement regions; evaluation runs the benchmark's own init states (disjoint, checked).
 # Full size on a GPU machine: make libero LIBERO_K=50 LIBERO_N=50 LIBERO_SIZE=128 LIBERO_GRID=16 \
 #   LIBERO_CONFIG=configs/libero-gpu.json LIBERO_STEPS=30000 LIBERO_RENDER=full WORKERS=16
-# make libero-gpu is the same loop with the gpu profile's defaults below (sized for about 12 minutes on one
-# H100 with 16 CPU cores: estimated, not yet measured); any knob given on the command line still wins.
+# make libero-gpu is the same loop with the gpu profile's defaults below (about 12 minutes a training seed on
+# one H100 with 16 CPU cores, 6 seeds: estimated, not yet measured); any knob given on the command line wins.
 # The CPU default records with fast rendering (no multisampling or reflections): the scene's own rendering
 # costs ~0.6 s a step for two 64 px cameras on llvmpipe, fast ~0.23 s. The quality is kept in the dataset's
 # meta/sim.json and eval renders the benchmark's scenes the same way.
@@ -88,8 +88,11 @@ LIBERO_WORKERS ?= $(if $(gpu),16,$(WORKERS))
 LIBERO_TASKS  ?= libero_spatial
 LIBERO_FIT_ARGS  ?=
 # Training seeds: one keeps the arm names (baseline, gaze, uniform); several name the runs ARM-sSEED, all
-# evaluated on the same episodes, and the report pools each arm's seeds for the paired tables.
-LIBERO_SEEDS  ?= 0
+# evaluated on the same episodes, and the report compares the recipes seed by seed. The gpu profile trains
+# 6 (the fewest that let the sign-flip p reach 0.05), sized from make libero-pilot: with its seed SD of the
+# effect (tau 0 pp, 95 % upper bound 19 pp) and 100 episodes per run, 6 seeds detect a 10 pp difference at
+# 80 % power if tau is as estimated, 34 would at tau's upper bound (docs/results.md).
+LIBERO_SEEDS  ?= $(if $(gpu),0 1 2 3 4 5,0)
 LIBERO_DATA   ?= demo_data/$(subst :,-,$(subst $(comma),_,$(LIBERO_TASKS)))-k$(LIBERO_K)-$(LIBERO_SIZE)px$(if $(filter fast,$(LIBERO_RENDER)),-fast)
 LIBERO_GAZE   := $(LIBERO_DATA)/gaze/kinematic-$(LIBERO_GEOMETRY)-$(LIBERO_GRID)
 LIBERO_RUNS   ?= runs/libero$(if $(gpu),-gpu)$(if $(filter-out lean,$(POLICY)),-$(POLICY))
@@ -273,5 +276,5 @@ libero-pilot-runs: install $(LIBERO_DATA)
 	    --max-steps $(LIBERO_EVAL_STEPS) --workers $(LIBERO_WORKERS) --resume || exit 1; done; done
 	$(GT) report $(foreach s,$(PILOT_SEEDS),$(PILOT_RUNS)/baseline-s$(s) $(PILOT_RUNS)/gaze-s$(s)) --out $(PILOT_RUNS)/report
 
-libero-gpu:  ## make libero sized for one GPU and 16 CPU cores: 10 tasks x 20 demos at 128 px, 5000 steps per arm, 10 init states per task
+libero-gpu:  ## make libero sized for one GPU and 16 CPU cores: 10 tasks x 20 demos at 128 px, 5000 steps per arm, 6 training seeds, 10 init states per task
 	$(MAKE) --no-print-directory libero LIBERO_PROFILE=gpu

@@ -58,6 +58,8 @@ def test_the_gpu_profile_records_trains_and_evaluates_at_gpu_size(tmp_path):
     )
     evals = [line for line in dry.stdout.splitlines() if "--episodes-per-task" in line]
     assert evals and "--episodes-per-task 10" in evals[0]
+    # 6 training seeds (sized from make libero-pilot), every run on the same episodes
+    assert "for seed in 0 1 2 3 4 5; do s=-s$seed;" in dry.stdout
     assert (ROOT / "configs" / "libero-gpu.json").is_file()
 
 
@@ -94,6 +96,7 @@ def test_make_libero_gpu_runs_end_to_end_at_a_cpu_size(tmp_path):
     assert recorded.exit_code == 0, recorded.stdout + recorded.stderr
     small = [
         "LIBERO_TASKS=libero_spatial:1", "LIBERO_N=1", "LIBERO_GRID=8", "LIBERO_STEPS=2", "LIBERO_RENDER=fast",
+        "LIBERO_SEEDS=0",
         "LIBERO_WORKERS=1", "LIBERO_EVAL_STEPS=3", "LIBERO_FIT_ARGS=--workers 0 --batch-size 8",
         f"LIBERO_DATA={data}", f"LIBERO_RUNS={runs}",
     ]  # fmt: skip
