@@ -123,7 +123,8 @@ class PolicyConfig:
     dim: int = field(default=128, metadata=bounded(integer(1)))
     depth: int = field(default=4, metadata=bounded(integer(1)))
     heads: int = field(default=4, metadata=bounded(integer(1)))
-    mlp_ratio: float = field(default=4.0, metadata=bounded(Range(0, above=True)))
+    # At most 64: a wider hidden layer is no setting anyone means (1e300 is a size torch cannot allocate).
+    mlp_ratio: float = field(default=4.0, metadata=bounded(Range(0, above=True, high=64, up_to=True)))
     dropout: float = field(default=0.0, metadata=bounded(Range(0, high=1)))
     # Spatial attention S_i used by the action pathway and regularised toward gaze ("mean" is the paper's
     # all-layer variant).
@@ -283,11 +284,17 @@ class FitConfig:
             off="--no-foveate",
         ),
     )
-    # The radius of the sharp region, as a fraction of the image side.
-    foveate_sigma: float = field(default=0.25, metadata=bounded(Range(0, above=True)))
+    # The radius of the sharp region, as a fraction of the image side (at most 10: beyond 1 the whole
+    # frame is already sharp, and a huge one overflows the blur's mask).
+    foveate_sigma: float = field(default=0.25, metadata=bounded(Range(0, above=True, high=10, up_to=True)))
     steps: int = field(default=2000, metadata=flag("Total optimiser steps.", range=integer(1)))
     batch_size: int = field(default=32, metadata=flag("Batch size per process.", range=integer(1)))
-    lr: float = field(default=3e-4, metadata=flag("Peak AdamW learning rate.", range=Range(0, above=True)))
+    # At most 1: AdamW's steps are about lr in size, so a larger peak only diverges (and from about 1e37
+    # the optimiser's step no longer fits a float32 and torch raises in optimizer.step).
+    lr: float = field(
+        default=3e-4,
+        metadata=flag("Peak AdamW learning rate.", range=Range(0, above=True, high=1, up_to=True)),
+    )
     weight_decay: float = field(default=1e-4, metadata=bounded(Range(0)))
     # Linear LR warm-up, at most a tenth of schedule_steps (trainer.lr_factor).
     warmup_steps: int = field(default=100, metadata=bounded(integer(0)))

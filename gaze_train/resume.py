@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from gaze_common.io import read_jsonl, write_text_atomic
-from gaze_train.checkpoint import CONFIG, load_run_config
+from gaze_train.checkpoint import CONFIG, last_checkpoint, load_run_config
 from gaze_train.config import FitConfig, GazeSpec
 from gaze_train.errors import ConfigError, RunError
 
@@ -127,6 +127,13 @@ def resumed_config(saved: FitConfig, wanted: FitConfig, run_dir: Path) -> tuple[
         if key == "output" or before[key] == after.get(key):
             continue
         if key in FROZEN or key.startswith("policy."):
+            if last_checkpoint(run_dir) is None:  # killed (or stopped) before its first checkpoint
+                raise RunError(
+                    f"--resume: {key} is {_short(before[key])} in {run_dir / CONFIG} and "
+                    f"{_short(after.get(key))} asked, but {run_dir} has no checkpoint yet, so nothing "
+                    "fixes it: start the run again with --overwrite instead of --resume (--config "
+                    f"{run_dir / CONFIG} --gaze {saved.gaze} keep its other settings)"
+                )
             raise RunError(
                 f"--resume: {key} cannot change on resume ({_short(before[key])} in {run_dir / 'config.json'}, "
                 f"{_short(after.get(key))} asked); it is fixed by the checkpoint; start a new run in "

@@ -20,11 +20,13 @@ from typing import IO, TYPE_CHECKING, Any
 import numpy as np
 import torch
 
+from gaze_common.errors import GazeVlaError
 from gaze_common.sidecar import GazeSidecar
 from gaze_train.averaging import TRAINED_WEIGHTS, WeightAverage
 from gaze_train.backbone_registry import BACKBONES
 from gaze_train.backbones.loader import backbone_module
 from gaze_train.checkpoint import (
+    CHECKPOINTS,
     CONFIG,
     METRICS,
     check_output,
@@ -68,6 +70,7 @@ class Run:
     dir: Path
     info: DatasetInfo
     changes: list[str] = field(default_factory=list)  # resume: the settings the flags changed
+    created: bool = False  # this process wrote the new run's config.json (`write_run`)
 
 
 def settle_policy(cfg: FitConfig) -> None:
@@ -175,6 +178,7 @@ def write_run(run: Run, resume: bool, overwrite: bool) -> None:
     run.dir.mkdir(parents=True, exist_ok=True)
     if not resume:  # a resumed run rewrites config.json only once it has saved a checkpoint
         run.cfg.save(run.dir / CONFIG)
+        run.created = True
 
 
 def item_spec(cfg: FitConfig, episodes: list[int], gaze: GazeSpec | str | None = None) -> ItemSpec:
@@ -259,7 +263,27 @@ def fit(
     run = open_run(cfg, resume, overwrite)
     writes = int(os.environ.get("RANK", "0")) == 0  # accelerate's main process under torchrun
     with run_writer(run.dir, lock=writes):
-        return _train(run, resume, overwrite, progress, stop_after)
+        try:
+            return _train(run, resume, overwrite, progress, stop_after)
+        except GazeVlaError as exc:
+            forget_unsaved_run(run, exc)
+            raise
+
+
+def forget_unsaved_run(run: Run, exc: GazeVlaError) -> None:
+    """A new run stopped by a user error (a bad setting, a checkpoint --init-from cannot load, a
+    non-finite loss) before its first checkpoint: remove what it wrote (config.json, logs/,
+    metrics.jsonl), so that the corrected command is not refused as "a run exists here", and say so.
+    Kept: a resumed run, a run with a checkpoint, and one stopped by the file system (a full disk: its
+    line says to continue with --resume once there is room)."""
+    if not run.created or (run.dir / CHECKPOINTS).exists() or isinstance(exc.__cause__, OSError):
+        return
+    clear_run(run.dir)
+    said = str(exc).replace("then continue with --resume", "then run the same command again")
+    exc.args = (
+        f"{said}; the run had saved no checkpoint, so nothing of it was kept: the same command (with "
+        "what is to change) starts it again",
+    )
 
 
 def _train(run: Run, resume: bool, overwrite: bool, progress: bool, stop_after: int | None) -> Path:
@@ -346,7 +370,7 @@ def _train(run: Run, resume: bool, overwrite: bool, progress: bool, stop_after: 
                 raise RunError(str(exc).strip().splitlines()[-1].split("RunError: ", 1)[-1]) from None
             lam = cfg.lambda_at(step)
             losses = step_losses(policy, batch, cfg, lam, accelerator.autocast)
-            check_finite(losses, step, batch, accelerator, run.dir)
+            check_finite(losses, step, batch, accelerator, run.dir, Updates(step - start, lam, cfg))
             if step == start and lam > 0 and "kl" in losses and kl_fix is not None:
                 check_kl_reaches(losses["kl"], model.named_parameters(), kl_fix)
             optimizer.zero_grad(set_to_none=True)
@@ -413,8 +437,6 @@ def check_gaze_unchanged(cfg: FitConfig, done: int, accelerator: Any, run: Path)
     checkpoint). Stops in one line, before anything of this checkpoint is written (on every process);
     the last good checkpoint stays. Cheap while the files are unchanged (checksums cached on size and
     mtime)."""
-    from gaze_common.errors import GazeVlaError
-
     path = cfg.gaze.sidecar_path
     if path is None or not cfg.gaze_identity:
         return
@@ -433,15 +455,31 @@ def check_gaze_unchanged(cfg: FitConfig, done: int, accelerator: Any, run: Path)
         short = [i.removeprefix("sha256:")[:12] for i in (cfg.gaze_identity, found)]
         why = f"gaze identity {short[0]} when the run started, {short[1]} now: re-annotated or edited"
     last = last_checkpoint(run)
+    again = "continue with --resume" if last else "run again"
     raise RunError(
         f"step {done}: the sidecar {path} changed while the run trained ({why}); training stopped "
         f"before saving step {done} (last good checkpoint: {last.name if last else 'none'}); put the "
-        "sidecar the run trained on back and continue with --resume, or train a new run on the new gaze"
+        f"sidecar the run trained on back and {again}, or train a new run on the new gaze"
     )
 
 
+@dataclass(frozen=True)
+class Updates:
+    """What the step that `check_finite` checks came after: `done` updates of this process (each with a
+    finite loss) from the weights it started with, and the settings that scale the loss and the steps."""
+
+    done: int
+    lam: float
+    cfg: FitConfig
+
+
 def check_finite(
-    losses: dict[str, torch.Tensor], step: int, batch: dict[str, Any], accelerator: Any, run: Path
+    losses: dict[str, torch.Tensor],
+    step: int,
+    batch: dict[str, Any],
+    accelerator: Any,
+    run: Path,
+    updates: Updates,
 ) -> None:
     """Stop before the update when the loss is NaN or infinite (on any process): one NaN step turns
     every weight NaN, and a run that went on would save and report a broken policy."""
@@ -450,14 +488,46 @@ def check_finite(
         bad = accelerator.reduce(bad, reduction="sum")
     if bad.item() == 0:
         return
-    values = ", ".join(f"{k} {float(v.detach()):.4g}" for k, v in losses.items())
+    numbers = {k: float(v.detach()) for k, v in losses.items()}
+    values = ", ".join(f"{k} {v:.4g}" for k, v in numbers.items())
     frames = batch["index"].tolist() if isinstance(batch.get("index"), torch.Tensor) else []
     last = last_checkpoint(run)
     raise RunError(
         f"step {step + 1}: the loss is not finite ({values}) on a batch of frames "
         f"{frames[:4]}{'...' if len(frames) > 4 else ''}; training stopped before the update, nothing "
-        f"of this step was saved (last good checkpoint: {last.name if last else 'none'}); look for NaN "
-        "in the dataset's state/actions or the gaze (gaze-prep validate), or lower --lr"
+        f"of this step was saved (last good checkpoint: {last.name if last else 'none'}); "
+        f"{non_finite_cause(numbers, updates)}"
+    )
+
+
+def non_finite_cause(losses: dict[str, float], updates: Updates) -> str:
+    """What most plausibly made the loss (action_loss + lambda * kl, in float32) not finite, and what to
+    change: the KL term when the action loss is finite, else the data when no update came before, else
+    the updates (the learning rate, or a weight decay that flips the weights)."""
+    action, kl, lam, cfg = losses["action_loss"], losses.get("kl"), updates.lam, updates.cfg
+    if math.isfinite(action) and kl is not None:
+        if math.isfinite(kl):
+            return (
+                f"the KL term overflows: lambda * kl = {lam:g} * {kl:.4g} = {lam * kl:.4g} against "
+                f"action_loss {action:.4g} (float32 holds at most 3.4e38); lower --lambda"
+            )
+        return (
+            f"the KL is not finite while action_loss {action:.4g} is: look for NaN in the gaze "
+            "(gaze-prep validate), or the attention gives no weight to tokens the gaze falls on"
+        )
+    data = "look for NaN or infinite values in the dataset's state/actions on these frames"
+    if updates.done == 0:
+        return f"the action loss is not finite before any update from this run's weights: {data}"
+    decay = cfg.lr * cfg.weight_decay
+    if decay >= 1:
+        return (
+            f"after {updates.done} update(s) with a finite loss the weights diverged: lr * weight_decay "
+            f"= {cfg.lr:g} * {cfg.weight_decay:g} = {decay:.4g} >= 1 flips the weights' sign each step; "
+            f"lower weight_decay (config field), or {data}"
+        )
+    return (
+        f"after {updates.done} update(s) with a finite loss the weights diverged: lower --lr "
+        f"(now {cfg.lr:g}), or {data}"
     )
 
 

@@ -168,13 +168,13 @@ def _fit_refusal(tmp_path, file: dict, *flags) -> str:
 
 def test_a_config_file_value_stays_when_its_flag_is_not_given(tmp_path):
     # the flag's default (3e-4) would pass: the refusal shows the file's 0 was used
-    assert _fit_refusal(tmp_path, {"lr": 0}) == "error: --lr 0: must be a finite number > 0"
+    assert _fit_refusal(tmp_path, {"lr": 0}) == "error: --lr 0: must be a finite number > 0 and <= 1"
 
 
 def test_a_flag_given_overrides_the_config_file(tmp_path):
     # batch_size is checked before lr: the refusal moves on to lr once --batch-size replaces the file's 0
     line = _fit_refusal(tmp_path, {"batch_size": 0, "lr": 0}, "--batch-size", 4)
-    assert line == "error: --lr 0: must be a finite number > 0"
+    assert line == "error: --lr 0: must be a finite number > 0 and <= 1"
 
 
 def test_a_policy_flag_overrides_the_nested_policy_of_the_config_file(tmp_path):

@@ -617,7 +617,11 @@ def test_a_truncated_video_stops_fit_in_one_line_naming_the_episode_and_file(tra
         args = ["--config", config, "--steps", 8, "--output", out, "--no-progress", "--workers", workers]
         line = one_line(train_cli("fit", dataset, *args, expect=2))
         assert line.startswith("error: episode ") and str(video.relative_to(dataset)) in line, line
-        assert "then continue with --resume" in line
+        if (out / "checkpoints").exists():
+            assert "then continue with --resume" in line
+        else:  # stopped before its first checkpoint: nothing to resume, nothing left in the way
+            assert "then run the same command again" in line and "--resume" not in line
+            assert not out.exists()
 
 
 # --- item 10: an evaluation resumed with the run named another way is the same evaluation -------------------
