@@ -241,9 +241,8 @@ def test_episodes_the_dataset_lacks_are_refused_before_the_server_starts(tiny_da
     except subprocess.TimeoutExpired:
         pytest.fail("collect --episodes 99:100 served instead of refusing")
     assert done.returncode == 2, done.stdout + done.stderr
-    assert (
-        done.stderr.strip()
-        == "error: --episodes '99:100': episode(s) [99] not in the dataset (episodes 0..3)"
+    assert done.stderr.strip().splitlines()[-1] == (  # library warnings may come before it
+        "error: --episodes '99:100': episode(s) [99] not in the dataset (episodes 0..3)"
     )
     assert not (tiny_dataset / "gaze").exists()
     plan = build_plan(LeRobotReader.open(tiny_dataset), "2:100", [FRONT], tmp_path)

@@ -17,7 +17,7 @@ from gaze_common.errors import SidecarError, SidecarMismatchError
 from gaze_common.lerobot_io import LeRobotReader
 from gaze_common.sidecar import GazeSidecar
 from tests.support.datasets import TINY_CAMERAS, TINY_LENGTHS
-from tests.support.prep import annotate_fixations, edit_info
+from tests.support.prep import annotate_fixations, edit_info, redeclare_camera_size
 from tests.support.train import TINY_GRID, one_line, tiny_fit, train_cli
 
 CAMERAS = list(TINY_CAMERAS)
@@ -118,7 +118,7 @@ def test_a_camera_without_valid_gaze_in_the_frames_used_is_refused(tiny_dataset,
 def test_fit_refuses_with_the_contract(tiny_dataset, sidecar, tmp_path):
     other = tmp_path / "other"
     shutil.copytree(tiny_dataset, other, ignore=shutil.ignore_patterns("gaze"))
-    edit_info(other, fps=20)
+    redeclare_camera_size(other)
     with pytest.raises(SidecarMismatchError) as contract:
         fits(sidecar, other)
     args = ["fit", other, "--gaze", sidecar, "--grid", TINY_GRID, "--output", tmp_path / "r"]

@@ -21,7 +21,7 @@ from gaze_train.kl import gaze_kl, topk_overlap
 from gaze_train.model.policy import GazePolicy
 from gaze_train.overlap import measure_overlap, select_episodes
 from gaze_train.trainer import fit, item_spec
-from tests.support.prep import annotate_fixations, edit_info
+from tests.support.prep import annotate_fixations, redeclare_camera_size
 from tests.support.train import TINY_GRID, tiny_fit, tiny_policy
 
 
@@ -341,11 +341,11 @@ def test_mismatched_sidecar_is_refused(tiny_dataset, sidecar, tmp_path):
             tiny_fit(tiny_dataset, tmp_path / "r2", str(sidecar), policy={"geometry": "pad-center"}),
             progress=False,
         )
-    edit_info(tiny_dataset, fps=20)
+    redeclare_camera_size(tiny_dataset)
     result = train_cli(
         "fit", tiny_dataset, "--gaze", sidecar, "--grid", TINY_GRID, "--output", tmp_path / "r3", expect=2
     )
-    assert "does not match the dataset: fps differ" in result.stderr
+    assert "sidecar does not match the dataset: cameras or frame sizes differ" in result.stderr
     assert not (tmp_path / "r3").exists()
 
 

@@ -35,6 +35,18 @@ def edit_info(dataset: Path, **changes) -> None:
     path.write_text(json.dumps({**json.loads(path.read_text()), **changes}))
 
 
+def redeclare_camera_size(dataset: Path, camera: str = "observation.images.front") -> None:
+    """Make `dataset` another dataset to a sidecar's fingerprint while its data stay consistent: declare
+    the camera at twice its height in meta/info.json (`check_data` reads the index columns only, so it
+    still opens; an fps edit is now refused against the timestamps before any sidecar is read)."""
+    path = dataset / "meta" / "info.json"
+    info = json.loads(path.read_text())
+    feature = info["features"][camera]
+    axis = 1 if (feature.get("names") or [""])[0] == "channels" else 0
+    feature["shape"][axis] *= 2
+    path.write_text(json.dumps(info))
+
+
 def fixation_table(path: Path) -> Path:
     """One fixation per frame and camera on the tiny dataset's moving square."""
     rows = []
