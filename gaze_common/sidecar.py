@@ -310,8 +310,8 @@ class GazeSidecar:
         found = self.identity()
         if recorded and recorded != found:
             raise SidecarMismatchError(
-                f"{self.path}: not the gaze the run trained on (gaze identity {_short(recorded)} in "
-                f"{where}, this sidecar's {_short(found)}: re-annotated or edited since); use the sidecar "
+                f"{self.path}: not the gaze the run trained on (gaze identity {short_identity(recorded)} in "
+                f"{where}, this sidecar's {short_identity(found)}: re-annotated or edited since); use the sidecar "
                 "it trained on, or train a new run on this one"
             )
         return found
@@ -374,7 +374,8 @@ IDENTITY_ARRAYS = ("patches", "valid")
 _VERIFIED: dict[tuple[Any, ...], dict[str, str]] = {}
 
 
-def _short(identity: str) -> str:
+def short_identity(identity: str) -> str:
+    """A gaze identity as refusals print it: the first 12 hex digits."""
     return identity.removeprefix("sha256:")[:12]
 
 

@@ -286,7 +286,7 @@ def check_trained_gaze(
     for a run without a sidecar or an identity (from before identities were recorded), or when the
     sidecar is gone (nothing here reads it then). Checksums are cached per process (size and mtime)."""
     from gaze_common.errors import SidecarError
-    from gaze_common.sidecar import MANIFEST, GazeSidecar
+    from gaze_common.sidecar import MANIFEST, GazeSidecar, short_identity
 
     if path is None or not identity or not (path / MANIFEST).is_file():
         return
@@ -297,8 +297,8 @@ def check_trained_gaze(
     if found == identity:
         return
     if found:
-        short = [i.removeprefix("sha256:")[:12] for i in (identity, found)]
-        why = f"gaze identity {short[0]} in {recorded_in}, the sidecar's {short[1]}: re-annotated or edited since"
+        was, now = short_identity(identity), short_identity(found)
+        why = f"gaze identity {was} in {recorded_in}, the sidecar's {now}: re-annotated or edited since"
     raise RunError(
         f"{run}: the sidecar it trained on, {path}, no longer holds that gaze ({why}); {what}: put back "
         "the sidecar the run trained on (annotate new gaze under another --name), or train a new run on it"

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from gaze_common.errors import GazeVlaError
-from gaze_common.sidecar import GazeSidecar
+from gaze_common.sidecar import GazeSidecar, short_identity
 from gaze_train.averaging import TRAINED_WEIGHTS, WeightAverage
 from gaze_train.backbone_registry import BACKBONES
 from gaze_train.backbones.loader import backbone_module
@@ -452,8 +452,8 @@ def check_gaze_unchanged(cfg: FitConfig, done: int, accelerator: Any, run: Path)
     if found == cfg.gaze_identity:
         why = "another process found it changed"
     elif found:
-        short = [i.removeprefix("sha256:")[:12] for i in (cfg.gaze_identity, found)]
-        why = f"gaze identity {short[0]} when the run started, {short[1]} now: re-annotated or edited"
+        was, now = short_identity(cfg.gaze_identity), short_identity(found)
+        why = f"gaze identity {was} when the run started, {now} now: re-annotated or edited"
     last = last_checkpoint(run)
     again = "continue with --resume" if last else "run again"
     raise RunError(
