@@ -46,11 +46,14 @@ def trained(tiny_dataset_master, tmp_path_factory) -> Trained:
 
 
 def _reannotate(sidecar: Path, other: Path) -> None:
-    """`sidecar` now holds `other`'s gaze, replaced whole as annotate --overwrite replaces it."""
-    staged = sidecar.with_name(sidecar.name + ".new")
+    """`sidecar` now holds `other`'s gaze, replaced whole. Swapped by two renames, so a fit checking it
+    meanwhile almost surely sees the old or the new one (removing the old one in place left a window of
+    a half-deleted sidecar, whose refusal names the damage instead: a flaky CI run)."""
+    staged, old = sidecar.with_name(sidecar.name + ".new"), sidecar.with_name(sidecar.name + ".old")
     shutil.copytree(other, staged)
-    shutil.rmtree(sidecar)
+    sidecar.rename(old)
     staged.rename(sidecar)
+    shutil.rmtree(old)
 
 
 def test_report_refuses_a_run_whose_sidecar_was_reannotated_since(trained, tmp_path):
@@ -128,7 +131,9 @@ def test_fit_stops_when_its_sidecar_is_replaced_while_it_trains(trained, tmp_pat
     last_line = stderr.strip().splitlines()[-1]
     assert "Traceback" not in stderr and last_line.startswith("error: "), stderr
     assert f"the sidecar {sidecar} changed while the run trained" in last_line, last_line
-    assert "re-annotated or edited" in last_line and "training stopped before saving step" in last_line
+    # the check sees the new gaze, or (rarely, between the two renames) no sidecar: both are refused
+    assert "re-annotated or edited" in last_line or "not a gaze sidecar" in last_line, last_line
+    assert "training stopped before saving step" in last_line, last_line
     # the last good checkpoint stays, complete; nothing of a later one is left
     last = resolve_checkpoint(out)
     assert f"(last good checkpoint: {last.name})" in last_line, last_line
