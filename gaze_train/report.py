@@ -233,6 +233,22 @@ def compare(loaded: list[ReportRun], key: str) -> Comparisons:
     )
 
 
+def _datasets_note(loaded: list[ReportRun]) -> list[str]:
+    """A line under the Runs table when the runs trained on more than one dataset: their losses and
+    overlaps are then not comparable, and no table below pairs them (`compare` refuses that)."""
+    by_dataset: dict[str, list[str]] = {}
+    for r in loaded:
+        by_dataset.setdefault(r.config.dataset or "unknown", []).append(r.name)
+    if len(by_dataset) < 2:
+        return []
+    each = "; ".join(f"{', '.join(names)} on {dataset}" for dataset, names in by_dataset.items())
+    return [
+        "",
+        f"**These runs trained on {len(by_dataset)} datasets** ({each}): their losses and overlaps are not "
+        "comparable across datasets.",
+    ]
+
+
 def write_report(runs: list[Path], out: Path) -> Path:
     """report.md and its figures in `out`. Every run is read and every comparison checked first, so a
     refusal leaves nothing behind."""
@@ -292,6 +308,7 @@ def write_report(runs: list[Path], out: Path) -> Path:
             if train and val
             else f"| {r.name} | {_variant(r.config)} | - | - | - | {ov_text} |"
         )
+    lines += _datasets_note(loaded)
     lines += [
         "",
         "![learning curves](curves.png)",

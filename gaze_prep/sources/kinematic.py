@@ -49,6 +49,31 @@ def column(table: pa.Table, key: str, width: int | None = None) -> np.ndarray:
     return values
 
 
+def check_feature(features: dict[str, dict], option: str, key: str, width: int | None = None) -> None:
+    """`-o option=key` against the dataset's features (meta/info.json), before any episode is read: the
+    feature exists, and a slice (`observation.state[0:3]`) lies inside it and has `width` values."""
+    name, _, index = key.partition("[")
+    if name not in features:
+        numeric = [k for k, f in features.items() if f.get("dtype") in ("float32", "float64")]
+        raise SourceConfigError(
+            f"-o {option}={key}: the dataset has no feature {name!r} (numeric features: "
+            f"{', '.join(numeric) or 'none'}); pass -o {option}=FEATURE, a slice like FEATURE[0:3] allowed"
+        )
+    size = int(np.prod(features[name].get("shape") or [1]))
+    lo, hi = 0, size
+    if index:
+        start, colon, stop = index.rstrip("]").partition(":")
+        try:
+            lo = int(start)
+            hi = int(stop) if colon else lo + 1
+        except ValueError:
+            raise SourceConfigError(f"-o {option}={key}: a slice is FEATURE[i] or FEATURE[i:j] (integers)")
+        if not 0 <= lo < hi <= size:
+            raise SourceConfigError(f"-o {option}={key}: {name!r} has {size} values per frame")
+    if width is not None and hi - lo != width:
+        raise SourceConfigError(f"-o {option}={key}: {hi - lo} values per frame, expected {width}")
+
+
 def gripper_events(gripper: np.ndarray) -> np.ndarray:
     """Frames where the gripper changes state (closes or opens), from a signal thresholded at the
     midpoint of its range in the episode. Empty when it never changes."""
@@ -131,7 +156,17 @@ class KinematicSource(GazeSource):
     def input_digests(self) -> dict[str, str]:
         return {"calibration": sha256_file(Path(self.config.calibration))} if self.config.calibration else {}
 
+    def _feature_options(self) -> list[tuple[str, str, int | None]]:
+        """(option, feature key, values per frame) of each feature this source reads."""
+        cfg = self.config
+        return [("eef", cfg.eef, 3), ("gripper", cfg.gripper, None)] + (
+            [("objects", cfg.objects, None)] if cfg.objects else []
+        )
+
     def prepare(self, reader: LeRobotReader, cameras: list[str]) -> None:
+        if reader.meta is not None:  # the planning process: checked once, before the job starts
+            for option, key, width in self._feature_options():
+                check_feature(reader.meta.features, option, key, width)
         self.static: dict[str, dict] = {}
         path = (
             Path(self.config.calibration)
@@ -176,12 +211,9 @@ class KinematicSource(GazeSource):
 
     def predict(self, ctx: EpisodeContext, camera: CameraInfo) -> CameraGaze:
         table, cfg = ctx.table, self.config
-        for key in (cfg.eef, cfg.gripper, *([cfg.objects] if cfg.objects else [])):
-            if key not in table.column_names:
-                raise EpisodeError(
-                    ctx.episode.index,
-                    f"no feature {key!r} for kinematic gaze (set it with -o eef=... / -o gripper=...)",
-                )
+        for option, key, _ in self._feature_options():  # an episode whose data file lacks a column
+            if key.partition("[")[0] not in table.column_names:
+                raise EpisodeError(ctx.episode.index, f"no column {key!r} for kinematic gaze (-o {option})")
         eef = column(table, cfg.eef, 3)
         gripper = column(table, cfg.gripper)[:, 0]
         objects = column(table, cfg.objects) if cfg.objects else None

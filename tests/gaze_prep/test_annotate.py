@@ -229,6 +229,23 @@ def test_killed_job_resumes_to_identical_arrays(lingzu, tmp_path):
 
 
 def test_a_job_that_finished_nothing_leaves_no_trace(lingzu):
-    line = one_line_error(cli("annotate", lingzu, "--source", "kinematic", expect=2))
-    assert "episode 0: no feature 'observation.eef_pos'" in line and "nothing was kept" in line
+    # the features exist (slices of the state), but lingzu has no camera calibration: every episode fails
+    slices = ["-o", "eef=state[0:3]", "-o", "gripper=state[6]"]
+    line = one_line_error(cli("annotate", lingzu, "--source", "kinematic", *slices, expect=2))
+    assert "episode 0: camera 'image' has no calibration" in line and "nothing was kept" in line, line
     assert not (lingzu / "gaze" / "kinematic").exists()
+
+
+def test_a_feature_option_naming_no_feature_is_refused_before_the_job(lingzu):
+    cases = {
+        ("-o", "objects=state_objects"): "-o objects=state_objects: the dataset has no feature 'state_objects' "
+        "(numeric features: actions, state, timestamp)",
+        ("-o", "eef=state[0:4]"): "-o eef=state[0:4]: 4 values per frame, expected 3",
+        ("-o", "gripper=state[40]"): "-o gripper=state[40]: 'state' has 34 values per frame",
+        ("-o", "gripper=state[a]"): "a slice is FEATURE[i] or FEATURE[i:j]",
+    }
+    for option, expected in cases.items():
+        args = ["-o", "eef=state[0:3]", "-o", "gripper=state[6]", *option]
+        line = one_line_error(cli("annotate", lingzu, "--source", "kinematic", *args, expect=2))
+        assert expected in line, line
+    assert not (lingzu / "gaze").exists()

@@ -9,6 +9,7 @@ import pytest
 
 from gaze_common.errors import EpisodeError
 from gaze_common.lerobot_io import LeRobotReader
+from gaze_prep.errors import SourceConfigError
 from gaze_prep.sidecar_validate import validate
 from gaze_prep.sources import build_source
 from gaze_prep.sources.base import EpisodeContext
@@ -163,6 +164,9 @@ def test_missing_calibration_is_named(pick_place, tmp_path):
     with pytest.raises(EpisodeError, match="no calibration in meta/cameras.json.*calibration.md"):
         source.predict(EpisodeContext(reader, reader.episode(0)), reader.camera(FRONT))
     source = build_source("kinematic", {"eef": "observation.hand"})
-    source.prepare(reader, [FRONT])
-    with pytest.raises(EpisodeError, match="no feature 'observation.hand'"):
-        source.predict(EpisodeContext(reader, reader.episode(0)), reader.camera(FRONT))
+    with pytest.raises(SourceConfigError, match="-o eef=observation.hand: the dataset has no feature"):
+        source.prepare(reader, [FRONT])  # the planning process: before the job
+    worker = LeRobotReader.from_dict(reader.to_dict())  # a worker's reader has no lerobot metadata
+    source.prepare(worker, [FRONT])
+    with pytest.raises(EpisodeError, match=r"no column 'observation.hand' for kinematic gaze \(-o eef\)"):
+        source.predict(EpisodeContext(worker, worker.episode(0)), worker.camera(FRONT))

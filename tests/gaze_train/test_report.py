@@ -223,3 +223,14 @@ def test_runs_with_the_same_split_finding_share_one_line(tmp_path):
     text = write_report(runs, tmp_path / "out").read_text()
     line = "a-s0, b-s0, a-s1: no evaluation scene is a training scene (/data/d/meta/sim.json)."
     assert line in text and text.count("no evaluation scene is a training scene") == 1
+
+
+def test_runs_trained_on_different_datasets_are_said_to_be(tmp_path):
+    """Runs with no common evaluation are not paired, but the Runs table still sets them side by side:
+    a line under it names each dataset and its runs (one dataset: no line)."""
+    runs = [_run(tmp_path, name, "none", 0.0) for name in ("a", "b", "c")]
+    config = json.loads((runs[2] / "config.json").read_text()) | {"dataset": "/data/other"}
+    (runs[2] / "config.json").write_text(json.dumps(config))
+    text = write_report(runs, tmp_path / "out").read_text()
+    assert "**These runs trained on 2 datasets** (a, b on /data/d; c on /data/other)" in text, text
+    assert "trained on 2 datasets" not in write_report(runs[:2], tmp_path / "same").read_text()
