@@ -237,15 +237,15 @@ def test_a_job_that_finished_nothing_leaves_no_trace(lingzu):
 
 
 def test_a_feature_option_naming_no_feature_is_refused_before_the_job(lingzu):
-    cases = {
-        ("-o", "objects=state_objects"): "-o objects=state_objects: the dataset has no feature 'state_objects' "
-        "(numeric features: actions, state, timestamp)",
-        ("-o", "eef=state[0:4]"): "-o eef=state[0:4]: 4 values per frame, expected 3",
-        ("-o", "gripper=state[40]"): "-o gripper=state[40]: 'state' has 34 values per frame",
-        ("-o", "gripper=state[a]"): "a slice is FEATURE[i] or FEATURE[i:j]",
-    }
-    for option, expected in cases.items():
-        args = ["-o", "eef=state[0:3]", "-o", "gripper=state[6]", *option]
+    cases = [
+        ("objects=state_objects", "-o objects=state_objects: the dataset has no feature 'state_objects' "),
+        ("objects=state_objects", "(numeric features: actions, state, timestamp)"),
+        ("eef=state[0:4]", "-o eef=state[0:4]: 4 values per frame, expected 3"),
+        ("gripper=state[40]", "-o gripper=state[40]: 'state' has 34 values per frame"),
+        ("gripper=state[a]", "a slice is FEATURE[i] or FEATURE[i:j]"),
+    ]
+    for option, expected in cases:
+        args = ["-o", "eef=state[0:3]", "-o", "gripper=state[6]", "-o", option]
         line = one_line_error(cli("annotate", lingzu, "--source", "kinematic", *args, expect=2))
         assert expected in line, line
     assert not (lingzu / "gaze").exists()
