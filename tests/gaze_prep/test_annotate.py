@@ -238,8 +238,7 @@ def test_a_job_that_finished_nothing_leaves_no_trace(lingzu):
 
 def test_a_feature_option_naming_no_feature_is_refused_before_the_job(lingzu):
     cases = [
-        ("objects=state_objects", "-o objects=state_objects: the dataset has no feature 'state_objects' "),
-        ("objects=state_objects", "(numeric features: actions, state, timestamp)"),
+        ("objects=o", "-o objects=o: the dataset has no feature 'o' (numeric features: actions, state, t"),
         ("eef=state[0:4]", "-o eef=state[0:4]: 4 values per frame, expected 3"),
         ("gripper=state[40]", "-o gripper=state[40]: 'state' has 34 values per frame"),
         ("gripper=state[a]", "a slice is FEATURE[i] or FEATURE[i:j]"),
