@@ -229,6 +229,13 @@ class GazeSidecar:
             self.check_dataset(dataset.fingerprint())
         except SidecarMismatchError as exc:
             raise SidecarMismatchError(f"{exc} (the dataset: {root})") from None
+        absent = [c for c in cameras if c not in {cam.key for cam in dataset.cameras}]
+        if absent:  # no annotation can add them: the policy came from another dataset, or renamed keys
+            raise SidecarMismatchError(
+                f"{root}: the policy reads camera(s) {', '.join(absent)}, which this dataset does not have "
+                f"(it has {', '.join(cam.key for cam in dataset.cameras)}); use the dataset the policy "
+                "was trained on, or map the camera names (a rename map)"
+            )
         missing = [c for c in cameras if c not in self.cameras]
         if missing:
             raise SidecarMismatchError(

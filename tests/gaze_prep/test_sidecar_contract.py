@@ -71,12 +71,25 @@ def test_another_dataset_is_refused_naming_the_sidecar_and_the_dataset(tiny_data
     assert str(sidecar) in str(refused.value) and str(other) in str(refused.value)
 
 
-def test_a_camera_without_gaze_is_refused_with_the_annotate_command(tiny_dataset, sidecar):
-    with pytest.raises(
-        SidecarMismatchError, match="no gaze for camera.s. observation.images.side"
-    ) as refused:
+def test_a_camera_without_gaze_is_refused_with_the_annotate_command(tiny_dataset, tmp_path):
+    one_camera = tiny_dataset / "gaze" / "one-camera"
+    annotate_fixations(
+        tiny_dataset, tmp_path, "--patch-grid", TINY_GRID, "--cameras", CAMERAS[0], "--output", one_camera
+    )
+    with pytest.raises(SidecarMismatchError, match=f"no gaze for camera.s. {CAMERAS[1]}") as refused:
+        fits(one_camera, tiny_dataset)
+    assert f"gaze-prep annotate {tiny_dataset} --cameras {','.join(CAMERAS)} --overwrite" in str(
+        refused.value
+    )
+
+
+def test_a_camera_the_dataset_lacks_is_refused_without_annotate_advice(tiny_dataset, sidecar):
+    """A policy from another dataset: annotating cannot add a camera, so the line does not suggest it."""
+    with pytest.raises(SidecarMismatchError) as refused:
         fits(sidecar, tiny_dataset, cameras=[CAMERAS[0], "observation.images.side"])
-    assert f"gaze-prep annotate {tiny_dataset} --cameras" in str(refused.value)
+    line = str(refused.value)
+    assert f"{tiny_dataset}: the policy reads camera(s) observation.images.side, which this dataset" in line
+    assert f"(it has {', '.join(CAMERAS)})" in line and "annotate" not in line, line
 
 
 def test_another_grid_is_refused_with_the_annotate_command_that_fits(tiny_dataset, sidecar):
