@@ -216,7 +216,8 @@ class GazeSidecar:
         trainer (`gaze-train fit`, `gaze-train overlap`, the lerobot plugin) before it reads a row.
 
         Refuses, naming the sidecar and the dataset: a sidecar of another dataset (its fingerprint:
-        frames, episode ranges, cameras...), no gaze for one of the policy's `cameras` (dataset keys),
+        frames, episode ranges, cameras...), a policy camera the dataset lacks (a run of another
+        dataset: no annotation can add it), no gaze for one of the policy's `cameras` (dataset keys),
         patches on another token grid or geometry than the policy's `grid` x `grid` `geometry` (with
         the `gaze-prep annotate` command that makes the right ones; `instead`, when given, is the
         trainer's own alternative, e.g. "or train with --grid 8"; `policy`, the backbone's name, lets it
@@ -233,8 +234,8 @@ class GazeSidecar:
         if absent:  # no annotation can add them: the policy came from another dataset, or renamed keys
             raise SidecarMismatchError(
                 f"{root}: the policy reads camera(s) {', '.join(absent)}, which this dataset does not have "
-                f"(it has {', '.join(cam.key for cam in dataset.cameras)}); use the dataset the policy "
-                "was trained on, or map the camera names (a rename map)"
+                f"(it has {', '.join(cam.key for cam in dataset.cameras)}); give the dataset the policy was "
+                "trained on, or train with this dataset's cameras"
             )
         missing = [c for c in cameras if c not in self.cameras]
         if missing:

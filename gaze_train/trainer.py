@@ -444,6 +444,8 @@ def check_gaze_unchanged(cfg: FitConfig, done: int, accelerator: Any, run: Path)
         found = GazeSidecar(path).identity()
     except GazeVlaError as exc:  # removed, half rewritten, or edited against its own checksums
         found, why = "", str(exc).removeprefix(f"{path}: ")
+    except OSError as exc:  # a file gone between listing and reading it (the sidecar being replaced)
+        found, why = "", f"{type(exc).__name__}: {exc}"
     bad = torch.tensor(float(found != cfg.gaze_identity), device=accelerator.device)
     if accelerator.num_processes > 1:
         bad = accelerator.reduce(bad, reduction="sum")

@@ -34,44 +34,87 @@ from gaze_prep.sources.base import (
 )
 
 
-def column(table: pa.Table, key: str, width: int | None = None) -> np.ndarray:
-    """A feature as `[n, width]` float64. `key` may slice a vector feature: `observation.state[0:3]`,
-    `observation.state[6]` (public LIBERO datasets keep eef pose and gripper inside the state)."""
-    name, _, index = key.partition("[")
-    if name not in table.column_names:
-        raise SourceConfigError(f"no feature {name!r} in the data")
-    values = feature_rows(table, name)
-    if index:
-        lo, _, hi = index.rstrip("]").partition(":")
-        values = values[:, int(lo) : int(hi)] if hi else values[:, int(lo) : int(lo) + 1]
+@dataclass(frozen=True)
+class FeatureKey:
+    """`-o eef=KEY` and its kin: a feature, or a slice of a vector feature (`observation.state[0:3]`,
+    `observation.state[6]`, `observation.state[7:]`; public LIBERO datasets keep eef pose and gripper
+    inside the state). Indices count from 0; `stop` None is the feature's end."""
+
+    name: str
+    start: int = 0
+    stop: int | None = None
+
+    @classmethod
+    def parse(cls, key: str, where: str) -> FeatureKey:
+        """`where` names the key's origin in messages (`-o eef=...`, `meta/cameras.json ...`)."""
+        name, bracket, index = key.partition("[")
+        if not bracket:
+            return cls(name)
+        start, colon, stop = index.removesuffix("]").partition(":")
+        try:
+            lo = int(start) if start or not colon else 0
+            hi = (int(stop) if stop else None) if colon else lo + 1
+        except ValueError:
+            raise SourceConfigError(f"{where}: a slice is FEATURE[i], FEATURE[i:j] or FEATURE[i:] (integers)")
+        if not key.endswith("]") or lo < 0 or (hi is not None and hi <= lo):
+            raise SourceConfigError(
+                f"{where}: a slice is FEATURE[i], FEATURE[i:j] or FEATURE[i:] with 0 <= i < j"
+            )
+        return cls(name, lo, hi)
+
+    def width(self, size: int) -> int:
+        """How many values per frame the key selects from a feature of `size` values."""
+        return min(size if self.stop is None else self.stop, size) - self.start
+
+
+def column(table: pa.Table, key: str, width: int | None = None, where: str = "") -> np.ndarray:
+    """The feature `key` names (`FeatureKey`), as `[n, width]` float64; `where` names the key's origin
+    in messages (default: the key)."""
+    where = where or repr(key)
+    feature = FeatureKey.parse(key, where)
+    if feature.name not in table.column_names:
+        raise SourceConfigError(f"{where}: no column {feature.name!r} in the data")
+    values = feature_rows(table, feature.name)[:, feature.start : feature.stop]
     if width is not None and values.shape[1] != width:
-        raise SourceConfigError(f"feature {key!r} has {values.shape[1]} values per frame, expected {width}")
+        raise SourceConfigError(f"{where}: {values.shape[1]} value(s) per frame, expected {width}")
     return values
 
 
-def check_feature(features: dict[str, dict], option: str, key: str, width: int | None = None) -> None:
-    """`-o option=key` against the dataset's features (meta/info.json), before any episode is read: the
-    feature exists, and a slice (`observation.state[0:3]`) lies inside it and has `width` values."""
-    name, _, index = key.partition("[")
-    if name not in features:
-        numeric = [k for k, f in features.items() if f.get("dtype") in ("float32", "float64")]
+_NOT_NUMERIC = ("video", "image", "string")
+_BOOKKEEPING = ("timestamp", "frame_index", "episode_index", "index", "task_index")  # every dataset's
+
+
+def check_feature(
+    features: dict[str, dict], option: str, key: str, width: int | None = None, multiple: int = 1
+) -> None:
+    """`-o option=key` against the features meta/info.json declares, before any episode is read: a
+    numeric feature, a slice inside it, `width` values per frame (or a multiple of `multiple`)."""
+    where = f"-o {option}={key}"
+    feature = FeatureKey.parse(key, where)
+    spec = features.get(feature.name)
+    if spec is None or spec.get("dtype") in _NOT_NUMERIC:
+        numeric = [
+            k for k, f in features.items() if f.get("dtype") not in _NOT_NUMERIC and k not in _BOOKKEEPING
+        ]
+        what = "no feature" if spec is None else f"a {spec.get('dtype')} feature,"
         raise SourceConfigError(
-            f"-o {option}={key}: the dataset has no feature {name!r} (numeric features: "
+            f"{where}: meta/info.json declares {what} {feature.name!r} (numeric features: "
             f"{', '.join(numeric) or 'none'}); pass -o {option}=FEATURE, a slice like FEATURE[0:3] allowed"
         )
-    size = int(np.prod(features[name].get("shape") or [1]))
-    lo, hi = 0, size
-    if index:
-        start, colon, stop = index.rstrip("]").partition(":")
-        try:
-            lo = int(start)
-            hi = int(stop) if colon else lo + 1
-        except ValueError:
-            raise SourceConfigError(f"-o {option}={key}: a slice is FEATURE[i] or FEATURE[i:j] (integers)")
-        if not 0 <= lo < hi <= size:
-            raise SourceConfigError(f"-o {option}={key}: {name!r} has {size} values per frame")
-    if width is not None and hi - lo != width:
-        raise SourceConfigError(f"-o {option}={key}: {hi - lo} values per frame, expected {width}")
+    if not spec.get("shape"):
+        return  # no declared size to check against: the data decides, per episode
+    size = int(np.prod(spec["shape"]))
+    n = feature.width(size)
+    if feature.start >= size or (feature.stop or 0) > size:
+        raise SourceConfigError(
+            f"{where}: {feature.name!r} has {size} values per frame (indices 0 to {size - 1})"
+        )
+    if (width is not None and n != width) or n % multiple:
+        expected = f"{width}" if width is not None else f"a multiple of {multiple}"
+        raise SourceConfigError(
+            f"{where}: {n} value(s) per frame, expected {expected}; pass a slice that has them, "
+            f"e.g. -o {option}={feature.name}[0:{width or multiple}]"
+        )
 
 
 def gripper_events(gripper: np.ndarray) -> np.ndarray:
@@ -166,7 +209,7 @@ class KinematicSource(GazeSource):
     def prepare(self, reader: LeRobotReader, cameras: list[str]) -> None:
         if reader.meta is not None:  # the planning process: checked once, before the job starts
             for option, key, width in self._feature_options():
-                check_feature(reader.meta.features, option, key, width)
+                check_feature(reader.meta.features, option, key, width, 3 if option == "objects" else 1)
         self.static: dict[str, dict] = {}
         path = (
             Path(self.config.calibration)
@@ -193,7 +236,8 @@ class KinematicSource(GazeSource):
         for name, shape in (("intrinsics", (3, 3)), ("extrinsics", (4, 4))):
             value = entry[name]
             if isinstance(value, dict):  # a camera fixed to the hand: pose in the eef frame + the eef pose
-                eef_pose = column(ctx.table, value["eef_pose"], 6)
+                where = f"meta/cameras.json ({camera.key} {name}, eef_pose {value['eef_pose']!r})"
+                eef_pose = column(ctx.table, value["eef_pose"], 6, where)
                 cam_in_eef = np.asarray(value["camera_in_eef"], np.float64).reshape(4, 4)
                 world_cam = pose_matrix(eef_pose[:, :3], eef_pose[:, 3:]) @ cam_in_eef
                 matrices.append(np.linalg.inv(world_cam))
@@ -204,7 +248,8 @@ class KinematicSource(GazeSource):
                         f"meta/cameras.json names feature {value!r} for the "
                         f"{name} of {camera.key!r}, but the data has no such column",
                     )
-                matrices.append(column(ctx.table, value, shape[0] * shape[1]).reshape(n, *shape))
+                where = f"meta/cameras.json ({camera.key} {name} {value!r})"
+                matrices.append(column(ctx.table, value, shape[0] * shape[1], where).reshape(n, *shape))
             else:
                 matrices.append(np.broadcast_to(np.asarray(value, np.float64).reshape(shape), (n, *shape)))
         return matrices[0], matrices[1]
@@ -214,9 +259,14 @@ class KinematicSource(GazeSource):
         for option, key, _ in self._feature_options():  # an episode whose data file lacks a column
             if key.partition("[")[0] not in table.column_names:
                 raise EpisodeError(ctx.episode.index, f"no column {key!r} for kinematic gaze (-o {option})")
-        eef = column(table, cfg.eef, 3)
-        gripper = column(table, cfg.gripper)[:, 0]
-        objects = column(table, cfg.objects) if cfg.objects else None
+        eef = column(table, cfg.eef, 3, f"-o eef={cfg.eef}")
+        gripper = column(table, cfg.gripper, where=f"-o gripper={cfg.gripper}")[:, 0]
+        objects = column(table, cfg.objects, where=f"-o objects={cfg.objects}") if cfg.objects else None
+        if objects is not None and objects.shape[1] % 3:  # a dataset whose info.json gives no shape
+            raise EpisodeError(
+                ctx.episode.index,
+                f"-o objects={cfg.objects}: {objects.shape[1]} values per frame, not x, y, z",
+            )
         lookahead = max(0, round(cfg.lookahead * ctx.reader.fps))
         targets = gaze_targets(eef, gripper_events(gripper), lookahead, objects)
         intrinsics, extrinsics = self._calibration(ctx, camera)

@@ -238,13 +238,15 @@ def test_a_job_that_finished_nothing_leaves_no_trace(lingzu):
 
 def test_a_feature_option_naming_no_feature_is_refused_before_the_job(lingzu):
     cases = [
-        ("objects=o", "-o objects=o: the dataset has no feature 'o' (numeric features: actions, state, t"),
-        ("eef=state[0:4]", "-o eef=state[0:4]: 4 values per frame, expected 3"),
-        ("gripper=state[40]", "-o gripper=state[40]: 'state' has 34 values per frame"),
-        ("gripper=state[a]", "a slice is FEATURE[i] or FEATURE[i:j]"),
+        (
+            "objects=o",
+            "-o objects=o: meta/info.json declares no feature 'o' (numeric features: actions, state)",
+        ),
+        ("eef=state", "-o eef=state: 34 value(s) per frame, expected 3; pass a slice that has them"),
+        ("gripper=state[40]", "-o gripper=state[40]: 'state' has 34 values per frame (indices 0 to 33)"),
     ]
     for option, expected in cases:
         args = ["-o", "eef=state[0:3]", "-o", "gripper=state[6]", "-o", option]
         line = one_line_error(cli("annotate", lingzu, "--source", "kinematic", *args, expect=2))
-        assert expected in line, line
+        assert expected in line and "episode" not in line, line  # before the job, not per episode
     assert not (lingzu / "gaze").exists()

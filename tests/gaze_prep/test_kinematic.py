@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
+import pyarrow as pa
 import pytest
 
 from gaze_common.errors import EpisodeError
@@ -13,7 +15,7 @@ from gaze_prep.errors import SourceConfigError
 from gaze_prep.sidecar_validate import validate
 from gaze_prep.sources import build_source
 from gaze_prep.sources.base import EpisodeContext
-from gaze_prep.sources.kinematic import gaze_targets, gripper_events, project
+from gaze_prep.sources.kinematic import check_feature, column, gaze_targets, gripper_events, project
 from tests.support.prep import arrays, cli
 
 FRONT, WRIST = "observation.images.front", "observation.images.wrist"
@@ -164,9 +166,54 @@ def test_missing_calibration_is_named(pick_place, tmp_path):
     with pytest.raises(EpisodeError, match="no calibration in meta/cameras.json.*calibration.md"):
         source.predict(EpisodeContext(reader, reader.episode(0)), reader.camera(FRONT))
     source = build_source("kinematic", {"eef": "observation.hand"})
-    with pytest.raises(SourceConfigError, match="-o eef=observation.hand: the dataset has no feature"):
+    with pytest.raises(
+        SourceConfigError, match="-o eef=observation.hand: meta/info.json declares no feature"
+    ):
         source.prepare(reader, [FRONT])  # the planning process: before the job
     worker = LeRobotReader.from_dict(reader.to_dict())  # a worker's reader has no lerobot metadata
     source.prepare(worker, [FRONT])
     with pytest.raises(EpisodeError, match=r"no column 'observation.hand' for kinematic gaze \(-o eef\)"):
         source.predict(EpisodeContext(worker, worker.episode(0)), worker.camera(FRONT))
+
+
+def test_a_feature_key_reads_and_checks_the_same_values():
+    """`column` (reading an episode) and `check_feature` (meta/info.json, before the job) parse a key
+    one way: what one accepts the other accepts with the same width; what is malformed both refuse."""
+    state = pa.array([[float(i + 10 * r) for i in range(8)] for r in range(2)], pa.list_(pa.float32()))
+    table = pa.table({"observation.state": state})
+    features = {"observation.state": {"dtype": "float32", "shape": [8]}, "video": {"dtype": "video"}}
+    for key, values in {
+        "observation.state[2]": [2],
+        "observation.state[1:4]": [1, 2, 3],
+        "observation.state[5:]": [5, 6, 7],
+        "observation.state": list(range(8)),
+    }.items():
+        assert column(table, key)[0].tolist() == values, key
+        check_feature(features, "gripper", key, len(values))
+    refused = {
+        "observation.state[-1]": "with 0 <= i < j",
+        "observation.state[3:3]": "with 0 <= i < j",
+        "observation.state[a]": "(integers)",
+        "observation.state[2": "with 0 <= i < j",
+    }
+    for key, why in refused.items():
+        with pytest.raises(SourceConfigError, match=re.escape(why)):
+            column(table, key)
+        with pytest.raises(SourceConfigError, match=re.escape(f"-o eef={key}: a slice is FEATURE[i]")):
+            check_feature(features, "eef", key)
+    checks = {
+        (
+            "eef",
+            "observation.state[6:]",
+            3,
+        ): "-o eef=observation.state[6:]: 2 value(s) per frame, expected 3; "
+        "pass a slice that has them, e.g. -o eef=observation.state[0:3]",
+        ("eef", "observation.state[7:10]", 3): "'observation.state' has 8 values per frame (indices 0 to 7)",
+        ("eef", "video[0:3]", 3): "meta/info.json declares a video feature, 'video' (numeric features: "
+        "observation.state)",
+        ("objects", "observation.state[0:4]", None): "4 value(s) per frame, expected a multiple of 3",
+    }
+    for (option, key, width), message in checks.items():
+        with pytest.raises(SourceConfigError, match=re.escape(message)):
+            check_feature(features, option, key, width, 3 if option == "objects" else 1)
+    check_feature({"observation.state": {"dtype": "float32"}}, "eef", "observation.state[0:3]", 3)  # no shape

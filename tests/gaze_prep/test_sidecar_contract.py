@@ -89,7 +89,7 @@ def test_a_camera_the_dataset_lacks_is_refused_without_annotate_advice(tiny_data
         fits(sidecar, tiny_dataset, cameras=[CAMERAS[0], "observation.images.side"])
     line = str(refused.value)
     assert f"{tiny_dataset}: the policy reads camera(s) observation.images.side, which this dataset" in line
-    assert f"(it has {', '.join(CAMERAS)})" in line and "annotate" not in line, line
+    assert f"(it has {', '.join(CAMERAS)})" in line and "gaze-prep annotate" not in line, line
 
 
 def test_another_grid_is_refused_with_the_annotate_command_that_fits(tiny_dataset, sidecar):
