@@ -246,7 +246,7 @@ libero: install $(LIBERO_DATA)  ## LIBERO-Spatial end to end: record, gaze, 3 tr
 	    --max-steps $(LIBERO_EVAL_STEPS) --workers $(LIBERO_WORKERS) --resume || exit 1; done
 	$(GT) report $(addprefix $(LIBERO_RUNS)/,$(LIBERO_ARMS)) --out $(LIBERO_RUNS)/report
 
-libero-cpu:  ## the README's CPU protocol, about 2 h here: LIBERO-Spatial tasks 0-2 x 5 demos at 64 px, 300 steps, 3 arms x 2 seeds, 10 init states per task
+libero-cpu:  ## the README's CPU protocol, about 35 min here: LIBERO-Spatial tasks 0-2 x 5 demos at 64 px, 300 steps, 3 arms x 2 seeds, 10 init states per task
 	$(MAKE) --no-print-directory libero LIBERO_TASKS=libero_spatial:0,libero_spatial:1,libero_spatial:2 \
 	  LIBERO_K=5 LIBERO_N=10 LIBERO_SEEDS="0 1"
 
