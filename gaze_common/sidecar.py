@@ -230,11 +230,12 @@ class GazeSidecar:
             self.check_dataset(dataset.fingerprint())
         except SidecarMismatchError as exc:
             raise SidecarMismatchError(f"{exc} (the dataset: {root})") from None
-        absent = [c for c in cameras if c not in {cam.key for cam in dataset.cameras}]
+        has = [cam.key for cam in dataset.cameras]
+        absent = [c for c in cameras if c not in has]
         if absent:  # no annotation can add them: the policy came from another dataset, or renamed keys
             raise SidecarMismatchError(
                 f"{root}: the policy reads camera(s) {', '.join(absent)}, which this dataset does not have "
-                f"(it has {', '.join(cam.key for cam in dataset.cameras)}); give the dataset the policy was "
+                f"(it has {', '.join(has)}); give the dataset the policy was "
                 "trained on, or train with this dataset's cameras"
             )
         missing = [c for c in cameras if c not in self.cameras]
@@ -318,9 +319,8 @@ class GazeSidecar:
         found = self.identity()
         if recorded and recorded != found:
             raise SidecarMismatchError(
-                f"{self.path}: not the gaze the run trained on (gaze identity {short_identity(recorded)} in "
-                f"{where}, this sidecar's {short_identity(found)}: re-annotated or edited since); use the sidecar "
-                "it trained on, or train a new run on this one"
+                f"{self.path}: not the gaze the run trained on ({identity_change(recorded, found, f'in {where}')}); "
+                "use the sidecar it trained on, or train a new run on this one"
             )
         return found
 
@@ -385,6 +385,26 @@ _VERIFIED: dict[tuple[Any, ...], dict[str, str]] = {}
 def short_identity(identity: str) -> str:
     """A gaze identity as refusals print it: the first 12 hex digits."""
     return identity.removeprefix("sha256:")[:12]
+
+
+def identity_change(recorded: str, found: str, where: str) -> str:
+    """The words every refusal uses for a sidecar holding other gaze than a run recorded (`where`: where
+    the recorded identity comes from, e.g. "in RUN/config.json")."""
+    was, now = short_identity(recorded), short_identity(found)
+    return f"gaze identity {was} {where}, the sidecar's {now}: re-annotated or edited since"
+
+
+def gaze_changed(path: Path, recorded: str, where: str) -> str:
+    """Why the sidecar at `path` no longer holds the gaze `recorded` ("" while it does): its identity
+    differs (`identity_change`), or it cannot be read: removed, half rewritten, edited against its own
+    checksums, or a file gone between listing and reading it (a sidecar being replaced)."""
+    try:
+        found = GazeSidecar(path).identity()
+    except SidecarError as exc:
+        return str(exc).removeprefix(f"{path}: ")
+    except OSError as exc:
+        return f"{type(exc).__name__}: {exc}"
+    return "" if found == recorded else identity_change(recorded, found, where)
 
 
 def _size_mtime(path: Path) -> tuple[int, int]:

@@ -285,20 +285,13 @@ def check_trained_gaze(
     the run, the sidecar and what to do; `what` says what the command would get wrong. Nothing to check
     for a run without a sidecar or an identity (from before identities were recorded), or when the
     sidecar is gone (nothing here reads it then). Checksums are cached per process (size and mtime)."""
-    from gaze_common.errors import SidecarError
-    from gaze_common.sidecar import MANIFEST, GazeSidecar, short_identity
+    from gaze_common.sidecar import MANIFEST, gaze_changed
 
     if path is None or not identity or not (path / MANIFEST).is_file():
         return
-    try:
-        found = GazeSidecar(path).identity()
-    except SidecarError as exc:  # edited against its own checksums, or damaged
-        found, why = "", str(exc).removeprefix(f"{path}: ")
-    if found == identity:
+    why = gaze_changed(path, identity, f"in {recorded_in}")
+    if not why:
         return
-    if found:
-        was, now = short_identity(identity), short_identity(found)
-        why = f"gaze identity {was} in {recorded_in}, the sidecar's {now}: re-annotated or edited since"
     raise RunError(
         f"{run}: the sidecar it trained on, {path}, no longer holds that gaze ({why}); {what}: put back "
         "the sidecar the run trained on (annotate new gaze under another --name), or train a new run on it"

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from gaze_common.errors import GazeVlaError
-from gaze_common.sidecar import GazeSidecar, short_identity
+from gaze_common.sidecar import GazeSidecar, gaze_changed
 from gaze_train.averaging import TRAINED_WEIGHTS, WeightAverage
 from gaze_train.backbone_registry import BACKBONES
 from gaze_train.backbones.loader import backbone_module
@@ -440,22 +440,13 @@ def check_gaze_unchanged(cfg: FitConfig, done: int, accelerator: Any, run: Path)
     path = cfg.gaze.sidecar_path
     if path is None or not cfg.gaze_identity:
         return
-    try:
-        found = GazeSidecar(path).identity()
-    except GazeVlaError as exc:  # removed, half rewritten, or edited against its own checksums
-        found, why = "", str(exc).removeprefix(f"{path}: ")
-    except OSError as exc:  # a file gone between listing and reading it (the sidecar being replaced)
-        found, why = "", f"{type(exc).__name__}: {exc}"
-    bad = torch.tensor(float(found != cfg.gaze_identity), device=accelerator.device)
+    why = gaze_changed(path, cfg.gaze_identity, "when the run started")
+    bad = torch.tensor(float(bool(why)), device=accelerator.device)
     if accelerator.num_processes > 1:
         bad = accelerator.reduce(bad, reduction="sum")
     if bad.item() == 0:
         return
-    if found == cfg.gaze_identity:
-        why = "another process found it changed"
-    elif found:
-        was, now = short_identity(cfg.gaze_identity), short_identity(found)
-        why = f"gaze identity {was} when the run started, {now} now: re-annotated or edited"
+    why = why or "another process found it changed"
     last = last_checkpoint(run)
     again = "continue with --resume" if last else "run again"
     raise RunError(
