@@ -38,7 +38,7 @@ def check_follows(rows: list[dict[str, Any]], path: Path2D, length: int) -> dict
     for (x, y), f in zip(got, frames, strict=True):
         on = [lag for lag in range(f + 1) if max(abs(x - path(f - lag)[0]), abs(y - path(f - lag)[1])) <= TOL]
         lags.append(on[0] if on else None)
-    report = sorted(zip(frames, lags, strict=True))
+    report = sorted(zip(frames, lags, strict=True), key=lambda s: (s[0], -1 if s[1] is None else s[1]))
     assert all(lag is not None for lag in lags), report  # on the path, and never ahead of the frame shown
     # how far behind the loop ran depends on the machine's load, not on the page: bounded loosely
     assert float(np.median([lag for lag in lags if lag is not None])) <= 2, report

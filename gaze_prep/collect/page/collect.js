@@ -121,13 +121,16 @@ function pointerAt(event) {
 async function play() {
   const v = video();
   if (state.finished) return;
+  // The frame already on screen when playing (re)starts: no new frame callback announces it. It is kept
+  // with the pointer as it is now, when the participant asks to play; after the await below the pointer
+  // may already be on its way to the next frames (a busy machine resolves play() late).
+  record();
   await v.play();
   if (!state.started) {
     state.started = true;
     $("overlay").hidden = true;
   }
   $("toggle").textContent = "Pause";
-  record(); // the frame already on screen when playing (re)starts: no new frame callback announces it
 }
 
 function pause() {
