@@ -8,14 +8,21 @@ what a run really uses.
 
 from __future__ import annotations
 
-from pathlib import Path
-from typing import Annotated, Any
+from typing import Any
 
 import typer
 
 from gaze_common import settings_cli
 from gaze_common.cli import command_app, friendly, key_values
 from gaze_common.settings_cli import Progress
+from gaze_prep.command_settings import (
+    CollectSettings,
+    RenderSettings,
+    SidecarArgument,
+    SidecarDataset,
+    ValidateSettings,
+    ViewSettings,
+)
 from gaze_prep.errors import GazePrepError
 from gaze_prep.finetune_settings import FinetuneSettings
 from gaze_prep.settings import AnnotateRun, AnnotateSettings, SourceFlags, for_policy
@@ -30,6 +37,11 @@ app = command_app(
 # a setting's flag, help, default, range and choices are declared once, on its field.
 ANNOTATE_SECTIONS = (AnnotateSettings, SourceFlags, AnnotateRun, Progress)
 FINETUNE_SECTIONS = (FinetuneSettings, Progress)
+VALIDATE_SECTIONS = (SidecarArgument, ValidateSettings)
+INSPECT_SECTIONS = (SidecarArgument,)
+RENDER_SECTIONS = (SidecarArgument, RenderSettings, SidecarDataset)
+VIEW_SECTIONS = (SidecarArgument, ViewSettings, SidecarDataset)
+COLLECT_SECTIONS = (CollectSettings,)
 
 
 @app.command()
@@ -93,15 +105,12 @@ def _given(ctx: typer.Context, name: str) -> bool:
 
 @app.command()
 @friendly
-def validate(
-    sidecar: Annotated[Path, typer.Argument(help="Sidecar directory (holds manifest.json).")],
-    dataset: Annotated[
-        Path | None, typer.Option(help="Also check that the sidecar matches this dataset.")
-    ] = None,
-) -> None:
+def validate(**values: Any) -> None:
     """Check a sidecar against the spec (data_specs/gaze-sidecar.md) and optionally its dataset."""
     from gaze_prep.sidecar_validate import validate as validate_sidecar
 
+    sidecar = settings_cli.build(SidecarArgument, values).sidecar
+    dataset = settings_cli.build(ValidateSettings, values).dataset
     fingerprint = None
     if dataset is not None:
         from gaze_common.lerobot_io import LeRobotReader
@@ -123,9 +132,12 @@ def validate(
         typer.echo(f"valid: {sidecar}")
 
 
+settings_cli.command(validate, *(settings_cli.options(kind) for kind in VALIDATE_SECTIONS))
+
+
 @app.command()
 @friendly
-def inspect(sidecar: Annotated[Path, typer.Argument(help="Sidecar directory.")]) -> None:
+def inspect(**values: Any) -> None:
     """Summary per camera: coverage, entropy, spread of the gaze peak, episode status."""
     from rich.console import Console
 
@@ -134,26 +146,27 @@ def inspect(sidecar: Annotated[Path, typer.Argument(help="Sidecar directory.")])
     console = Console()
     if not console.is_terminal:
         console = Console(width=200)  # piped output: never truncate camera keys to 80 columns
-    console.print(summary_table(sidecar))
+    console.print(summary_table(settings_cli.build(SidecarArgument, values).sidecar))
+
+
+settings_cli.command(inspect, *(settings_cli.options(kind) for kind in INSPECT_SECTIONS))
 
 
 @app.command()
 @friendly
-def render(
-    sidecar: Annotated[Path, typer.Argument(help="Sidecar directory.")],
-    episode: Annotated[int, typer.Option(help="Episode index to render.")],
-    dataset: Annotated[
-        Path | None, typer.Option(help="Dataset directory (default: the sidecar's grandparent).")
-    ] = None,
-    out: Annotated[Path | None, typer.Option(help="Output folder (default: SIDECAR/render).")] = None,
-    frames: Annotated[int, typer.Option(help="Frames in the PNG grid (evenly spaced).")] = 8,
-    mp4: Annotated[bool, typer.Option(help="Also write an MP4 of every frame.")] = False,
-) -> None:
+def render(**values: Any) -> None:
     """Draw the aggregated gaze over the episode's frames (PNG grid, optional MP4)."""
     from gaze_common.render import render_episode
 
-    for path in render_episode(sidecar, episode, dataset, out, frames, mp4):
+    sidecar = settings_cli.build(SidecarArgument, values).sidecar
+    dataset = settings_cli.build(SidecarDataset, values).dataset
+    s = settings_cli.build(RenderSettings, values)
+    settings_cli.check(s, GazePrepError)
+    for path in render_episode(sidecar, s.episode, dataset, s.out, s.frames, s.mp4):
         typer.echo(f"wrote {path}")
+
+
+settings_cli.command(render, *(settings_cli.options(kind) for kind in RENDER_SECTIONS))
 
 
 @app.command("finetune-glc")
@@ -179,60 +192,37 @@ settings_cli.command(finetune_glc, *(settings_cli.options(kind) for kind in FINE
 
 @app.command()
 @friendly
-def collect(
-    dataset: Annotated[
-        Path, typer.Argument(help="LeRobot v3.0 dataset whose episode videos the page plays.")
-    ],
-    out: Annotated[
-        Path | None,
-        typer.Option(help="Recordings and their merged fixations.parquet (default: DATASET/gaze/collected)."),
-    ] = None,
-    episodes: Annotated[str | None, typer.Option(help="Episodes, e.g. 0:10 or 1,4,7 (default: all).")] = None,
-    cameras: Annotated[
-        str | None, typer.Option(help="Comma-separated camera keys (default: every video camera).")
-    ] = None,
-    host: Annotated[
-        str, typer.Option(help="Address to listen on (0.0.0.0 opens it to the network).")
-    ] = "127.0.0.1",
-    port: Annotated[int, typer.Option(help="Port to listen on (0: any free one).")] = 8765,
-    transcode: Annotated[
-        bool, typer.Option(help="Re-encode videos a browser cannot play (MPEG-4 Part 2) to AV1 under --out.")
-    ] = True,
-) -> None:
+def collect(**values: Any) -> None:
     """Serve a local page that records where people point while episodes play (a fixation table for
     annotate --source fixations). Start it again to resume: recorded clips are kept per participant."""
     from gaze_prep.collect.server import run
 
-    run(dataset, out, episodes, cameras.split(",") if cameras else None, host, port, transcode, typer.echo)
+    s = settings_cli.build(CollectSettings, values)
+    settings_cli.check(s, GazePrepError)
+    run(s.dataset, s.out, s.episodes, s.cameras, s.host, s.port, s.transcode, typer.echo)
+
+
+settings_cli.command(collect, *(settings_cli.options(kind) for kind in COLLECT_SECTIONS))
 
 
 @app.command()
 @friendly
-def view(
-    sidecar: Annotated[Path, typer.Argument(help="Sidecar directory.")],
-    episodes: Annotated[str | None, typer.Option(help="Episodes, e.g. 0:10 or 1,4,7 (default: all).")] = None,
-    dataset: Annotated[
-        Path | None, typer.Option(help="Dataset directory (default: the sidecar's grandparent).")
-    ] = None,
-    run: Annotated[
-        Path | None,
-        typer.Option(
-            help="A gaze-train run (or checkpoint): also its attention and per-frame top-k overlap."
-        ),
-    ] = None,
-    k: Annotated[int, typer.Option(help="k of the top-k overlap (as gaze-train overlap).")] = 10,
-    out: Annotated[Path | None, typer.Option(help="Recording to write (default: SIDECAR/view.rrd).")] = None,
-    device: Annotated[str, typer.Option(help="Device for the run's policy: cpu, cuda, ...")] = "cpu",
-    spawn: Annotated[bool, typer.Option(help="Open rerun's viewer on the recording.")] = False,
-) -> None:
+def view(**values: Any) -> None:
     """Write a rerun recording (.rrd) of episodes: frames with the sidecar's gaze over them, and a run's
     attention and overlap, with the instruction, state and actions on one timeline."""
     from gaze_prep.view import spawn_viewer, write_recording
 
-    path = write_recording(sidecar, episodes, dataset, run, k, out, device)
+    sidecar = settings_cli.build(SidecarArgument, values).sidecar
+    dataset = settings_cli.build(SidecarDataset, values).dataset
+    s = settings_cli.build(ViewSettings, values)
+    settings_cli.check(s, GazePrepError)
+    path = write_recording(sidecar, s.episodes, dataset, s.run, s.k, s.out, s.device)
     typer.echo(f"wrote {path} (open it with: rerun {path})")
-    if spawn:
+    if s.spawn:
         spawn_viewer(path)
+
+
+settings_cli.command(view, *(settings_cli.options(kind) for kind in VIEW_SECTIONS))
 
 
 def main() -> None:

@@ -8,6 +8,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from gaze_common.episodes import parse_episodes
 from gaze_common.errors import DatasetError, EpisodeError
 from gaze_common.lerobot_io import LeRobotReader
 from gaze_common.patches import Coverage, Geometry
@@ -46,33 +47,6 @@ class Job:
 
     def for_workers(self) -> JobFile:
         return JobFile(self.out, self.settings, self.reader, self.cameras, self.todo, self.manifest)
-
-
-def parse_episodes(spec: str | None, available: list[int]) -> list[int]:
-    """'0:10,15,20:' -> sorted episode indices, each checked against the dataset."""
-    if spec is None or spec.strip() in ("", ":"):
-        return list(available)
-    have = set(available)
-    chosen: set[int] = set()
-    for part in spec.split(","):
-        part = part.strip()
-        try:
-            if ":" in part:
-                lo, hi = part.split(":")
-                chosen.update(range(int(lo) if lo else 0, int(hi) if hi else max(available) + 1))
-            else:
-                chosen.add(int(part))
-        except ValueError:
-            raise DatasetError(f"--episodes {spec!r}: use indices and ranges like 0:10,15")
-    missing = sorted(chosen - have)
-    found = sorted(chosen & have)
-    # A range may run past the last episode ("5:" , "0:100"), but it must select one: "99:100" of a
-    # 4-episode dataset is refused like "99" (collect served nothing, view wrote an empty recording).
-    if missing and (not found or not (":" in spec and all(m > max(available) for m in missing))):
-        raise DatasetError(
-            f"--episodes {spec!r}: episode(s) {missing[:5]} not in the dataset (episodes 0..{max(available)})"
-        )
-    return found
 
 
 def plan(settings: AnnotateSettings) -> Job:

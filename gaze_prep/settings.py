@@ -12,6 +12,7 @@ from typing import Any
 from gaze_common import settings_cli
 from gaze_common.backbones import TOKEN_LAYOUTS, Backbone
 from gaze_common.cli import key_values
+from gaze_common.episodes import episodes_field
 from gaze_common.patches import Coverage, Geometry
 from gaze_common.settings_cli import Range, flag, integer
 from gaze_prep.aggregate import WindowWeights
@@ -97,7 +98,7 @@ class AnnotateSettings:
     cameras: list[str] | None = field(
         default=None, metadata=flag("Comma-separated camera keys (default: all).", comma=True)
     )
-    episodes: str | None = field(default=None, metadata=flag("Episodes, e.g. 0:10 or 1,4,7 (default: all)."))
+    episodes: str | None = episodes_field()
     heatmap_size: int = field(
         default=0,
         metadata=flag(

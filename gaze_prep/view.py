@@ -28,12 +28,12 @@ from typing import Any
 import cv2
 import numpy as np
 
+from gaze_common.episodes import parse_episodes
 from gaze_common.lerobot_io import LeRobotReader
 from gaze_common.output import output_errors
 from gaze_common.render import patches_to_frame
 from gaze_common.sidecar import GazeSidecar
 from gaze_prep.errors import GazePrepError
-from gaze_prep.plan import parse_episodes
 
 GAZE_ORDER, ATTENTION_ORDER, PEAK_ORDER = 1.0, 2.0, 3.0  # drawn over the frame (draw order 0)
 MAX_ALPHA = 170  # opacity of a layer's most likely patch (of 255): the frame stays visible beneath it

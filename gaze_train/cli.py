@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Any
 
 import typer
 
@@ -17,7 +17,9 @@ from gaze_train.command_settings import (
     FitRun,
     OverlapSettings,
     ReportSettings,
+    SimCalibrateSettings,
     SimRecordSettings,
+    SimReplaySettings,
 )
 from gaze_train.config import FitConfig, PolicyConfig
 from gaze_train.evaluation.settings import EvalRun, EvalSettings
@@ -252,44 +254,43 @@ settings_cli.command(sim_record, *(settings_cli.options(kind) for kind in SIM_RE
 
 @sim.command("replay")
 @friendly
-def sim_replay(
-    dataset: Annotated[Path, typer.Argument(help="A dataset written by `gaze-train sim record`.")],
-    episodes: Annotated[
-        str | None, typer.Option(help="Comma-separated episode indices (default: all).")
-    ] = None,
-) -> None:
+def sim_replay(**values: Any) -> None:
     """Replay recorded actions from each episode's seed; the last line is the success rate."""
     from gaze_train.sim.record import replay
 
-    chosen = [int(e) for e in episodes.split(",")] if episodes else None
-    results = replay(dataset, chosen)
+    s = settings_cli.build(SimReplaySettings, values)
+    results = replay(s.dataset, s.episodes)
     for index, ok in results:
         typer.echo(f"episode {index}: {'success' if ok else 'FAILED'}")
     wins = sum(ok for _, ok in results)
-    typer.echo(f"success rate: {wins / max(len(results), 1):.1%} ({wins}/{len(results)})")
+    typer.echo(f"success rate: {wins / len(results):.1%} ({wins}/{len(results)})")
+
+
+SIM_REPLAY_SECTIONS = (SimReplaySettings,)
+settings_cli.command(sim_replay, *(settings_cli.options(kind) for kind in SIM_REPLAY_SECTIONS))
 
 
 @sim.command("calibrate")
 @friendly
-def sim_calibrate(
-    suite: Annotated[str, typer.Option(help="libero_spatial, libero_object, libero_goal or libero_10.")],
-    out: Annotated[Path, typer.Option(help="Calibration file to write (JSON, data_specs/calibration.md).")],
-    size: Annotated[int, typer.Option(help="Image size of the dataset (public LeRobot LIBERO: 256).")] = 256,
-    task: Annotated[
-        int, typer.Option(help="Task whose scene is measured (the suite shares the cameras).")
-    ] = 0,
-) -> None:
+def sim_calibrate(**values: Any) -> None:
     """Write a LIBERO suite's camera calibration for kinematic gaze on public LeRobot LIBERO datasets."""
     import json
 
+    from gaze_train.errors import ConfigError
     from gaze_train.sim.calibrate import calibrate
 
-    result = calibrate(suite, size, task_index=task)
-    write_text_atomic(out, json.dumps(result, indent=2) + "\n")
+    s = settings_cli.build(SimCalibrateSettings, values)
+    settings_cli.check(s, ConfigError)
+    result = calibrate(s.suite, s.size, task_index=s.task)
+    write_text_atomic(s.out, json.dumps(result, indent=2) + "\n")
     typer.echo(
-        f"wrote {out}: {', '.join(result)}; use it with gaze-prep annotate --source kinematic "
-        f"-o calibration={out} -o eef='observation.state[0:3]' -o gripper='observation.state[6]'"
+        f"wrote {s.out}: {', '.join(result)}; use it with gaze-prep annotate --source kinematic "
+        f"-o calibration={s.out} -o eef='observation.state[0:3]' -o gripper='observation.state[6]'"
     )
+
+
+SIM_CALIBRATE_SECTIONS = (SimCalibrateSettings,)
+settings_cli.command(sim_calibrate, *(settings_cli.options(kind) for kind in SIM_CALIBRATE_SECTIONS))
 
 
 def main() -> None:

@@ -1,5 +1,5 @@
 """The settings of the `gaze-train` commands that have no config of their own: `overlap`, `report`,
-`export`, `sim record`, and `fit`'s options that are not `FitConfig` fields.
+`export`, `sim record`, `sim replay`, `sim calibrate`, and `fit`'s options that are not `FitConfig` fields.
 
 Each field carries its flag, help, default and range (`gaze_common.settings_cli`), and the command's
 options are derived from it, as `fit`'s are from `FitConfig` and `eval`'s from `EvalSettings`. This
@@ -11,9 +11,11 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from gaze_common.episodes import episodes_field
 from gaze_common.settings_cli import flag, integer
 from gaze_train.choices import RenderQuality
 from gaze_train.config import NO_GAZE
+from gaze_train.sim.tasks import LIBERO_TASKS_PER_SUITE, LiberoSuite
 
 
 @dataclass
@@ -149,3 +151,30 @@ class SimRecordSettings:
         if not self.cameras:
             return None
         return dict(item.split("=", 1) for item in self.cameras.split(","))
+
+
+@dataclass
+class SimReplaySettings:
+    """`gaze-train sim replay`: the recorded episodes whose actions are played again."""
+
+    dataset: Path = field(metadata=flag("A dataset written by `gaze-train sim record`.", argument=True))
+    episodes: str | None = episodes_field()
+
+
+@dataclass
+class SimCalibrateSettings:
+    """`gaze-train sim calibrate`: the LIBERO scene measured, and the file written."""
+
+    suite: LiberoSuite = field(metadata=flag("The LIBERO suite whose cameras are measured."))
+    out: Path = field(metadata=flag("Calibration file to write (JSON, data_specs/calibration.md)."))
+    size: int = field(
+        default=256,
+        metadata=flag("Image size of the dataset (public LeRobot LIBERO: 256).", range=integer(1)),
+    )
+    task: int = field(
+        default=0,
+        metadata=flag(
+            "Task whose scene is measured (the suite shares the cameras).",
+            range=integer(0, LIBERO_TASKS_PER_SUITE),
+        ),
+    )

@@ -15,10 +15,10 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
+from gaze_common.episodes import parse_episodes
 from gaze_common.errors import DatasetError
 from gaze_common.io import atomic_path
 from gaze_common.lerobot_io import LeRobotReader
-from gaze_prep.plan import parse_episodes
 
 PLAYABLE = frozenset({"h264", "vp8", "vp9", "av1"})  # what Chromium and Firefox decode in <video>
 TRANSCODE_CODEC = "libsvtav1"  # the encoder lerobot itself uses, in PyAV's wheels

@@ -338,19 +338,21 @@ def recorded_actions(reader: LeRobotReader, episode_index: int) -> np.ndarray:
     return np.asarray(table["action"].to_pylist(), np.float32)
 
 
-def replay(dataset: Path, episodes: list[int] | None = None) -> list[tuple[int, bool]]:
-    """Re-run each episode's recorded actions from its scene (LIBERO: its recorded initial state;
-    robosuite: its seed); success per episode."""
+def replay(dataset: Path, episodes: str | None = None) -> list[tuple[int, bool]]:
+    """Re-run the recorded actions of the `episodes` selected (None: all; "0:10,15" as `--episodes`)
+    from each one's scene (LIBERO: its recorded initial state; robosuite: its seed); success per episode."""
+    from gaze_common.episodes import parse_episodes
     from gaze_common.lerobot_io import LeRobotReader
     from gaze_train.sim.env import SceneSettings
     from gaze_train.sim.scenes import make_env
 
     meta = SimMeta.read(dataset)
     reader = LeRobotReader.open(dataset)
+    chosen = set(parse_episodes(episodes, [info.episode_index for info in meta.episodes]))
     envs: dict = {}
     results = []
     for info in meta.episodes:
-        if episodes is not None and info.episode_index not in episodes:
+        if info.episode_index not in chosen:
             continue
         if info.task not in envs:
             envs[info.task] = make_env(

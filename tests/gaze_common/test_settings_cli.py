@@ -35,12 +35,19 @@ def _plain(kinds: tuple[type[Any], ...]) -> list[Section]:
 COMMANDS: dict[str, tuple[Any, list[Section]]] = {
     "annotate": (prep_cli.app, _plain(prep_cli.ANNOTATE_SECTIONS)),
     "finetune-glc": (prep_cli.app, _plain(prep_cli.FINETUNE_SECTIONS)),
+    "validate": (prep_cli.app, _plain(prep_cli.VALIDATE_SECTIONS)),
+    "inspect": (prep_cli.app, _plain(prep_cli.INSPECT_SECTIONS)),
+    "render": (prep_cli.app, _plain(prep_cli.RENDER_SECTIONS)),
+    "view": (prep_cli.app, _plain(prep_cli.VIEW_SECTIONS)),
+    "collect": (prep_cli.app, _plain(prep_cli.COLLECT_SECTIONS)),
     "fit": (
         train_cli.app,
         _plain(train_cli.FIT_OWN) + [(kind, d, prefix, True) for kind, d, prefix in train_cli.FIT_SECTIONS],
     ),
     "eval": (train_cli.app, _plain(train_cli.EVAL_SECTIONS)),
     "sim record": (train_cli.app, _plain(train_cli.SIM_RECORD_SECTIONS)),
+    "sim replay": (train_cli.app, _plain(train_cli.SIM_REPLAY_SECTIONS)),
+    "sim calibrate": (train_cli.app, _plain(train_cli.SIM_CALIBRATE_SECTIONS)),
     "overlap": (train_cli.app, _plain(train_cli.OVERLAP_SECTIONS)),
     "report": (train_cli.app, _plain(train_cli.REPORT_SECTIONS)),
     "export": (train_cli.app, _plain(train_cli.EXPORT_SECTIONS)),
@@ -127,8 +134,11 @@ def _instance(kind: type[Any]) -> Any:
         if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
             allowed = f.metadata.get(RANGE)
             hint = hints[f.name]
+            bare = settings_cli._without_none(hint)
             if allowed is not None:
                 required[f.name] = int(allowed.low) + 1
+            elif isinstance(bare, type) and issubclass(bare, enum.Enum):
+                required[f.name] = next(iter(bare))
             else:
                 required[f.name] = "x" if hint is str else [Path("x")] if hint == list[Path] else Path("x")
     return kind(**required)
@@ -162,11 +172,20 @@ def test_the_gaze_knobs_follow_one_rule_in_both_doors():
         (["eval", "--policy", "scripted", "--suite", "lift", "--seed", "-1"], "--seed -1: must be"),
         (["overlap", "run", "--dataset", "d", "--gaze", "g", "--k", "0"], "--k 0: must be"),
         (["sim", "record", "--task", "lift", "--episodes", "0", "--out", "o"], "--episodes 0: must be"),
+        (
+            ["sim", "calibrate", "--suite", "libero_goal", "--out", "c.json", "--task", "10"],
+            "--task 10: must be",
+        ),
+        (["render", "s", "--episode", "0", "--frames", "0"], "--frames 0: must be"),  # was a traceback
+        (["render", "s", "--episode", "-1"], "--episode -1: must be"),
+        (["view", "s", "--k", "0"], "--k 0: must be"),
+        (["collect", "d", "--port", "65536"], "--port 65536: must be"),
     ],
 )
 def test_a_derived_commands_refusal_names_its_flag_before_anything_runs(args, message, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    result = CliRunner().invoke(train_cli.app, args)
+    app = prep_cli.app if args[0] in ("render", "view", "collect") else train_cli.app
+    result = CliRunner().invoke(app, args)
     assert result.exit_code == 2, result.output  # friendly's exit status for a refused setting
     assert f"error: {message}" in result.output
     assert list(tmp_path.iterdir()) == []  # nothing written

@@ -4,6 +4,7 @@ real LeRobot dataset that replays to 100 %, and kinematic gaze on it leads the h
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -11,21 +12,13 @@ import pytest
 from gaze_common.lerobot_io import LeRobotReader
 from gaze_prep.sidecar_validate import validate
 from gaze_prep.sources.kinematic import project
-from gaze_train.cli import app as train_app
 from tests.support.prep import arrays, cli
 from tests.support.rendering import needs_gl
+from tests.support.train import one_line, train_cli
 
 pytestmark = needs_gl
 
 AGENT, WRIST = "observation.images.image", "observation.images.wrist_image"
-
-
-def train_cli(*args, expect: int = 0):
-    from typer.testing import CliRunner
-
-    result = CliRunner().invoke(train_app, [str(a) for a in args])
-    assert result.exit_code == expect, f"{result.stdout}\n{result.stderr}"
-    return result
 
 
 @pytest.fixture(scope="module")
@@ -141,6 +134,15 @@ def test_recorded_dataset_is_a_lerobot_dataset(recorded):
 def test_replay_reproduces_every_episode(recorded):
     lines = train_cli("sim", "replay", recorded).stdout.strip().splitlines()
     assert lines[-1] == "success rate: 100.0% (2/2)"
+    assert train_cli("sim", "replay", recorded, "--episodes", "1:").stdout.splitlines() == [
+        "episode 1: success",
+        "success rate: 100.0% (1/1)",
+    ]
+    # a selection that names no recorded episode, or is no selection, is one line (it was a traceback,
+    # or "0/0" for an episode the dataset does not have)
+    for bad, why in (("7", r"episode\(s\) \[7\] not in the dataset"), ("0-1", "use indices and ranges")):
+        result = train_cli("sim", "replay", recorded, "--episodes", bad, expect=2)
+        assert re.fullmatch(f"error: --episodes '{bad}': .*{why}.*", one_line(result)), result.stderr
 
 
 def test_kinematic_gaze_on_recorded_data_leads_the_gripper(recorded, tmp_path):
