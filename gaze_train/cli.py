@@ -281,8 +281,11 @@ def sim_calibrate(**values: Any) -> None:
 
     s = settings_cli.build(SimCalibrateSettings, values)
     settings_cli.check(s, ConfigError)
+    if not s.out.parent.is_dir():  # refused before the scene is built, not after
+        raise ConfigError(f"--out {s.out}: the folder {s.out.parent} does not exist")
     result = calibrate(s.suite, s.size, task_index=s.task)
-    write_text_atomic(s.out, json.dumps(result, indent=2) + "\n")
+    with output_errors(s.out.parent, ConfigError, "rerun", flag="--out"):
+        write_text_atomic(s.out, json.dumps(result, indent=2) + "\n")
     typer.echo(
         f"wrote {s.out}: {', '.join(result)}; use it with gaze-prep annotate --source kinematic "
         f"-o calibration={s.out} -o eef='observation.state[0:3]' -o gripper='observation.state[6]'"

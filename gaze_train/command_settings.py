@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from gaze_common.cli import key_values
 from gaze_common.episodes import episodes_field
 from gaze_common.settings_cli import flag, integer
 from gaze_train.choices import RenderQuality
@@ -150,7 +151,7 @@ class SimRecordSettings:
         """--cameras as dataset key -> scene camera (None: the scene's defaults)."""
         if not self.cameras:
             return None
-        return dict(item.split("=", 1) for item in self.cameras.split(","))
+        return key_values(self.cameras.split(","), "--cameras")
 
 
 @dataclass

@@ -14,6 +14,7 @@ Importing this module sets no environment variable: `MUJOCO_GL` is chosen when a
 
 from __future__ import annotations
 
+import gc
 import os
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -23,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from gaze_train.choices import RenderQuality, choose
+from gaze_train.errors import SimError
 from gaze_train.sim.meta import SceneSource
 from gaze_train.sim.tasks import TaskName
 
@@ -135,7 +137,15 @@ class SimEnv:
         self.cameras = dict(settings.cameras or DEFAULT_CAMERAS)
         self.size, self.control_freq, self.render = settings.size, settings.control_freq, settings.render
         self.max_steps = max_steps
-        self.env = self._build()
+        refused = ""
+        try:
+            self.env = self._build()
+        except ValueError as exc:
+            if not self._unknown_cameras(str(exc)):
+                raise
+            refused = str(exc)  # raised below, once the half-built scene is no longer referenced
+        if refused:
+            raise self._no_such_camera(refused)
         if self.render and self.quality is RenderQuality.fast:
             fast_rendering(self.sim)
         self.steps = 0
@@ -145,6 +155,22 @@ class SimEnv:
         if self.render:
             with self._drawing(False):  # robosuite calls a new sensor once to learn its shape
                 self._gate_cameras()
+
+    def _unknown_cameras(self, refusal: str) -> list[str]:
+        """The cameras robosuite's refusal names ("Current sensor for observable X_image is invalid.")."""
+        return [cam for cam in self.cameras.values() if f"observable {cam}_image " in refusal]
+
+    def _no_such_camera(self, refusal: str) -> SimError:
+        """A camera the scene lacks, as one line that names the cameras it has."""
+        gc.collect()  # the half-built scene's render context, freed while EGL is up, not noisily at exit
+        self.render = False  # the scene without cameras, built again to list the ones it has
+        self.env = self._build()
+        have = ", ".join(self.sim.model.camera_names)
+        self.close()
+        return SimError(
+            f"{self.task}: the scene has no camera {self._unknown_cameras(refusal)[0]!r} (it has {have}); "
+            "pass --cameras KEY=SCENE_CAMERA,... with those"
+        )
 
     # ------------------------------------------------------------------------- what subclasses give
     def _resolve(self, seed: int) -> TaskSpec:

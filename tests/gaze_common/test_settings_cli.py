@@ -176,6 +176,14 @@ def test_the_gaze_knobs_follow_one_rule_in_both_doors():
             ["sim", "calibrate", "--suite", "libero_goal", "--out", "c.json", "--task", "10"],
             "--task 10: must be",
         ),
+        (
+            ["sim", "calibrate", "--suite", "libero_goal", "--out", "no/c.json"],
+            "--out no/c.json: the folder no ",
+        ),
+        (
+            ["sim", "record", "--task", "lift", "--episodes", "1", "--out", "o", "--cameras", "x"],
+            "--cameras 'x': ",
+        ),
         (["render", "s", "--episode", "0", "--frames", "0"], "--frames 0: must be"),  # was a traceback
         (["render", "s", "--episode", "-1"], "--episode -1: must be"),
         (["view", "s", "--k", "0"], "--k 0: must be"),

@@ -82,6 +82,17 @@ def test_fast_rendering_drops_multisampling_and_keeps_the_scene(lift_env):
     assert difference.mean() < 8  # the same scene from the same camera, edges aside
 
 
+def test_a_camera_the_scene_lacks_is_one_line_that_names_the_scenes_cameras():
+    """`sim record --cameras KEY=nocam` (and eval on such a dataset) was robosuite's traceback."""
+    from gaze_train.errors import SimError
+    from gaze_train.sim.env import SceneSettings
+    from gaze_train.sim.robosuite_env import RobosuiteEnv
+
+    with pytest.raises(SimError, match=r"^lift: the scene has no camera 'nocam' \(it has .*agentview") as err:
+        RobosuiteEnv(SceneSettings("lift", {AGENT: "agentview", WRIST: "nocam"}, size=32))
+    assert "robot0_eye_in_hand" in str(err.value) and "--cameras KEY=SCENE_CAMERA" in str(err.value)
+
+
 def test_tasks_and_language():
     from gaze_train.sim.robosuite_env import resolve_task
 
