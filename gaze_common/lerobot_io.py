@@ -307,6 +307,10 @@ class LeRobotReader:
 
 def _read_info(root: Path) -> dict[str, Any]:
     info_path = root / "meta" / "info.json"
+    if root.is_file():
+        raise DatasetError(
+            f"{root}: is a file, not a dataset directory (the folder that holds meta/info.json)"
+        )
     if not root.is_dir():
         raise DatasetError(f"{root}: no such dataset directory")
     if not info_path.is_file():

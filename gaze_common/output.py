@@ -57,6 +57,13 @@ def exclusive_dir(out: Path, busy: GazeVlaError) -> Iterator[None]:
         os.close(fd)
 
 
+def check_output_file(path: Path, flag: str, error: type[GazeVlaError] = GazeVlaError) -> None:
+    """An output that is one file (weights, a recording), refused before any work when it names a
+    folder (or nothing: an empty path is the current folder)."""
+    if not path.name or path.is_dir():
+        raise error(f"{flag} {str(path)!r}: names a folder, not the file to write")
+
+
 @contextlib.contextmanager
 def output_errors(
     out: Path, error: type[GazeVlaError] = GazeVlaError, again: str = AGAIN, flag: str = "--output"

@@ -14,6 +14,8 @@ import typer
 
 from gaze_common import settings_cli
 from gaze_common.cli import command_app, friendly, key_values
+from gaze_common.device import check_device
+from gaze_common.output import check_output_file
 from gaze_common.settings_cli import Progress
 from gaze_prep.command_settings import (
     CollectSettings,
@@ -173,10 +175,16 @@ settings_cli.command(render, *(settings_cli.options(kind) for kind in RENDER_SEC
 @friendly
 def finetune_glc(**values: Any) -> None:
     """Fine-tune GLC on a dataset with gaze labels from a fixations or kinematic sidecar (GLC's KL loss)."""
-    from gaze_prep.sources.glc.finetune import finetune
+    from gaze_prep.sources.glc.finetune import finetune, state_path
 
     settings = settings_cli.build(FinetuneSettings, values)
     settings_cli.check(settings, GazePrepError)
+    check_device(settings.device, error=GazePrepError)
+    check_output_file(settings.out, "--out", GazePrepError)
+    if not settings.resume and (settings.out.exists() or state_path(settings.out).exists()):
+        raise GazePrepError(
+            f"--out {settings.out}: exists; pass --resume to continue that run, or another --out"
+        )
     progress = settings_cli.build(Progress, values).progress
     losses = finetune(settings, progress=progress)
     if losses:
@@ -216,6 +224,10 @@ def view(**values: Any) -> None:
     dataset = settings_cli.build(SidecarDataset, values).dataset
     s = settings_cli.build(ViewSettings, values)
     settings_cli.check(s, GazePrepError)
+    if s.run is not None:  # only a run's policy runs on it
+        check_device(s.device, error=GazePrepError)
+    if s.out is not None:
+        check_output_file(s.out, "--out", GazePrepError)
     path = write_recording(sidecar, s.episodes, dataset, s.run, s.k, s.out, s.device)
     typer.echo(f"wrote {path} (open it with: rerun {path})")
     if s.spawn:

@@ -46,7 +46,9 @@ class RenderSettings:
 
     episode: int = field(metadata=flag("Episode index to render.", range=integer(0)))
     out: Path | None = field(default=None, metadata=flag("Output folder (default: SIDECAR/render)."))
-    frames: int = field(default=8, metadata=flag("Frames in the PNG grid (evenly spaced).", range=integer(1)))
+    frames: int = field(
+        default=8, metadata=flag("Frames in the PNG grid (evenly spaced).", range=integer(1, 64, up_to=True))
+    )
     mp4: bool = field(default=False, metadata=flag("Also write an MP4 of every frame."))
 
 

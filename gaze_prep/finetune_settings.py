@@ -49,6 +49,6 @@ class FinetuneSettings:
     device: str = field(default="cpu", metadata=flag("cpu, cuda, ..."))
     stop_after: int | None = field(
         default=None,
-        metadata=flag("Stop at this step (resume later); schedule unchanged.", range=integer(0)),
+        metadata=flag("Stop at this step (resume later); schedule unchanged.", range=integer(1)),
     )
     resume: bool = field(default=False, metadata=flag("Continue from --out and its state file."))

@@ -64,6 +64,9 @@ def plan(settings: AnnotateSettings) -> Job:
     if not reader.cameras:
         raise DatasetError(f"{reader.root}: the dataset has no video or image features to annotate")
     cameras = settings.cameras or [c.key for c in reader.cameras]
+    repeated = sorted({key for key in cameras if cameras.count(key) > 1})
+    if repeated:
+        raise GazePrepError(f"--cameras names {', '.join(repeated)} more than once")
     for key in cameras:
         reader.camera(key)  # raises with the list of cameras
     check_grid_fits(settings.grid, reader, cameras)

@@ -154,16 +154,20 @@ class SourceFlags:
     def source_options(self, source: SourceName) -> dict[str, str]:
         """`--option KEY=VALUE`s with the shortcuts added."""
         options = key_values(self.option, "--option")
-        if self.fixations is not None:
-            options["file"] = str(self.fixations)
-        if self.checkpoint is not None:
-            options["checkpoint"] = str(self.checkpoint)
-        if self.device is not None:
-            options["device"] = self.device
-        if self.precision is not None:
-            if source is not SourceName.glc:
-                raise SourceConfigError(f"--precision {self.precision.value}: applies to --source glc only")
-            options["precision"] = self.precision.value
+        # each shortcut belongs to one source: given with another, it is refused under its own name
+        shortcuts = {
+            "fixations": (SourceName.fixations, "file", self.fixations),
+            "checkpoint": (SourceName.glc, "checkpoint", self.checkpoint),
+            "device": (SourceName.glc, "device", self.device),
+            "precision": (SourceName.glc, "precision", self.precision),
+        }
+        for flag_name, (owner, key, value) in shortcuts.items():
+            if value is None:
+                continue
+            shown = value.value if isinstance(value, StrEnum) else value
+            if source is not owner:
+                raise SourceConfigError(f"--{flag_name} {shown}: applies to --source {owner.value} only")
+            options[key] = str(shown)
         return options
 
 

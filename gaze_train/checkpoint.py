@@ -100,6 +100,12 @@ def resolve_checkpoint(path: str | Path) -> Path:
     if (path / CONFIG).is_file():
         last = last_checkpoint(path)
         if last is None:
+            kept = sorted(p.name for p in (path / CHECKPOINTS).glob("step-*") if (p / WEIGHTS).is_file())
+            if kept:  # the pointer to the last one is gone: say which file, and where the checkpoints are
+                raise RunError(
+                    f"{path}: {CHECKPOINTS}/last is missing, though {', '.join(kept)} are there; "
+                    f"pass a checkpoint directory, e.g. {path / CHECKPOINTS / kept[-1]}"
+                )
             raise RunError(f"{path}: this run has no checkpoint yet")
         return last
     raise RunError(f"{path}: neither a run directory (no {CONFIG}) nor a checkpoint (no {WEIGHTS})")
@@ -107,6 +113,7 @@ def resolve_checkpoint(path: str | Path) -> Path:
 
 def load_policy(path: str | Path, device: str | torch.device = "cpu") -> GazePolicy:
     ckpt = resolve_checkpoint(path)
+    verify_checksum(ckpt, POLICY)  # an edited policy.json would build another policy than was trained
     try:
         cfg = PolicyConfig.from_dict(json.loads((ckpt / POLICY).read_text()), str(ckpt / POLICY))
     except (FileNotFoundError, json.JSONDecodeError, ConfigError) as exc:

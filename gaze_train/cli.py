@@ -206,7 +206,7 @@ def report(**values: Any) -> None:
     from gaze_train.report import write_report
 
     s = settings_cli.build(ReportSettings, values)
-    with output_errors(s.out, ConfigError, "rerun"):
+    with output_errors(s.out, ConfigError, "rerun", flag="--out"):
         path = write_report(s.runs, s.out)
     typer.echo(path.read_text())
     typer.echo(f"wrote {path}")

@@ -18,6 +18,8 @@ from gaze_train.choices import RenderQuality
 from gaze_train.config import NO_GAZE
 from gaze_train.sim.tasks import LIBERO_TASKS_PER_SUITE, LiberoSuite
 
+MAX_SIZE = 2048  # camera frames are rendered offscreen, and a frame of 2048x2048 is already 12 MB
+
 
 @dataclass
 class FitRun:
@@ -129,7 +131,9 @@ class SimRecordSettings:
             "robot0_eye_in_hand as observation.images.wrist_image)."
         ),
     )
-    size: int = field(default=128, metadata=flag("Square image size.", range=integer(1)))
+    size: int = field(
+        default=128, metadata=flag("Square image size.", range=integer(1, MAX_SIZE, up_to=True))
+    )
     seed: int = field(default=0, metadata=flag("First seed; attempt k uses seed + k.", range=integer(0)))
     max_steps: int = field(default=300, metadata=flag("Step limit per attempt.", range=integer(1)))
     control_freq: int = field(
@@ -170,7 +174,9 @@ class SimCalibrateSettings:
     out: Path = field(metadata=flag("Calibration file to write (JSON, data_specs/calibration.md)."))
     size: int = field(
         default=256,
-        metadata=flag("Image size of the dataset (public LeRobot LIBERO: 256).", range=integer(1)),
+        metadata=flag(
+            "Image size of the dataset (public LeRobot LIBERO: 256).", range=integer(1, MAX_SIZE, up_to=True)
+        ),
     )
     task: int = field(
         default=0,

@@ -165,10 +165,15 @@ class SimEnv:
         gc.collect()  # the half-built scene's render context, freed while EGL is up, not noisily at exit
         self.render = False  # the scene without cameras, built again to list the ones it has
         self.env = self._build()
-        have = ", ".join(self.sim.model.camera_names)
+        have = list(self.sim.model.camera_names)
         self.close()
+        missing = [cam for cam in self._unknown_cameras(refusal) if cam not in have]
+        if not missing:  # the cameras exist; rendering them failed (e.g. a frame too large for the GPU)
+            return SimError(
+                f"{self.task}: the cameras could not render {self.size}x{self.size} frames ({refusal})"
+            )
         return SimError(
-            f"{self.task}: the scene has no camera {self._unknown_cameras(refusal)[0]!r} (it has {have}); "
+            f"{self.task}: the scene has no camera {missing[0]!r} (it has {', '.join(have)}); "
             "pass --cameras KEY=SCENE_CAMERA,... with those"
         )
 

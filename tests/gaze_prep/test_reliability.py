@@ -298,3 +298,49 @@ def test_a_name_is_a_plain_name_and_precision_is_glc_only(tiny_dataset):
     assert not (tiny_dataset.parent / "x").exists() and not (tiny_dataset / "gaze").exists()
     line = one_line(center(tiny_dataset, "--precision", "int8", expect=2))
     assert line == "error: --precision int8: applies to --source glc only"
+
+
+def test_each_source_shortcut_is_refused_with_another_source(tiny_dataset):
+    """Session 9's probe: `--fixations F` with `--source center` said "source 'center' has no option
+    'file'", naming an option the user never typed."""
+    for flag, value, owner in (
+        ("--fixations", "f.parquet", "fixations"),
+        ("--checkpoint", "w.pyth", "glc"),
+        ("--device", "cuda", "glc"),
+    ):
+        line = one_line(center(tiny_dataset, flag, value, "--dry-run", expect=2))
+        assert line == f"error: {flag} {value}: applies to --source {owner} only"
+
+
+def test_a_camera_named_twice_and_a_file_for_a_dataset_are_refused(tiny_dataset):
+    line = one_line(center(tiny_dataset, "--cameras", f"{FRONT},{FRONT}", expect=2))
+    assert line == f"error: --cameras names {FRONT} more than once"  # was a sidecar validate passed
+    assert not (tiny_dataset / "gaze").exists()
+    info = tiny_dataset / "meta" / "info.json"
+    line = one_line(cli("annotate", info, "--source", "center", expect=2))
+    assert line == f"error: {info}: is a file, not a dataset directory (the folder that holds meta/info.json)"
+
+
+def test_file_outputs_and_devices_are_refused_before_any_work(tiny_dataset, tmp_path):
+    """`view --out FOLDER`, `finetune-glc --out FOLDER|''|existing weights` and `--device nosuch|cuda`
+    (no GPU here) were tracebacks, some after training; an existing `--out` was overwritten."""
+    import torch
+
+    center(tiny_dataset, "--heatmap-size", "16")
+    sidecar = tiny_dataset / "gaze" / "center"
+    line = one_line(cli("view", sidecar, "--out", tmp_path, expect=2))
+    assert line == f"error: --out {str(tmp_path)!r}: names a folder, not the file to write"
+    finetune = ["finetune-glc", tiny_dataset, "--labels", sidecar, "--config", "small", "--steps", "1"]
+    assert "names a folder" in one_line(cli(*finetune, "--out", "", expect=2))
+    weights = tmp_path / "mine.safetensors"
+    weights.write_bytes(b"someone's weights")
+    line = one_line(cli(*finetune, "--out", weights, expect=2))
+    assert line == f"error: --out {weights}: exists; pass --resume to continue that run, or another --out"
+    assert weights.read_bytes() == b"someone's weights"
+    out = ["--out", tmp_path / "new.safetensors"]
+    line = one_line(cli(*finetune, *out, "--device", "nosuch", expect=2))
+    assert line == "error: --device 'nosuch': not a device; use cpu, cuda or cuda:N"
+    if not torch.cuda.is_available():
+        line = one_line(cli(*finetune, *out, "--device", "cuda", expect=2))
+        assert line == "error: --device cuda: torch sees no CUDA GPU on this machine; use --device cpu"
+    assert not list(tmp_path.glob("new.safetensors*")) and not list(tmp_path.glob(".*"))

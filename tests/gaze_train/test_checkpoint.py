@@ -183,5 +183,23 @@ def test_damaged_checksums_are_refused(tmp_path):
     ckpt = resolve_checkpoint(_run(tmp_path))
     (ckpt / CHECKSUMS).write_text("{")
     assert refused(ckpt) == (
-        f"{ckpt / CHECKSUMS}: unreadable or has no entry for {WEIGHTS}; the checkpoint is damaged"
+        f"{ckpt / CHECKSUMS}: unreadable or has no entry for {POLICY}; the checkpoint is damaged"
+    )
+
+
+def test_an_edited_policy_config_is_a_checksum_mismatch(tmp_path):
+    """Session 9's probe: policy.json was in checksums.json but never compared, so an edited one built
+    another policy (and gave advice about the sidecar) instead of being refused like the weights."""
+    ckpt = resolve_checkpoint(_run(tmp_path))
+    saved = json.loads((ckpt / POLICY).read_text())
+    (ckpt / POLICY).write_text(json.dumps(saved | {"grid": 16}))
+    assert refused(ckpt).startswith(f"{ckpt / POLICY}: checksum mismatch")
+
+
+def test_a_run_whose_last_pointer_is_gone_names_its_checkpoints(tmp_path):
+    run = _run(tmp_path, steps=(3, 6))
+    (run / "checkpoints" / "last").unlink()
+    assert refused(run, resolve_checkpoint) == (
+        f"{run}: checkpoints/last is missing, though step-000003, step-000006 are there; "
+        f"pass a checkpoint directory, e.g. {run / 'checkpoints' / 'step-000006'}"
     )

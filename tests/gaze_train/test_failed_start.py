@@ -122,3 +122,19 @@ def test_resume_of_a_run_without_a_checkpoint_says_overwrite_starts_it_again(tra
         trained.sidecar,
         True,
     )
+
+
+def test_eval_refuses_a_file_for_its_video_folder_and_a_damaged_replay_dataset(tmp_path, monkeypatch):
+    """Session 9's probe: both ran a scene first, then failed (a traceback, and a journal left behind)."""
+    monkeypatch.chdir(tmp_path)
+    Path("afile").write_text("x")
+    scripted = ["eval", "--policy", "scripted", "--suite", "robosuite:lift", "--video-dir", "afile"]
+    line = one_line(train_cli(*scripted, "--output", "out", expect=2))
+    assert line == "error: --video-dir afile: is a file; pass a folder for the videos"
+    (tmp_path / "d" / "meta").mkdir(parents=True)
+    (tmp_path / "d" / "meta" / "info.json").write_text('{"codebase_')
+    replay = ["eval", "--policy", "replay", "--dataset", "d", "--output", "out"]
+    assert one_line(train_cli(*replay, expect=2)).startswith(
+        f"error: {Path('d') / 'meta' / 'info.json'}: invalid JSON"
+    )
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile", "d"]

@@ -105,13 +105,11 @@ class GLCSource(GazeSource):
     def prepare(self, reader: LeRobotReader, cameras: list[str]) -> None:
         import torch
 
+        from gaze_common.device import check_device
         from gaze_prep.sources.glc.checkpoint import load_glc
         from gaze_prep.sources.glc.precision import for_precision
 
-        if self.config.device.startswith("cuda") and not torch.cuda.is_available():
-            raise SourceConfigError(
-                f"glc: device {self.config.device!r} asked for, but torch sees no CUDA GPU"
-            )
+        check_device(self.config.device, "glc: device", SourceConfigError)
         if self.config.threads:
             torch.set_num_threads(self.config.threads)
         from gaze_prep.sources.glc.batch_shape import BatchShapePicker
