@@ -13,6 +13,7 @@ produces the same arrays as an uninterrupted one.
 from __future__ import annotations
 
 import shutil
+import subprocess
 import threading
 import time
 from dataclasses import dataclass, field
@@ -116,7 +117,18 @@ def _run_job(
             options=executor_options,
         )
         quiet_datatrove()
-        final.run()
+        try:
+            final.run()  # sbatch of both jobs (datatrove submits the dependency first)
+        except subprocess.CalledProcessError as exc:
+            if annotate.job_id is None:  # nothing queued: leave nothing that looks like a submitted job
+                shutil.rmtree(out / WORK, ignore_errors=True)
+                shutil.rmtree(slurm_logs, ignore_errors=True)
+                if out.is_dir() and not any(out.iterdir()):
+                    out.rmdir()
+            raise GazePrepError(  # sbatch printed its own reason above (datatrove does not capture it)
+                f"{out}: sbatch refused the job (exit {exc.returncode}); check that Slurm answers here "
+                "(sinfo) and the --executor-option values"
+            ) from None
         jobs = [str(annotate.job_id), str(final.job_id)]
         return RunSummary(out, 0, 0, 0, time.perf_counter() - start, submitted=True, job_ids=jobs)
 

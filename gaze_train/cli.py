@@ -12,6 +12,7 @@ from gaze_common.cli import command_app, friendly
 from gaze_common.io import write_text_atomic
 from gaze_common.output import output_errors
 from gaze_common.settings_cli import Progress
+from gaze_train.choices import EvalPolicy
 from gaze_train.command_settings import (
     ExportSettings,
     FitRun,
@@ -128,21 +129,22 @@ def overlap(**values: Any) -> None:
 
     o = settings_cli.build(OverlapSettings, values)
     settings_cli.check(o, ConfigError)
+    o.check_paths()
     run = o.run
     result = measure_overlap(run, o.dataset, o.gaze, o.k, o.episodes, o.batch_size)
     others = {}
     for other in o.independent or []:
         others[other] = measure_overlap(run, o.dataset, other, o.k, o.episodes, o.batch_size)
         typer.echo(f"against {other} (independent): {others[other].mean:.4f}")
+    base = None
+    if o.figures is not None and o.baseline is not None:  # measured before anything is written
+        same = ",".join(str(e) for e in result.episodes)
+        base = measure_overlap(o.baseline, o.dataset, o.gaze, o.k, same, o.batch_size)
     summary = OverlapSummary.of(result, run, o.episodes, o.gaze, others)
     if (run / "config.json").is_file():
         typer.echo(f"wrote {summary.write(run)}")
     if o.figures is not None:
-        base = None
-        if o.baseline is not None:
-            same = ",".join(str(e) for e in result.episodes)
-            base = measure_overlap(o.baseline, o.dataset, o.gaze, o.k, same, o.batch_size)
-        with output_errors(o.figures, ConfigError, "rerun"):
+        with output_errors(o.figures, ConfigError, "rerun", flag="--figures"):
             written = overlap_figures(result, o.figures, result.items.spec.grid, base, o.frames)
         typer.echo(f"wrote {len(written)} figures to {o.figures}")
     for cam, (mean, std) in result.per_camera().items():
@@ -168,6 +170,10 @@ def eval_(**values: Any) -> None:
     from gaze_train.evaluation.run import evaluate
 
     settings = settings_cli.build(EvalSettings, values).checked()
+    if settings.policy is EvalPolicy.replay:
+        from gaze_common.lerobot_io import LeRobotReader
+
+        LeRobotReader.open(Path(settings.dataset_dir))  # its meta/info.json read before any scene is built
     run = settings_cli.build(EvalRun, values)
     progress = settings_cli.build(Progress, values).progress
     target = settings.checkpoint

@@ -180,7 +180,17 @@ def measure_overlap(
         raise ConfigError(f"--k {k}: must be in 1..{cfg.tokens_per_view} (the policy's tokens per view)")
     run_cfg = run_config_of(Path(run))
     rename_map = run_cfg.rename_map if run_cfg is not None else {}  # the names the run trained with
-    info = read_dataset(dataset, rename_map)
+    try:
+        info = read_dataset(dataset, rename_map)
+    except ConfigError as exc:
+        if run_cfg is None or "--rename-map" not in str(exc):
+            raise
+        # fit's remedy (--rename-map) is no flag here: the run's own names decide what it reads
+        renamed = f" with --rename-map '{json.dumps(rename_map)}'" if rename_map else ""
+        raise ConfigError(
+            f"{dataset}: has no state and action features under the names run {run} reads (it trained on "
+            f"{run_cfg.dataset}{renamed}); measure on that dataset or one with its features"
+        ) from None
     chosen = select_episodes(episodes, info.episodes, run_cfg, Path(dataset))
     frames = [info.reader.episode(e) for e in chosen]
     # The one sidecar contract (fit's and the plugin's): with no valid frame among those measured every

@@ -146,10 +146,6 @@ class EvalSettings:
             raise ConfigError("--suite is required (e.g. libero_spatial or robosuite:lift)")
         if self.video_dir and Path(self.video_dir).exists() and not Path(self.video_dir).is_dir():
             raise ConfigError(f"--video-dir {self.video_dir}: is a file; pass a folder for the videos")
-        if self.policy is EvalPolicy.replay and self.dataset is not None:
-            from gaze_common.lerobot_io import LeRobotReader
-
-            LeRobotReader.open(Path(self.dataset))  # its meta/info.json read before any scene is built
 
     @property
     def checkpoint_dir(self) -> str:

@@ -344,3 +344,19 @@ def test_file_outputs_and_devices_are_refused_before_any_work(tiny_dataset, tmp_
         line = one_line(cli(*finetune, *out, "--device", "cuda", expect=2))
         assert line == "error: --device cuda: torch sees no CUDA GPU on this machine; use --device cpu"
     assert not list(tmp_path.glob("new.safetensors*")) and not list(tmp_path.glob(".*"))
+
+
+def test_a_slurm_that_refuses_the_job_is_one_line_and_leaves_nothing(tiny_dataset, tmp_path, monkeypatch):
+    """Session 9's probe: sbatch failing (no controller) was a CalledProcessError traceback, with .work/
+    and .slurm/ left behind as if a job had been queued."""
+    if shutil.which("sbatch") is None:
+        pytest.skip("sbatch is not installed (make install installs Slurm)")
+    monkeypatch.delenv("SLURM_CONF", raising=False)  # no cluster's config: sbatch refuses at once
+    out = tmp_path / "sidecar"
+    slurm = ["--executor", "slurm", "--executor-option", "partition=x", "--output", out]
+    line = one_line(center(tiny_dataset, *slurm, expect=2))
+    assert line == (
+        f"error: {out}: sbatch refused the job (exit 1); check that Slurm answers here (sinfo) and the "
+        "--executor-option values"
+    )
+    assert not out.exists()

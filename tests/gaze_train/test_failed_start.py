@@ -138,3 +138,46 @@ def test_eval_refuses_a_file_for_its_video_folder_and_a_damaged_replay_dataset(t
         f"error: {Path('d') / 'meta' / 'info.json'}: invalid JSON"
     )
     assert sorted(p.name for p in tmp_path.iterdir()) == ["afile", "d"]
+
+
+def test_overlap_checks_figures_and_independent_sidecars_before_measuring(tmp_path):
+    """Session 9's probe: a file for --figures was refused only after the overlap JSON was replaced, and
+    the run's own training sidecar passed as --independent was reported as independent."""
+    from gaze_train.command_settings import OverlapSettings
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps({"gaze": str(tmp_path / "trained")}))
+    (tmp_path / "afile").write_text("x")
+
+    def refusal(**changes) -> str:
+        settings = OverlapSettings(run=run, dataset=tmp_path, gaze=tmp_path / "g", **changes)
+        with pytest.raises(ConfigError) as err:
+            settings.check_paths()
+        return str(err.value)
+
+    assert (
+        refusal(figures=tmp_path / "afile")
+        == f"--figures {tmp_path / 'afile'}: is a file; pass a folder for the figures"
+    )
+    assert refusal(independent=[tmp_path / "g"]).endswith("is --gaze; pass a sidecar the run never saw")
+    assert "is the sidecar the run trained on" in refusal(independent=[tmp_path / "trained"])
+    OverlapSettings(
+        run=run, dataset=tmp_path, gaze=tmp_path / "g", independent=[tmp_path / "other"]
+    ).check_paths()
+
+
+def test_overlap_on_a_dataset_the_run_cannot_read_names_the_runs_dataset(trained, tmp_path):
+    """Session 9's probe: overlap (and view --run) on another robot's dataset said "pass --rename-map",
+    a flag neither command has."""
+    other = tmp_path / "other"
+    shutil.copytree(trained.dataset, other)
+    info = json.loads((other / "meta" / "info.json").read_text())
+    info["features"]["qpos"] = info["features"].pop("observation.state")
+    (other / "meta" / "info.json").write_text(json.dumps(info))
+    args = ["overlap", trained.run, "--dataset", other, "--gaze", trained.sidecar, "--episodes", "all"]
+    line = one_line(train_cli(*args, expect=2))
+    assert line == (
+        f"error: {other}: has no state and action features under the names run {trained.run} reads (it "
+        f"trained on {trained.dataset}); measure on that dataset or one with its features"
+    )
