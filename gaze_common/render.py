@@ -60,6 +60,7 @@ def render_episode(
     reader = LeRobotReader.open(dataset)
     sidecar.check_dataset(reader.fingerprint())
     ep = reader.episode(episode)
+    sidecar.check_annotated([episode])
     out = Path(out) if out else sidecar.path / "render"
     patches, valid = sidecar.rows(slice(ep.from_index, ep.to_index))
     heatmaps = sidecar.heatmaps(slice(ep.from_index, ep.to_index))

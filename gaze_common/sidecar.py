@@ -365,6 +365,26 @@ class GazeSidecar:
     def episodes(self) -> pa.Table:
         return self.table(EPISODES)
 
+    def annotated(self) -> list[int]:
+        """The episodes this sidecar holds gaze for (status ok: not left out by --episodes, not failed)."""
+        table = self.episodes()
+        return [
+            e
+            for e, st in zip(table["episode_index"].to_pylist(), table["status"].to_pylist(), strict=True)
+            if st == "ok"
+        ]
+
+    def check_annotated(self, episodes: list[int]) -> None:
+        """Refuse, in one line, episodes this sidecar holds no gaze for (drawn, they show no gaze at all)."""
+        have = set(self.annotated())
+        missing = [e for e in episodes if e not in have]
+        if missing:
+            more = f" (and {len(missing) - 1} more)" if len(missing) > 1 else ""
+            raise SidecarError(
+                f"{self.path}: episode {missing[0]}{more} was not annotated here (it holds gaze for episodes "
+                f"{_ranges(sorted(have))}); choose among those, or annotate again with that episode"
+            )
+
     def table(self, name: str, columns: list[str] | None = None) -> pa.Table:
         """One of the sidecar's Parquet tables; a missing or damaged file is one SidecarError line."""
         try:
@@ -461,3 +481,15 @@ class ArrayDigests:
 
     def as_dict(self) -> dict[str, str]:
         return {name: self.hexdigest(name) for name in self.hashes}
+
+
+def _ranges(indices: list[int]) -> str:
+    """[0, 1, 2, 5] -> "0:3,5" (as --episodes takes them)."""
+    parts, start = [], None
+    for i, e in enumerate(indices):
+        if start is None:
+            start = e
+        if i + 1 == len(indices) or indices[i + 1] != e + 1:
+            parts.append(str(e) if start == e else f"{start}:{e + 1}")
+            start = None
+    return ",".join(parts) or "none"

@@ -117,7 +117,11 @@ def write_recording(
         raise GazePrepError(f"{sidecar.path}: cannot find its dataset; pass --dataset DIR")
     reader = LeRobotReader.open(dataset)
     sidecar.check_dataset(reader.fingerprint())
-    chosen = parse_episodes(episodes, [ep.index for ep in reader.episodes])
+    # all (no --episodes): the episodes the sidecar holds gaze for; named ones must all have it
+    chosen = parse_episodes(
+        episodes, sidecar.annotated() if episodes is None else [ep.index for ep in reader.episodes]
+    )
+    sidecar.check_annotated(chosen)
     attention = run_attention(run, dataset, sidecar.path, chosen, k, device) if run is not None else None
     out = Path(out) if out is not None else sidecar.path / "view.rrd"
     tmp = out.with_name(f".{out.name}.tmp")

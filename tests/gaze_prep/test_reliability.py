@@ -360,3 +360,18 @@ def test_a_slurm_that_refuses_the_job_is_one_line_and_leaves_nothing(tiny_datase
         "--executor-option values"
     )
     assert not out.exists()
+
+
+def test_render_and_view_refuse_an_episode_the_sidecar_has_no_gaze_for(tiny_dataset, tmp_path):
+    """Session 9's probe: both drew an episode left out of the sidecar (--episodes), with no gaze on it."""
+    out = tmp_path / "partial"
+    center(tiny_dataset, "--episodes", "0,2", "--output", out)
+    expected = (
+        f"error: {out}: episode 1 was not annotated here (it holds gaze for episodes 0,2); choose among "
+        "those, or annotate again with that episode"
+    )
+    assert one_line(cli("render", out, "--episode", "1", "--dataset", tiny_dataset, expect=2)) == expected
+    view = ["view", out, "--dataset", tiny_dataset, "--out", tmp_path / "v.rrd"]
+    assert one_line(cli(*view, "--episodes", "0:2", expect=2)).startswith(f"error: {out}: episode 1 was")
+    assert not (tmp_path / "v.rrd").exists() and not (out / "render").exists()
+    assert "wrote" in cli(*view).stdout  # all: the episodes it holds gaze for
