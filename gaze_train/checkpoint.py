@@ -183,13 +183,16 @@ def verify_checksum(ckpt: Path, name: str) -> None:
 def is_run_dir(path: Path) -> bool:
     """A directory that is recognisably one of our runs: a config.json of a FitConfig and nothing a
     run does not write (a dataset, or a folder that holds other files, is not a run)."""
+    return _run_config(path) and not foreign_entries(path)
+
+
+def _run_config(path: Path) -> bool:
+    """Whether `path` holds a config.json of a FitConfig (whatever else it holds)."""
     try:
         saved = json.loads((path / CONFIG).read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError):
         return False
-    if not isinstance(saved, dict) or not {"dataset", "gaze", "policy"} <= saved.keys():
-        return False
-    return not foreign_entries(path)
+    return isinstance(saved, dict) and {"dataset", "gaze", "policy"} <= saved.keys()
 
 
 def foreign_entries(path: Path) -> list[str]:
@@ -233,6 +236,13 @@ def check_output(out: Path, dataset: Path, overwrite: bool) -> None:
     if (out / CONFIG).is_file() and not foreign_entries(out):
         raise RunError(f"{out / CONFIG} is not a gaze-train run config; choose another --output")
     shown = foreign_entries(out)
+    listed = f"{', '.join(shown[:4])}{', ...' if len(shown) > 4 else ''}"
+    if _run_config(out):  # a run, with the user's own files in it (e.g. eval --video-dir RUN/videos)
+        raise RunError(
+            f"--output {out} is a run that also holds files a run does not write ({listed}); "
+            "--overwrite replaces a run only when nothing else would go with it: move those away, or "
+            "choose another --output"
+        )
     raise RunError(
         f"--output {out} holds files that are not a gaze-train run ({', '.join(shown[:4])}"
         f"{', ...' if len(shown) > 4 else ''}); a run goes into a new or empty directory, or replaces "

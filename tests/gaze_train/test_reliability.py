@@ -124,6 +124,13 @@ def test_overwrite_never_deletes_what_is_not_a_run(trained, tmp_path):
     line = one_line(train_cli("fit", trained.dataset, "--output", unrelated, *args, expect=2))
     assert "holds files that are not a gaze-train run (holiday.jpg)" in line
     assert (unrelated / "holiday.jpg").read_bytes() == b"jpeg"
+    # a run holding the user's own files (session 9's probe: "is not a gaze-train run", of a run)
+    kept = tmp_path / "kept"
+    shutil.copytree(trained.run, kept)
+    (kept / "videos").mkdir()
+    line = one_line(train_cli("fit", trained.dataset, "--output", kept, *args, expect=2))
+    assert f"--output {kept} is a run that also holds files a run does not write (videos)" in line
+    assert (kept / "videos").is_dir() and (kept / "config.json").is_file()
     # the training dataset itself, a copy of a dataset, a file
     info = trained.dataset / "meta" / "info.json"
     line = one_line(train_cli("fit", trained.dataset, "--output", trained.dataset, *args, expect=2))
