@@ -51,11 +51,14 @@ COLLECT_SECTIONS = (CollectSettings,)
 def annotate(ctx: typer.Context, **values: Any) -> None:
     """Run a gaze source over every episode and write the sidecar. Rerun the same command to resume."""
     from gaze_prep.bounds import check_workers
+    from gaze_prep.executors import check_executor_options
     from gaze_prep.plan import describe_plan, plan
     from gaze_prep.runner import run_job
 
     run = settings_cli.build(AnnotateRun, values)
     check_workers(run.workers)
+    executor_options = key_values(run.executor_option, "--executor-option")
+    check_executor_options(run.executor.value, executor_options)  # a --dry-run checks them too
     settings = settings_cli.build(AnnotateSettings, values)
     settings.source_options = settings_cli.build(SourceFlags, values).source_options(settings.source)
     if run.for_policy is not None:
@@ -71,7 +74,7 @@ def annotate(ctx: typer.Context, **values: Any) -> None:
         run.executor.value,
         run.workers,
         run.overwrite,
-        key_values(run.executor_option, "--executor-option"),
+        executor_options,
         progress=progress,
     )
     if summary.already_complete:

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from contextlib import contextmanager
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import torch
@@ -306,6 +307,8 @@ def prepare_config(p: PolicyConfig) -> None:
     VLM's image size (512 px: 8 x 8), or `resize_imgs_with_padding` when the run's lerobot fields set it."""
     if not p.vlm:
         raise ConfigError("--policy smolvla needs --vlm DIR (a local SmolVLM directory: config + processor)")
+    if not (Path(p.vlm) / "config.json").is_file():  # else transformers' hub lookup, a traceback offline
+        raise ConfigError(f"--vlm {p.vlm}: not a local SmolVLM directory (no config.json there)")
     from types import SimpleNamespace
 
     from transformers import AutoConfig

@@ -375,3 +375,14 @@ def test_render_and_view_refuse_an_episode_the_sidecar_has_no_gaze_for(tiny_data
     assert one_line(cli(*view, "--episodes", "0:2", expect=2)).startswith(f"error: {out}: episode 1 was")
     assert not (tmp_path / "v.rrd").exists() and not (out / "render").exists()
     assert "wrote" in cli(*view).stdout  # all: the episodes it holds gaze for
+
+
+def test_a_dry_run_checks_the_executor_options_as_the_run_does(tiny_dataset):
+    """Session 9's probe: `--dry-run` said "nothing written" for options the real run refuses."""
+    cases = (
+        (["--executor", "slurm"], "--executor slurm needs --executor-option partition=NAME"),
+        (["--executor", "ray", "--executor-option", "foo=1"], "--executor-option foo: ray takes"),
+        (["--executor-option", "partition=x"], "--executor-option: the local executor takes none"),
+    )
+    for args, message in cases:
+        assert one_line(center(tiny_dataset, *args, "--dry-run", expect=2)).startswith(f"error: {message}")

@@ -181,3 +181,14 @@ def test_overlap_on_a_dataset_the_run_cannot_read_names_the_runs_dataset(trained
         f"error: {other}: has no state and action features under the names run {trained.run} reads (it "
         f"trained on {trained.dataset}); measure on that dataset or one with its features"
     )
+
+
+def test_a_smolvla_vlm_that_is_not_a_local_directory_is_one_line(tmp_path):
+    """Session 9's probe: `--vlm nonexist` reached transformers' hub lookup (an OSError traceback offline)."""
+    from gaze_train.backbones.smolvla import prepare_config
+    from gaze_train.config import PolicyConfig
+
+    with pytest.raises(
+        ConfigError, match=r"^--vlm .*nope: not a local SmolVLM directory \(no config.json there\)$"
+    ):
+        prepare_config(PolicyConfig(backbone="smolvla", vlm=str(tmp_path / "nope")))
