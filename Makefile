@@ -136,7 +136,7 @@ install: system-deps  ## .venv with Python 3.12 and an editable install (EXTRAS=
 	@# stock lerobot's LIBERO env reads the assets from hf-libero's package and ~/.libero/config.yaml
 	$(if $(findstring libero,$(EXTRAS)),$(BIN)/python -m gaze_train.sim.libero_setup)
 
-test: install  ## run the test suite (685 tests, 9-14 min on 2 cores), then the Ray and Slurm cluster tests (2 tests, under 2 min)
+test: install  ## run the test suite (687 tests, 9-14 min on 2 cores), then the Ray and Slurm cluster tests (2 tests, under 2 min)
 	HF_HUB_OFFLINE=1 $(BIN)/python -m pytest -n 2 -q --durations=15 -m "not cluster and not fullsize and not e2e" tests
 	$(MAKE) --no-print-directory test-cluster
 
