@@ -178,16 +178,11 @@ settings_cli.command(render, *(settings_cli.options(kind) for kind in RENDER_SEC
 @friendly
 def finetune_glc(**values: Any) -> None:
     """Fine-tune GLC on a dataset with gaze labels from a fixations or kinematic sidecar (GLC's KL loss)."""
-    from gaze_prep.sources.glc.finetune import finetune, state_path
+    from gaze_prep.sources.glc.finetune import finetune
 
     settings = settings_cli.build(FinetuneSettings, values)
     settings_cli.check(settings, GazePrepError)
     check_device(settings.device, error=GazePrepError)
-    check_output_file(settings.out, "--out", GazePrepError)
-    if not settings.resume and (settings.out.exists() or state_path(settings.out).exists()):
-        raise GazePrepError(
-            f"--out {settings.out}: exists; pass --resume to continue that run, or another --out"
-        )
     progress = settings_cli.build(Progress, values).progress
     losses = finetune(settings, progress=progress)
     if losses:

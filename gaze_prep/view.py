@@ -118,10 +118,11 @@ def write_recording(
     reader = LeRobotReader.open(dataset)
     sidecar.check_dataset(reader.fingerprint())
     # all (no --episodes): the episodes the sidecar holds gaze for; named ones must all have it
-    chosen = parse_episodes(
-        episodes, sidecar.annotated() if episodes is None else [ep.index for ep in reader.episodes]
-    )
-    sidecar.check_annotated(chosen)
+    if episodes is None:
+        chosen = sidecar.annotated()
+    else:
+        chosen = parse_episodes(episodes, [ep.index for ep in reader.episodes])
+        sidecar.check_annotated(chosen)
     attention = run_attention(run, dataset, sidecar.path, chosen, k, device) if run is not None else None
     out = Path(out) if out is not None else sidecar.path / "view.rrd"
     tmp = out.with_name(f".{out.name}.tmp")

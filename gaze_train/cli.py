@@ -124,12 +124,12 @@ def overlap(**values: Any) -> None:
     Run directories also get RUN_DIR/overlap-SIDECAR-kK.json (named after the sidecar measured), which
     `gaze-train report` reads."""
     from gaze_train.errors import ConfigError
-    from gaze_train.overlap import OverlapSummary, measure_overlap
+    from gaze_train.overlap import OverlapSummary, check_overlap_paths, measure_overlap
     from gaze_train.report import overlap_figures
 
     o = settings_cli.build(OverlapSettings, values)
     settings_cli.check(o, ConfigError)
-    o.check_paths()
+    check_overlap_paths(o.run, o.gaze, o.figures, o.independent or [])
     run = o.run
     result = measure_overlap(run, o.dataset, o.gaze, o.k, o.episodes, o.batch_size)
     others = {}

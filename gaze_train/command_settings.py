@@ -88,32 +88,6 @@ class OverlapSettings:
         ),
     )
 
-    def check_paths(self) -> None:
-        """Refuse, before anything is measured, a file for --figures and an --independent sidecar that
-        is --gaze itself or the one the run trained on (its overlap says nothing independent)."""
-        from gaze_train.errors import ConfigError
-
-        if self.figures is not None and self.figures.exists() and not self.figures.is_dir():
-            raise ConfigError(f"--figures {self.figures}: is a file; pass a folder for the figures")
-        trained = _trained_gaze(self.run)
-        for other in self.independent or []:
-            if other.resolve() == self.gaze.resolve() or other.resolve() == trained:
-                which = (
-                    "--gaze" if other.resolve() == self.gaze.resolve() else "the sidecar the run trained on"
-                )
-                raise ConfigError(f"--independent {other}: is {which}; pass a sidecar the run never saw")
-
-
-def _trained_gaze(run: Path) -> Path | None:
-    """The sidecar a run directory trained on (None: a checkpoint, no gaze, or unreadable)."""
-    import json
-
-    try:
-        gaze = json.loads((run / "config.json").read_text()).get("gaze")
-    except (OSError, ValueError, AttributeError):
-        return None
-    return Path(gaze).resolve() if isinstance(gaze, str) and gaze not in ("none", "uniform") else None
-
 
 @dataclass
 class ReportSettings:

@@ -19,7 +19,7 @@ from gaze_common.sidecar import GazeSidecar
 from gaze_train.checkpoint import load_policy, resolve_checkpoint, run_config_of
 from gaze_train.config import FitConfig, GazeSpec
 from gaze_train.data import ItemSpec, TrainSet, read_dataset
-from gaze_train.errors import ConfigError
+from gaze_train.errors import ConfigError, RunError
 from gaze_train.kl import head_mean, topk_overlap
 
 
@@ -149,6 +149,28 @@ def select_episodes(
         return [int(e) for e in which.split(",")]
     except ValueError:
         raise ConfigError(f"--episodes {which!r}: expected val, train, all or comma-separated indices")
+
+
+def check_overlap_paths(run: Path, gaze: Path, figures: Path | None, independent: list[Path]) -> None:
+    """Refuse, before anything is measured, a file for --figures and an --independent sidecar that is
+    --gaze itself or the one the run trained on (its overlap says nothing independent)."""
+    if figures is not None and figures.exists() and not figures.is_dir():
+        raise ConfigError(f"--figures {figures}: is a file; pass a folder for the figures")
+    try:
+        run_cfg = run_config_of(Path(run))
+    except (RunError, ConfigError):  # an unreadable run config: measure_overlap refuses it in its words
+        run_cfg = None
+    for other in independent:
+        spec = GazeSpec.sidecar(other)
+        which = (
+            "--gaze"
+            if spec.same_as(GazeSpec.sidecar(gaze))
+            else "the sidecar the run trained on"
+            if run_cfg is not None and run_cfg.uses_sidecar and spec.same_as(run_cfg.gaze)
+            else None
+        )
+        if which is not None:
+            raise ConfigError(f"--independent {other}: is {which}; pass a sidecar the run never saw")
 
 
 def same_dataset(a: Path, b: Path) -> bool:

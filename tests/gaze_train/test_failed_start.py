@@ -143,17 +143,16 @@ def test_eval_refuses_a_file_for_its_video_folder_and_a_damaged_replay_dataset(t
 def test_overlap_checks_figures_and_independent_sidecars_before_measuring(tmp_path):
     """Session 9's probe: a file for --figures was refused only after the overlap JSON was replaced, and
     the run's own training sidecar passed as --independent was reported as independent."""
-    from gaze_train.command_settings import OverlapSettings
+    from gaze_train.overlap import check_overlap_paths
 
     run = tmp_path / "run"
     run.mkdir()
     (run / "config.json").write_text(json.dumps({"gaze": str(tmp_path / "trained")}))
     (tmp_path / "afile").write_text("x")
 
-    def refusal(**changes) -> str:
-        settings = OverlapSettings(run=run, dataset=tmp_path, gaze=tmp_path / "g", **changes)
+    def refusal(figures: Path | None = None, independent: tuple[Path, ...] = ()) -> str:
         with pytest.raises(ConfigError) as err:
-            settings.check_paths()
+            check_overlap_paths(run, tmp_path / "g", figures, list(independent))
         return str(err.value)
 
     assert (
@@ -162,9 +161,7 @@ def test_overlap_checks_figures_and_independent_sidecars_before_measuring(tmp_pa
     )
     assert refusal(independent=[tmp_path / "g"]).endswith("is --gaze; pass a sidecar the run never saw")
     assert "is the sidecar the run trained on" in refusal(independent=[tmp_path / "trained"])
-    OverlapSettings(
-        run=run, dataset=tmp_path, gaze=tmp_path / "g", independent=[tmp_path / "other"]
-    ).check_paths()
+    check_overlap_paths(run, tmp_path / "g", None, [tmp_path / "other"])
 
 
 def test_overlap_on_a_dataset_the_run_cannot_read_names_the_runs_dataset(trained, tmp_path):

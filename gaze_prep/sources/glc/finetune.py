@@ -20,6 +20,7 @@ import torch
 from gaze_common.errors import SidecarError
 from gaze_common.io import atomic_path
 from gaze_common.lerobot_io import LeRobotReader
+from gaze_common.output import check_output_file
 from gaze_common.patches import axis_overlap
 from gaze_common.progress import progress_bar
 from gaze_common.sidecar import GazeSidecar
@@ -112,6 +113,9 @@ def state_path(out: Path) -> Path:
 
 def finetune(s: FinetuneSettings, progress: bool = True) -> list[float]:
     """Train; returns the loss of every step run by this call."""
+    check_output_file(s.out, "--out", GazePrepError)
+    if not s.resume and (s.out.exists() or state_path(s.out).exists()):  # someone's weights, or a run
+        raise GazePrepError(f"--out {s.out}: exists; pass --resume to continue that run, or another --out")
     torch.manual_seed(s.seed)
     reader = LeRobotReader.open(s.dataset)
     sidecar = GazeSidecar(s.labels)
