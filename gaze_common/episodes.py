@@ -44,3 +44,15 @@ def parse_episodes(spec: str | None, available: list[int]) -> list[int]:
             f"--episodes {spec!r}: episode(s) {missing[:5]} not in the dataset (episodes 0..{max(available)})"
         )
     return found
+
+
+def format_episodes(indices: list[int]) -> str:
+    """Sorted indices as `--episodes` takes them, the inverse of `parse_episodes`: [0, 1, 2, 5] -> "0:3,5"."""
+    parts, start = [], None
+    for i, e in enumerate(indices):
+        if start is None:
+            start = e
+        if i + 1 == len(indices) or indices[i + 1] != e + 1:
+            parts.append(str(e) if start == e else f"{start}:{e + 1}")
+            start = None
+    return ",".join(parts) or "none"

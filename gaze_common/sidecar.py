@@ -20,6 +20,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from gaze_common.backbones import annotate_flags
+from gaze_common.episodes import format_episodes
 from gaze_common.errors import SidecarError, SidecarMismatchError
 from gaze_common.lerobot_io import fingerprint_digest
 
@@ -382,7 +383,7 @@ class GazeSidecar:
             more = f" (and {len(missing) - 1} more)" if len(missing) > 1 else ""
             raise SidecarError(
                 f"{self.path}: episode {missing[0]}{more} was not annotated here (it holds gaze for episodes "
-                f"{_ranges(sorted(have))}); choose among those, or annotate again with that episode"
+                f"{format_episodes(sorted(have))}); choose among those, or annotate again with that episode"
             )
 
     def table(self, name: str, columns: list[str] | None = None) -> pa.Table:
@@ -481,15 +482,3 @@ class ArrayDigests:
 
     def as_dict(self) -> dict[str, str]:
         return {name: self.hexdigest(name) for name in self.hashes}
-
-
-def _ranges(indices: list[int]) -> str:
-    """[0, 1, 2, 5] -> "0:3,5" (as --episodes takes them)."""
-    parts, start = [], None
-    for i, e in enumerate(indices):
-        if start is None:
-            start = e
-        if i + 1 == len(indices) or indices[i + 1] != e + 1:
-            parts.append(str(e) if start == e else f"{start}:{e + 1}")
-            start = None
-    return ",".join(parts) or "none"

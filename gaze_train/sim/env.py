@@ -145,7 +145,7 @@ class SimEnv:
                 raise
             refused = str(exc)  # raised below, once the half-built scene is no longer referenced
         if refused:
-            raise self._no_such_camera(refused)
+            raise self._camera_refusal(refused)
         if self.render and self.quality is RenderQuality.fast:
             fast_rendering(self.sim)
         self.steps = 0
@@ -160,8 +160,9 @@ class SimEnv:
         """The cameras robosuite's refusal names ("Current sensor for observable X_image is invalid.")."""
         return [cam for cam in self.cameras.values() if f"observable {cam}_image " in refusal]
 
-    def _no_such_camera(self, refusal: str) -> SimError:
-        """A camera the scene lacks, as one line that names the cameras it has."""
+    def _camera_refusal(self, refusal: str) -> SimError:
+        """A camera the scene lacks, as one line naming the cameras it has (or, when they all exist, the
+        render failure robosuite reported as a camera's)."""
         gc.collect()  # the half-built scene's render context, freed while EGL is up, not noisily at exit
         self.render = False  # the scene without cameras, built again to list the ones it has
         self.env = self._build()
